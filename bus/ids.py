@@ -1,0 +1,93 @@
+"""CANopen COB-IDs (function code + node id) used on the opspace bus, and their priorities.
+
+The bus follows the CANopen predefined connection set: an 11-bit identifier is a 4-bit function
+code followed by a 7-bit node id, and a lower identifier wins arbitration. So NMT beats SYNC,
+SYNC beats every EMCY, EMCY beats feedback (TPDO1), feedback beats commands (RPDO1), and
+configuration traffic (SDO) and heartbeats come last, as on a real CiA 402 network.
+
+Nodes: the six joint drives are 1-6, the wrist force/torque sensor is 7 and the master (the
+servo level) produces its heartbeat as node 127.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+
+class Function(IntEnum):
+    """CANopen function codes (the COB-ID of node 0)."""
+
+    NMT = 0x000
+    SYNC = 0x080
+    EMCY = 0x080
+    TPDO1 = 0x180
+    RPDO1 = 0x200
+    TPDO2 = 0x280
+    RPDO2 = 0x300
+    SDO_TX = 0x580  # server -> client (drive answers)
+    SDO_RX = 0x600  # client -> server (master requests)
+    HEARTBEAT = 0x700
+
+
+class NmtCommand(IntEnum):
+    START = 0x01
+    STOP = 0x02
+    ENTER_PRE_OPERATIONAL = 0x80
+    RESET_NODE = 0x81
+    RESET_COMMUNICATION = 0x82
+
+
+class NmtState(IntEnum):
+    """States as reported in the heartbeat byte."""
+
+    BOOTUP = 0x00
+    STOPPED = 0x04
+    OPERATIONAL = 0x05
+    PRE_OPERATIONAL = 0x7F
+
+
+DRIVE_NODES: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
+FT_NODE = 7
+MASTER_NODE = 127
+
+NMT_ID = Function.NMT.value
+SYNC_ID = Function.SYNC.value
+
+
+def cob_id(function: Function, node: int) -> int:
+    """COB-ID of ``function`` for ``node`` (1..127)."""
+    if function in (Function.NMT,) or (function == Function.SYNC and node == 0):
+        return int(function)
+    if not 1 <= node <= 127:
+        raise ValueError(f"CANopen node id must be 1..127, got {node}")
+    return int(function) + node
+
+
+_BY_BASE = {
+    Function.EMCY.value: "EMCY",
+    Function.TPDO1.value: "TPDO1",
+    Function.RPDO1.value: "RPDO1",
+    Function.TPDO2.value: "TPDO2",
+    Function.RPDO2.value: "RPDO2",
+    Function.SDO_TX.value: "SDO_TX",
+    Function.SDO_RX.value: "SDO_RX",
+    Function.HEARTBEAT.value: "HEARTBEAT",
+}
+
+
+def classify(can_id: int) -> tuple[str, int] | None:
+    """``(kind, node)`` for an 11-bit COB-ID of the predefined set, or ``None``.
+
+    ``kind`` is one of NMT, SYNC, EMCY, TPDO1, RPDO1, TPDO2, RPDO2, SDO_TX, SDO_RX, HEARTBEAT.
+    """
+    if can_id == NMT_ID:
+        return ("NMT", 0)
+    if can_id == SYNC_ID:
+        return ("SYNC", 0)
+    if not 0 <= can_id <= 0x7FF:
+        return None
+    base, node = can_id & 0x780, can_id & 0x07F
+    if node == 0:
+        return None
+    kind = _BY_BASE.get(base)
+    return (kind, node) if kind else None

@@ -1,0 +1,1 @@
+"""python-can interfaces provided by this project (registered through the ``can.interface`` entry point)."""

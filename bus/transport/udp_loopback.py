@@ -1,0 +1,260 @@
+"""``udp_loopback``: a python-can bus over IPv4 multicast pinned to 127.0.0.1.
+
+For kernels without SocketCAN (no ``vcan``), every process on the host that opens the same
+channel (a multicast group and port, e.g. ``239.74.163.2:43113``) sees every frame, as on a
+bus. Nothing leaves the host:
+
+* membership is joined on the loopback interface only (``imr_interface = 127.0.0.1``), so no
+  IGMP report goes out of any other interface;
+* frames are sent with ``IP_MULTICAST_IF = 127.0.0.1`` and ``IP_MULTICAST_TTL = 0`` (never
+  forwarded off the host), with ``IP_MULTICAST_LOOP`` on so local members receive them;
+* no route or interface configuration is changed.
+
+Wire format: one datagram per frame in the SocketCAN layout, little endian: ``struct can_frame``
+(16 bytes) for classic frames and ``struct canfd_frame`` (72 bytes) for CAN FD, the size telling
+which, exactly as a raw CAN socket does. ``can_id`` carries the EFF/RTR/ERR flags.
+
+Own echo: multicast loopback hands every datagram to every member socket, the sender's
+included. Each bus sends from its own socket bound to ``127.0.0.1:<ephemeral>``, so a datagram
+whose source is that address is our own; it is dropped unless ``receive_own_messages=True``
+(then delivered with ``is_rx=False``, as socketcan does).
+
+Limits (measure before you rely on it): no flow control and no arbitration, so a burst larger
+than the receive buffer drops frames; the kernel's drop count is read with ``SO_RXQ_OVFL`` and
+exposed as :attr:`UdpLoopbackBus.rx_dropped`. The bus's bit timing is not modelled here (the
+emulator models it); bitrate arguments are accepted and ignored, like on vcan.
+"""
+
+from __future__ import annotations
+
+import errno
+import ipaddress
+import select
+import socket
+import struct
+import time
+from typing import Any
+
+import can
+from can import BusABC, CanProtocol, Message
+
+DEFAULT_GROUP = "239.74.163.2"
+DEFAULT_PORT = 43113
+LOOPBACK = "127.0.0.1"
+
+CAN_EFF_FLAG = 0x80000000
+CAN_RTR_FLAG = 0x40000000
+CAN_ERR_FLAG = 0x20000000
+CAN_EFF_MASK = 0x1FFFFFFF
+CANFD_BRS = 0x01
+CANFD_ESI = 0x02
+CANFD_FDF = 0x04
+
+_CAN_FRAME = struct.Struct("<IBBBB8s")     # can_id, len, __pad, __res0, len8_dlc, data[8]
+_CANFD_FRAME = struct.Struct("<IBBBB64s")  # can_id, len, flags, __res0, __res1, data[64]
+_SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
+_IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
+_RCVBUF_BYTES = 4 * 1024 * 1024
+_CMSG_SPACE = socket.CMSG_SPACE(4)
+
+
+def parse_channel(channel: str | None, port: int | None = None) -> tuple[str, int]:
+    """``"GROUP[:PORT]"`` -> (group, port); raises ``ValueError`` naming what is wrong."""
+    text = (channel or DEFAULT_GROUP).strip()
+    group, _, port_text = text.partition(":")
+    try:
+        addr = ipaddress.IPv4Address(group)
+    except ValueError:
+        raise ValueError(
+            f"udp_loopback channel {text!r}: expected an IPv4 multicast group such as "
+            f"'{DEFAULT_GROUP}' or '{DEFAULT_GROUP}:{DEFAULT_PORT}'"
+        ) from None
+    if not addr.is_multicast:
+        raise ValueError(f"udp_loopback channel {text!r}: {group} is not a multicast address (224.0.0.0/4)")
+    if port_text:
+        try:
+            port = int(port_text)
+        except ValueError:
+            raise ValueError(f"udp_loopback channel {text!r}: port {port_text!r} is not an integer") from None
+    port = DEFAULT_PORT if port is None else int(port)
+    if not 1 <= port <= 65535:
+        raise ValueError(f"udp_loopback channel {text!r}: port {port} is out of range 1..65535")
+    return group, port
+
+
+def pack_frame(msg: Message) -> bytes:
+    """SocketCAN ``can_frame``/``canfd_frame`` bytes for ``msg``."""
+    can_id = msg.arbitration_id & (CAN_EFF_MASK if msg.is_extended_id else 0x7FF)
+    if msg.is_extended_id:
+        can_id |= CAN_EFF_FLAG
+    if msg.is_remote_frame:
+        can_id |= CAN_RTR_FLAG
+    if msg.is_error_frame:
+        can_id |= CAN_ERR_FLAG
+    data = bytes(msg.data)
+    if msg.is_fd:
+        flags = CANFD_FDF | (CANFD_BRS if msg.bitrate_switch else 0) | (CANFD_ESI if msg.error_state_indicator else 0)
+        return _CANFD_FRAME.pack(can_id, len(data), flags, 0, 0, data)
+    length = msg.dlc if msg.is_remote_frame else len(data)
+    return _CAN_FRAME.pack(can_id, length, 0, 0, 0, data)
+
+
+def unpack_frame(datagram: bytes, timestamp: float, channel: str | None) -> Message | None:
+    """Inverse of :func:`pack_frame`; ``None`` for a datagram that is not a CAN frame."""
+    size = len(datagram)
+    if size == _CAN_FRAME.size:
+        can_id, length, _, _, _, data = _CAN_FRAME.unpack(datagram)
+        if length > 8:
+            return None
+        is_fd, flags = False, 0
+    elif size == _CANFD_FRAME.size:
+        can_id, length, flags, _, _, data = _CANFD_FRAME.unpack(datagram)
+        if length > 64:
+            return None
+        is_fd = True
+    else:
+        return None
+    extended = bool(can_id & CAN_EFF_FLAG)
+    remote = bool(can_id & CAN_RTR_FLAG)
+    return Message(
+        timestamp=timestamp,
+        arbitration_id=can_id & (CAN_EFF_MASK if extended else 0x7FF),
+        is_extended_id=extended,
+        is_remote_frame=remote,
+        is_error_frame=bool(can_id & CAN_ERR_FLAG),
+        is_fd=is_fd,
+        bitrate_switch=bool(flags & CANFD_BRS),
+        error_state_indicator=bool(flags & CANFD_ESI),
+        dlc=length,
+        data=b"" if remote else data[:length],
+        channel=channel,
+        check=False,
+    )
+
+
+class UdpLoopbackBus(BusABC):
+    """A CAN bus whose members are the sockets on this host joined to one loopback group.
+
+    :param channel: ``"GROUP[:PORT]"``, an IPv4 multicast group (default ``239.74.163.2``).
+    :param port: UDP port when the channel does not give one (default 43113).
+    :param receive_own_messages: deliver this bus's own frames back to it (``is_rx=False``).
+    :param fd: allow CAN FD frames (a classic bus drops received FD frames and refuses to send them).
+    """
+
+    def __init__(
+        self,
+        channel: str | None = None,
+        port: int | None = None,
+        receive_own_messages: bool = False,
+        fd: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        try:
+            self._group, self._port = parse_channel(channel, port)
+        except ValueError as exc:
+            raise can.CanInitializationError(str(exc)) from exc
+        self.channel_info = f"udp_loopback {self._group}:{self._port} (pinned to {LOOPBACK})"
+        self._receive_own = bool(receive_own_messages)
+        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self._dest = (self._group, self._port)
+        self._channel = f"{self._group}:{self._port}"
+        self.rx_dropped = 0
+        self.rx_invalid = 0
+        self._rx = self._tx = None
+        try:
+            self._rx = self._open_rx()
+            self._tx = self._open_tx()
+        except OSError as exc:
+            self._close_sockets()
+            raise can.CanInitializationError(f"udp_loopback {self._channel}: cannot open sockets: {exc}") from exc
+        self._own = self._tx.getsockname()
+        super().__init__(channel=self._channel, **kwargs)
+
+    # --- sockets -------------------------------------------------------------------------------
+
+    def _open_rx(self) -> socket.socket:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUFFORCE, _RCVBUF_BYTES)
+        except (OSError, AttributeError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
+        sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+        # Only datagrams for this group, never other groups joined elsewhere on the host.
+        sock.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
+        sock.bind(self._dest)
+        mreq = socket.inet_aton(self._group) + socket.inet_aton(LOOPBACK)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+        sock.setblocking(False)
+        return sock
+
+    def _open_tx(self) -> socket.socket:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(LOOPBACK))
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        sock.bind((LOOPBACK, 0))
+        return sock
+
+    def _close_sockets(self) -> None:
+        for sock in (self._rx, self._tx):
+            if sock is not None:
+                sock.close()
+
+    # --- BusABC --------------------------------------------------------------------------------
+
+    def send(self, msg: Message, timeout: float | None = None) -> None:
+        if msg.is_fd and self._can_protocol is not CanProtocol.CAN_FD:
+            raise can.CanOperationError("cannot send a CAN FD frame on a classic udp_loopback bus (open it with fd=True)")
+        try:
+            self._tx.sendto(pack_frame(msg), self._dest)
+        except (OSError, struct.error) as exc:
+            raise can.CanOperationError(f"udp_loopback {self._channel}: send failed: {exc}") from exc
+
+    def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        rx = self._rx
+        while True:
+            try:
+                datagram, ancdata, _, source = rx.recvmsg(_CANFD_FRAME.size + 1, _CMSG_SPACE)
+            except BlockingIOError:
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return None, False
+                try:
+                    ready, _, _ = select.select([rx], [], [], remaining)
+                except OSError as exc:
+                    if exc.errno == errno.EINTR:
+                        continue
+                    raise can.CanOperationError(f"udp_loopback {self._channel}: select failed: {exc}") from exc
+                if not ready:
+                    return None, False
+                continue
+            except OSError as exc:
+                raise can.CanOperationError(f"udp_loopback {self._channel}: receive failed: {exc}") from exc
+            now = time.time()
+            for level, kind, value in ancdata:
+                if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(value) >= 4:
+                    self.rx_dropped = struct.unpack("=I", value[:4])[0]
+            own = source == self._own
+            if own and not self._receive_own:
+                continue
+            msg = unpack_frame(datagram, now, self._channel)
+            if msg is None:
+                self.rx_invalid += 1
+                continue
+            if msg.is_fd and self._can_protocol is not CanProtocol.CAN_FD:
+                continue
+            msg.is_rx = not own
+            return msg, False
+
+    def fileno(self) -> int:
+        return self._rx.fileno()
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self._close_sockets()
+
+    @staticmethod
+    def _detect_available_configs() -> list[dict[str, Any]]:
+        return [{"interface": "udp_loopback", "channel": f"{DEFAULT_GROUP}:{DEFAULT_PORT}"}]

@@ -1,0 +1,1 @@
+"""Robot descriptions (URDF + drive tables) shared by the emulator, the controller and the analysis."""

@@ -1,0 +1,197 @@
+"""udp_loopback as a python-can bus, and the bus factory's configuration errors."""
+
+from __future__ import annotations
+
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from bus.errors import ConfigError
+from bus.factory import BusConfig, bus_overrides, open_bus
+from bus.transport.udp_loopback import UdpLoopbackBus, pack_frame, parse_channel, unpack_frame
+
+from tests.harness import free_udp_port
+
+
+def _recv_all(bus: can.BusABC, timeout: float = 0.5) -> list[can.Message]:
+    out = []
+    while (m := bus.recv(timeout)) is not None:
+        out.append(m)
+        timeout = 0.05
+    return out
+
+
+def test_frames_cross_between_members(bus_pair):
+    a, b = bus_pair
+    sent = [can.Message(arbitration_id=0x181 + i, data=bytes([i] * 6), is_extended_id=False) for i in range(5)]
+    for m in sent:
+        a.send(m)
+    got = _recv_all(b)
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in sent]
+    assert all(m.is_rx for m in got)
+    assert a.recv(0.1) is None  # a's own frames are not echoed back to a
+
+
+def test_sockets_are_pinned_to_loopback():
+    """Membership on lo only (no IGMP on any other interface) and sends leave via 127.0.0.1."""
+    group = "239.74.201.7"
+    bus = UdpLoopbackBus(channel=f"{group}:{free_udp_port()}")
+    try:
+        memberships = _igmp_memberships()
+        assert group in memberships.get("lo", set())
+        assert all(group not in groups for dev, groups in memberships.items() if dev != "lo")
+        mif = bus._tx.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, 4)
+        assert socket.inet_ntoa(mif) == "127.0.0.1"
+        assert bus._tx.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL) == 0
+        assert bus._tx.getsockname()[0] == "127.0.0.1"
+    finally:
+        bus.shutdown()
+
+
+def _igmp_memberships() -> dict[str, set[str]]:
+    out: dict[str, set[str]] = {}
+    dev = None
+    for line in Path("/proc/net/igmp").read_text().splitlines()[1:]:
+        if not line.startswith("\t\t") and ":" in line:
+            dev = line.split()[1]
+            out.setdefault(dev, set())
+        elif line.strip() and dev:
+            hexaddr = line.split()[0]
+            out[dev].add(socket.inet_ntoa(struct.pack("<I", int(hexaddr, 16))))
+    return out
+
+
+def test_receive_own_messages(can_config):
+    if can_config.interface != "udp_loopback":
+        pytest.skip("udp_loopback specific")
+    bus = UdpLoopbackBus(channel=can_config.channel, receive_own_messages=True)
+    try:
+        bus.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
+        m = bus.recv(0.5)
+        assert m is not None and m.arbitration_id == 0x80 and m.is_rx is False
+    finally:
+        bus.shutdown()
+
+
+def test_fd_frames_and_flags(can_config):
+    cfg = BusConfig(interface=can_config.interface, channel=can_config.channel, fd=True)
+    a, b = open_bus(cfg), open_bus(cfg)
+    classic = open_bus(can_config)
+    try:
+        m = can.Message(arbitration_id=0x1ABCDE, is_extended_id=True, is_fd=True, bitrate_switch=True, data=bytes(range(48)))
+        a.send(m)
+        got = b.recv(0.5)
+        assert got is not None and got.is_fd and got.bitrate_switch and got.is_extended_id
+        assert got.arbitration_id == 0x1ABCDE and bytes(got.data) == bytes(range(48))
+        assert classic.recv(0.2) is None  # a classic member does not get FD frames
+        with pytest.raises(can.CanOperationError, match="FD"):
+            classic.send(m)
+    finally:
+        for x in (a, b, classic):
+            x.shutdown()
+
+
+def test_groups_are_isolated():
+    port = free_udp_port()
+    a = UdpLoopbackBus(channel=f"239.74.202.1:{port}")
+    b = UdpLoopbackBus(channel=f"239.74.202.2:{port}")
+    try:
+        a.send(can.Message(arbitration_id=0x123, data=b"x", is_extended_id=False))
+        assert b.recv(0.2) is None
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_wire_layout_is_socketcan():
+    m = can.Message(arbitration_id=0x181, data=b"\x27\x06", is_extended_id=False)
+    assert pack_frame(m) == struct.pack("<IBBBB8s", 0x181, 2, 0, 0, 0, b"\x27\x06")
+    r = can.Message(arbitration_id=0x7FF, is_remote_frame=True, dlc=8, is_extended_id=False)
+    assert pack_frame(r)[:5] == struct.pack("<IB", 0x7FF | 0x40000000, 8)
+    assert unpack_frame(pack_frame(r), 0.0, None).is_remote_frame
+    assert unpack_frame(b"short", 0.0, None) is None
+
+
+def test_garbage_datagrams_are_counted_not_raised(can_config):
+    if can_config.interface != "udp_loopback":
+        pytest.skip("udp_loopback specific")
+    group, port = parse_channel(can_config.channel)
+    bus = UdpLoopbackBus(channel=can_config.channel)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+    try:
+        tx.sendto(b"not a frame", (group, port))
+        tx.sendto(struct.pack("<IBBBB8s", 0x100, 12, 0, 0, 0, bytes(8)), (group, port))  # len 12 > 8
+        tx.sendto(pack_frame(can.Message(arbitration_id=0x100, data=b"ok", is_extended_id=False)), (group, port))
+        m = bus.recv(0.5)
+        assert m is not None and bytes(m.data) == b"ok"
+        assert bus.rx_invalid == 2
+    finally:
+        tx.close()
+        bus.shutdown()
+
+
+def test_registered_as_python_can_interface(can_config):
+    if can_config.interface != "udp_loopback":
+        pytest.skip("udp_loopback specific")
+    with can.Bus(interface="udp_loopback", channel=can_config.channel) as a, \
+            can.Bus(interface="udp_loopback", channel=can_config.channel) as b:
+        a.send(can.Message(arbitration_id=0x701, data=b"\x05", is_extended_id=False))
+        m = b.recv(0.5)
+        assert m is not None and m.arbitration_id == 0x701
+
+
+def test_can_logger_records_from_another_process(can_config, tmp_path):
+    """python-can's own can.logger, as a separate process, captures frames we send."""
+    log = tmp_path / "capture.log"
+    proc = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", can_config.interface, "-c", can_config.channel,
+                             "-f", str(log)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        banner = b""
+        while b"Can Logger" not in banner:  # printed once the logger's bus is open
+            line = proc.stdout.readline()
+            assert line, "can.logger exited early"
+            banner += line
+        with open_bus(can_config) as bus:
+            for i in range(10):
+                bus.send(can.Message(arbitration_id=0x123, data=bytes([1, i]), is_extended_id=False))
+                time.sleep(0.02)
+        time.sleep(0.3)
+    finally:
+        proc.send_signal(signal.SIGINT)  # Ctrl-C: the logger flushes and closes its file
+        proc.communicate(timeout=15)
+    lines = [l for l in log.read_text().splitlines() if "123#" in l]
+    assert [next(t for t in l.split() if "#" in t) for l in lines] == [f"123#01{i:02X}" for i in range(10)]
+
+
+# --- configuration errors name the option and what is allowed ---------------------------------
+
+def test_bus_config_errors():
+    with pytest.raises(ConfigError, match=r"bus.interface: 'canx' is not a python-can interface; allowed: .*udp_loopback"):
+        BusConfig(interface="canx")
+    with pytest.raises(ConfigError, match=r"bus.channel: .*not a multicast address"):
+        BusConfig(interface="udp_loopback", channel="10.0.0.1")
+    with pytest.raises(ConfigError, match=r"bus.channel: .*expected an IPv4 multicast group"):
+        BusConfig(interface="udp_loopback", channel="vcan0")
+    with pytest.raises(ConfigError, match=r"bus.bitrate: .*from 10000 to 1000000"):
+        BusConfig(interface="virtual", bitrate=2_000_000)
+    with pytest.raises(ConfigError, match=r"bus.data_bitrate: .*below bus.bitrate"):
+        BusConfig(interface="virtual", fd=True, data_bitrate=500_000)
+    with pytest.raises(ConfigError, match=r"bus.channel: .*network interface name"):
+        BusConfig(interface="socketcan", channel="not a name!")
+    assert BusConfig(interface="udp_loopback").channel == "239.74.163.2:43113"
+    assert BusConfig(interface="socketcan").channel == "vcan0"
+
+
+def test_bus_overrides_pick_defaults_for_a_new_interface():
+    class Args:
+        can_interface, can_channel, bitrate, fd, data_bitrate = "virtual", None, 500_000, None, None
+    assert bus_overrides(Args()) == {"interface": "virtual", "channel": "", "bitrate": 500_000}
