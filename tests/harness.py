@@ -178,3 +178,35 @@ def spawn(tmp_path: Path):
     yield start
     for p in procs:
         p.stop()
+
+
+@pytest.fixture
+def zenoh_router():
+    """A real zenoh router session on a free loopback port; yields its endpoint."""
+    from bus.topics import ZenohConfig
+    from bus.zenoh_session import open_session
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    session = open_session(ZenohConfig(mode="router", connect=(), listen=(endpoint,)))
+    try:
+        yield endpoint
+    finally:
+        session.close()
+
+
+@pytest.fixture
+def zenoh_client(zenoh_router):
+    """A client session connected to :func:`zenoh_router`."""
+    from bus.topics import ZenohConfig
+    from bus.zenoh_session import open_session
+    session = open_session(ZenohConfig(mode="client", connect=(zenoh_router,)))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def bus_args(cfg: BusConfig) -> list[str]:
+    """Command-line options that put a process on the test's bus."""
+    args = ["--can-interface", cfg.interface, "--can-channel", cfg.channel, "--bitrate", str(cfg.bitrate)]
+    args += ["--fd", "--data-bitrate", str(cfg.data_bitrate)] if cfg.fd else ["--no-fd"]
+    return args

@@ -1,0 +1,176 @@
+"""Versioned binary payloads for the zenoh topics.
+
+Each message type is a :class:`Schema`: a 4-byte tag, a version and an ordered list of fields,
+each a float64 array whose shape may depend on the number of joints ``n`` (and the number of
+records in a batch). On the wire::
+
+    tag[4] | version u16 | n u16 | records u32 | float64 little-endian values, fields in order
+
+:meth:`Schema.decode` checks the tag, version, size and that every value is finite (unless
+the field allows NaN as "absent"), and raises :class:`DecodeError` naming the message and the
+field. So a malformed, truncated, wrong-sized or NaN-carrying message is rejected at the edge,
+never turned into a torque.
+
+Integer fields (sequence numbers, cycles, states) are carried as float64: exact up to 2^53.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bus.errors import DecodeError, EncodeError
+
+_HEADER = struct.Struct("<4sHHI")
+
+Shape = Callable[[int, int], tuple[int, ...]]  # (n joints, records) -> shape
+
+
+def scalar(n: int, r: int) -> tuple[int, ...]:
+    return ()
+
+
+def per_record(n: int, r: int) -> tuple[int, ...]:
+    return (r,)
+
+
+def vec(k: int) -> Shape:
+    return lambda n, r: (k,)
+
+
+def joints(n: int, r: int) -> tuple[int, ...]:
+    return (n,)
+
+
+def mat(rows: Callable[[int], int] | int, cols: Callable[[int], int] | int) -> Shape:
+    def shape(n: int, r: int) -> tuple[int, ...]:
+        return (rows(n) if callable(rows) else rows, cols(n) if callable(cols) else cols)
+    return shape
+
+
+def pairs(n: int) -> int:
+    return n * (n - 1) // 2
+
+
+@dataclass(frozen=True)
+class Field:
+    name: str
+    shape: Shape
+    nan_ok: bool = False
+
+
+@dataclass(frozen=True)
+class Schema:
+    tag: bytes
+    version: int
+    fields: tuple[Field, ...]
+    description: str = ""
+
+    def shapes(self, n: int, records: int = 1) -> list[tuple[int, ...]]:
+        return [f.shape(n, records) for f in self.fields]
+
+    def encode(self, values: Mapping[str, Any], n: int, records: int = 1) -> bytes:
+        """Pack ``values`` (one entry per field); raises :class:`EncodeError` on a missing,
+        mis-shaped or non-finite field, so a broken producer never publishes garbage."""
+        parts = []
+        for f, shape in zip(self.fields, self.shapes(n, records)):
+            try:
+                arr = np.asarray(values[f.name], dtype="<f8")
+            except KeyError:
+                raise EncodeError(f"{self.tag.decode()}: field {f.name!r} is missing") from None
+            if arr.shape != shape:
+                try:
+                    arr = arr.reshape(shape)
+                except ValueError:
+                    raise EncodeError(f"{self.tag.decode()}.{f.name}: shape {arr.shape}, expected {shape}") from None
+            if not f.nan_ok and not np.isfinite(arr).all():
+                raise EncodeError(f"{self.tag.decode()}.{f.name}: contains NaN or infinity")
+            parts.append(arr.ravel())
+        body = np.concatenate(parts) if parts else np.zeros(0)
+        return _HEADER.pack(self.tag, self.version, n, records) + body.tobytes()
+
+    def decode(self, payload: bytes | bytearray | memoryview, expect_n: int | None = None) -> dict[str, Any]:
+        """Unpack and validate; returns ``{field: ndarray | float}`` plus ``n`` and ``records``."""
+        name = self.tag.decode()
+        buf = bytes(payload)
+        if len(buf) < _HEADER.size:
+            raise DecodeError(name, f"{len(buf)} bytes is shorter than the {_HEADER.size}-byte header")
+        tag, version, n, records = _HEADER.unpack_from(buf)
+        if tag != self.tag:
+            raise DecodeError(name, f"tag {tag!r} is not {self.tag!r}")
+        if version != self.version:
+            raise DecodeError(name, f"schema version {version}, this build reads version {self.version}")
+        if expect_n is not None and n != expect_n:
+            raise DecodeError(name, f"carries {n} joints, expected {expect_n}")
+        shapes = self.shapes(n, records)
+        sizes = [int(np.prod(s)) for s in shapes]
+        expected = _HEADER.size + 8 * sum(sizes)
+        if len(buf) != expected:
+            raise DecodeError(name, f"{len(buf)} bytes, expected {expected} for n={n}, records={records}")
+        flat = np.frombuffer(buf, dtype="<f8", offset=_HEADER.size)
+        out: dict[str, Any] = {"n": n, "records": records}
+        i = 0
+        for f, shape, size in zip(self.fields, shapes, sizes):
+            arr = flat[i:i + size]
+            i += size
+            if not f.nan_ok and not np.isfinite(arr).all():
+                raise DecodeError(f"{name}.{f.name}", "contains NaN or infinity")
+            out[f.name] = float(arr[0]) if shape == () else arr.reshape(shape)
+        return out
+
+
+# --- the messages ------------------------------------------------------------------------------
+
+JOINT_STATE = Schema(b"JST1", 1, (
+    Field("seq", scalar), Field("cycle", scalar), Field("t_s", scalar),
+    Field("q_rad", joints), Field("qd_rad_s", joints), Field("tau_cmd_Nm", joints),
+    Field("evaluate", scalar),  # 1: the params level should evaluate at this q (lockstep request)
+), "servo -> params: measured joint state")
+
+COEFFICIENTS = Schema(b"CFS1", 1, (
+    Field("seq", scalar), Field("cycle", scalar), Field("t_eval_s", scalar), Field("eval_time_s", scalar),
+    Field("q_rad", joints),
+    Field("p_WE_m", vec(3)), Field("R_WE", mat(3, 3)),
+    Field("J6", mat(6, lambda n: n)), Field("Lambda6", mat(6, 6)), Field("P6", mat(6, 6)),
+    Field("B6", mat(lambda n: n, pairs)), Field("C6", mat(lambda n: n, lambda n: n)),
+    Field("Lambda3", mat(3, 3)), Field("P3", mat(3, 3)),
+    Field("B3", mat(lambda n: n, pairs)), Field("C3", mat(lambda n: n, lambda n: n)),
+    Field("g_Nm", joints), Field("A", mat(lambda n: n, lambda n: n)), Field("A_inv", mat(lambda n: n, lambda n: n)),
+    Field("sigma_min6", scalar), Field("singular_dims6", scalar),
+), "params -> servo: the dynamic coefficients of eq. 9-13, 22-26 at q (see controller/params/quantities.py)")
+
+TASK_STATE = Schema(b"TSK1", 1, (
+    Field("cycle", per_record), Field("t_s", per_record), Field("segment", per_record), Field("mode", per_record),
+    Field("p_des_m", lambda n, r: (r, 3)), Field("p_m", lambda n, r: (r, 3)),
+    Field("ori_err_rad", lambda n, r: (r, 3)), Field("q_rad", lambda n, r: (r, n)),
+    Field("tau_Nm", lambda n, r: (r, n)), Field("saturated", per_record), Field("coeff_age_cycles", per_record),
+    Field("wrench_S", lambda n, r: (r, 6), nan_ok=True),
+), "servo -> tools: a batch of per-cycle task records")
+
+TIMING = Schema(b"TIM1", 1, (
+    Field("cycle", per_record), Field("scheduled_s", per_record), Field("woke_s", per_record),
+    Field("period_s", per_record), Field("compute_s", per_record),
+    Field("feedback_latency_s", per_record, nan_ok=True), Field("command_latency_s", per_record, nan_ok=True),
+    Field("coeff_age_s", per_record, nan_ok=True), Field("deadline_missed", per_record),
+), "any loop -> tools: a batch of per-cycle timing records (NaN where a column does not apply)")
+
+PLANT_TRUTH = Schema(b"TRU1", 1, (
+    Field("t_s", scalar), Field("sync_count", scalar),
+    Field("q_rad", joints), Field("qd_rad_s", joints), Field("tau_applied_Nm", joints),
+    Field("f_ext_W", vec(6)), Field("drive_state", joints), Field("brake_engaged", joints),
+), "plant -> tools (DEBUG, ground truth a real robot does not have)")
+
+BUS_LOAD = Schema(b"BUS1", 1, (
+    Field("sync_count", per_record), Field("t_s", per_record), Field("busy_s", per_record),
+    Field("load", per_record), Field("frames", per_record), Field("feedback_done_s", per_record),
+), "plant -> tools: modelled wire occupancy per SYNC period")
+
+SCHEMAS = {s.tag: s for s in (JOINT_STATE, COEFFICIENTS, TASK_STATE, TIMING, PLANT_TRUTH, BUS_LOAD)}
+
+
+def peek_tag(payload: bytes) -> bytes:
+    return bytes(payload[:4])

@@ -1,0 +1,157 @@
+"""Forward dynamics of the PUMA 560: pinocchio ABA plus the arm's passive torques.
+
+``ArmDynamics.step(state, tau_motor, f_ext_W, brakes, dt)`` advances the arm by one fixed
+physics step. The model is
+
+    M(q) qdd + b(q, qd) + g(q) = tau_motor + tau_friction + tau_stops + tau_brakes + J^T f_ext
+
+with M including the rotor inertia (pinocchio ``armature`` = Jm G^2) and
+
+* friction (link side): ``-(B qd + Tc(qd))`` with ``Tc(qd) = Tc+ tanh(qd/v)`` for qd >= 0 and
+  ``|Tc-| tanh(qd/v)`` below: a smooth Coulomb model (no stick-slip); ``v`` = 0.01 rad/s;
+* hard stops: a stiff spring-damper that only pushes, active past a joint limit;
+* holding brakes (joints 1-3 on the PUMA 560) while a drive is not "operation enabled": a stiff
+  spring-damper anchored where the brake closed, saturating at the holding torque, beyond which
+  the brake slips (the anchor follows), i.e. Coulomb friction of the holding torque;
+* an external wrench at the tool point, in world axes, entering ABA through ``fext``.
+
+Integrator: semi-implicit (symplectic) Euler, ``qd += dt qdd(q, qd); q += dt qd``, with all
+torques evaluated at the start of the step. With friction off it conserves energy to O(dt)
+without drift (see tests/test_plant_units.py); the stiff elements are sized so ``dt k / I`` and
+``dt c / I`` stay well inside its stability region at the default 0.25 ms.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from plant_emulator.config import BrakeConfig, FrictionConfig, HardStopConfig
+from robots.description import TOOL_FRAME, RobotDescription
+
+
+@dataclass
+class ArmState:
+    """The emulated arm's true state (ground truth: never sent on the bus)."""
+
+    t_s: float
+    q_rad: np.ndarray
+    qd_rad_s: np.ndarray
+    brake_anchor_rad: np.ndarray
+    brake_engaged: np.ndarray  # bool per joint (False for joints without a brake)
+
+    @staticmethod
+    def at_rest(q: np.ndarray) -> "ArmState":
+        n = q.size
+        return ArmState(0.0, q.astype(float).copy(), np.zeros(n), q.astype(float).copy(), np.zeros(n, dtype=bool))
+
+
+class ArmDynamics:
+    def __init__(self, robot: RobotDescription, friction: FrictionConfig, brakes: BrakeConfig,
+                 stops: HardStopConfig) -> None:
+        self.robot = robot
+        self.model = robot.model
+        self.data = self.model.createData()
+        n = robot.nq
+        self.n = n
+        d = robot.drives
+        self.viscous = d.viscous_link_Nms.copy() if friction.enabled and friction.viscous else np.zeros(n)
+        self.tc_pos = d.coulomb_pos_link_Nm.copy() if friction.enabled else np.zeros(n)
+        self.tc_neg = np.abs(d.coulomb_neg_link_Nm) if friction.enabled else np.zeros(n)
+        self.v_eps = friction.coulomb_smoothing_rad_s
+        self.q_min, self.q_max = robot.q_min_rad, robot.q_max_rad
+        self.k_stop, self.c_stop = stops.stiffness_Nm_rad, stops.damping_Nms_rad
+        self.has_brake = np.zeros(n, dtype=bool)
+        self.hold = np.zeros(n)
+        for j, t in zip(brakes.joints, brakes.holding_torque_Nm):
+            if 1 <= j <= n:
+                self.has_brake[j - 1] = True
+                self.hold[j - 1] = t
+        self.k_brake, self.c_brake = brakes.stiffness_Nm_rad, brakes.damping_Nms_rad
+        self.tool_frame = robot.frame_id(TOOL_FRAME)
+        self.tool_joint = self.model.frames[self.tool_frame].parentJoint
+        self.fext = pin.StdVec_Force()
+        for _ in range(self.model.njoints):
+            self.fext.append(pin.Force.Zero())
+        self.tau_passive = np.zeros(n)
+
+    # --- passive torques ---------------------------------------------------------------------
+
+    def friction_torque(self, qd: np.ndarray) -> np.ndarray:
+        s = np.tanh(qd / self.v_eps)
+        return -(self.viscous * qd + np.where(s >= 0.0, self.tc_pos, self.tc_neg) * s)
+
+    def stop_torque(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        over = q - self.q_max
+        under = self.q_min - q
+        tau = np.zeros(self.n)
+        hi = over > 0.0
+        lo = under > 0.0
+        if hi.any():
+            tau[hi] -= self.k_stop * over[hi] + self.c_stop * np.maximum(qd[hi], 0.0)
+        if lo.any():
+            tau[lo] += self.k_stop * under[lo] - self.c_stop * np.minimum(qd[lo], 0.0)
+        return tau
+
+    def brake_torque(self, state: ArmState) -> np.ndarray:
+        engaged = state.brake_engaged
+        if not engaged.any():
+            return np.zeros(self.n)
+        tau = -self.k_brake * (state.q_rad - state.brake_anchor_rad) - self.c_brake * state.qd_rad_s
+        slip = engaged & (np.abs(tau) > self.hold)
+        tau = np.where(slip, np.sign(tau) * self.hold, tau)
+        # a slipping brake drags its anchor along: its spring never stores more than the holding torque
+        state.brake_anchor_rad[slip] = state.q_rad[slip] + np.sign(tau[slip]) * self.hold[slip] / self.k_brake
+        return np.where(engaged, tau, 0.0)
+
+    def set_brakes(self, state: ArmState, engaged: np.ndarray) -> None:
+        """Close/open brakes; a brake that closes anchors at the current angle."""
+        engaged = engaged & self.has_brake
+        closing = engaged & ~state.brake_engaged
+        state.brake_anchor_rad[closing] = state.q_rad[closing]
+        state.brake_engaged[:] = engaged
+
+    # --- external wrench ---------------------------------------------------------------------
+
+    def set_external_wrench(self, q: np.ndarray, f_ext_W: np.ndarray | None) -> None:
+        """Wrench (force, torque) at the tool point in world axes -> ABA's per-joint ``fext``."""
+        j = self.tool_joint
+        if f_ext_W is None or not np.any(f_ext_W):
+            self.fext[j] = pin.Force.Zero()
+            return
+        pin.forwardKinematics(self.model, self.data, q)
+        pin.updateFramePlacement(self.model, self.data, self.tool_frame)
+        p = self.data.oMf[self.tool_frame].translation
+        f, tau = f_ext_W[:3], f_ext_W[3:]
+        F_world = pin.Force(f, np.cross(p, f) + tau)  # about the world origin
+        self.fext[j] = self.data.oMi[j].actInv(F_world)
+
+    # --- integration -------------------------------------------------------------------------
+
+    def step(self, state: ArmState, tau_motor_Nm: np.ndarray, dt: float) -> None:
+        """Advance ``state`` in place by ``dt`` (call :meth:`set_external_wrench` first if any)."""
+        q, qd = state.q_rad, state.qd_rad_s
+        tau = tau_motor_Nm + self.friction_torque(qd) + self.stop_torque(q, qd) + self.brake_torque(state)
+        self.tau_passive = tau - tau_motor_Nm
+        qdd = pin.aba(self.model, self.data, q, qd, tau, self.fext)
+        qd += dt * qdd
+        q += dt * qd
+        state.t_s += dt
+
+    def energy_J(self, q: np.ndarray, qd: np.ndarray) -> float:
+        """Kinetic (including rotor inertia) + gravitational + hard-stop spring energy."""
+        M = pin.crba(self.model, self.data, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        pen = np.maximum(q - self.q_max, 0.0) + np.maximum(self.q_min - q, 0.0)
+        springs = 0.5 * self.k_stop * float(pen @ pen)
+        return 0.5 * float(qd @ M @ qd) + float(pin.computePotentialEnergy(self.model, self.data, q)) + springs
+
+    def tool_pose_and_velocity(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p_W tool, R_WT, v_W tool linear velocity)."""
+        pin.forwardKinematics(self.model, self.data, q, qd)
+        pin.updateFramePlacement(self.model, self.data, self.tool_frame)
+        v = pin.getFrameVelocity(self.model, self.data, self.tool_frame, pin.LOCAL_WORLD_ALIGNED)
+        X = self.data.oMf[self.tool_frame]
+        return X.translation.copy(), X.rotation.copy(), v.linear.copy()

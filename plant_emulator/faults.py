@@ -1,0 +1,116 @@
+"""Fault injection from the ``[[plant.faults]]`` plan (pure logic, seeded).
+
+The node asks the injector about every frame it is about to send (:meth:`outgoing`) or has just
+received (:meth:`incoming`), and once per physics step about timed faults (:meth:`due`). Every
+fault that actually happens is recorded as a :class:`FaultEvent` with its (physics) time and
+handed to the ``log`` callback, so a run's fault log lists exactly what was injected, when.
+
+Frame kinds: the emulator sends TPDO1, TPDO2, EMCY, HEARTBEAT, SDO_TX and FT (the sensor's two
+frames); it receives SYNC, RPDO1, SDO_RX, NMT, FT_CMD and MASTER_HEARTBEAT. ``any`` matches all.
+The random draws use their own generator seeded from the plant seed, so lockstep runs repeat.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from plant_emulator.config import FaultSpec
+
+
+@dataclass(frozen=True)
+class FaultEvent:
+    t_s: float
+    kind: str
+    node: int
+    frame: str
+    detail: str
+
+
+class FaultInjector:
+    def __init__(self, specs: tuple[FaultSpec, ...], seed: int, log: Callable[[FaultEvent], None]) -> None:
+        self.specs = specs
+        self.rng = random.Random(seed ^ 0x5EED)
+        self.log = log
+        self._fired: set[int] = set()
+        self._active_end: dict[int, bool] = {}
+        self.count = 0
+
+    @staticmethod
+    def _window(spec: FaultSpec, t: float) -> bool:
+        return spec.at_s <= t < spec.at_s + spec.duration_s
+
+    @staticmethod
+    def _matches(spec: FaultSpec, kind: str, node: int) -> bool:
+        return spec.frame in ("any", kind) and spec.node in (0, node)
+
+    def _emit(self, t: float, kind: str, node: int, frame: str, detail: str) -> None:
+        self.count += 1
+        self.log(FaultEvent(t, kind, node, frame, detail))
+
+    def outgoing(self, t: float, kind: str, node: int, data: bytes) -> tuple[bool, bytes, float]:
+        """(send?, payload, extra latency) for a frame the emulator is about to put on the wire."""
+        return self._frame(t, kind, node, data, delay_ok=True)
+
+    def incoming(self, t: float, kind: str, node: int, data: bytes) -> tuple[bool, bytes]:
+        """(keep?, payload) for a frame the emulator has just received."""
+        keep, data, _ = self._frame(t, kind, node, data, delay_ok=False)
+        return keep, data
+
+    def _frame(self, t: float, kind: str, node: int, data: bytes, delay_ok: bool) -> tuple[bool, bytes, float]:
+        latency = 0.0
+        for spec in self.specs:
+            if spec.kind not in ("drop", "delay", "corrupt") or not self._window(spec, t) or not self._matches(spec, kind, node):
+                continue
+            if spec.kind == "delay":
+                if delay_ok:
+                    latency += spec.latency_s
+                    self._emit(t, "delay", node, kind, f"+{spec.latency_s * 1e3:.3f} ms")
+                continue
+            if self.rng.random() >= spec.probability:
+                continue
+            if spec.kind == "drop":
+                self._emit(t, "drop", node, kind, "frame dropped")
+                return False, data, 0.0
+            if data:
+                bit = self.rng.randrange(8 * len(data))
+                buf = bytearray(data)
+                buf[bit // 8] ^= 1 << (bit % 8)
+                data = bytes(buf)
+                self._emit(t, "corrupt", node, kind, f"bit {bit} flipped")
+        return True, data, latency
+
+    def due(self, t: float) -> list[FaultSpec]:
+        """One-shot faults whose time has come (drive_fault), each returned once."""
+        out = []
+        for i, spec in enumerate(self.specs):
+            if spec.kind == "drive_fault" and i not in self._fired and t >= spec.at_s:
+                self._fired.add(i)
+                self._emit(t, "drive_fault", spec.node, "-", f"EMCY 0x{spec.code:04X}")
+                out.append(spec)
+        return out
+
+    def encoder_offset(self, t: float, node: int) -> int:
+        off = 0
+        for i, spec in enumerate(self.specs):
+            if spec.kind == "encoder_glitch" and spec.node in (0, node):
+                active = self._window(spec, t)
+                if active != self._active_end.get(i * 100 + node, False):
+                    self._active_end[i * 100 + node] = active
+                    self._emit(t, "encoder_glitch", node, "TPDO1", ("start " if active else "end ") + f"{spec.offset_inc:+d} inc")
+                if active:
+                    off += spec.offset_inc
+        return off
+
+    def bus_off(self, t: float) -> bool:
+        for i, spec in enumerate(self.specs):
+            if spec.kind == "bus_off":
+                active = self._window(spec, t)
+                key = -1 - i
+                if active != self._active_end.get(key, False):
+                    self._active_end[key] = active
+                    self._emit(t, "bus_off", 0, "-", "bus-off" if active else "recovered from bus-off")
+                if active:
+                    return True
+        return False

@@ -1,0 +1,457 @@
+"""The emulated CAN nodes: six CiA 402 drives and the wrist F/T sensor behind one bus handle.
+
+This is the only module of the emulator that touches python-can. It turns received frames into
+inputs of the drives, the sensor and the dictionaries, advances the arm in fixed physics steps,
+and queues every answer on the modelled wire (:mod:`plant_emulator.wire`), sending it when it
+would have finished on a real bus.
+
+Inputs:  NMT (0x000), SYNC (0x080), RPDO1 (0x201-0x206), F/T command (0x207), SDO requests
+         (0x601-0x607), the master's heartbeat (0x77F). Anything else is counted and ignored.
+Outputs: boot-up and heartbeats (0x701-0x707), TPDO1/TPDO2 of each drive at SYNC, the sensor's
+         two frames (0x187, 0x287), EMCY (0x081-0x087), SDO answers (0x581-0x587).
+
+Before its first input the emulator has booted (boot-up frames sent), every node is NMT
+pre-operational, every drive "switch on disabled" with brakes engaged, and the arm rests at
+its initial configuration under the brakes (the unbraked wrist sags under gravity).
+
+Every received frame is counted once in exactly one of: ``rx_<kind>`` (used), ``rx_malformed``
+(a frame we consume with the wrong length or content: answered with EMCY 0x8210 for a PDO, as
+a drive does), ``rx_not_for_us`` (other ids, remote, error and FD-on-classic frames) or
+``rx_dropped_injected`` (fault injection). ``rx_frames`` is their sum.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+import pinocchio as pin
+
+from bus import codec, ids
+from bus.errors import DecodeError
+from bus.timing import BusTiming
+from plant_emulator.config import PlantConfig
+from plant_emulator.dictionary import DriveDictionary, SensorDictionary, WireAdapter
+from plant_emulator.drive import (
+    EMCY_BUS_OFF_RECOVERED, EMCY_COMMUNICATION, EMCY_PDO_LENGTH, ERR_REG_COMMUNICATION, ERR_REG_GENERIC,
+    FAULT_SOURCE, Drive, DriveParams, EmcyRecord, State,
+)
+from plant_emulator.dynamics import ArmDynamics, ArmState
+from plant_emulator.environment import contact_wrench_W, sensor_wrench_S
+from plant_emulator.faults import FaultEvent, FaultInjector
+from plant_emulator.ft_sensor import FtSensor
+from plant_emulator.wire import PeriodLoad, Wire
+from robots.description import FT_SENSOR_FRAME, RobotDescription
+
+_CONSUMED = ("NMT", "SYNC", "RPDO1", "FT_CMD", "SDO_RX", "MASTER_HEARTBEAT")
+
+
+@dataclass
+class Sinks:
+    """Where the node reports (the process wires these to zenoh; tests to lists)."""
+
+    truth: Callable[[dict], None] = lambda values: None
+    bus_load: Callable[[PeriodLoad, int], None] = lambda load, sync_count: None
+    event: Callable[[dict], None] = lambda event: None
+
+
+@dataclass
+class Counters:
+    values: dict[str, int] = field(default_factory=dict)
+
+    def inc(self, key: str, by: int = 1) -> None:
+        self.values[key] = self.values.get(key, 0) + by
+
+
+class PlantNode:
+    def __init__(self, cfg: PlantConfig, robot: RobotDescription, bus: can.BusABC, timing: BusTiming,
+                 sync_period_s: float, lockstep: bool, sinks: Sinks | None = None) -> None:
+        self.cfg = cfg
+        self.robot = robot
+        self.bus = bus
+        self.lockstep = lockstep
+        self.sync_period_s = sync_period_s
+        self.sinks = sinks or Sinks()
+        self.counters = Counters()
+        n = robot.nq
+        self.arm = ArmDynamics(robot, cfg.friction, cfg.brakes, cfg.hard_stops)
+        q0 = robot.configuration(cfg.initial_q) if isinstance(cfg.initial_q, str) else np.array(cfg.initial_q, float)
+        self.state = ArmState.at_rest(q0)
+        # a whole number of physics steps per SYNC period: step = period / round(period / physics_dt_s)
+        self.dt = sync_period_s / max(1, round(sync_period_s / cfg.physics_dt_s))
+        self.alpha = 1.0 - math.exp(-self.dt / cfg.drive.current_loop_tau_s) if cfg.drive.current_loop_tau_s > 0 else 1.0
+        self.adapter_queue: list[tuple[int, bytes]] = []
+        self.wire = Wire(timing, feedback_ids=frozenset([0x180 + i for i in ids.DRIVE_NODES] + [0x280 + i for i in ids.DRIVE_NODES]
+                                                      + [0x187, 0x287]))
+        adapter = WireAdapter(lambda cid, data: self.adapter_queue.append((cid, data)))
+        self.drives: list[Drive] = []
+        self.dictionaries: list[DriveDictionary] = []
+        d = robot.drives
+        cpr = cfg.drive.encoder_cpr or tuple(d.encoder_cpr)
+        for j, node_id in enumerate(ids.DRIVE_NODES[:n]):
+            peak = d.torque_limit_Nm[j]
+            rated_mNm = round(cfg.drive.rated_torque_fraction * peak / abs(d.gear_ratio[j]) * 1000.0)
+            max_permille = round(1000.0 * peak / (rated_mNm * 1e-3 * abs(d.gear_ratio[j])))
+            inc_per_rad = d.gear_ratio[j] * cpr[j] / (2 * math.pi)
+            lim = sorted((int(robot.q_min_rad[j] * inc_per_rad), int(robot.q_max_rad[j] * inc_per_rad)))
+            params = DriveParams(
+                node=node_id, gear_ratio=float(d.gear_ratio[j]), encoder_cpr=int(cpr[j]), rated_torque_mNm=rated_mNm,
+                max_torque_permille=max_permille, current_loop_tau_s=cfg.drive.current_loop_tau_s,
+                rpdo_watchdog_periods=cfg.drive.rpdo_watchdog_periods, sync_timeout_s=cfg.drive.sync_timeout_s,
+                quick_stop_option=cfg.drive.quick_stop_option,
+                quick_stop_damping_Nms=cfg.drive.quick_stop_damping_Nms[j] if j < len(cfg.drive.quick_stop_damping_Nms) else 1.0,
+                over_torque_fault=cfg.drive.over_torque_fault,
+                position_limit_inc=(lim[0], lim[1]) if cfg.drive.position_limit_fault else None,
+                has_brake=bool(self.arm.has_brake[j]),
+            )
+            drive = Drive(params, heartbeat_producer_ms=cfg.drive.heartbeat_producer_ms)
+            self.drives.append(drive)
+            self.dictionaries.append(DriveDictionary(drive, adapter, (lim[0], lim[1])))
+        self.ft = FtSensor(cfg.ft_sensor, cfg.seed)
+        self.ft_nmt = ids.NmtState.PRE_OPERATIONAL
+        self.ft_heartbeat_ms = cfg.drive.heartbeat_producer_ms
+        self.ft_dict = SensorDictionary(ids.FT_NODE, adapter, lambda: (self.ft.last_counts, self.ft.status, self.ft.sample),
+                                        self._ft_command) if cfg.ft_sensor.enabled else None
+        self.faults = FaultInjector(cfg.faults, cfg.seed, self._on_fault_event)
+        self.fault_log: list[FaultEvent] = []
+        self.emcy_log: list[EmcyRecord] = []
+        self.sync_count = 0
+        self.last_sync_s: float | None = None
+        self.next_heartbeat_s: dict[int, float] = {}
+        self.f_ext_W = np.zeros(6)
+        self.wrench_S = np.zeros(6)
+        self.tau_motor = np.zeros(n)
+        self.ft_payload = cfg.payload_kg
+        self.ft_frame = robot.frame_id(FT_SENSOR_FRAME)
+        self.bus_off = False
+        self._reported_internal: set[str] = set()
+
+    # --- time ------------------------------------------------------------------------------------
+
+    @property
+    def t(self) -> float:
+        return self.state.t_s
+
+    def boot(self) -> None:
+        """Power-on: every node sends its boot-up frame and enters NMT pre-operational."""
+        for nid in self._node_ids():
+            self._queue(self.t, ids.cob_id(ids.Function.HEARTBEAT, nid), codec.encode_heartbeat(ids.NmtState.BOOTUP))
+            self.next_heartbeat_s[nid] = self.t
+        self._apply_brakes()
+
+    def _node_ids(self) -> list[int]:
+        return [dr.p.node for dr in self.drives] + ([ids.FT_NODE] if self.ft_dict else [])
+
+    def advance(self, t_target_s: float) -> None:
+        """Integrate the arm in fixed steps up to ``t_target_s`` (physics time); watchdogs,
+        timed faults and heartbeats are evaluated at every step, in physics time."""
+        while self.state.t_s + 0.5 * self.dt <= t_target_s:
+            t = self.state.t_s
+            for spec in self.faults.due(t):
+                self._fault_drive(spec.node, spec.code, "injected")
+            bus_off = self.faults.bus_off(t)
+            if bus_off != self.bus_off:
+                self.bus_off = bus_off
+                if not bus_off:
+                    for dr in self.drives:
+                        self._send_emcy(EmcyRecord(dr.p.node, t, EMCY_BUS_OFF_RECOVERED, ERR_REG_COMMUNICATION, "bus_off"))
+            for j, dr in enumerate(self.drives):
+                rec = dr.check_watchdogs(t, self.state.q_rad[j])
+                if rec:
+                    self._send_emcy(rec)
+                self.tau_motor[j] = dr.motor_torque(self.state.qd_rad_s[j], self.alpha)
+                dr.quick_stop_done(self.state.qd_rad_s[j])
+            self._apply_brakes()
+            self._heartbeats(t)
+            if self.cfg.contacts:
+                p, _, v = self.arm.tool_pose_and_velocity(self.state.q_rad, self.state.qd_rad_s)
+                self.f_ext_W = contact_wrench_W(self.cfg.contacts, p, v)
+                self.arm.set_external_wrench(self.state.q_rad, self.f_ext_W)
+            self.arm.step(self.state, self.tau_motor, self.dt)
+
+    def _apply_brakes(self) -> None:
+        engaged = np.array([dr.brake_engaged for dr in self.drives])
+        self.arm.set_brakes(self.state, engaged)
+
+    def _heartbeats(self, t: float) -> None:
+        for nid in self._node_ids():
+            period_ms = self.ft_heartbeat_ms if nid == ids.FT_NODE else self.drives[nid - 1].heartbeat_producer_ms
+            due = self.next_heartbeat_s.get(nid)
+            if period_ms <= 0 or due is None:
+                continue
+            if t >= due + period_ms * 1e-3:
+                self.next_heartbeat_s[nid] = due + period_ms * 1e-3 * math.floor((t - due) / (period_ms * 1e-3))
+                state = self.ft_nmt if nid == ids.FT_NODE else self.drives[nid - 1].nmt
+                self._queue(t, ids.cob_id(ids.Function.HEARTBEAT, nid), codec.encode_heartbeat(state))
+
+    # --- receive ---------------------------------------------------------------------------------
+
+    def handle(self, msg: can.Message, t: float) -> None:
+        """Process one received frame at (physics) time ``t``. Never raises for bad input."""
+        c = self.counters
+        c.inc("rx_frames")
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or (msg.is_fd and not self.wire.timing.fd):
+            c.inc("rx_not_for_us")
+            return
+        cid = msg.arbitration_id
+        data = bytes(msg.data)
+        kind = self._kind(cid)
+        if kind is None:
+            c.inc("rx_not_for_us")
+            return
+        if kind != "SYNC":  # a SYNC opens a new period and is accounted there (on_sync)
+            self.wire.observe_foreign(None if self.lockstep else t, cid, data)
+        if self.bus_off:
+            c.inc("rx_dropped_injected")
+            return
+        keep, data = self.faults.incoming(t, kind, cid & 0x7F, data)
+        if not keep:
+            c.inc("rx_dropped_injected")
+            return
+        try:
+            self._dispatch(kind, cid, data, t)
+        except DecodeError:
+            c.inc("rx_malformed")
+            if kind in ("RPDO1", "FT_CMD"):
+                node = cid & 0x7F
+                self._send_emcy(EmcyRecord(node, t, EMCY_PDO_LENGTH, ERR_REG_GENERIC | ERR_REG_COMMUNICATION, "pdo_length"))
+            return
+        except Exception as exc:  # a bug of ours: count it, say where once per kind, keep the bus alive
+            c.inc("internal_errors")
+            if kind not in self._reported_internal:
+                self._reported_internal.add(kind)
+                traceback.print_exception(exc)
+            return
+        c.inc(f"rx_{kind}")
+
+    def _kind(self, cid: int) -> str | None:
+        if cid == ids.NMT_ID:
+            return "NMT"
+        if cid == ids.SYNC_ID:
+            return "SYNC"
+        if cid == ids.cob_id(ids.Function.HEARTBEAT, ids.MASTER_NODE):
+            return "MASTER_HEARTBEAT"
+        node = cid & 0x7F
+        base = cid & 0x780
+        if node in ids.DRIVE_NODES[:len(self.drives)]:
+            if base == ids.Function.RPDO1:
+                return "RPDO1"
+            if base == ids.Function.SDO_RX:
+                return "SDO_RX"
+        if node == ids.FT_NODE and self.ft_dict is not None:
+            if base == ids.Function.RPDO1:
+                return "FT_CMD"
+            if base == ids.Function.SDO_RX:
+                return "SDO_RX"
+        return None
+
+    def _dispatch(self, kind: str, cid: int, data: bytes, t: float) -> None:
+        if kind == "SYNC":
+            if len(data) > 1:
+                raise DecodeError("SYNC (0x080)", f"data length {len(data)}, expected 0 or 1")
+            self.on_sync(t)
+        elif kind == "RPDO1":
+            cw, target = codec.decode_drive_command(data, cid)
+            self.drives[(cid & 0x7F) - 1].on_rpdo(cw, target)
+        elif kind == "NMT":
+            command, node = codec.decode_nmt(data)
+            self._nmt(command, node, t)
+        elif kind == "SDO_RX":
+            if len(data) != 8:
+                raise DecodeError(f"SDO_RX (0x{cid:03X})", f"data length {len(data)}, expected 8")
+            node = cid & 0x7F
+            if self._nmt_state(node) == ids.NmtState.STOPPED:
+                return  # SDO is not served in NMT stopped
+            target = self.ft_dict if node == ids.FT_NODE else self.dictionaries[node - 1]
+            if not target.on_request(cid, data, t):
+                self.counters.inc("sdo_protocol_errors")
+            self._flush_adapter(t)
+        elif kind == "FT_CMD":
+            cmd = codec.decode_ft_command(data, cid)
+            if self.ft_nmt == ids.NmtState.OPERATIONAL:
+                self._ft_command(cmd)
+        elif kind == "MASTER_HEARTBEAT":
+            codec.decode_heartbeat(data, cid)
+            for dr in self.drives:
+                dr.on_master_heartbeat(t)
+
+    def _nmt_state(self, node: int) -> ids.NmtState:
+        return self.ft_nmt if node == ids.FT_NODE else self.drives[node - 1].nmt
+
+    def _nmt(self, command: int, node: int, t: float) -> None:
+        targets = self._node_ids() if node == 0 else [node] if node in self._node_ids() else []
+        states = {ids.NmtCommand.START: ids.NmtState.OPERATIONAL, ids.NmtCommand.STOP: ids.NmtState.STOPPED,
+                  ids.NmtCommand.ENTER_PRE_OPERATIONAL: ids.NmtState.PRE_OPERATIONAL}
+        if command not in (*states, ids.NmtCommand.RESET_NODE, ids.NmtCommand.RESET_COMMUNICATION):
+            raise DecodeError("NMT (0x000)", f"unknown command 0x{command:02X}")
+        for nid in targets:
+            if command in states:
+                new = states[ids.NmtCommand(command)]
+            else:
+                new = ids.NmtState.PRE_OPERATIONAL
+                self._queue(t, ids.cob_id(ids.Function.HEARTBEAT, nid), codec.encode_heartbeat(ids.NmtState.BOOTUP))
+                self.next_heartbeat_s[nid] = t
+            if nid == ids.FT_NODE:
+                self.ft_nmt = new
+                continue
+            dr = self.drives[nid - 1]
+            if new != ids.NmtState.OPERATIONAL and dr.state in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE):
+                self._send_emcy(dr.fault(EMCY_COMMUNICATION, ERR_REG_GENERIC | ERR_REG_COMMUNICATION, t, "nmt"))
+            if command == ids.NmtCommand.RESET_NODE:
+                dr.state = State.SWITCH_ON_DISABLED
+                dr.error_code = dr.error_register = 0
+                dr.heartbeat_consumer_ms = 0
+            dr.on_nmt(new)
+        self._apply_brakes()
+
+    # --- SYNC ------------------------------------------------------------------------------------
+
+    def on_sync(self, t: float) -> None:
+        """Sample every encoder and the F/T sensor at ``t``, send the TPDOs, then apply the
+        commands latched during the last period (CST: received in period k, applied at SYNC k+1)."""
+        self.sync_count += 1
+        dt_sync = t - self.last_sync_s if self.last_sync_s is not None else self.sync_period_s
+        self.last_sync_s = t
+        load = self.wire.new_period(t)
+        self.wire.observe_foreign(None if self.lockstep else t, ids.SYNC_ID, b"")
+        if self.sync_count > 1:
+            self.sinks.bus_load(load, self.sync_count - 1)
+        q = self.state.q_rad
+        for j, dr in enumerate(self.drives):
+            dr.encoder_offset_inc = self.faults.encoder_offset(t, dr.p.node)
+            dr.sample(q[j], t)
+        for j, dr in enumerate(self.drives):
+            if dr.nmt == ids.NmtState.OPERATIONAL:
+                self._queue(t, 0x180 + dr.p.node, codec.encode_drive_feedback(dr.statusword, dr.position_inc))
+                if dr.tpdo2_enabled:
+                    self._queue(t, 0x280 + dr.p.node, codec.encode_drive_feedback2(dr.velocity_inc_s, dr.torque_actual_permille))
+            rec = dr.on_sync(t)
+            if rec:
+                self._send_emcy(rec)
+        self._apply_brakes()
+        if self.ft_dict is not None and self.cfg.ft_sensor.trigger == "sync" and self.ft_nmt == ids.NmtState.OPERATIONAL:
+            self._ft_sample(t, dt_sync)
+        n_truth = self.cfg.truth_every_n_syncs
+        if n_truth and self.sync_count % n_truth == 0:
+            self.sinks.truth(self.truth())
+
+    def _ft_sample(self, t: float, dt: float) -> None:
+        self.wrench_S = self._sensor_wrench()
+        counts, status, sample = self.ft.measure(self.wrench_S, dt)
+        a, b = codec.encode_wrench(counts, status, sample)
+        self._queue(t, 0x180 + ids.FT_NODE, a)
+        self._queue(t, 0x280 + ids.FT_NODE, b)
+
+    def _sensor_wrench(self) -> np.ndarray:
+        data = self.arm.data
+        pin.forwardKinematics(self.arm.model, data, self.state.q_rad)
+        pin.updateFramePlacements(self.arm.model, data)
+        X_WS = data.oMf[self.ft_frame]
+        X_WT = data.oMf[self.arm.tool_frame]
+        weight = np.array([0.0, 0.0, -9.81 * self.ft_payload]) if self.ft_payload else None
+        com = (X_WT.act(np.asarray(self.cfg.payload_com_m, dtype=float))) if self.ft_payload else None
+        # the environment pushes on the tool; the sensor reads what the tool side applies to it
+        return sensor_wrench_S(self.f_ext_W, X_WS.rotation, X_WS.translation, X_WT.translation, weight, com)
+
+    def _ft_command(self, cmd: int) -> bool:
+        ok = self.ft.command(cmd)
+        if ok and cmd == codec.FT_CMD_REQUEST_SAMPLE:
+            self._ft_sample(self.t, self.sync_period_s)
+        self.counters.inc("ft_commands" if ok else "ft_commands_unknown")
+        return ok
+
+    # --- faults and EMCY -------------------------------------------------------------------------
+
+    def _fault_drive(self, node: int, code: int, source: str) -> None:
+        for dr in self.drives:
+            if node in (0, dr.p.node):
+                self._send_emcy(dr.fault(code, ERR_REG_GENERIC, self.t, source))
+
+    def _send_emcy(self, rec: EmcyRecord) -> None:
+        self.emcy_log.append(rec)
+        self.counters.inc("emcy_sent")
+        manufacturer = struct.pack("<BI", FAULT_SOURCE.get(rec.source, 0), min(int(rec.t_s * 1e4), 0xFFFFFFFF))
+        self._queue(rec.t_s, ids.cob_id(ids.Function.EMCY, rec.node), codec.encode_emergency(rec.error_code, rec.error_register, manufacturer))
+        self._apply_brakes()
+        ev = {"type": "emcy", "t_s": rec.t_s, "node": rec.node, "code": rec.error_code, "register": rec.error_register,
+              "source": rec.source, "sync_count": self.sync_count}
+        if rec.node in ids.DRIVE_NODES[:len(self.drives)]:
+            dr = self.drives[rec.node - 1]
+            ev.update(last_sync_s=dr.last_sync_s, state=dr.state.name, torque_cmd_Nm=dr.torque_cmd_link_Nm,
+                      brake_engaged=dr.brake_engaged)
+        self.sinks.event(ev)
+
+    def _on_fault_event(self, ev: FaultEvent) -> None:
+        self.fault_log.append(ev)
+        self.counters.inc("faults_injected")
+        self.sinks.event({"type": "fault_injected", "t_s": ev.t_s, "kind": ev.kind, "node": ev.node, "frame": ev.frame,
+                          "detail": ev.detail})
+
+    # --- transmit --------------------------------------------------------------------------------
+
+    def _queue(self, t: float, can_id: int, data: bytes) -> None:
+        self.wire.submit(t, can_id, data)
+
+    def _flush_adapter(self, t: float) -> None:
+        for cid, data in self.adapter_queue:
+            self._queue(t, cid, data)
+        self.adapter_queue.clear()
+
+    def next_release_s(self) -> float | None:
+        return self.wire.next_release_s()
+
+    def release(self, now_s: float) -> int:
+        """Send every frame that has finished on the modelled wire by ``now_s``."""
+        sent = 0
+        for cid, data, t_end in self.wire.release(now_s):
+            kind = self._tx_kind(cid)
+            if self.bus_off:
+                self.counters.inc("tx_lost_bus_off")
+                continue
+            ok, data, latency = self.faults.outgoing(t_end, kind, cid & 0x7F, data)
+            if not ok:
+                self.counters.inc("tx_dropped_injected")
+                continue
+            if latency > 0.0:
+                self.wire.submit(t_end + latency, cid, data)  # re-queued: it goes out later
+                self.counters.inc("tx_delayed_injected")
+                continue
+            try:
+                self.bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False,
+                                          is_fd=self.wire.timing.fd, bitrate_switch=self.wire.timing.fd))
+            except can.CanError:
+                self.counters.inc("tx_errors")
+                continue
+            self.counters.inc("tx_frames")
+            sent += 1
+        return sent
+
+    @staticmethod
+    def _tx_kind(cid: int) -> str:
+        base, node = cid & 0x780, cid & 0x7F
+        if node == ids.FT_NODE and base in (ids.Function.TPDO1, ids.Function.TPDO2):
+            return "FT"
+        return {ids.Function.TPDO1: "TPDO1", ids.Function.TPDO2: "TPDO2", ids.Function.EMCY: "EMCY",
+                ids.Function.HEARTBEAT: "HEARTBEAT", ids.Function.SDO_TX: "SDO_TX"}.get(base, "OTHER")
+
+    # --- reporting -------------------------------------------------------------------------------
+
+    def truth(self) -> dict:
+        return {"t_s": self.t, "sync_count": self.sync_count, "q_rad": self.state.q_rad, "qd_rad_s": self.state.qd_rad_s,
+                "tau_applied_Nm": self.tau_motor, "f_ext_W": self.f_ext_W,
+                "drive_state": [int(dr.state) for dr in self.drives],
+                "brake_engaged": [float(b) for b in self.state.brake_engaged]}
+
+    def status(self) -> dict:
+        per_drive = {}
+        for dr in self.drives:
+            per_drive[str(dr.p.node)] = {"state": dr.state.name, "nmt": dr.nmt.name, "error_code": dr.error_code,
+                                         **dr.counters}
+        return {"t_s": self.t, "sync_count": self.sync_count, "counters": dict(sorted(self.counters.values.items())),
+                "drives": per_drive, "faults_injected": len(self.fault_log), "emcy_sent": len(self.emcy_log),
+                "ft": {"nmt": self.ft_nmt.name, "sample": self.ft.sample, "biased": self.ft.biased}}

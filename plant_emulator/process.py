@@ -1,0 +1,184 @@
+"""``opspace plant``: the emulator as an OS process (real-time and lockstep loops).
+
+Real time: physics time is the monotonic clock since start; between frames the loop sleeps
+until the next modelled frame release or the next physics tick, then integrates up to "now".
+Lockstep: time stands still between SYNCs; each SYNC advances physics by exactly one servo
+period, and every answer is released at once in wire order, so the frame stream depends only
+on the frames received (and the seed), never on the wall clock.
+
+Both modes share :class:`~plant_emulator.node.PlantNode`; only the clock differs.
+
+Zenoh (optional): ground truth on ``opspace/<robot>/plant/debug/truth`` (DEBUG: a real robot has
+no such topic), bus load batches, and events (EMCY, injected faults) as JSON. A liveliness token
+``opspace/<robot>/alive/plant`` says the emulator is up.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bus import messages
+from bus.factory import BusConfig, open_bus
+from bus.timing import BusTiming
+from bus.topics import Topics, ZenohConfig
+from plant_emulator.config import PlantConfig
+from plant_emulator.node import PlantNode, Sinks
+from plant_emulator.wire import PeriodLoad
+from robots.description import RobotDescription, with_payload
+
+BUS_LOAD_BATCH = 100
+
+
+@dataclass(frozen=True)
+class PlantRun:
+    plant: PlantConfig
+    robot: RobotDescription
+    bus: BusConfig
+    topics: Topics
+    zenoh: ZenohConfig | None
+    lockstep: bool
+    sync_period_s: float
+    out_dir: Path | None = None
+    duration_s: float | None = None
+    gc_freeze: bool = True
+
+
+class _ZenohSinks:
+    def __init__(self, run: PlantRun, session) -> None:
+        t = run.topics
+        self.n = run.robot.nq
+        self.truth_pub = session.declare_publisher(t.plant_truth)
+        self.load_pub = session.declare_publisher(t.bus_load)
+        self.event_pub = session.declare_publisher(t.plant_events)
+        self.loads: list[tuple[int, PeriodLoad]] = []
+        self.period = run.sync_period_s
+
+    def truth(self, v: dict) -> None:
+        self.truth_pub.put(messages.PLANT_TRUTH.encode(v, self.n))
+
+    def bus_load(self, load: PeriodLoad, sync_count: int) -> None:
+        self.loads.append((sync_count, load))
+        if len(self.loads) >= BUS_LOAD_BATCH:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.loads:
+            return
+        r = len(self.loads)
+        self.load_pub.put(messages.BUS_LOAD.encode({
+            "sync_count": [s for s, _ in self.loads], "t_s": [l.t_start_s for _, l in self.loads],
+            "busy_s": [l.busy_s for _, l in self.loads], "load": [l.busy_s / self.period for _, l in self.loads],
+            "frames": [l.frames for _, l in self.loads],
+            "feedback_done_s": [l.feedback_done_s if np.isfinite(l.feedback_done_s) else 0.0 for _, l in self.loads],
+        }, self.n, r))
+        self.loads.clear()
+
+    def event(self, ev: dict) -> None:
+        self.event_pub.put(json.dumps({"schema": "opspace.event/1", "process": "plant", **ev}).encode())
+
+
+def run(r: PlantRun, stop: threading.Event | None = None) -> int:
+    """Run the emulator until ``stop`` is set, SIGINT/SIGTERM, or ``duration_s`` of physics time."""
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    robot = with_payload(r.robot, r.plant.payload_kg, r.plant.payload_com_m) if r.plant.payload_kg else r.robot
+    bus = open_bus(r.bus)
+    session = token = sinks_z = None
+    events_file = open(r.out_dir / "plant-events.jsonl", "w") if r.out_dir else None
+    if r.zenoh is not None:
+        from bus.zenoh_session import open_session
+        session = open_session(r.zenoh)
+        sinks_z = _ZenohSinks(r, session)
+
+    def on_event(ev: dict) -> None:
+        line = json.dumps(ev)
+        print(f"plant: event {line}", file=sys.stderr, flush=True)
+        if events_file:
+            events_file.write(line + "\n")
+            events_file.flush()
+        if sinks_z:
+            sinks_z.event(ev)
+
+    sinks = Sinks(truth=sinks_z.truth if sinks_z else (lambda v: None),
+                  bus_load=sinks_z.bus_load if sinks_z else (lambda l, s: None), event=on_event)
+    timing = BusTiming(float(r.bus.bitrate), r.bus.fd, float(r.bus.data_bitrate))
+    node = PlantNode(r.plant, robot, bus, timing, r.sync_period_s, r.lockstep, sinks)
+    mode = "lockstep" if r.lockstep else "realtime"
+    try:
+        node.boot()
+        if r.lockstep:
+            node.release(float("inf"))
+        if session is not None:
+            token = session.liveliness().declare_token(r.topics.alive("plant"))
+        print(f"plant ready: {mode}, {r.bus.describe()}, SYNC period {r.sync_period_s * 1e3:.3f} ms, "
+              f"{robot.nq} drives + F/T sensor", flush=True)
+        if r.gc_freeze:
+            gc.collect()
+            gc.freeze()
+        (_lockstep_loop if r.lockstep else _realtime_loop)(node, bus, stop, r)
+    finally:
+        status = node.status()
+        if sinks_z:
+            sinks_z.flush()
+        if r.out_dir:
+            (r.out_dir / "plant-status.json").write_text(json.dumps(status, indent=1, default=str))
+        print("plant stopped: " + json.dumps({"t_s": round(status["t_s"], 6), "sync_count": status["sync_count"],
+                                               "counters": status["counters"]}), flush=True)
+        if token is not None:
+            token.undeclare()
+        if session is not None:
+            session.close()
+        if events_file:
+            events_file.close()
+        bus.shutdown()
+    return 0
+
+
+def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun) -> None:
+    t0 = time.monotonic()
+    tick = min(r.sync_period_s, 0.001)
+    while not stop.is_set():
+        now = time.monotonic() - t0
+        if r.duration_s is not None and now >= r.duration_s:
+            break
+        node.advance(now)
+        node.release(now)
+        wake = now + tick
+        nxt = node.next_release_s()
+        if nxt is not None:
+            wake = min(wake, nxt)
+        msg = bus.recv(max(0.0, wake - (time.monotonic() - t0)))
+        now = time.monotonic() - t0
+        node.advance(now)
+        if msg is not None:
+            node.handle(msg, now)
+            # drain what already arrived without sleeping
+            while (more := bus.recv(0.0)) is not None:
+                node.handle(more, now)
+        node.release(now)
+
+
+def _lockstep_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun) -> None:
+    while not stop.is_set():
+        msg = bus.recv(0.2)  # the wall clock only decides how often we look at the stop flag
+        if msg is None:
+            continue
+        if msg.arbitration_id == 0x080 and not msg.is_extended_id and not msg.is_remote_frame and len(msg.data) <= 1:
+            node.advance((node.sync_count + 1) * r.sync_period_s)
+            node.handle(msg, (node.sync_count + 1) * r.sync_period_s)
+        else:
+            node.handle(msg, node.t)
+        node.release(float("inf"))
+        if r.duration_s is not None and node.t >= r.duration_s:
+            break

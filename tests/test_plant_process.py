@@ -1,0 +1,374 @@
+"""``opspace plant`` as a separate OS process on the harness bus, driven by real masters."""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import can
+import canopen
+import numpy as np
+import pytest
+
+from bus import codec, ids, messages
+from bus.factory import BusConfig, open_bus
+from bus.topics import Topics
+from plant_emulator.dictionary import DRIVE_EDS
+from robots.description import load_robot
+
+from tests.harness import bus_args
+from tests.scripted_master import ScriptedMaster, sdo_read, sdo_write
+from tests.test_timing import _reference_classic_bits
+
+ROBOT = load_robot()
+
+
+def write_config(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def classic(cfg: BusConfig) -> BusConfig:
+    return replace(cfg, fd=False)
+
+
+def fd(cfg: BusConfig) -> BusConfig:
+    return BusConfig(interface=cfg.interface, channel=cfg.channel, fd=True)
+
+
+def inc_per_rad(j: int) -> float:
+    return ROBOT.drives.gear_ratio[j] * ROBOT.drives.encoder_cpr[j] / (2 * math.pi)
+
+
+class TruthCollector:
+    """Subscribes to the emulator's DEBUG ground-truth topic."""
+
+    def __init__(self, session, robot: str = "puma560") -> None:
+        self.by_sync: dict[int, dict] = {}
+        self.loads: list[dict] = []
+        self._subs = [session.declare_subscriber(Topics(robot).plant_truth, self._truth),
+                      session.declare_subscriber(Topics(robot).bus_load, self._load)]
+
+    def _truth(self, sample) -> None:
+        d = messages.PLANT_TRUTH.decode(sample.payload.to_bytes())
+        self.by_sync[int(d["sync_count"])] = d
+
+    def _load(self, sample) -> None:
+        self.loads.append(messages.BUS_LOAD.decode(sample.payload.to_bytes()))
+
+    def wait(self, sync_count: int, timeout: float = 5.0) -> dict:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if sync_count in self.by_sync:
+                return self.by_sync[sync_count]
+            time.sleep(0.005)
+        raise AssertionError(f"no truth for SYNC {sync_count}; have up to {max(self.by_sync, default=None)}")
+
+
+def start_plant(spawn, cfg: BusConfig, *extra: str, router: str | None = None, config: Path | None = None):
+    args = ["plant", *bus_args(cfg), *extra]
+    args += ["--zenoh-connect", router] if router else ["--no-zenoh"]
+    if config:
+        args += ["--config", str(config)]
+    p = spawn(*args)
+    p.wait_for_output("plant ready", timeout=60)
+    return p
+
+
+# --- interoperability: python canopen's CiA 402 master --------------------------------------------
+
+def test_canopen_base_node_402_runs_the_emulated_drives(spawn, can_config, tmp_path):
+    """A third-party master (canopen.BaseNode402 with our EDS) NMT-starts each drive, reads its
+    configuration by SDO, takes it to OPERATION ENABLED, commands torque by RPDO and reads
+    position by TPDO after SYNC."""
+    bus_cfg = classic(can_config)
+    conf = write_config(tmp_path / "plant.toml", "[plant.drive]\nsync_timeout_s = 0.5\nrpdo_watchdog_periods = 0\n")
+    start_plant(spawn, bus_cfg, "--servo-rate", "100", config=conf)
+    network = canopen.Network()
+    network.connect(interface=bus_cfg.interface, channel=bus_cfg.channel)
+    try:
+        nodes = []
+        for nid in ids.DRIVE_NODES:
+            node = canopen.BaseNode402(nid, str(DRIVE_EDS))
+            network.add_node(node)
+            node.nmt.wait_for_heartbeat(5.0)
+            assert node.sdo[0x1000].raw == 0x00020192  # CiA 402 servo drive
+            assert node.sdo[0x6502].raw & 0x200  # cyclic synchronous torque supported
+            rated = node.sdo[0x6076].raw
+            cpr = node.sdo[0x608F][1].raw
+            ratio = node.sdo[0x6091][1].raw / node.sdo[0x6091][2].raw
+            assert cpr == ROBOT.drives.encoder_cpr[nid - 1]
+            assert ratio == pytest.approx(abs(ROBOT.drives.gear_ratio[nid - 1]), rel=1e-4)
+            assert rated == round(0.5 * ROBOT.drives.torque_limit_Nm[nid - 1] / ratio * 1000)
+            node.setup_402_state_machine()  # reads the PDO configuration by SDO
+            nodes.append(node)
+        network.sync.start(0.01)
+        for node in nodes:
+            node.nmt.state = "OPERATIONAL"
+            node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
+            assert node.op_mode == "CYCLIC SYNCHRONOUS TORQUE"
+            node.rpdo[1]["Target torque"].raw = 0
+            node.rpdo[1].start(0.01)
+        for node in nodes:
+            node.state = "OPERATION ENABLED"
+            assert node.state == "OPERATION ENABLED"
+        wrist = nodes[5]
+        wrist.tpdo[1].wait_for_reception(1.0)
+        start = wrist.tpdo[1]["Position actual value"].raw
+        wrist.rpdo[1]["Target torque"].raw = 600  # per mille of rated torque
+        time.sleep(0.5)
+        wrist.tpdo[1].wait_for_reception(1.0)
+        moved = wrist.tpdo[1]["Position actual value"].raw - start
+        assert moved > 200, f"joint 6 moved {moved} increments under a positive torque"
+        for node in nodes:
+            node.state = "SWITCH ON DISABLED"
+    finally:
+        network.sync.stop()
+        network.disconnect()
+
+
+# --- lockstep: enable sequence, encoder, CST torque timing, RPDO watchdog ------------------------------
+
+def test_lockstep_enable_encoder_torque_and_watchdog(spawn, can_config, zenoh_router, zenoh_client, tmp_path):
+    bus_cfg = fd(can_config)
+    conf = write_config(tmp_path / "plant.toml", "[plant.drive]\nrpdo_watchdog_periods = 2\n")
+    truth = TruthCollector(zenoh_client)
+    time.sleep(0.3)
+    start_plant(spawn, bus_cfg, "--lockstep", "--servo-rate", "1000", router=zenoh_router, config=conf)
+    with open_bus(bus_cfg) as bus:
+        m = ScriptedMaster(bus, fd=True)
+        m.nmt(ids.NmtCommand.START)
+        sync = 0
+
+        def cycle(commands: dict[int, tuple[int, float]]):
+            nonlocal sync
+            for node, (cw, tq) in commands.items():
+                m.rpdo(node, cw, tq)
+            c = m.sync()
+            sync += 1
+            return c
+
+        c = cycle({})
+        assert {c.statusword[n] & 0x6F for n in ids.DRIVE_NODES} == {0x40}  # switch on disabled
+        with pytest.raises(AssertionError, match="abort 0x06090030"):
+            sdo_write(m, 6, 0x6060, 0, 8, 1)  # cyclic synchronous position: not supported here
+        for n in ids.DRIVE_NODES:
+            sdo_write(m, n, 0x6060, 0, 10, 1)  # cyclic synchronous torque
+            assert sdo_read(m, n, 0x6061) == 10
+        # enable joints 1 (vertical axis: no gravity load) and 6 (wrist roll); the others stay braked
+        active = (1, 6)
+        seen = []
+        for cw in (0x06, 0x0F, 0x0F, 0x0F):
+            c = cycle({n: (cw, 0) for n in active})
+            seen.append(c.statusword[6] & 0x6F)
+        assert seen[-1] == 0x27 and 0x21 in seen  # ready to switch on, then operation enabled
+        assert c.statusword[2] & 0x6F == 0x40  # untouched drives stay disabled
+
+        # encoder: every reported position is the true angle to within one increment
+        for _ in range(5):
+            c = cycle({n: (0x0F, 0) for n in active})
+            t = truth.wait(sync)
+            for j in range(6):
+                assert abs(c.position[j + 1] - t["q_rad"][j] * inc_per_rad(j)) <= 1.0
+
+        # torque: a command sent in period k is applied at SYNC k+1, through the current-loop lag
+        rated6 = sdo_read(m, 6, 0x6076)
+        k = sync
+        cycle({1: (0x0F, 0), 6: (0x0F, 400)})  # sent after SYNC k, before SYNC k+1
+        t_k1 = truth.wait(k + 1)
+        assert t_k1["tau_applied_Nm"][5] == 0.0  # not yet: SYNC k+1 only latches it
+        cycle({1: (0x0F, 0), 6: (0x0F, 400)})
+        t_k2 = truth.wait(k + 2)
+        target = 400 * rated6 * 1e-6 * ROBOT.drives.gear_ratio[5]
+        assert t_k2["tau_applied_Nm"][5] == pytest.approx(target * (1 - math.exp(-0.001 / 0.0003)), rel=1e-9)
+
+        # watchdog: the master stops sending RPDOs (SYNC goes on) -> fault within 3 SYNC periods
+        silent_from = sync + 1
+        for _ in range(3):
+            c = cycle({})
+        emcy = [f for f in m.log if f.arbitration_id in (0x081, 0x086)]
+        codes = {f.arbitration_id: codec.decode_emergency(bytes(f.data))[0] for f in emcy}
+        assert codes == {0x081: 0x8250, 0x086: 0x8250}  # RPDO timeout
+        t_after = truth.wait(sync)
+        assert t_after["drive_state"][0] == 7 and t_after["tau_applied_Nm"][0] == 0.0  # FAULT, torque off
+        assert t_after["brake_engaged"][0] == 1.0  # joint 1's holding brake closed
+        assert c.statusword[1] & 0x4F == 0x08  # fault bit reported
+        fault_sync = next(s for s in range(silent_from, sync + 1) if truth.wait(s)["drive_state"][0] == 7)
+        assert fault_sync - silent_from + 1 <= 3
+
+
+def run_scripted_lockstep(spawn, bus_cfg: BusConfig, conf: Path, cycles: int = 60) -> list[tuple[int, bytes]]:
+    """One deterministic session; returns the frames the emulator sent, in order."""
+    plant = start_plant(spawn, bus_cfg, "--lockstep", "--servo-rate", "1000", config=conf)
+    rng = random.Random(42)
+    with open_bus(bus_cfg) as bus:
+        m = ScriptedMaster(bus, fd=bus_cfg.fd)
+        for n in ids.DRIVE_NODES:
+            sdo_write(m, n, 0x6060, 0, 10, 1)
+        m.nmt(ids.NmtCommand.START)
+        m.sync()
+        for k in range(cycles):
+            cw = 0x06 if k < 2 else 0x0F
+            m.all_rpdo(cw, {n: rng.randint(-300, 300) for n in (1, 4, 5, 6)})
+            m.sync()
+        m.drain(0.3)
+        plant_ids = set(range(0x081, 0x088)) | set(range(0x181, 0x188)) | set(range(0x281, 0x288)) \
+            | set(range(0x581, 0x588)) | set(range(0x701, 0x708))
+        frames = [(f.arbitration_id, bytes(f.data)) for f in m.log if f.arbitration_id in plant_ids]
+    plant.stop()
+    return frames
+
+
+def test_lockstep_frame_streams_are_identical(spawn, can_config, tmp_path):
+    """Same inputs -> the same frames, bit for bit (noise, fault draws and physics included)."""
+    conf = write_config(tmp_path / "plant.toml", """
+[plant.ft_sensor]
+noise_N = 0.5
+[[plant.faults]]
+kind = "corrupt"
+frame = "FT"
+probability = 0.2
+""")
+    bus_cfg = fd(can_config)
+    first = run_scripted_lockstep(spawn, bus_cfg, conf)
+    second = run_scripted_lockstep(spawn, bus_cfg, conf)
+    assert len(first) > 60 * 8
+    assert first == second
+
+
+def test_bus_load_and_frame_timing_match_hand_computation(spawn, can_config, zenoh_router, zenoh_client, tmp_path):
+    """Classic CAN 1 Mbit/s at 500 Hz: the modelled busy time of each SYNC period is the sum of
+    the exact lengths (independent bit-string model of tests/test_timing.py) of the frames on
+    the wire in that period; the feedback finishes after SYNC + TPDOs + F/T frames."""
+    bus_cfg = classic(can_config)
+    collector = TruthCollector(zenoh_client)
+    time.sleep(0.3)
+    start_plant(spawn, bus_cfg, "--lockstep", "--servo-rate", "500", router=zenoh_router)
+    periods: dict[int, list[tuple[int, bytes]]] = {}
+    with open_bus(bus_cfg) as bus:
+        m = ScriptedMaster(bus, fd=False)
+        m.nmt(ids.NmtCommand.START)
+        m.drain(0.3)
+        for k in range(1, 221):
+            c = m.sync()
+            frames = [(0x080, b"")] + [(f.arbitration_id, bytes(f.data)) for f in c.frames]
+            m.all_rpdo(0x06)
+            frames += [(0x200 + n, codec.encode_drive_command(0x06, 0)[0]) for n in ids.DRIVE_NODES]
+            periods[k] = frames
+        m.sync()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and sum(l["records"] for l in collector.loads) < 200:
+            time.sleep(0.05)
+    records = {}
+    for batch in collector.loads:
+        for i in range(batch["records"]):
+            records[int(batch["sync_count"][i])] = {k: batch[k][i] for k in ("busy_s", "load", "frames", "feedback_done_s")}
+    checked = 0
+    for k, frames in periods.items():
+        r = records.get(k)
+        if r is None or r["frames"] != len(frames):
+            continue  # a period with a heartbeat in it: the capture above does not list those
+        hand = sum(_reference_classic_bits(cid, data) for cid, data in frames) * 1e-6
+        assert r["busy_s"] == pytest.approx(hand, abs=1e-12)
+        assert r["load"] == pytest.approx(hand / 0.002)
+        feedback = [(cid, d) for cid, d in frames if cid == 0x080 or 0x181 <= cid <= 0x187 or cid == 0x287]
+        assert r["feedback_done_s"] == pytest.approx(sum(_reference_classic_bits(c, d) for c, d in feedback) * 1e-6)
+        checked += 1
+    assert checked >= 150
+    assert 0.6 < np.mean([r["load"] for r in records.values()]) < 0.8  # ~1.5 ms of 2 ms
+
+
+# --- real time: SYNC loss ------------------------------------------------------------------------
+
+def test_realtime_sync_loss_takes_torque_off_within_three_periods(spawn, can_config, tmp_path):
+    """The master goes silent (no SYNC, no RPDO): the drive's SYNC watchdog trips in emulator
+    time within 3 SYNC periods of the last SYNC, with torque off and the brake closed."""
+    period = 0.005
+    conf = write_config(tmp_path / "plant.toml", f"[plant.drive]\nsync_timeout_s = {2.5 * period}\n")
+    out = tmp_path / "out"
+    bus_cfg = fd(can_config)
+    plant = start_plant(spawn, bus_cfg, "--servo-rate", str(1 / period), "--out", str(out), config=conf)
+    with open_bus(bus_cfg) as bus:
+        m = ScriptedMaster(bus, fd=True)
+        m.nmt(ids.NmtCommand.START)
+        next_t = time.monotonic()
+        for k in range(120):
+            m.rpdo(1, 0x06 if k < 3 else 0x0F, 0)
+            m.send(ids.SYNC_ID, b"")
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+        time.sleep(0.5)  # silence
+    plant.stop()
+    events = [json.loads(l) for l in (out / "plant-events.jsonl").read_text().splitlines()]
+    sync_faults = [e for e in events if e["type"] == "emcy" and e["source"] == "sync" and e["node"] == 1]
+    assert len(sync_faults) == 1, events
+    e = sync_faults[0]
+    assert e["code"] == 0x8100 and e["state"] == "FAULT" and e["torque_cmd_Nm"] == 0.0 and e["brake_engaged"]
+    assert 2.5 * period < e["t_s"] - e["last_sync_s"] <= 3 * period
+
+
+# --- bad input: 10 000 random frames ---------------------------------------------------------------
+
+CONSUMED_DLC = {0x000: {2}, 0x080: {0, 1}, 0x207: {1}, 0x77F: {1}}
+CONSUMED_DLC.update({0x200 + n: {4} for n in ids.DRIVE_NODES})
+CONSUMED_DLC.update({0x600 + n: {8} for n in range(1, 8)})
+NMT_COMMANDS = {0x01, 0x02, 0x80, 0x81, 0x82}
+
+
+def expected_kind(cid: int, data: bytes) -> str:
+    """Independent classification of what the emulator must do with a frame."""
+    if cid not in CONSUMED_DLC:
+        return "not_for_us"
+    if len(data) not in CONSUMED_DLC[cid]:
+        return "malformed"
+    if cid == 0x000 and data[0] not in NMT_COMMANDS:
+        return "malformed"
+    return "used"
+
+
+def test_ten_thousand_random_frames_leave_the_emulator_running(spawn, can_config, tmp_path):
+    out = tmp_path / "out"
+    bus_cfg = classic(can_config)
+    plant = start_plant(spawn, bus_cfg, "--servo-rate", "200", "--out", str(out))
+    rng = random.Random(10_000)
+    tally = {"used": 0, "malformed": 0, "not_for_us": 0}
+    sent = 0
+    with open_bus(bus_cfg) as master_bus, open_bus(bus_cfg) as injector:
+        m = ScriptedMaster(master_bus, fd=False)
+        m.nmt(ids.NmtCommand.START)
+        tally["used"] += 1
+        sent += 1
+        for chunk in range(50):
+            for _ in range(200):
+                cid = rng.choice([rng.randint(0, 0x7FF), rng.choice(list(CONSUMED_DLC))])
+                data = bytes(rng.randint(0, 255) for _ in range(rng.randint(0, 8)))
+                injector.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+                tally[expected_kind(cid, data)] += 1
+                sent += 1
+            m.send(ids.SYNC_ID, b"")
+            tally["used"] += 1
+            sent += 1
+            time.sleep(0.04)  # 200 random frames (~17 ms of wire at 1 Mbit/s) per 40 ms: ~45 % load
+        time.sleep(0.5)
+        # still alive and answering: restart everything and read feedback
+        m.nmt(ids.NmtCommand.START)
+        m.drain(0.2)
+        c = m.sync(ft=False)
+        tally["used"] += 2
+        sent += 2
+        assert set(c.position) == set(ids.DRIVE_NODES)
+    assert plant.stop() == 0
+    status = json.loads((out / "plant-status.json").read_text())
+    counters = status["counters"]
+    used = sum(v for k, v in counters.items() if k.startswith("rx_") and k not in
+               ("rx_frames", "rx_malformed", "rx_not_for_us", "rx_dropped_injected"))
+    assert counters["rx_frames"] == sent
+    assert "internal_errors" not in counters
+    assert counters.get("rx_not_for_us", 0) == tally["not_for_us"]
+    assert counters.get("rx_malformed", 0) == tally["malformed"]
+    assert used == tally["used"]
+    assert sent >= 10_000

@@ -1,0 +1,231 @@
+"""Pure parts of the emulator: drive state machine, torque path, encoder, physics, sensor, wire."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bus import codec, ids
+from bus.timing import BusTiming
+from plant_emulator.config import BrakeConfig, FrictionConfig, FtSensorConfig, HardStopConfig, PlaneContact
+from plant_emulator.drive import (
+    EMCY_COMMUNICATION, EMCY_RPDO_TIMEOUT, Drive, DriveParams, State, decode_command,
+)
+from plant_emulator.dynamics import ArmDynamics, ArmState
+from plant_emulator.environment import contact_wrench_W
+from plant_emulator.ft_sensor import FtSensor
+from plant_emulator.wire import Wire
+from robots.description import load_robot
+
+# canopen's own statusword masks (canopen.profiles.p402.State402.SW_MASK) as the reference
+from canopen.profiles.p402 import State402
+
+
+def make_drive(**kw) -> Drive:
+    p = dict(node=1, gear_ratio=-62.6111, encoder_cpr=1000, rated_torque_mNm=447, max_torque_permille=2000,
+             current_loop_tau_s=0.0003, rpdo_watchdog_periods=3, sync_timeout_s=0.01, quick_stop_option=6,
+             quick_stop_damping_Nms=50.0, over_torque_fault=False, position_limit_inc=None, has_brake=True)
+    p.update(kw)
+    d = Drive(DriveParams(**p))
+    d.on_nmt(ids.NmtState.OPERATIONAL)
+    d.set_mode(10)
+    return d
+
+
+def canopen_state(sw: int) -> str:
+    for name, (mask, value) in State402.SW_MASK.items():
+        if sw & mask == value:
+            return name
+    return "UNKNOWN"
+
+
+def test_enable_sequence_and_statuswords():
+    d = make_drive()
+    assert canopen_state(d.statusword) == "SWITCH ON DISABLED" and d.brake_engaged
+    for cw, expected in ((0x06, "READY TO SWITCH ON"), (0x07, "SWITCHED ON"), (0x0F, "OPERATION ENABLED")):
+        d.on_rpdo(cw, 0)
+        assert canopen_state(d.statusword) != expected  # latched, not yet applied
+        d.on_sync(0.0)
+        assert canopen_state(d.statusword) == expected
+    assert not d.brake_engaged and d.statusword & 0x0200  # remote bit in NMT operational
+    d.write_controlword(0x02)  # quick stop
+    assert d.state == State.QUICK_STOP_ACTIVE and canopen_state(d.statusword) == "QUICK STOP ACTIVE"
+    d.write_controlword(0x0F)  # option 6: back to operation enabled (transition 16)
+    assert d.state == State.OPERATION_ENABLED
+    d.write_controlword(0x07)
+    assert d.state == State.SWITCHED_ON  # disable operation (5)
+    d.write_controlword(0x00)
+    assert d.state == State.SWITCH_ON_DISABLED  # disable voltage (10)
+
+
+def test_out_of_order_controlwords_are_ignored_and_counted():
+    d = make_drive()
+    d.write_controlword(0x0F)  # enable from switch on disabled: no such transition
+    d.write_controlword(0x07)
+    assert d.state == State.SWITCH_ON_DISABLED
+    assert d.counters["ignored_controlwords"] == 2
+    d.write_controlword(0x00)  # holding "disable voltage" is not a mistake
+    assert d.counters["ignored_controlwords"] == 2
+    assert decode_command(0x86) == "fault_reset" and decode_command(0x0B) == "quick_stop"
+
+
+def test_fault_and_reset_on_rising_edge():
+    d = make_drive()
+    for cw in (0x06, 0x0F):
+        d.write_controlword(cw)
+    rec = d.fault(0x1234, 0x01, 1.0, "injected")
+    assert rec.error_code == 0x1234 and canopen_state(d.statusword) == "FAULT" and d.brake_engaged
+    d.write_controlword(0x00)
+    assert d.state == State.FAULT
+    d.write_controlword(0x80)  # rising edge of bit 7
+    assert d.state == State.SWITCH_ON_DISABLED and d.error_code == 0
+
+
+def test_torque_path_cst_latch_saturation_and_lag():
+    d = make_drive()
+    for cw in (0x06, 0x0F):
+        d.on_rpdo(cw, 0)
+        d.on_sync(0.0)
+    d.on_rpdo(0x0F, 500)
+    assert d.torque_cmd_link_Nm == 0.0  # received in period k ...
+    d.on_sync(0.001)  # ... applied at SYNC k+1
+    expected = 500 * 447e-6 * -62.6111  # per mille x rated (N m) x G
+    assert d.torque_cmd_link_Nm == pytest.approx(expected)
+    dt = 0.00025
+    alpha = 1 - math.exp(-dt / 0.0003)
+    taus = [d.motor_torque(0.0, alpha) for _ in range(4)]
+    assert taus[0] == pytest.approx(alpha * expected)
+    assert taus[-1] == pytest.approx(expected * (1 - math.exp(-0.001 / 0.0003)))
+    d.on_rpdo(0x0F, 30000)  # above max torque 0x6072 (2000 per mille): saturates, flagged
+    d.on_sync(0.002)
+    assert d.torque_cmd_link_Nm == pytest.approx(2000 * 447e-6 * -62.6111)
+    assert d.statusword & 0x0800 and d.counters["saturated_commands"] == 1
+
+
+def test_over_torque_fault_when_configured():
+    d = make_drive(over_torque_fault=True)
+    for cw in (0x06, 0x0F):
+        d.on_rpdo(cw, 0)
+        d.on_sync(0.0)
+    d.on_rpdo(0x0F, 2500)
+    rec = d.on_sync(0.001)
+    assert rec is not None and rec.error_code == 0x8311 and d.state == State.FAULT
+
+
+def test_encoder_quantization():
+    d = make_drive()
+    inc_per_rad = -62.6111 * 1000 / (2 * math.pi)
+    for q in (0.0, 0.1234, -1.5, 2.7):
+        d.sample(q, 0.0)
+        assert d.position_inc == math.floor(q * inc_per_rad)
+        assert abs(d.position_inc / inc_per_rad - q) <= 1.0 / abs(inc_per_rad)
+
+
+def test_rpdo_and_sync_watchdogs():
+    d = make_drive()
+    for cw in (0x06, 0x0F):
+        d.on_rpdo(cw, 0)
+        d.on_sync(0.0)
+    recs = [d.on_sync(0.001 * k) for k in range(1, 4)]  # three SYNCs, no RPDO
+    assert recs[:2] == [None, None] and recs[2].error_code == EMCY_RPDO_TIMEOUT and d.state == State.FAULT
+    d2 = make_drive()
+    for cw in (0x06, 0x0F):
+        d2.on_rpdo(cw, 0)
+        d2.on_sync(0.0)
+    assert d2.check_watchdogs(0.0099, 0.0) is None
+    rec = d2.check_watchdogs(0.0101, 0.0)
+    assert rec.error_code == EMCY_COMMUNICATION and d2.brake_engaged
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot()
+
+
+def test_free_swing_conserves_energy(robot):
+    """Friction off, no brakes, no torque, hard stops as undamped springs (the PUMA always swings
+    into them): total energy (kinetic + gravity + stop springs) stays within 0.5 % over 3 s at the
+    default 0.25 ms step, and the error halves with the step (first order, no drift)."""
+    q0 = np.array([0.3, 0.9, -2.2, 0.4, 0.7, 0.2])
+    errs = []
+    for dt in (0.0005, 0.00025):
+        dyn = ArmDynamics(robot, FrictionConfig(enabled=False), BrakeConfig(joints=()), HardStopConfig(damping_Nms_rad=0.0))
+        s = ArmState.at_rest(q0)
+        e0 = dyn.energy_J(s.q_rad, s.qd_rad_s)
+        worst, hit_stop = 0.0, False
+        for i in range(int(3.0 / dt)):
+            dyn.step(s, np.zeros(6), dt)
+            hit_stop |= bool(np.any(s.q_rad < robot.q_min_rad) or np.any(s.q_rad > robot.q_max_rad))
+            if i % 20 == 0:
+                worst = max(worst, abs(dyn.energy_J(s.q_rad, s.qd_rad_s) - e0))
+        assert hit_stop and np.abs(s.qd_rad_s).max() > 0.5  # it really swung, into a stop
+        errs.append(worst / e0)
+    assert errs[1] < 5e-3
+    assert 0.4 < errs[1] / errs[0] < 0.6
+
+
+def test_brakes_hold_the_arm_and_slip_above_holding_torque(robot):
+    dyn = ArmDynamics(robot, FrictionConfig(), BrakeConfig(), HardStopConfig())
+    s = ArmState.at_rest(robot.configuration("qn"))
+    dyn.set_brakes(s, np.array([True] * 6))
+    for _ in range(4000):  # 1 s, no motor torque
+        dyn.step(s, np.zeros(6), 0.00025)
+    assert np.abs(s.q_rad[:3] - robot.configuration("qn")[:3]).max() < 2e-3
+    weak = ArmDynamics(robot, FrictionConfig(), BrakeConfig(holding_torque_Nm=(80.0, 5.0, 90.0)), HardStopConfig())
+    s2 = ArmState.at_rest(robot.configuration("qn"))
+    weak.set_brakes(s2, np.array([True] * 6))
+    for _ in range(4000):
+        weak.step(s2, np.zeros(6), 0.00025)
+    assert abs(s2.q_rad[1] - robot.configuration("qn")[1]) > 0.05  # 5 N m cannot hold the shoulder
+
+
+def test_external_wrench_enters_through_fext(robot):
+    """A force at the tool point gives the same joint acceleration as tau = J^T f."""
+    import pinocchio as pin
+    dyn = ArmDynamics(robot, FrictionConfig(enabled=False), BrakeConfig(joints=()), HardStopConfig())
+    q = robot.configuration("qn") + 0.1
+    f = np.array([3.0, -2.0, 5.0, 0.1, 0.2, -0.1])
+    dyn.set_external_wrench(q, f)
+    a_fext = pin.aba(dyn.model, dyn.data, q, np.zeros(6), np.zeros(6), dyn.fext)
+    pin.computeJointJacobians(dyn.model, dyn.data, q)
+    pin.framesForwardKinematics(dyn.model, dyn.data, q)
+    J = pin.getFrameJacobian(dyn.model, dyn.data, dyn.tool_frame, pin.LOCAL_WORLD_ALIGNED)
+    a_jt = pin.aba(dyn.model, dyn.data, q, np.zeros(6), J.T @ f)
+    np.testing.assert_allclose(a_fext, a_jt, atol=1e-9)
+
+
+def test_ft_sensor_bias_saturation_and_counter():
+    s = FtSensor(FtSensorConfig(noise_N=0.0, noise_Nm=0.0), seed=1)
+    counts, status, n = s.measure(np.zeros(6), 0.001)
+    assert counts[0] == round(0.4 * 50) and status == 0 and n == 1  # the gauge offset shows until biased
+    s.command(codec.FT_CMD_BIAS)
+    counts, status, n = s.measure(np.array([10.0, 0, 0, 0, 0, 0.5]), 0.001)
+    assert counts == (500, 0, 0, 0, 0, 500) and status == codec.FT_STATUS_BIASED and n == 2
+    counts, status, _ = s.measure(np.array([1e4, 0, 0, 0, 0, 0]), 0.001)
+    assert counts[0] == 32767 and status & codec.FT_STATUS_SATURATED
+    s.sample = 0xFFFF
+    assert s.measure(np.zeros(6), 0.001)[2] == 0
+    assert not s.command(0x77)
+
+
+def test_plane_contact_pushes_and_rubs():
+    plane = PlaneContact(point_m=(0, 0, 0.5), normal=(0, 0, 1), stiffness_N_m=1e4, damping_Ns_m=0.0, friction=0.5)
+    w = contact_wrench_W((plane,), np.array([0.1, 0, 0.499]), np.array([0.2, 0, 0]))
+    assert w[2] == pytest.approx(10.0) and w[0] == pytest.approx(-5.0)
+    assert not contact_wrench_W((plane,), np.array([0, 0, 0.6]), np.zeros(3)).any()
+
+
+def test_wire_releases_in_arbitration_order_at_modelled_times():
+    timing = BusTiming(1_000_000, fd=False)
+    wire = Wire(timing)
+    wire.observe_foreign(0.0, 0x080, b"")  # SYNC ended at t = 0
+    for node in (3, 1, 2):
+        wire.submit(0.0, 0x180 + node, bytes(6))
+    assert wire.release(1e-6) == []  # nothing has finished yet
+    out = wire.release(1.0)
+    assert [cid for cid, _, _ in out] == [0x181, 0x182, 0x183]
+    ends = [t for _, _, t in out]
+    durations = [timing.duration_s(0x180 + n, bytes(6)) for n in (1, 2, 3)]
+    assert ends == pytest.approx(np.cumsum(durations).tolist())
