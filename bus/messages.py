@@ -139,13 +139,14 @@ COEFFICIENTS = Schema(b"CFS1", 1, (
     Field("B6", mat(lambda n: n, pairs)), Field("C6", mat(lambda n: n, lambda n: n)),
     Field("Lambda3", mat(3, 3)), Field("P3", mat(3, 3)),
     Field("B3", mat(lambda n: n, pairs)), Field("C3", mat(lambda n: n, lambda n: n)),
+    Field("Bj", mat(lambda n: n, pairs)), Field("Cj", mat(lambda n: n, lambda n: n)),
     Field("g_Nm", joints), Field("A", mat(lambda n: n, lambda n: n)), Field("A_inv", mat(lambda n: n, lambda n: n)),
     Field("sigma_min6", scalar), Field("singular_dims6", scalar),
 ), "params -> servo: the dynamic coefficients of eq. 9-13, 22-26 at q (see controller/params/quantities.py)")
 
 TASK_STATE = Schema(b"TSK1", 1, (
     Field("cycle", per_record), Field("t_s", per_record), Field("segment", per_record), Field("mode", per_record),
-    Field("p_des_m", lambda n, r: (r, 3)), Field("p_m", lambda n, r: (r, 3)),
+    Field("p_des_m", lambda n, r: (r, 3)), Field("r_des", lambda n, r: (r, 3)), Field("p_m", lambda n, r: (r, 3)),
     Field("ori_err_rad", lambda n, r: (r, 3)), Field("q_rad", lambda n, r: (r, n)),
     Field("tau_Nm", lambda n, r: (r, n)), Field("saturated", per_record), Field("coeff_age_cycles", per_record),
     Field("wrench_S", lambda n, r: (r, 6), nan_ok=True),

@@ -31,6 +31,7 @@ def command(name: str, help_text: str, configure: Callable[[argparse.ArgumentPar
 def add_stack_arguments(p: argparse.ArgumentParser, timing_mode: bool = True) -> None:
     """--config, the bus overrides, zenoh endpoints, mode and rates."""
     p.add_argument("--config", type=Path, metavar="FILE.toml", help="stack configuration (defaults are embedded)")
+    p.add_argument("--scenario", type=Path, metavar="SCENARIO.toml", help="a scenario whose [stack] table applies")
     add_bus_arguments(p)
     g = p.add_argument_group("zenoh and timing (override the config file)")
     g.add_argument("--robot-name", metavar="NAME", help="namespace of every zenoh key (default puma560)")
@@ -67,30 +68,17 @@ def stack_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def load_stack(args: argparse.Namespace):
+    """The frozen stack configuration: defaults <- --config <- --scenario's [stack] <- options."""
+    from bus.settings import merge
     from tools.config import resolve
-    return resolve(getattr(args, "config", None), stack_overrides(args))
-
-
-# --- plant -------------------------------------------------------------------------------------
-
-def _plant_args(p: argparse.ArgumentParser) -> None:
-    add_stack_arguments(p)
-    p.add_argument("--no-zenoh", action="store_true", help="run without zenoh (no debug truth, no liveliness)")
-    p.add_argument("--out", type=Path, metavar="DIR", help="write plant-status.json and plant-events.jsonl here")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of physics time")
-
-
-@command("plant", "the PUMA 560 behind six emulated CiA 402 drives and an F/T sensor on CAN", _plant_args)
-def _plant(args: argparse.Namespace) -> int:
-    from plant_emulator.process import PlantRun, run
-    from tools import rt
-    cfg = load_stack(args)
-    if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
-    rt.apply_from_config(cfg, "plant")
-    return run(PlantRun(plant=cfg.plant, robot=cfg.load_robot(), bus=cfg.bus, topics=cfg.topics,
-                        zenoh=None if args.no_zenoh else cfg.zenoh, lockstep=cfg.mode == "lockstep",
-                        sync_period_s=cfg.servo_period_s, out_dir=args.out, duration_s=args.duration))
+    scenario_overrides: dict[str, Any] = {}
+    if getattr(args, "scenario", None):
+        from controller.servo.tasks import load_scenario
+        sc = load_scenario(args.scenario)
+        scenario_overrides = dict(sc.stack)
+        if sc.initial_q:
+            scenario_overrides = merge(scenario_overrides, {"plant": {"initial_q": sc.initial_q}})
+    return resolve(getattr(args, "config", None), merge(scenario_overrides, stack_overrides(args)))
 
 
 # --- entry point -------------------------------------------------------------------------------
@@ -131,4 +119,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # ``python -m tools.cli`` runs this file as __main__; subcommands register on ``tools.cli``
+    from tools.cli import main as _main
+    sys.exit(_main())

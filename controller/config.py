@@ -1,0 +1,64 @@
+"""Configuration of the two controller levels (the ``[servo]`` and ``[params]`` tables)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from bus.errors import ConfigError
+from bus.settings import from_mapping
+from controller.params.quantities import SingularityPolicy
+from controller.servo.law import Gains
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    gains: Gains = field(default_factory=Gains)
+    # feedback: how long after SYNC we wait for the TPDOs (real time), and when loss is a fault
+    feedback_timeout_fraction: float = 0.6
+    feedback_loss_fault_cycles: int = 10
+    # coefficients older than this put the servo in safe hold (real time); lockstep waits instead
+    coefficient_max_age_s: float = 0.1
+    lockstep_stall_timeout_s: float = 20.0
+    velocity_filter_hz: float = 50.0  # tracking observer bandwidth for qd from encoder increments
+    use_drive_velocity: bool = False  # enable TPDO2 and use the drives' velocity actual value
+    friction_compensation: Literal["off", "desired", "measured"] = "desired"
+    heartbeat_period_ms: int = 50
+    drive_heartbeat_consumer_ms: int = 0  # written to each drive's 0x1016 (0 = off)
+    safe_hold_kp: float = 100.0  # joint-space hold in safe hold (1/s^2)
+    safe_hold_kv: float = 20.0
+    stop_timeout_s: float = 1.0
+    settle_cycles: int = 20  # after all drives report OPERATION ENABLED, before the first task
+    ft_bias_on_start: bool = True
+    joint_pd_kp_Nm_rad: tuple[float, ...] = (2500.0, 4000.0, 1500.0, 200.0, 150.0, 100.0)
+    joint_pd_kd_Nms_rad: tuple[float, ...] = (120.0, 200.0, 60.0, 6.0, 5.0, 3.0)
+    task_record_batch: int = 50
+    timing_batch: int = 100
+    # limits used to validate tasks
+    max_speed_m_s: float = 1.5
+    max_angular_speed_rad_s: float = 3.0
+    max_acceleration_m_s2: float = 15.0
+    workspace_radius_m: float = 0.95  # from the shoulder (joint 2 axis)
+    workspace_min_z_m: float = 0.15
+
+    def __post_init__(self) -> None:
+        if not 0.1 <= self.feedback_timeout_fraction <= 0.95:
+            raise ConfigError("servo.feedback_timeout_fraction: allowed 0.1 to 0.95 of the period")
+
+
+@dataclass(frozen=True)
+class ParamsConfig:
+    frame: str = "tool"
+    # deliberate model errors of the controller's model (robustness studies)
+    model_payload_kg: float = 0.0
+    model_mass_scale: float = 1.0
+    singularity: SingularityPolicy = field(default_factory=SingularityPolicy)
+    timing_batch: int = 20
+
+
+def servo_config(table: dict) -> ServoConfig:
+    return from_mapping(ServoConfig, table, "servo")
+
+
+def params_config(table: dict) -> ParamsConfig:
+    return from_mapping(ParamsConfig, table, "params")

@@ -1,0 +1,155 @@
+"""``opspace params``: the parameter evaluation level (low rate, over zenoh only).
+
+Subscribes to the servo's joint state; evaluates :class:`~controller.params.quantities.Coefficients`
+at the latest q with the controller's own model (which may be deliberately wrong: payload, mass
+scale); publishes one coefficient message per evaluation, stamped with the cycle and time of the
+q it was evaluated at (so the servo knows their age), a sequence number and the evaluation time.
+
+* Real time: evaluations on absolute deadlines at ``params_rate_hz``, each at the newest joint
+  state received; a deadline with no new joint state is skipped (nothing new to evaluate).
+* Lockstep: exactly one evaluation per joint state that asks for one (``evaluate = 1``), in order,
+  so the servo can wait for the coefficients of cycle ``k - d`` deterministically.
+
+Before its first joint state it publishes nothing. Malformed joint states are rejected (counted,
+reported), never evaluated.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bus import messages
+from bus.errors import DecodeError
+from bus.topics import Topics, ZenohConfig
+from controller.config import ParamsConfig
+from controller.params.quantities import ModelQuantities, to_message
+from robots.description import RobotDescription, with_mass_scale, with_payload
+
+
+@dataclass(frozen=True)
+class ParamsRun:
+    cfg: ParamsConfig
+    robot: RobotDescription
+    topics: Topics
+    zenoh: ZenohConfig
+    lockstep: bool
+    rate_hz: float
+    out_dir: Path | None = None
+
+
+def controller_model(robot: RobotDescription, cfg: ParamsConfig) -> RobotDescription:
+    """The controller's model: the robot description with the configured deliberate errors."""
+    return with_mass_scale(with_payload(robot, cfg.model_payload_kg), cfg.model_mass_scale)
+
+
+def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
+    from bus.zenoh_session import open_session
+    import zenoh
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    model = controller_model(r.robot, r.cfg)
+    mq = ModelQuantities(model, r.cfg.frame, r.cfg.singularity)
+    n = model.nq
+    session = open_session(r.zenoh)
+    inbox: queue.Queue = queue.Queue()
+    latest: dict = {}
+    rejected: dict[str, int] = {}
+
+    def on_joint_state(sample) -> None:
+        try:
+            d = messages.JOINT_STATE.decode(sample.payload.to_bytes(), expect_n=n)
+        except DecodeError as exc:
+            rejected[exc.reason] = rejected.get(exc.reason, 0) + 1
+            print(f"params: rejected joint state: {exc}", file=sys.stderr, flush=True)
+            return
+        latest["js"] = d
+        if r.lockstep and d["evaluate"]:
+            inbox.put(d)
+
+    block = zenoh.CongestionControl.BLOCK
+    pub = session.declare_publisher(r.topics.coefficients, congestion_control=block)
+    timing_pub = session.declare_publisher(r.topics.timing("params"), congestion_control=block)
+    sub = session.declare_subscriber(r.topics.joint_state, on_joint_state)
+    token = session.liveliness().declare_token(r.topics.alive("params"))
+    print(f"params ready: {'lockstep' if r.lockstep else f'realtime {r.rate_hz:g} Hz'}, model {model.name} "
+          f"(payload {r.cfg.model_payload_kg} kg, mass scale {r.cfg.model_mass_scale})", flush=True)
+    seq = 0
+    records: list[tuple[float, ...]] = []
+    stats = {"evaluations": 0, "skipped": 0}
+    t0 = time.monotonic()
+
+    def evaluate(js: dict, scheduled: float, woke: float, period: float) -> None:
+        nonlocal seq
+        t_start = time.perf_counter()
+        c = mq.evaluate(np.asarray(js["q_rad"]))
+        eval_time = time.perf_counter() - t_start
+        seq += 1
+        pub.put(messages.COEFFICIENTS.encode(to_message(c, seq, int(js["cycle"]), js["t_s"], eval_time), n))
+        stats["evaluations"] += 1
+        age = time.monotonic() - js["t_s"] if not r.lockstep else math.nan
+        records.append((js["cycle"], scheduled - t0, woke - t0, period, eval_time, math.nan, math.nan, age, 0.0))
+        if len(records) >= r.cfg.timing_batch:
+            flush()
+
+    def flush() -> None:
+        if not records:
+            return
+        cols = list(zip(*records))
+        names = ("cycle", "scheduled_s", "woke_s", "period_s", "compute_s", "feedback_latency_s", "command_latency_s",
+                 "coeff_age_s", "deadline_missed")
+        timing_pub.put(messages.TIMING.encode({k: np.array(v) for k, v in zip(names, cols)}, n, len(records)))
+        records.clear()
+
+    gc.collect()
+    gc.freeze()
+    try:
+        if r.lockstep:
+            while not stop.is_set():
+                try:
+                    js = inbox.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                now = time.monotonic()
+                evaluate(js, now, now, 0.0)
+        else:
+            T = 1.0 / r.rate_hz
+            k = 0
+            last_cycle = None
+            last_woke = math.nan
+            while not stop.is_set():
+                t_sched = t0 + k * T
+                now = time.monotonic()
+                if now < t_sched:
+                    time.sleep(t_sched - now)
+                woke = time.monotonic()
+                js = latest.get("js")
+                if js is not None and js["cycle"] != last_cycle:
+                    last_cycle = js["cycle"]
+                    evaluate(js, t_sched, woke, woke - last_woke if not math.isnan(last_woke) else T)
+                    last_woke = woke
+                else:
+                    stats["skipped"] += 1
+                k = max(k + 1, int((time.monotonic() - t0) / T) + 1)
+    finally:
+        flush()
+        summary = {**stats, "rejected": rejected}
+        if r.out_dir:
+            (r.out_dir / "params-result.json").write_text(json.dumps(summary, indent=1))
+        print("params stopped: " + json.dumps(summary), flush=True)
+        token.undeclare()
+        sub.undeclare()
+        session.close()
+    return 0

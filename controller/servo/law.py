@@ -1,0 +1,189 @@
+"""The servo level's control laws: pure functions, no I/O (the equations of the seed paper).
+
+Operational space motion and force, unified (eq. 16-20, redundant form eq. 25 and 32):
+
+    Gamma = J^T [ Lambda (Omega F_m* + Omega~ F_s* + kvq xdot) + Omega~ F_a* ] - kvq A qd + b~ + g
+            + N^T Gamma_posture + Gamma_friction
+
+* ``F_m* = xdd_d - kp (x - x_d) - kv (xdot - xdot_d)`` (eq. 33; its ``+kvq xdot`` term is the
+  explicit ``kvq xdot`` inside the bracket, applied in every direction so that, together with
+  ``-kvq A qd``, the extra damping is exactly ``-kvq A (I - Jbar J) qd`` of eq. 31: it acts only
+  in the null space of J and leaves the end-effector decoupled);
+* ``F_s* = -kvf xdot``: velocity damping in the force-controlled directions (eq. 17);
+* ``F_a*``: the active force command, in the directions selected by ``Omega~ = I - Omega``
+  (eq. 18-19). With ``Omega = I`` (pure motion, the default until active force control lands)
+  both force terms vanish, as they should;
+* ``b~ = B~[qd qd] + C~[qd^2]`` (eq. 12) with the servo's current qd and the coefficients of the
+  parameter level (eq. 26's B~_r, C~_r for the redundant 3-D task);
+* near a singularity ``Lambda`` is the parameter level's singularity-consistent inverse (sec. 6),
+  so the singular direction gets no operational force, and ``-kvq A qd`` damps the motion it
+  leaves free: the arm is treated as redundant in the non-singular subspace;
+* ``N^T = I - J^T Jbar^T`` with ``Jbar = A^-1 J^T Lambda`` (eq. 24): the dynamically consistent
+  null-space projector for an optional posture task.
+
+Also: the joint-space laws used by joint-space goto segments and by the baseline comparison
+(joint PD + gravity), friction compensation from the model, and torque saturation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.params.quantities import qd_products
+
+
+@dataclass(frozen=True)
+class Gains:
+    kp_pos: float = 900.0  # 1/s^2 (unit-mass end effector: omega_n = 30 rad/s)
+    kv_pos: float = 60.0  # 1/s (critical damping)
+    kp_ori: float = 900.0
+    kv_ori: float = 60.0
+    kvq: float = 20.0  # null-space damping, eq. 31-34
+    kvf: float = 20.0  # velocity damping in force-controlled directions, eq. 17
+    kp_posture: float = 0.0  # optional null-space posture stiffness (1/s^2)
+    kp_joint: float = 400.0  # joint-space segments (1/s^2)
+    kv_joint: float = 40.0
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Desired end-effector motion at one instant (world frame W)."""
+
+    p_m: np.ndarray
+    v_m_s: np.ndarray
+    a_m_s2: np.ndarray
+    R: np.ndarray
+    w_rad_s: np.ndarray
+    dw_rad_s2: np.ndarray
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def exp_so3(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    K = skew(w)
+    if th < 1e-9:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + math.sin(th) / th * K + (1.0 - math.cos(th)) / (th * th) * K @ K
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """Rotation vector of R (angle * axis), robust near 0 and pi."""
+    c = (np.trace(R) - 1.0) / 2.0
+    c = min(1.0, max(-1.0, c))
+    th = math.acos(c)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-6:
+        return 0.5 * v
+    if math.pi - th < 1e-4:
+        # near pi: the axis from the diagonal of (R + I) / 2
+        B = 0.5 * (R + np.eye(3))
+        axis = np.sqrt(np.clip(np.diag(B), 0.0, None))
+        k = int(np.argmax(axis))
+        axis[k] = axis[k] if axis[k] > 0 else 1.0
+        for i in range(3):
+            if i != k:
+                axis[i] = math.copysign(axis[i], B[k, i]) if B[k, i] != 0 else axis[i]
+        axis /= np.linalg.norm(axis)
+        return th * axis
+    return th / (2.0 * math.sin(th)) * v
+
+
+def orientation_error(R: np.ndarray, R_d: np.ndarray) -> np.ndarray:
+    """Error on SO(3), world axes: the rotation vector of ``R R_d^T`` (zero iff R = R_d).
+
+    Not a difference of Euler angles: it is defined everywhere and its magnitude is the angle
+    between the two orientations."""
+    return log_so3(R @ R_d.T)
+
+
+def motion_command(p: np.ndarray, R: np.ndarray, v: np.ndarray, w: np.ndarray, ref: Reference, gains: Gains,
+                   m: int) -> np.ndarray:
+    """F_m* of eq. 33 (without its kvq term), for a 6-D (m=6) or position-only (m=3) task."""
+    f_pos = ref.a_m_s2 - gains.kp_pos * (p - ref.p_m) - gains.kv_pos * (v - ref.v_m_s)
+    if m == 3:
+        return f_pos
+    f_ori = ref.dw_rad_s2 - gains.kp_ori * orientation_error(R, ref.R) - gains.kv_ori * (w - ref.w_rad_s)
+    return np.concatenate([f_pos, f_ori])
+
+
+@dataclass(frozen=True)
+class TaskMatrices:
+    """The generalized position/force specification matrix Omega (eq. 15) and Omega~ (eq. 18)."""
+
+    omega: np.ndarray
+    omega_tilde: np.ndarray
+
+    @staticmethod
+    def motion(m: int) -> "TaskMatrices":
+        return TaskMatrices(np.eye(m), np.zeros((m, m)))
+
+    @staticmethod
+    def from_selection(S_f: np.ndarray, sigma_f: np.ndarray, S_r: np.ndarray, sigma_r: np.ndarray) -> "TaskMatrices":
+        """eq. 14-15, 18-19: Sigma_f/Sigma_r are the diagonal position-control selections in the
+        frames R_f/R_r obtained from R_0 by the rotations S_f/S_r."""
+        omega = np.zeros((6, 6))
+        omega_t = np.zeros((6, 6))
+        omega[:3, :3] = S_f.T @ np.diag(sigma_f) @ S_f
+        omega[3:, 3:] = S_r.T @ np.diag(sigma_r) @ S_r
+        omega_t[:3, :3] = S_f.T @ np.diag(1.0 - np.asarray(sigma_f)) @ S_f
+        omega_t[3:, 3:] = S_r.T @ np.diag(1.0 - np.asarray(sigma_r)) @ S_r
+        return TaskMatrices(omega, omega_t)
+
+
+def unified_torque(J: np.ndarray, Lam: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray, g: np.ndarray,
+                   qd: np.ndarray, xdot: np.ndarray, f_m: np.ndarray, gains: Gains, tm: TaskMatrices,
+                   f_a: np.ndarray | None = None, posture: np.ndarray | None = None,
+                   A_inv: np.ndarray | None = None) -> np.ndarray:
+    """eq. 32 (eq. 20 when J is square). ``posture`` is a joint-space acceleration for N^T A (.)."""
+    qq, q2 = qd_products(qd)
+    b_tilde = B @ qq + C @ q2
+    inner = tm.omega @ f_m - gains.kvf * (tm.omega_tilde @ xdot) + gains.kvq * xdot
+    F = Lam @ inner
+    if f_a is not None:
+        F = F + tm.omega_tilde @ f_a
+    tau = J.T @ F - gains.kvq * (A @ qd) + b_tilde + g
+    if posture is not None and A_inv is not None:
+        Jbar = A_inv @ J.T @ Lam
+        N_T = np.eye(qd.size) - J.T @ Jbar.T
+        tau = tau + N_T @ (A @ posture)
+    return tau
+
+
+def joint_computed_torque(A: np.ndarray, Bj: np.ndarray, Cj: np.ndarray, g: np.ndarray, q: np.ndarray, qd: np.ndarray,
+                          q_d: np.ndarray, qd_d: np.ndarray, qdd_d: np.ndarray, gains: Gains) -> np.ndarray:
+    """Joint-space computed torque: A (qdd_d + kp e + kv edot) + b + g (joint-space goto segments)."""
+    qq, q2 = qd_products(qd)
+    return A @ (qdd_d + gains.kp_joint * (q_d - q) + gains.kv_joint * (qd_d - qd)) + Bj @ qq + Cj @ q2 + g
+
+
+def joint_pd_gravity(g: np.ndarray, q: np.ndarray, qd: np.ndarray, q_d: np.ndarray, qd_d: np.ndarray,
+                     kp_Nm_rad: np.ndarray, kd_Nms_rad: np.ndarray) -> np.ndarray:
+    """The usual alternative: independent joint PD plus gravity compensation (no decoupling)."""
+    return g + kp_Nm_rad * (q_d - q) + kd_Nms_rad * (qd_d - qd)
+
+
+@dataclass(frozen=True)
+class FrictionModel:
+    """The controller's model of joint friction (link side): viscous + smooth Coulomb."""
+
+    viscous_Nms: np.ndarray
+    coulomb_pos_Nm: np.ndarray
+    coulomb_neg_Nm: np.ndarray  # magnitudes
+    v_eps_rad_s: float = 0.01
+
+    def torque(self, qd: np.ndarray) -> np.ndarray:
+        """The torque that cancels the modelled friction at joint velocity ``qd``."""
+        s = np.tanh(qd / self.v_eps_rad_s)
+        return self.viscous_Nms * qd + np.where(s >= 0.0, self.coulomb_pos_Nm, self.coulomb_neg_Nm) * s
+
+
+def saturate(tau: np.ndarray, limit: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Clip to the drives' peak torque; ``(clipped, any joint was clipped)``."""
+    out = np.clip(tau, -limit, limit)
+    return out, bool(np.any(out != tau))

@@ -1,0 +1,698 @@
+"""``opspace servo``: the servo control level (real time on absolute deadlines, or lockstep).
+
+Each cycle ``k`` is one call of :meth:`ServoLoop.step` (read -> update -> write)::
+
+    drain late frames | SYNC | collect TPDOs | estimate q, qd | pick coefficients | law | RPDOs
+
+and records its timing (scheduled vs actual wake-up, period, compute time, SYNC -> last feedback
+frame, SYNC -> commands sent, coefficient age) in fixed-size buffers shipped over zenoh in
+batches.
+
+Declared behaviour (modes):
+
+* before the first coefficients (WAIT_COEFFS) the drives are kept in READY_TO_SWITCH_ON: no
+  torque, brakes closed; SYNC already runs;
+* ENABLING: each drive is stepped to OPERATION_ENABLED while commanding the hold torque at the
+  current pose (gravity from the first coefficients), so the arm does not drop when its brakes
+  open; then SETTLING for ``settle_cycles``; then RUNNING the tasks;
+* coefficients older than ``coefficient_max_age_s`` (real time): SAFE_HOLD, a joint-space hold
+  at the angles where it began, with the last coefficients' A and g; the task clock pauses and
+  resumes when fresh coefficients arrive. In lockstep the servo waits for the coefficients of
+  cycle ``k - d`` instead, so the coefficient latency is exactly ``d`` cycles;
+* a TPDO that did not arrive by the feedback deadline: the joint's observer predicts its angle,
+  the cycle is counted as ``feedback_incomplete`` (and the torque computed from predicted data is
+  counted, never silent); ``feedback_loss_fault_cycles`` in a row -> FAULT;
+* any drive in FAULT, or an EMCY from a drive: FAULT - quick stop to all drives, then disable;
+  the run ends with the fault reported;
+* a stop request (SIGINT/SIGTERM, scenario done): STOPPING - hold the current pose until the arm
+  is still (or ``stop_timeout_s``), then shutdown (drives READY_TO_SWITCH_ON, brakes on) - DONE.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+
+from bus import codec, ids, messages
+from bus.errors import DecodeError, InitError, OpspaceError
+from bus.factory import BusConfig, open_bus
+from bus.topics import Topics, ZenohConfig
+from controller.config import ServoConfig
+from controller.params.quantities import Coefficients, ModelQuantities, from_message
+from controller.servo.estimator import JointObserver, OperationalEstimator
+from controller.servo.law import (
+    FrictionModel, Gains, Reference, TaskMatrices, joint_computed_torque, joint_pd_gravity, log_so3, motion_command,
+    orientation_error, saturate, unified_torque,
+)
+from controller.servo.master import NEXT_CONTROLWORD, Cia402Master, Feedback, drive_state
+from controller.servo.planning import Planner
+from controller.servo.tasks import Limits, Scenario, Segment, TaskRejected, parse_task, plan, plan_all
+from robots.description import RobotDescription
+
+
+class Mode(Enum):
+    WAIT_COEFFS = 0
+    ENABLING = 1
+    SETTLING = 2
+    RUNNING = 3
+    SAFE_HOLD = 4
+    STOPPING = 5
+    DONE = 6
+    FAULT = 7
+
+
+@dataclass(frozen=True)
+class ServoRun:
+    cfg: ServoConfig
+    bus: BusConfig
+    topics: Topics
+    zenoh: ZenohConfig | None
+    robot: RobotDescription
+    lockstep: bool
+    period_s: float
+    params_every: int  # cycles between coefficient evaluations (servo rate / params rate)
+    coefficient_delay: int  # lockstep: coefficients of cycle k are used from k + d
+    scenario: Scenario | None = None
+    out_dir: Path | None = None
+    duration_s: float | None = None  # live mode: stop after this long (None: until a stop request)
+
+
+class CoefficientInbox:
+    """Coefficients arriving from zenoh (another thread), validated, waiting for the loop."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.latest: tuple[float, Coefficients] | None = None  # (t_eval_s, coefficients)
+        self.by_cycle: dict[int, Coefficients] = {}
+        self.rejected: dict[str, int] = {}
+        self.received = 0
+        self._cv = threading.Condition()
+
+    def on_sample(self, sample) -> None:
+        try:
+            d = messages.COEFFICIENTS.decode(sample.payload.to_bytes(), expect_n=self.n)
+        except DecodeError as exc:
+            with self._cv:
+                self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
+            print(f"servo: rejected coefficients: {exc}", file=sys.stderr, flush=True)
+            return
+        c = from_message(d)
+        with self._cv:
+            self.received += 1
+            self.latest = (d["t_eval_s"], c)
+            self.by_cycle[int(d["cycle"])] = c
+            self._cv.notify_all()
+
+    def wait_for(self, cycle: int, timeout: float) -> Coefficients | None:
+        with self._cv:
+            self._cv.wait_for(lambda: cycle in self.by_cycle, timeout)
+            c = self.by_cycle.get(cycle)
+            for old in [k for k in self.by_cycle if k < cycle]:
+                del self.by_cycle[old]
+            return c
+
+
+class Ring:
+    """Fixed-size per-cycle records (no allocation per cycle), flushed in batches."""
+
+    def __init__(self, columns: tuple[str, ...], size: int, n: int = 0, vector_columns: dict[str, int] | None = None):
+        self.size = size
+        self.cols = {c: np.zeros(size) for c in columns}
+        for c, width in (vector_columns or {}).items():
+            self.cols[c] = np.zeros((size, width))
+        self.i = 0
+
+    def full(self) -> bool:
+        return self.i >= self.size
+
+    def take(self) -> dict[str, np.ndarray]:
+        out = {c: v[: self.i].copy() for c, v in self.cols.items()}
+        self.i = 0
+        return out
+
+
+class ServoLoop:
+    def __init__(self, run: ServoRun, bus, session=None) -> None:
+        self.run = run
+        self.cfg = run.cfg
+        self.n = run.robot.nq
+        self.bus = bus
+        self.session = session
+        self.master = Cia402Master(bus, run.bus.fd, self.n)
+        self.coeffs = CoefficientInbox(self.n)
+        self.observer = JointObserver(self.n, run.period_s, self.cfg.velocity_filter_hz)
+        self.op = OperationalEstimator()
+        self.fb = Feedback(self.n)
+        self.mode = Mode.WAIT_COEFFS
+        self.k = 0
+        self.stop_requested = threading.Event()
+        self.result: dict = {"ok": True, "faults": [], "rejections": []}
+        d = run.robot.drives
+        self.friction = FrictionModel(d.viscous_link_Nms, d.coulomb_pos_link_Nm, np.abs(d.coulomb_neg_link_Nm))
+        self.planner = Planner(ModelQuantities(run.robot))
+        self.segments: list[Segment] = []
+        self.seg_i = 0
+        self.t_task = 0.0
+        self.hold_q: np.ndarray | None = None
+        self.hold_ref: Reference | None = None
+        self.final_ref: Reference | None = None
+        self.tau = np.zeros(self.n)
+        self.cw = np.full(self.n, 0x06)
+        self.settle = 0
+        self.stop_cycles = 0
+        self.feedback_missing = np.zeros(self.n, dtype=int)
+        self.counters = {"cycles": 0, "deadline_misses": 0, "feedback_incomplete": 0, "torque_saturated": 0,
+                         "stale_feedback_torque": 0, "safe_hold_cycles": 0, "coefficients_used": 0,
+                         "skipped_cycles": 0}
+        self.current_coeffs: Coefficients | None = None
+        self.coeff_cycle = -1
+        self.coeff_t = math.nan
+        self.q = np.zeros(self.n)
+        self.qd = np.zeros(self.n)
+        self.wrench_S = np.full(6, math.nan)
+        self.task_queue: queue.Queue = queue.Queue()
+        self.timing = Ring(("cycle", "scheduled_s", "woke_s", "period_s", "compute_s", "feedback_latency_s",
+                            "command_latency_s", "coeff_age_s", "deadline_missed"), self.cfg.timing_batch)
+        self.tasks = Ring(("cycle", "t_s", "segment", "mode", "saturated", "coeff_age_cycles"), self.cfg.task_record_batch,
+                          vector_columns={"p_des_m": 3, "r_des": 3, "p_m": 3, "ori_err_rad": 3, "q_rad": self.n, "tau_Nm": self.n,
+                                          "wrench_S": 6})
+        self.t0 = 0.0
+        self.last_woke = math.nan
+        self._pubs: dict = {}
+        self._subs: list = []
+        self._kick: tuple[int, np.ndarray] | None = None
+
+    # --- setup ---------------------------------------------------------------------------------
+
+    def setup(self) -> None:
+        cfg = self.cfg
+        self.master.configure(cfg.use_drive_velocity, cfg.drive_heartbeat_consumer_ms)
+        self.inc_per_rad = np.array([d.inc_per_rad for d in self.master.drives])
+        self.nm_per_permille = np.array([d.Nm_per_permille for d in self.master.drives])
+        self.torque_limit = np.array([d.torque_limit_Nm for d in self.master.drives])
+        r = self.run.robot
+        shoulder = self.planner.mq.model.jointPlacements[2].translation.copy() if r.nq >= 2 else np.zeros(3)
+        self.limits = Limits(cfg.max_speed_m_s, cfg.max_angular_speed_rad_s, cfg.max_acceleration_m_s2,
+                             cfg.workspace_radius_m, cfg.workspace_min_z_m, shoulder, r.q_min_rad, r.q_max_rad)
+        if self.session is not None:
+            t = self.run.topics
+            import zenoh
+            block = zenoh.CongestionControl.BLOCK
+            self._pubs = {
+                "joint_state": self.session.declare_publisher(t.joint_state, congestion_control=block),
+                "task_state": self.session.declare_publisher(t.task_state, congestion_control=block),
+                "timing": self.session.declare_publisher(t.timing("servo"), congestion_control=block),
+                "events": self.session.declare_publisher(t.servo_events, congestion_control=block),
+                "task_reply": self.session.declare_publisher(t.task_reply),
+            }
+            self._subs = [self.session.declare_subscriber(t.coefficients, self.coeffs.on_sample),
+                          self.session.declare_subscriber(t.task_command, self._on_task_command),
+                          self.session.declare_subscriber(t.control, self._on_control)]
+        if cfg.ft_bias_on_start and self.master.ft_present:
+            self.master.ft_command(codec.FT_CMD_BIAS)
+
+    def _on_task_command(self, sample) -> None:
+        self.task_queue.put(sample.payload.to_bytes())
+
+    def _on_control(self, sample) -> None:
+        try:
+            msg = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        if msg.get("command") == "stop":
+            self.stop_requested.set()
+
+    def event(self, event_type: str, **fields) -> None:
+        ev = {"schema": "opspace.event/1", "process": "servo", "type": event_type, "cycle": self.k,
+              "t_s": self.k * self.run.period_s if self.run.lockstep else time.monotonic() - self.t0, **fields}
+        print(f"servo: {event_type} {json.dumps(fields, default=str)}", file=sys.stderr, flush=True)
+        if "events" in self._pubs:
+            self._pubs["events"].put(json.dumps(ev, default=str).encode())
+
+    # --- one cycle -----------------------------------------------------------------------------
+
+    def step(self, t_sched: float, woke: float) -> Mode:
+        """One servo cycle: SYNC, read, update, write. ``t_sched``/``woke`` on the monotonic clock
+        (real time); in lockstep both are the virtual time."""
+        run, cfg, master, fb = self.run, self.cfg, self.master, self.fb
+        self.k += 1
+        k = self.k
+        master.drain(fb)  # late frames of the last cycle: EMCY and heartbeats count, stale TPDOs are dropped
+        emcys = list(fb.emcy)
+        t_sync = master.send_sync()
+        deadline = None if run.lockstep else t_sched + cfg.feedback_timeout_fraction * run.period_s
+        complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s)
+        t_fb = fb.last_frame_s
+        emcys += fb.emcy
+        if run.lockstep and not complete:
+            self._fault("lockstep: feedback did not arrive within the stall timeout")
+        if not complete:
+            self.counters["feedback_incomplete"] += 1
+        self.feedback_missing = np.where(fb.got_position, 0, self.feedback_missing + 1)
+        if self.feedback_missing.max() >= cfg.feedback_loss_fault_cycles and self.mode not in (Mode.FAULT, Mode.DONE):
+            self._fault(f"feedback lost from drive {int(np.argmax(self.feedback_missing)) + 1} for "
+                        f"{int(self.feedback_missing.max())} cycles")
+        q_meas = fb.position_inc / self.inc_per_rad
+        self.q, qd_obs = self.observer.update(q_meas, fb.got_position)
+        self.qd = fb.velocity_inc_s / self.inc_per_rad if (cfg.use_drive_velocity and fb.got_velocity.all()) else qd_obs
+        if fb.wrench_a is not None and fb.wrench_b is not None:
+            fx, tx, fy, ty = fb.wrench_a
+            fz, tz, _, _ = fb.wrench_b
+            kf, kt = 1.0 / codec.FT_COUNTS_PER_N, 1.0 / codec.FT_COUNTS_PER_NM
+            self.wrench_S = np.array([fx * kf, fy * kf, fz * kf, tx * kt, ty * kt, tz * kt])
+        for node, code, register, _ in emcys:
+            if node <= self.n and code != 0 and self.mode not in (Mode.FAULT, Mode.DONE):
+                self._fault(f"EMCY from drive {node}: error code 0x{code:04X}, register 0x{register:02X}")
+        states = [drive_state(int(sw)) for sw in fb.statusword]
+        if "FAULT" in states and self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS):
+            self._fault(f"drive {states.index('FAULT') + 1} reports FAULT")
+        # coefficients
+        if k % run.params_every == 0 and "joint_state" in self._pubs:
+            self._pubs["joint_state"].put(messages.JOINT_STATE.encode(
+                {"seq": k // run.params_every, "cycle": k, "t_s": t_sync if not run.lockstep else k * run.period_s,
+                 "q_rad": self.q, "qd_rad_s": self.qd, "tau_cmd_Nm": self.tau, "evaluate": 1.0}, self.n))
+        self._select_coefficients(t_sync)
+        self._handle_tasks()
+        self._update(states)
+        # write
+        t_cmd = time.monotonic()
+        torque_permille = np.where(self.nm_per_permille != 0, self.tau / self.nm_per_permille, 0.0)
+        master.send_commands(self.cw, torque_permille)
+        if k % max(1, round(cfg.heartbeat_period_ms * 1e-3 / run.period_s)) == 0:
+            master.send_heartbeat()
+        if not complete and self.mode in (Mode.RUNNING, Mode.SETTLING, Mode.SAFE_HOLD, Mode.ENABLING):
+            self.counters["stale_feedback_torque"] += 1
+        self.counters["cycles"] += 1
+        t_end = time.monotonic()
+        missed = (not run.lockstep) and t_end > t_sched + run.period_s
+        self.counters["deadline_misses"] += int(missed)
+        self._record(t_sched, woke, t_sync, t_fb, t_cmd, t_end, missed)
+        return self.mode
+
+    # --- coefficients --------------------------------------------------------------------------
+
+    def _select_coefficients(self, t_sync: float) -> None:
+        run = self.run
+        if run.lockstep:
+            need = run.params_every * ((self.k - run.coefficient_delay) // run.params_every)
+            if need <= 0:
+                return
+            if need != self.coeff_cycle:
+                c = self.coeffs.wait_for(need, self.cfg.lockstep_stall_timeout_s)
+                if c is None:
+                    self._fault(f"lockstep: coefficients of cycle {need} did not arrive")
+                    return
+                self._use(c, need, need * run.period_s)
+            return
+        latest = self.coeffs.latest
+        if latest is not None and latest[0] != self.coeff_t:
+            self._use(latest[1], -1, latest[0])
+
+    def _use(self, c: Coefficients, cycle: int, t_eval: float) -> None:
+        self.current_coeffs = c
+        self.coeff_cycle = cycle
+        self.coeff_t = t_eval
+        self.op.set(c)
+        self.counters["coefficients_used"] += 1
+
+    def coefficient_age_s(self) -> float:
+        if self.current_coeffs is None:
+            return math.nan
+        if self.run.lockstep:
+            return (self.k - self.coeff_cycle) * self.run.period_s
+        return time.monotonic() - self.coeff_t
+
+    # --- tasks ---------------------------------------------------------------------------------
+
+    def _plan_scenario(self) -> None:
+        c = self.current_coeffs
+        p, R = self.op.pose(self.q)
+        self.hold_ref = Reference(p, np.zeros(3), np.zeros(3), R, np.zeros(3), np.zeros(3))
+        self.final_ref = self.hold_ref
+        sc = self.run.scenario
+        if sc is None:
+            return
+        try:
+            self.segments = plan_all(sc.tasks, p, R, self.q, self.limits, self.planner, self.run.period_s)
+        except TaskRejected as exc:
+            self.result["rejections"].append(str(exc))
+            self.event("task_rejected", message=str(exc))
+            self._fault(f"scenario rejected: {exc}")
+        del c
+
+    def _handle_tasks(self) -> None:
+        while True:
+            try:
+                raw = self.task_queue.get_nowait()
+            except queue.Empty:
+                return
+            reply: dict = {}
+            try:
+                msg = json.loads(raw)
+                reply["id"] = msg.get("id")
+                if self.mode not in (Mode.RUNNING, Mode.SETTLING):
+                    raise TaskRejected(f"the servo is {self.mode.name}, not accepting tasks")
+                spec = parse_task(msg.get("task", {}), "task")
+                start = self.segments[-1] if self.segments[self.seg_i:] else None
+                p0, R0 = (start.p1, start.R1) if start else (self.final_ref.p_m, self.final_ref.R)
+                seg = plan(spec, len(self.segments), p0, R0, self.q, self.limits, self.planner, self.run.period_s)
+                if msg.get("mode") == "replace":
+                    del self.segments[self.seg_i + 1:]
+                self.segments.append(seg)
+                reply.update(accepted=True, message=f"queued as segment {seg.index} ({seg.name}), {seg.duration:.2f} s")
+            except (ValueError, OpspaceError) as exc:
+                reply.update(accepted=False, message=str(exc))
+                self.result["rejections"].append(str(exc))
+            if "task_reply" in self._pubs:
+                self._pubs["task_reply"].put(json.dumps(reply).encode())
+            self.event("task_reply", **reply)
+
+    # --- the law, per mode ---------------------------------------------------------------------
+
+    def _update(self, states: list[str]) -> None:
+        cfg = self.cfg
+        c = self.current_coeffs
+        mode = self.mode
+        if self.stop_requested.is_set() and mode in (Mode.WAIT_COEFFS, Mode.ENABLING, Mode.SETTLING, Mode.RUNNING,
+                                                     Mode.SAFE_HOLD):
+            self._enter_stopping()
+            mode = self.mode
+        if mode == Mode.WAIT_COEFFS:
+            self.cw[:] = 0x06
+            self.tau[:] = 0.0
+            if self.stop_requested.is_set():
+                self.mode = Mode.DONE
+            elif c is not None and self.observer.initialised:
+                self._plan_scenario()
+                if self.mode != Mode.FAULT:
+                    self.mode = Mode.ENABLING
+                    self.event("enabling")
+            return
+        if mode in (Mode.FAULT, Mode.DONE):
+            self.tau[:] = 0.0
+            self.cw[:] = 0x02 if mode == Mode.FAULT and any(s == "OPERATION_ENABLED" for s in states) else 0x06
+            return
+        if not np.isfinite(self.q).all() or not np.isfinite(self.qd).all():
+            self._fault("non-finite joint state")
+            return
+        if not self.run.lockstep and mode in (Mode.RUNNING, Mode.SETTLING, Mode.SAFE_HOLD) \
+                and self.coefficient_age_s() > cfg.coefficient_max_age_s:
+            if mode != Mode.SAFE_HOLD:
+                self.safe_from = mode
+                self.hold_q = self.q.copy()
+                self.mode = mode = Mode.SAFE_HOLD
+                self.event("safe_hold", coefficient_age_s=self.coefficient_age_s())
+        elif mode == Mode.SAFE_HOLD:
+            self.mode = mode = self.safe_from
+            self.event("resume", coefficient_age_s=self.coefficient_age_s())
+        if mode == Mode.ENABLING:
+            self.cw[:] = [NEXT_CONTROLWORD[s] for s in states]
+            self.tau = self._opspace(self.hold_ref, self.hold_ref, 6, cfg.gains, None)
+            if all(s == "OPERATION_ENABLED" for s in states):
+                self.mode = Mode.SETTLING
+                self.settle = 0
+                self.event("enabled")
+            return
+        self.cw[:] = 0x0F
+        if mode == Mode.SAFE_HOLD:
+            self.counters["safe_hold_cycles"] += 1
+            e = self.hold_q - self.q
+            self.tau = c.A @ (cfg.safe_hold_kp * e - cfg.safe_hold_kv * self.qd) + c.g
+        elif mode == Mode.SETTLING:
+            self.tau = self._opspace(self.hold_ref, self.hold_ref, 6, cfg.gains, None)
+            self.settle += 1
+            if self.settle >= cfg.settle_cycles:
+                self.mode = Mode.RUNNING
+                self.seg_i, self.t_task = 0, 0.0
+                self._segment_started()
+        elif mode == Mode.RUNNING:
+            self.tau = self._running()
+        elif mode == Mode.STOPPING:
+            self.tau = self._opspace(self.hold_ref, self.hold_ref, 6, cfg.gains, None)
+            self.stop_cycles += 1
+            still = np.abs(self.qd).max() < 0.02
+            if (still and self.stop_cycles > 5) or self.stop_cycles * self.run.period_s > cfg.stop_timeout_s:
+                self.cw[:] = 0x06  # shutdown: torque off, brakes on
+                self.tau[:] = 0.0
+                if all(s in ("READY_TO_SWITCH_ON", "SWITCH_ON_DISABLED") for s in states):
+                    self.mode = Mode.DONE
+                    self.event("stopped")
+        self.tau, sat = saturate(self.tau, self.torque_limit)
+        if sat:
+            self.counters["torque_saturated"] += 1
+        self.saturated = sat
+
+    def _segment_started(self) -> None:
+        if self.seg_i < len(self.segments):
+            seg = self.segments[self.seg_i]
+            self.event("segment_start", segment=self.seg_i, name=seg.name, kind=seg.spec.kind, duration_s=seg.duration)
+
+    def _running(self) -> np.ndarray:
+        cfg = self.cfg
+        while self.seg_i < len(self.segments) and self.t_task >= self.segments[self.seg_i].duration:
+            seg = self.segments[self.seg_i]
+            self.event("segment_end", segment=self.seg_i, name=seg.name)
+            self.final_ref = seg.reference(seg.duration)
+            self.seg_i += 1
+            self.t_task -= seg.duration
+            self._segment_started()
+        if self.seg_i >= len(self.segments):
+            if self.run.scenario is not None and not self.stop_requested.is_set():
+                self.stop_requested.set()  # scenario done
+            return self._opspace(self.final_ref, self.final_ref, 6, cfg.gains, None)
+        seg = self.segments[self.seg_i]
+        t = self.t_task
+        self.t_task += self.run.period_s
+        gains = cfg.gains if seg.spec.kvq is None else Gains(**{**cfg.gains.__dict__, "kvq": seg.spec.kvq})
+        kick = None
+        if seg.spec.perturb_qd_rad_s is not None and t < 0.1:
+            kick = np.asarray(seg.spec.perturb_qd_rad_s, float) / 0.1  # joint acceleration for 0.1 s
+        if seg.joint_space or seg.spec.controller == "joint_pd":
+            q_d, qd_d, qdd_d = seg.joint_reference(t)
+            self.ref_now = seg.reference(t)
+            c = self.current_coeffs
+            if seg.spec.controller == "joint_pd":
+                tau = joint_pd_gravity(c.g, self.q, self.qd, q_d, qd_d, np.array(cfg.joint_pd_kp_Nm_rad),
+                                       np.array(cfg.joint_pd_kd_Nms_rad))
+            else:
+                tau = joint_computed_torque(c.A, c.Bj, c.Cj, c.g, self.q, self.qd, q_d, qd_d, qdd_d, gains)
+            return tau + self._friction(qd_d)
+        ref = seg.reference(t)
+        return self._opspace(ref, ref, seg.m, gains, kick)
+
+    def _friction(self, qd_desired: np.ndarray) -> np.ndarray:
+        mode = self.cfg.friction_compensation
+        if mode == "off":
+            return np.zeros(self.n)
+        return self.friction.torque(qd_desired if mode == "desired" else self.qd)
+
+    def _opspace(self, ref: Reference, _ref_record: Reference, m: int, gains: Gains, posture_kick) -> np.ndarray:
+        c = self.current_coeffs
+        self.ref_now = ref
+        p, R = self.op.pose(self.q)
+        v, w = self.op.twist(self.qd)
+        f_m = motion_command(p, R, v, w, ref, gains, m)
+        if m == 6:
+            J, Lam, B, C = c.J6, c.Lambda6, c.B6, c.C6
+            xdot = np.concatenate([v, w])
+            xd_des = np.concatenate([ref.v_m_s, ref.w_rad_s])
+        else:
+            J, Lam, B, C = c.J6[:3], c.Lambda3, c.B3, c.C3
+            xdot = v
+            xd_des = ref.v_m_s
+        tau = unified_torque(J, Lam, c.A, B, C, c.g, self.qd, xdot, f_m, gains, TaskMatrices.motion(m),
+                             posture=posture_kick, A_inv=c.A_inv)
+        # joint velocity the reference asks for (dynamically consistent inverse): friction feedforward
+        qd_des = c.A_inv @ J.T @ Lam @ xd_des
+        return tau + self._friction(qd_des)
+
+    def _enter_stopping(self) -> None:
+        if self.mode in (Mode.WAIT_COEFFS,):
+            self.mode = Mode.DONE
+            return
+        if self.current_coeffs is not None and self.observer.initialised:
+            p, R = self.op.pose(self.q)
+            self.hold_ref = Reference(p, np.zeros(3), np.zeros(3), R, np.zeros(3), np.zeros(3))
+        self.mode = Mode.STOPPING
+        self.stop_cycles = 0
+        self.event("stopping")
+
+    def _fault(self, why: str) -> None:
+        if self.mode == Mode.FAULT:
+            return
+        self.mode = Mode.FAULT
+        self.result["ok"] = False
+        self.result["faults"].append({"cycle": self.k, "reason": why})
+        self.event("fault", reason=why)
+
+    # --- records -------------------------------------------------------------------------------
+
+    def _record(self, t_sched, woke, t_sync, t_fb, t_cmd, t_end, missed) -> None:
+        run = self.run
+        tm = self.timing
+        i = tm.i
+        lock = run.lockstep
+        tm.cols["cycle"][i] = self.k
+        tm.cols["scheduled_s"][i] = t_sched - self.t0
+        tm.cols["woke_s"][i] = woke - self.t0
+        tm.cols["period_s"][i] = (woke - self.last_woke) if not math.isnan(self.last_woke) else run.period_s
+        tm.cols["compute_s"][i] = t_end - woke if not lock else t_end - t_sync
+        tm.cols["feedback_latency_s"][i] = (t_fb - t_sync) if not math.isnan(t_fb) else math.nan
+        tm.cols["command_latency_s"][i] = t_cmd - t_sync
+        tm.cols["coeff_age_s"][i] = self.coefficient_age_s()
+        tm.cols["deadline_missed"][i] = float(missed)
+        tm.i += 1
+        self.last_woke = woke
+        if tm.full():
+            self._flush_timing()
+        ts = self.tasks
+        j = ts.i
+        ref = getattr(self, "ref_now", None)
+        ts.cols["cycle"][j] = self.k
+        ts.cols["t_s"][j] = self.k * run.period_s if lock else t_sync - self.t0
+        ts.cols["segment"][j] = self.seg_i if self.mode == Mode.RUNNING else -1
+        ts.cols["mode"][j] = self.mode.value
+        ts.cols["saturated"][j] = float(getattr(self, "saturated", False))
+        ts.cols["coeff_age_cycles"][j] = (self.k - self.coeff_cycle) if lock and self.coeff_cycle >= 0 else \
+            self.coefficient_age_s() / run.period_s if self.current_coeffs is not None else -1
+        if self.current_coeffs is not None and ref is not None:
+            p, R = self.op.pose(self.q)
+            ts.cols["p_des_m"][j] = ref.p_m
+            ts.cols["r_des"][j] = log_so3(ref.R)
+            ts.cols["p_m"][j] = p
+            ts.cols["ori_err_rad"][j] = orientation_error(R, ref.R)
+        else:
+            ts.cols["p_des_m"][j] = ts.cols["r_des"][j] = ts.cols["p_m"][j] = ts.cols["ori_err_rad"][j] = 0.0
+        ts.cols["q_rad"][j] = self.q
+        ts.cols["tau_Nm"][j] = self.tau
+        ts.cols["wrench_S"][j] = self.wrench_S
+        ts.i += 1
+        if ts.full():
+            self._flush_tasks()
+
+    def _flush_timing(self) -> None:
+        if self.timing.i and "timing" in self._pubs:
+            r = self.timing.i
+            self._pubs["timing"].put(messages.TIMING.encode(self.timing.take(), self.n, r))
+        else:
+            self.timing.i = 0
+
+    def _flush_tasks(self) -> None:
+        if self.tasks.i and "task_state" in self._pubs:
+            r = self.tasks.i
+            self._pubs["task_state"].put(messages.TASK_STATE.encode(self.tasks.take(), self.n, r))
+        else:
+            self.tasks.i = 0
+
+    def finish(self) -> dict:
+        self._flush_timing()
+        self._flush_tasks()
+        out = dict(self.result)
+        out.update(counters=dict(self.counters), master=dict(self.master.counters),
+                   coefficients={"received": self.coeffs.received, "rejected": dict(self.coeffs.rejected)},
+                   mode=self.mode.name, segments=[{"index": s.index, "name": s.name, "kind": s.spec.kind,
+                                                    "duration_s": s.duration} for s in self.segments])
+        if self.segments and self.seg_i < len(self.segments) and self.mode != Mode.FAULT and self.run.scenario:
+            out["ok"] = False
+            out.setdefault("faults", []).append({"cycle": self.k, "reason": "stopped before the scenario ended"})
+        return out
+
+
+# --- process -------------------------------------------------------------------------------------
+
+def run(r: ServoRun, stop: threading.Event | None = None) -> int:
+    stop = stop or threading.Event()
+    bus = open_bus(r.bus)
+    session = token = None
+    if r.zenoh is not None:
+        from bus.zenoh_session import open_session
+        session = open_session(r.zenoh)
+    loop = ServoLoop(r, bus, session)
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: loop.stop_requested.set())
+    rc = 0
+    try:
+        try:
+            loop.setup()
+        except OpspaceError as exc:
+            raise InitError(f"servo set-up failed: {exc}") from exc
+        if session is not None:
+            token = session.liveliness().declare_token(r.topics.alive("servo"))
+        print(f"servo ready: {'lockstep' if r.lockstep else 'realtime'}, {1 / r.period_s:.0f} Hz, "
+              f"{r.bus.describe()}, F/T sensor {'present' if loop.master.ft_present else 'absent'}", flush=True)
+        gc.collect()
+        gc.freeze()
+        (_lockstep if r.lockstep else _realtime)(loop, r, stop)
+    finally:
+        result = loop.finish()
+        if not result["ok"]:
+            rc = 3
+        if r.out_dir:
+            (r.out_dir / "servo-result.json").write_text(json.dumps(result, indent=1, default=str))
+        print("servo stopped: " + json.dumps({k: result[k] for k in ("ok", "mode", "counters", "faults")}, default=str),
+              flush=True)
+        if token is not None:
+            token.undeclare()
+        if session is not None:
+            session.close()
+        bus.shutdown()
+    return rc
+
+
+def _lockstep(loop: ServoLoop, r: ServoRun, stop: threading.Event) -> None:
+    loop.t0 = time.monotonic()
+    while loop.mode != Mode.DONE:
+        if stop.is_set():
+            loop.stop_requested.set()
+        now = time.monotonic()
+        loop.step(now, now)
+        if loop.mode == Mode.FAULT and loop.k > 0:
+            # quick stop, then a few cycles for the drives to report it
+            for _ in range(5):
+                now = time.monotonic()
+                loop.step(now, now)
+            break
+        if r.duration_s is not None and loop.k * r.period_s >= r.duration_s:
+            loop.stop_requested.set()
+
+
+def _realtime(loop: ServoLoop, r: ServoRun, stop: threading.Event) -> None:
+    T = r.period_s
+    loop.t0 = t0 = time.monotonic() + 0.01
+    k = 0
+    fault_cycles = 0
+    while loop.mode != Mode.DONE:
+        if stop.is_set():
+            loop.stop_requested.set()
+        t_sched = t0 + k * T
+        now = time.monotonic()
+        if now < t_sched:
+            time.sleep(t_sched - now)
+        woke = time.monotonic()
+        loop.step(t_sched, woke)
+        if loop.mode == Mode.FAULT:
+            fault_cycles += 1
+            if fault_cycles > 10:
+                break
+        if r.duration_s is not None and woke - t0 >= r.duration_s:
+            loop.stop_requested.set()
+        # next absolute deadline; an overrun skips deadlines instead of bursting SYNCs
+        k_next = k + 1
+        late = time.monotonic() - (t0 + k_next * T)
+        if late > 0:
+            skip = int(late // T) + 1
+            loop.counters["skipped_cycles"] += skip
+            k_next += skip
+        k = k_next

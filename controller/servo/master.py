@@ -1,0 +1,292 @@
+"""The servo's CiA 402 master: the only module of the controller that touches python-can.
+
+Configuration (before the cyclic loop) uses python ``canopen`` over the same bus handle: NMT
+pre-operational, then per drive an SDO read of what the control law needs to convert units -
+device type 0x1000 (must be a CiA 402 drive), supported modes 0x6502 (must include cyclic
+synchronous torque), motor rated torque 0x6076, max torque 0x6072, encoder resolution 0x608F,
+gear ratio 0x6091, polarity 0x607E - and SDO writes of the mode (0x6060 = 10), the heartbeat
+consumer (0x1016) and, if asked, TPDO2 (0x1801). The F/T sensor's calibration (0x2110/0x2111)
+is read and checked against the DBC. Then NMT start.
+
+The cyclic path (SYNC, TPDO in, RPDO out, heartbeat out, EMCY in) uses the precompiled codecs
+of :mod:`bus.codec` only. Bad frames are counted (``rx_malformed``), never raised.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import can
+import canopen
+import numpy as np
+from canopen.network import MessageListener
+
+from bus import codec, ids
+from bus.codec import DBC_PATH
+from bus.errors import DecodeError, InitError, TimeoutError_
+
+DRIVE_EDS = DBC_PATH.parent / "eds" / "drive.eds"
+FTS_EDS = DBC_PATH.parent / "eds" / "ftsensor.eds"
+DEVICE_TYPE_402_SERVO = 0x00020192
+
+
+@dataclass(frozen=True)
+class DriveInfo:
+    """What the master learned about one drive by SDO (link-side, signed units)."""
+
+    node: int
+    inc_per_rad: float  # position actual value increments per link radian
+    Nm_per_permille: float  # link torque per per-mille of target torque
+    torque_limit_Nm: float  # link-side peak torque (max torque 0x6072)
+
+
+@dataclass
+class Feedback:
+    """What arrived after one SYNC (buffers reused every cycle)."""
+
+    n: int
+    position_inc: np.ndarray = field(init=False)
+    velocity_inc_s: np.ndarray = field(init=False)
+    statusword: np.ndarray = field(init=False)
+    got_position: np.ndarray = field(init=False)
+    got_velocity: np.ndarray = field(init=False)
+    wrench_a: tuple[int, ...] | None = None
+    wrench_b: tuple[int, ...] | None = None
+    emcy: list[tuple[int, int, int, bytes]] = field(default_factory=list)
+    last_frame_s: float = math.nan
+
+    def __post_init__(self) -> None:
+        self.position_inc = np.zeros(self.n)
+        self.velocity_inc_s = np.zeros(self.n)
+        self.statusword = np.zeros(self.n, dtype=np.int64)
+        self.got_position = np.zeros(self.n, dtype=bool)
+        self.got_velocity = np.zeros(self.n, dtype=bool)
+
+    def reset(self) -> None:
+        self.got_position[:] = False
+        self.got_velocity[:] = False
+        self.wrench_a = self.wrench_b = None
+        self.emcy.clear()
+        self.last_frame_s = math.nan
+
+
+class Cia402Master:
+    def __init__(self, bus: can.BusABC, fd: bool, n_drives: int = 6) -> None:
+        self.bus = bus
+        self.fd = fd
+        self.nodes = ids.DRIVE_NODES[:n_drives]
+        self.n = n_drives
+        self.drives: list[DriveInfo] = []
+        self.ft_present = False
+        self.use_drive_velocity = False
+        self.counters: dict[str, int] = {}
+        self.heartbeat_seen: dict[int, int] = {}
+        self.heartbeat_state: dict[int, int] = {}
+        self.cycle = 0
+        self._hb = codec.encode_heartbeat(ids.NmtState.OPERATIONAL)
+        self._sync = can.Message(arbitration_id=ids.SYNC_ID, data=b"", is_extended_id=False, is_fd=fd, bitrate_switch=fd)
+        self._rpdo = [can.Message(arbitration_id=0x200 + nid, data=bytes(4), is_extended_id=False, is_fd=fd,
+                                  bitrate_switch=fd) for nid in self.nodes]
+
+    def _count(self, key: str) -> None:
+        self.counters[key] = self.counters.get(key, 0) + 1
+
+    # --- configuration -----------------------------------------------------------------------
+
+    def configure(self, use_drive_velocity: bool, heartbeat_consumer_ms: int, sdo_timeout_s: float = 1.0,
+                  boot_wait_s: float = 10.0) -> list[DriveInfo]:
+        """Read and write each drive's configuration by SDO, then NMT-start the network."""
+        network = canopen.Network(self.bus)
+        network.notifier = can.Notifier(self.bus, [MessageListener(network)], 0.5)
+        try:
+            self.nmt(ids.NmtCommand.ENTER_PRE_OPERATIONAL)
+            drives = []
+            for nid in self.nodes:
+                node = canopen.RemoteNode(nid, str(DRIVE_EDS))
+                node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+                network.add_node(node)
+                drives.append(self._configure_drive(node, use_drive_velocity, heartbeat_consumer_ms, boot_wait_s))
+            self.drives = drives
+            self.use_drive_velocity = use_drive_velocity
+            self.ft_present = self._configure_sensor(network, sdo_timeout_s)
+        finally:
+            network.notifier.stop()
+            network.notifier = None
+        self.nmt(ids.NmtCommand.START)
+        return self.drives
+
+    def _configure_drive(self, node, use_drive_velocity: bool, heartbeat_consumer_ms: int, boot_wait_s: float) -> DriveInfo:
+        nid = node.id
+        deadline = time.monotonic() + boot_wait_s
+        while True:
+            try:
+                device_type = node.sdo[0x1000].raw
+                break
+            except canopen.SdoCommunicationError as exc:
+                if time.monotonic() > deadline:
+                    raise TimeoutError_(f"drive {nid}: no SDO answer within {boot_wait_s} s ({exc})") from exc
+        try:
+            if device_type & 0xFFFF != 402:
+                raise InitError(f"drive {nid}: device type 0x{device_type:08X} is not a CiA 402 drive")
+            modes = node.sdo[0x6502].raw
+            if not modes & 0x200:
+                raise InitError(f"drive {nid}: does not support cyclic synchronous torque (0x6502 = 0x{modes:08X})")
+            rated_mNm = node.sdo[0x6076].raw
+            max_permille = node.sdo[0x6072].raw
+            cpr = node.sdo[0x608F][1].raw / max(1, node.sdo[0x608F][2].raw)
+            ratio = node.sdo[0x6091][1].raw / max(1, node.sdo[0x6091][2].raw)
+            polarity = node.sdo[0x607E].raw
+            node.sdo[0x6060].raw = 10
+            if node.sdo[0x6061].raw != 10:
+                raise InitError(f"drive {nid}: did not enter cyclic synchronous torque mode")
+            node.sdo[0x1016][1].raw = ((ids.MASTER_NODE << 16) | heartbeat_consumer_ms) if heartbeat_consumer_ms else 0
+            cob = node.sdo[0x1801][1].raw
+            node.sdo[0x1801][1].raw = (cob & ~0x80000000) if use_drive_velocity else (cob | 0x80000000)
+        except canopen.SdoAbortedError as exc:
+            raise InitError(f"drive {nid}: SDO aborted: {exc}") from exc
+        except canopen.SdoCommunicationError as exc:
+            raise TimeoutError_(f"drive {nid}: SDO failed: {exc}") from exc
+        sign = -1.0 if polarity & 0x80 else 1.0
+        g = sign * ratio
+        if rated_mNm <= 0 or cpr <= 0 or ratio <= 0:
+            raise InitError(f"drive {nid}: unusable configuration rated={rated_mNm} cpr={cpr} ratio={ratio}")
+        return DriveInfo(nid, g * cpr / (2 * math.pi), rated_mNm * 1e-6 * g,
+                         abs(max_permille * rated_mNm * 1e-6 * ratio))
+
+    def _configure_sensor(self, network, sdo_timeout_s: float) -> bool:
+        node = canopen.RemoteNode(ids.FT_NODE, str(FTS_EDS))
+        node.sdo.RESPONSE_TIMEOUT = min(sdo_timeout_s, 0.5)
+        network.add_node(node)
+        try:
+            per_n, per_nm = node.sdo[0x2110].raw, node.sdo[0x2111].raw
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError):
+            return False
+        if (per_n, per_nm) != (codec.FT_COUNTS_PER_N, codec.FT_COUNTS_PER_NM):
+            raise InitError(f"F/T sensor calibration {per_n} counts/N, {per_nm} counts/Nm differs from the DBC "
+                            f"({codec.FT_COUNTS_PER_N}, {codec.FT_COUNTS_PER_NM})")
+        return True
+
+    # --- cyclic --------------------------------------------------------------------------------
+
+    def send(self, can_id: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_fd=self.fd,
+                                  bitrate_switch=self.fd))
+
+    def nmt(self, command: int, node: int = 0) -> None:
+        self.send(ids.NMT_ID, codec.encode_nmt(command, node))
+
+    def send_sync(self) -> float:
+        self.bus.send(self._sync)
+        self.cycle += 1
+        return time.monotonic()
+
+    def send_heartbeat(self) -> None:
+        self.send(ids.cob_id(ids.Function.HEARTBEAT, ids.MASTER_NODE), self._hb)
+
+    def ft_command(self, command: int) -> None:
+        self.send(0x200 + ids.FT_NODE, codec.encode_ft_command(command))
+
+    def send_commands(self, controlwords: np.ndarray, torque_permille: np.ndarray) -> int:
+        """One RPDO1 per drive; returns how many torques saturated at the i16 range."""
+        sat = 0
+        for j, msg in enumerate(self._rpdo):
+            data, s = codec.encode_drive_command(int(controlwords[j]), float(torque_permille[j]))
+            msg.data = bytearray(data)
+            sat += s
+            self.bus.send(msg)
+        return sat
+
+    def collect(self, fb: Feedback, deadline_s: float | None, stall_s: float = 10.0) -> bool:
+        """Receive until every expected frame of this cycle arrived, or ``deadline_s`` (monotonic;
+        None = lockstep: wait, up to ``stall_s``). Returns True when complete."""
+        fb.reset()
+        need_ft = self.ft_present
+        need_vel = self.use_drive_velocity
+        stall_end = time.monotonic() + stall_s
+        while True:
+            complete = fb.got_position.all() and (not need_vel or fb.got_velocity.all()) and \
+                (not need_ft or (fb.wrench_a is not None and fb.wrench_b is not None))
+            if complete:
+                return True
+            now = time.monotonic()
+            if deadline_s is not None:
+                timeout = deadline_s - now
+                if timeout <= 0:
+                    return False
+            else:
+                timeout = stall_end - now
+                if timeout <= 0:
+                    return False
+            msg = self.bus.recv(timeout)
+            if msg is None:
+                continue
+            self._on_frame(msg, fb)
+
+    def drain(self, fb: Feedback) -> None:
+        """Take whatever is already queued (late feedback, EMCY, heartbeats) without waiting."""
+        while (msg := self.bus.recv(0.0)) is not None:
+            self._on_frame(msg, fb)
+
+    def _on_frame(self, msg: can.Message, fb: Feedback) -> None:
+        cid = msg.arbitration_id
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            self._count("rx_ignored")
+            return
+        base, node = cid & 0x780, cid & 0x7F
+        data = bytes(msg.data)
+        try:
+            if base == 0x180 and 1 <= node <= self.n:
+                sw, pos = codec.decode_drive_feedback(data, cid)
+                fb.statusword[node - 1] = sw
+                fb.position_inc[node - 1] = pos
+                fb.got_position[node - 1] = True
+                fb.last_frame_s = time.monotonic()
+            elif base == 0x280 and 1 <= node <= self.n:
+                vel, _ = codec.decode_drive_feedback2(data, cid)
+                fb.velocity_inc_s[node - 1] = vel
+                fb.got_velocity[node - 1] = True
+                fb.last_frame_s = time.monotonic()
+            elif cid == 0x180 + ids.FT_NODE:
+                fb.wrench_a = codec.decode_wrench_a(data, cid)
+                fb.last_frame_s = time.monotonic()
+            elif cid == 0x280 + ids.FT_NODE:
+                fb.wrench_b = codec.decode_wrench_b(data, cid)
+                fb.last_frame_s = time.monotonic()
+            elif base == 0x080 and node:
+                fb.emcy.append((node, *codec.decode_emergency(data, cid)))
+                self._count("emcy")
+            elif base == 0x700 and node != ids.MASTER_NODE:
+                self.heartbeat_state[node] = codec.decode_heartbeat(data, cid)
+                self.heartbeat_seen[node] = self.cycle
+            else:
+                self._count("rx_ignored")
+        except DecodeError:
+            self._count("rx_malformed")
+
+
+# CiA 402 state from a statusword (bits 0-3, 5, 6)
+def drive_state(statusword: int) -> str:
+    sw = statusword
+    if sw & 0x4F == 0x08:
+        return "FAULT"
+    if sw & 0x4F == 0x0F:
+        return "FAULT_REACTION_ACTIVE"
+    if sw & 0x4F == 0x40:
+        return "SWITCH_ON_DISABLED"
+    if sw & 0x6F == 0x21:
+        return "READY_TO_SWITCH_ON"
+    if sw & 0x6F == 0x23:
+        return "SWITCHED_ON"
+    if sw & 0x6F == 0x27:
+        return "OPERATION_ENABLED"
+    if sw & 0x6F == 0x07:
+        return "QUICK_STOP_ACTIVE"
+    return "NOT_READY_TO_SWITCH_ON"
+
+
+# the controlword that moves a drive one step towards OPERATION ENABLED
+NEXT_CONTROLWORD = {"SWITCH_ON_DISABLED": 0x06, "READY_TO_SWITCH_ON": 0x0F, "SWITCHED_ON": 0x0F,
+                    "OPERATION_ENABLED": 0x0F, "QUICK_STOP_ACTIVE": 0x0F, "FAULT": 0x80,
+                    "FAULT_REACTION_ACTIVE": 0x00, "NOT_READY_TO_SWITCH_ON": 0x00}

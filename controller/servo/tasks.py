@@ -1,0 +1,389 @@
+"""Tasks and trajectories of the servo level, from a scenario file or sent live over zenoh.
+
+A task is a :class:`TaskSpec` (``kind`` = hold | goto | line | circle | joint_goto); a scenario
+is a sequence of them. Each spec is planned into a :class:`Segment` starting where the previous
+one ends (its *desired* end pose), and validated before anything moves:
+
+* positions inside the workspace (a ball around the shoulder, above a floor height),
+* Cartesian speed, angular speed and acceleration under the configured bounds,
+* joint targets inside the joint limits (with a margin),
+
+A spec that fails is rejected with :class:`TaskRejected`, whose message says which field of
+which task is wrong and what is allowed.
+
+Profiles: ``goto`` and ``joint_goto`` follow a minimum-jerk (quintic) profile; ``line`` and
+``circle`` a smooth trapezoid (C2: the speed ramps with a smoothstep, cruises, ramps down), so a
+line can cross a region (e.g. the wrist singularity) at constant speed. Orientation moves by
+constant-axis interpolation on SO(3) with the same profile.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from bus.errors import ConfigError, OpspaceError
+from bus.settings import from_mapping
+from controller.servo.law import Reference, exp_so3, log_so3
+
+
+class TaskRejected(OpspaceError, ValueError):
+    """A task failed validation; nothing was executed."""
+
+
+@dataclass(frozen=True)
+class Acceptance:
+    """Bounds a scenario (or one segment) declares; ``ok`` in the report means they all hold."""
+
+    max_pos_rms_mm: float = math.inf
+    max_pos_max_mm: float = math.inf
+    max_ori_rms_deg: float = math.inf
+    max_ori_max_deg: float = math.inf
+    max_final_pos_err_mm: float = math.inf
+    max_torque_saturated_cycles: int = 1_000_000_000
+    max_nonsingular_pos_max_mm: float = math.inf
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    kind: Literal["hold", "goto", "line", "circle", "joint_goto"]
+    name: str = ""
+    duration_s: float = 0.0
+    position_m: tuple[float, float, float] | None = None  # goto/line target (world)
+    offset_m: tuple[float, float, float] | None = None  # or relative to the segment's start
+    rpy_deg: tuple[float, float, float] | None = None  # goto target orientation (fixed-axis XYZ)
+    rotate_deg: tuple[float, float, float] | None = None  # or a rotation vector applied at the start
+    speed_m_s: float = 0.0  # line: cruise speed (0: from duration_s)
+    ramp_s: float = 0.0  # line/circle: speed ramp time (0: a quarter of the motion)
+    radius_m: float = 0.1  # circle
+    period_s: float = 4.0
+    revolutions: float = 1.0
+    normal: tuple[float, float, float] = (0.0, 0.0, 1.0)  # circle plane normal
+    center_direction: tuple[float, float, float] = (-1.0, 0.0, 0.0)  # from the start point to the centre
+    q_rad: tuple[float, ...] | None = None  # joint_goto target
+    q_deg: tuple[float, ...] | None = None
+    space: Literal["pose", "position"] = "pose"  # 6-D task, or redundant 3-D position task
+    controller: Literal["opspace", "joint_pd"] = "opspace"  # joint_pd: the baseline for comparison
+    kvq: float | None = None  # null-space damping for this segment (None: the servo's gains)
+    settle_s: float = 0.0  # hold the final reference this long within the segment
+    perturb_qd_rad_s: tuple[float, ...] | None = None  # redundancy demo: a null-space velocity kick at the start
+    acceptance: Acceptance | None = None
+
+    def __post_init__(self) -> None:
+        if self.duration_s < 0 or self.settle_s < 0:
+            raise ConfigError(f"task {self.name or self.kind}: durations must be >= 0")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    tasks: tuple[TaskSpec, ...]
+    acceptance: Acceptance = field(default_factory=Acceptance)
+    initial_q: str | tuple[float, ...] = ""  # plant initial configuration ("" = the stack default)
+    description: str = ""
+    stack: dict = field(default_factory=dict)  # overrides merged into the stack configuration
+    report_baseline_of: str = ""  # informative: name of the segment this scenario compares against
+
+
+def load_scenario(path: Path) -> Scenario:
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ConfigError(f"scenario: cannot read {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"scenario: {path} is not valid TOML: {exc}") from exc
+    tasks = data.pop("task", [])
+    if not tasks:
+        raise ConfigError(f"scenario {path}: needs at least one [[task]]")
+    data.setdefault("name", Path(path).stem)
+    data["tasks"] = [dict(t) for t in tasks]
+    return from_mapping(Scenario, data, "scenario")
+
+
+def parse_task(table: dict, where: str = "task") -> TaskSpec:
+    return from_mapping(TaskSpec, table, where)
+
+
+# --- profiles ----------------------------------------------------------------------------------
+
+def min_jerk(tau: float) -> tuple[float, float, float]:
+    """s, ds/dtau, d2s/dtau2 of the quintic 10t^3 - 15t^4 + 6t^5 on [0, 1]."""
+    t = min(1.0, max(0.0, tau))
+    return (t ** 3 * (10 - 15 * t + 6 * t * t), 30 * t * t * (1 - t) ** 2, 60 * t * (1 - t) * (1 - 2 * t))
+
+
+@dataclass(frozen=True)
+class SmoothTrapezoid:
+    """Distance ``D`` at cruise speed ``v``, speed ramps (smoothstep) of ``T_r`` at both ends."""
+
+    distance: float
+    v: float
+    t_ramp: float
+
+    @property
+    def duration(self) -> float:
+        return self.t_ramp + max(0.0, self.distance - self.v * self.t_ramp) / self.v + self.t_ramp if self.v > 0 else 0.0
+
+    def __call__(self, t: float) -> tuple[float, float, float]:
+        """(s, ds/dt, d2s/dt2) at time t."""
+        if self.v <= 0:
+            return 0.0, 0.0, 0.0
+        T, v, Tr = self.duration, self.v, self.t_ramp
+        t = min(max(t, 0.0), T)
+        if t < Tr:
+            u = t / Tr
+            return v * Tr * (u ** 3 - u ** 4 / 2), v * (3 * u * u - 2 * u ** 3), v / Tr * (6 * u - 6 * u * u)
+        if t > T - Tr:
+            s_end, _, _ = self(T - Tr)
+            u = (t - (T - Tr)) / Tr
+            # mirror of the start ramp
+            return (s_end + v * Tr * (u - (u ** 3 - u ** 4 / 2)), v * (1 - (3 * u * u - 2 * u ** 3)),
+                    -v / Tr * (6 * u - 6 * u * u))
+        return v * Tr / 2 + v * (t - Tr), v, 0.0
+
+
+def trapezoid_for(distance: float, duration: float, speed: float, ramp: float) -> SmoothTrapezoid:
+    if speed <= 0:
+        if duration <= 0:
+            raise ConfigError("line/circle: give duration_s or speed_m_s")
+        ramp = ramp or duration / 4
+        speed = distance / (duration - ramp)
+    ramp = ramp or 0.25 * distance / speed
+    return SmoothTrapezoid(distance, speed, min(ramp, distance / speed))
+
+
+# --- segments ----------------------------------------------------------------------------------
+
+@dataclass
+class Segment:
+    """A planned task: references as a function of the time since the segment started."""
+
+    spec: TaskSpec
+    index: int
+    duration: float
+    p0: np.ndarray
+    R0: np.ndarray
+    p1: np.ndarray
+    R1: np.ndarray
+    q0: np.ndarray | None = None
+    q1: np.ndarray | None = None
+    joint_plan: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # t, q, qd for the baseline
+    _circle: dict | None = None
+    _profile: SmoothTrapezoid | None = None
+
+    @property
+    def name(self) -> str:
+        return self.spec.name or f"{self.spec.kind}{self.index}"
+
+    @property
+    def m(self) -> int:
+        return 3 if self.spec.space == "position" else 6
+
+    @property
+    def joint_space(self) -> bool:
+        return self.spec.kind == "joint_goto"
+
+    def reference(self, t: float) -> Reference:
+        k = self.spec.kind
+        zero = np.zeros(3)
+        motion_T = self.duration - self.spec.settle_s
+        if k == "hold" or motion_T <= 0:
+            return Reference(self.p1, zero, zero, self.R1, zero, zero)
+        if k == "circle":
+            return self._circle_reference(t)
+        if k == "line":
+            s, ds, dds = self._profile(t)
+            d = self.p1 - self.p0
+            L = float(np.linalg.norm(d))
+            u = d / L if L > 0 else zero
+            return Reference(self.p0 + s * u, ds * u, dds * u, self.R0, zero, zero)
+        # goto: min-jerk on position and orientation
+        s, ds, dds = min_jerk(t / motion_T)
+        ds, dds = ds / motion_T, dds / motion_T ** 2
+        d = self.p1 - self.p0
+        rot = log_so3(self.R1 @ self.R0.T)
+        return Reference(self.p0 + s * d, ds * d, dds * d, exp_so3(s * rot) @ self.R0, ds * rot, dds * rot)
+
+    def _circle_reference(self, t: float) -> Reference:
+        c = self._circle
+        th, dth, ddth = self._profile(t)
+        u, v, r = c["u"], c["v"], c["r"]
+        radial = math.cos(th) * u + math.sin(th) * v
+        tangent = -math.sin(th) * u + math.cos(th) * v
+        p = c["center"] - r * radial
+        vel = -r * dth * tangent
+        acc = -r * ddth * tangent + r * dth * dth * radial
+        zero = np.zeros(3)
+        return Reference(p, vel, acc, self.R0, zero, zero)
+
+    def joint_reference(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q_d, qd_d, qdd_d) for joint-space segments and the baseline controller."""
+        if self.spec.kind == "joint_goto":
+            T = self.duration - self.spec.settle_s
+            s, ds, dds = min_jerk(t / T if T > 0 else 1.0)
+            d = self.q1 - self.q0
+            return self.q0 + s * d, (ds / T) * d if T > 0 else 0 * d, (dds / T ** 2) * d if T > 0 else 0 * d
+        ts, qs, qds = self.joint_plan
+        i = int(np.clip(np.searchsorted(ts, t) - 1, 0, len(ts) - 2))
+        a = (t - ts[i]) / (ts[i + 1] - ts[i])
+        a = min(max(a, 0.0), 1.0)
+        return qs[i] + a * (qs[i + 1] - qs[i]), qds[i] + a * (qds[i + 1] - qds[i]), np.zeros_like(qs[i])
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_speed: float
+    max_angular_speed: float
+    max_acceleration: float
+    workspace_radius: float
+    min_z: float
+    shoulder: np.ndarray
+    q_min: np.ndarray
+    q_max: np.ndarray
+
+
+def rpy_matrix(rpy_deg) -> np.ndarray:
+    r, p, y = np.deg2rad(rpy_deg)
+    return exp_so3(np.array([0, 0, y])) @ exp_so3(np.array([0, p, 0])) @ exp_so3(np.array([r, 0, 0]))
+
+
+def _unit(v, what: str) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    n = np.linalg.norm(v)
+    if n < 1e-9:
+        raise TaskRejected(f"{what}: must be a non-zero vector")
+    return v / n
+
+
+def plan(spec: TaskSpec, index: int, p0: np.ndarray, R0: np.ndarray, q0: np.ndarray, limits: Limits,
+         ik=None, servo_period_s: float = 0.001) -> Segment:
+    """Plan ``spec`` from the pose (p0, R0) / configuration q0; validate it; raise TaskRejected."""
+    name = spec.name or f"{spec.kind}{index}"
+    where = f"task {index} ({name})"
+    k = spec.kind
+    p0 = np.asarray(p0, float)
+    seg = Segment(spec, index, 0.0, p0, R0, p0, R0, q0=np.asarray(q0, float))
+    if k == "hold":
+        if spec.duration_s <= 0:
+            raise TaskRejected(f"{where}: hold needs duration_s > 0")
+        seg.duration = spec.duration_s
+    elif k in ("goto", "line"):
+        if spec.position_m is not None and spec.offset_m is not None:
+            raise TaskRejected(f"{where}: give position_m or offset_m, not both")
+        target = np.asarray(spec.position_m, float) if spec.position_m is not None else \
+            p0 + np.asarray(spec.offset_m if spec.offset_m is not None else (0, 0, 0), float)
+        R1 = R0
+        if spec.rpy_deg is not None:
+            R1 = rpy_matrix(spec.rpy_deg)
+        elif spec.rotate_deg is not None:
+            R1 = exp_so3(np.deg2rad(spec.rotate_deg)) @ R0
+        if k == "line" and (spec.rpy_deg is not None or spec.rotate_deg is not None):
+            raise TaskRejected(f"{where}: a line keeps its orientation; use goto to rotate")
+        seg.p1, seg.R1 = target, R1
+        if k == "goto":
+            if spec.duration_s <= 0:
+                raise TaskRejected(f"{where}: goto needs duration_s > 0")
+            seg.duration = spec.duration_s + spec.settle_s
+        else:
+            L = float(np.linalg.norm(target - p0))
+            if L <= 0:
+                raise TaskRejected(f"{where}: a line needs a target different from its start")
+            seg._profile = trapezoid_for(L, spec.duration_s, spec.speed_m_s, spec.ramp_s)
+            seg.duration = seg._profile.duration + spec.settle_s
+    elif k == "circle":
+        n = _unit(spec.normal, f"{where}: normal")
+        cdir = np.asarray(spec.center_direction, float)
+        cdir = cdir - (cdir @ n) * n
+        u = _unit(cdir, f"{where}: center_direction (in the circle's plane)")
+        if spec.radius_m <= 0 or spec.period_s <= 0 or spec.revolutions <= 0:
+            raise TaskRejected(f"{where}: radius_m, period_s and revolutions must be > 0")
+        # angle 0 is the start point: p = centre - r (cos th u + sin th v)
+        seg._circle = {"center": p0 + spec.radius_m * u, "u": u, "v": np.cross(n, u), "r": spec.radius_m}
+        omega = 2 * math.pi / spec.period_s
+        total = 2 * math.pi * spec.revolutions
+        ramp = spec.ramp_s or spec.period_s / 4
+        seg._profile = SmoothTrapezoid(total, omega, ramp)
+        seg.duration = seg._profile.duration + spec.settle_s
+    elif k == "joint_goto":
+        if spec.q_rad is None and spec.q_deg is None:
+            raise TaskRejected(f"{where}: joint_goto needs q_rad or q_deg")
+        q1 = np.asarray(spec.q_rad if spec.q_rad is not None else np.deg2rad(spec.q_deg), float)
+        if q1.size != q0.size:
+            raise TaskRejected(f"{where}: q has {q1.size} values, the arm has {q0.size} joints")
+        margin = 0.02
+        bad = np.where((q1 < limits.q_min + margin) | (q1 > limits.q_max - margin))[0]
+        if bad.size:
+            j = int(bad[0])
+            raise TaskRejected(f"{where}: joint {j + 1} target {math.degrees(q1[j]):.1f} deg is outside its limits "
+                               f"[{math.degrees(limits.q_min[j]):.1f}, {math.degrees(limits.q_max[j]):.1f}] deg")
+        if spec.duration_s <= 0:
+            raise TaskRejected(f"{where}: joint_goto needs duration_s > 0")
+        seg.q1 = q1
+        seg.duration = spec.duration_s + spec.settle_s
+        if ik is not None:
+            seg.p1, seg.R1 = ik.forward(q1)
+        _validate_joint_speed(seg, where, limits)
+        return seg
+    _validate_cartesian(seg, where, limits, servo_period_s)
+    if spec.controller == "joint_pd":
+        if ik is None:
+            raise TaskRejected(f"{where}: the joint_pd baseline needs a kinematic model to plan joint references")
+        seg.joint_plan = ik.plan(seg, q0)
+    return seg
+
+
+def _validate_joint_speed(seg: Segment, where: str, limits: Limits) -> None:
+    T = seg.duration - seg.spec.settle_s
+    peak = np.abs(seg.q1 - seg.q0).max() * 1.875 / T  # min-jerk peak speed factor
+    if peak > 3.0:
+        raise TaskRejected(f"{where}: peak joint speed {peak:.2f} rad/s exceeds 3.0 rad/s; make duration_s longer")
+
+
+def _validate_cartesian(seg: Segment, where: str, limits: Limits, dt: float) -> None:
+    motion = max(seg.duration - seg.spec.settle_s, 0.0)
+    times = np.linspace(0.0, motion, max(2, int(motion / 0.01) + 1))
+    vmax = wmax = amax = 0.0
+    for t in times:
+        r = seg.reference(t)
+        rel = r.p_m - limits.shoulder
+        if np.linalg.norm(rel) > limits.workspace_radius:
+            raise TaskRejected(f"{where}: point {np.round(r.p_m, 3).tolist()} at t = {t:.2f} s is "
+                               f"{np.linalg.norm(rel):.3f} m from the shoulder; the workspace radius is "
+                               f"{limits.workspace_radius} m")
+        if r.p_m[2] < limits.min_z:
+            raise TaskRejected(f"{where}: point z = {r.p_m[2]:.3f} m at t = {t:.2f} s is below the floor "
+                               f"limit {limits.min_z} m")
+        vmax = max(vmax, float(np.linalg.norm(r.v_m_s)))
+        wmax = max(wmax, float(np.linalg.norm(r.w_rad_s)))
+        amax = max(amax, float(np.linalg.norm(r.a_m_s2)))
+    if vmax > limits.max_speed:
+        raise TaskRejected(f"{where}: peak speed {vmax:.3f} m/s exceeds {limits.max_speed} m/s; slow it down")
+    if wmax > limits.max_angular_speed:
+        raise TaskRejected(f"{where}: peak angular speed {wmax:.3f} rad/s exceeds {limits.max_angular_speed} rad/s")
+    if amax > limits.max_acceleration:
+        raise TaskRejected(f"{where}: peak acceleration {amax:.2f} m/s^2 exceeds {limits.max_acceleration} m/s^2")
+
+
+def plan_all(specs: tuple[TaskSpec, ...], p0: np.ndarray, R0: np.ndarray, q0: np.ndarray, limits: Limits,
+             ik=None, servo_period_s: float = 0.001) -> list[Segment]:
+    """Plan a whole sequence; each segment starts at the previous one's desired end."""
+    out = []
+    p, R, q = p0, R0, q0
+    for i, spec in enumerate(specs):
+        seg = plan(spec, i, p, R, q, limits, ik, servo_period_s)
+        out.append(seg)
+        p, R = seg.p1, seg.R1
+        if seg.q1 is not None:
+            q = seg.q1
+        elif seg.joint_plan is not None:
+            q = seg.joint_plan[1][-1]
+    return out
+
+
+__all__ = ["Acceptance", "Limits", "Scenario", "Segment", "TaskRejected", "TaskSpec", "load_scenario", "parse_task",
+           "plan", "plan_all", "replace"]

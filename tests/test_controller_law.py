@@ -1,0 +1,201 @@
+"""The parameter-level quantities and the servo laws against independent computations.
+
+References used here share no code path with controller/: B~/C~ are checked against RNEA and a
+finite-difference Jdot; Lambda against eq. 5; the decoupling property of eq. 9 / 32 (the end
+effector behaves as a unit mass driven by F*) against pinocchio's forward dynamics (ABA).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from bus import messages
+from controller.params.quantities import ModelQuantities, from_message, qd_products, to_message
+from controller.servo.law import (
+    Gains, Reference, TaskMatrices, exp_so3, joint_computed_torque, log_so3, motion_command, orientation_error,
+    unified_torque,
+)
+from robots.description import load_robot
+
+ROBOT = load_robot()
+MQ = ModelQuantities(ROBOT)
+REGULAR = [np.array([0.2, 0.8, -2.4, 0.3, 0.6, 0.1]), ROBOT.configuration("qn") + np.array([0.1, 0.1, 0.2, 0.3, 0.2, 0.1]),
+           np.array([-0.5, 1.2, -2.0, -0.4, -0.9, 0.5])]
+
+
+def jacobian(q: np.ndarray) -> np.ndarray:
+    return MQ.kinematics(q)[2]
+
+
+def h_finite_difference(q: np.ndarray, qd: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """Jdot qd by central differences of the world-aligned Jacobian along qd."""
+    return (jacobian(q + eps * qd) - jacobian(q - eps * qd)) / (2 * eps) @ qd
+
+
+def b_rnea(q, qd):
+    z = np.zeros(6)
+    return pin.rnea(ROBOT.model, ROBOT.model.createData(), q, qd, z) - pin.rnea(ROBOT.model, ROBOT.model.createData(), q, z, z)
+
+
+@pytest.mark.parametrize("q", REGULAR)
+def test_lambda_is_eq5(q):
+    c = MQ.evaluate(q)
+    J_inv = np.linalg.inv(c.J6)
+    np.testing.assert_allclose(c.Lambda6, J_inv.T @ c.A @ J_inv, rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(c.J6.T @ c.Lambda6 @ c.J6, c.A, rtol=1e-8, atol=1e-8)  # eq. 5
+    np.testing.assert_allclose(c.P6, np.eye(6), atol=1e-12)
+    assert c.singular_dims6 == 0
+
+
+@pytest.mark.parametrize("q", REGULAR)
+def test_btilde_ctilde_against_rnea_and_finite_difference_jdot(q):
+    c = MQ.evaluate(q)
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        qd = rng.uniform(-1.5, 1.5, 6)
+        b = b_rnea(q, qd)
+        h = h_finite_difference(q, qd)
+        qq, q2 = qd_products(qd)
+        np.testing.assert_allclose(c.B6 @ qq + c.C6 @ q2, b - c.J6.T @ c.Lambda6 @ h, rtol=1e-6, atol=1e-6)  # eq. 10-12
+        np.testing.assert_allclose(c.B3 @ qq + c.C3 @ q2, b - c.J6[:3].T @ c.Lambda3 @ h[:3], rtol=1e-6, atol=1e-6)  # eq. 26
+        np.testing.assert_allclose(c.Bj @ qq + c.Cj @ q2, b, rtol=1e-9, atol=1e-9)
+
+
+def test_qd_products_order_of_eq13():
+    qq, q2 = qd_products(np.array([2.0, 3.0, 5.0]))
+    assert qq.tolist() == [6.0, 10.0, 15.0] and q2.tolist() == [4.0, 9.0, 25.0]
+
+
+def end_effector_acceleration(q, qd, tau) -> np.ndarray:
+    qdd = pin.aba(ROBOT.model, ROBOT.model.createData(), q, qd, tau)
+    return jacobian(q) @ qdd + h_finite_difference(q, qd)
+
+
+@pytest.mark.parametrize("q", REGULAR)
+def test_eq9_decouples_the_end_effector_into_a_unit_mass(q):
+    """With Gamma from eq. 9 / 20 (Omega = I), forward dynamics gives xdd = F* exactly."""
+    c = MQ.evaluate(q)
+    rng = np.random.default_rng(5)
+    qd = rng.uniform(-1, 1, 6)
+    f_star = rng.uniform(-5, 5, 6)
+    gains = Gains(kvq=0.0)
+    tau = unified_torque(c.J6, c.Lambda6, c.A, c.B6, c.C6, c.g, qd, c.J6 @ qd, f_star, gains, TaskMatrices.motion(6))
+    np.testing.assert_allclose(end_effector_acceleration(q, qd, tau), f_star, rtol=1e-5, atol=1e-5)
+    # the null-space damping of eq. 31 changes nothing for a square, regular J
+    tau_kvq = unified_torque(c.J6, c.Lambda6, c.A, c.B6, c.C6, c.g, qd, c.J6 @ qd, f_star, Gains(kvq=25.0),
+                             TaskMatrices.motion(6))
+    np.testing.assert_allclose(tau_kvq, tau, atol=1e-8)
+
+
+@pytest.mark.parametrize("q", REGULAR)
+def test_redundant_position_task_is_dynamically_consistent(q):
+    """3-D task on 6 joints (eq. 22-26, 32): xdd = F* whatever kvq and the posture torque."""
+    c = MQ.evaluate(q)
+    rng = np.random.default_rng(9)
+    qd = rng.uniform(-1, 1, 6)
+    f_star = rng.uniform(-5, 5, 3)
+    J3 = c.J6[:3]
+    posture = rng.uniform(-3, 3, 6)
+    for gains, post in ((Gains(kvq=0.0), None), (Gains(kvq=30.0), None), (Gains(kvq=30.0), posture)):
+        tau = unified_torque(J3, c.Lambda3, c.A, c.B3, c.C3, c.g, qd, J3 @ qd, f_star, gains, TaskMatrices.motion(3),
+                             posture=post, A_inv=c.A_inv)
+        np.testing.assert_allclose(end_effector_acceleration(q, qd, tau)[:3], f_star, rtol=1e-5, atol=1e-5)
+    # and the extra damping is exactly -kvq A (I - Jbar J) qd (eq. 31): dissipative, null space only
+    t0 = unified_torque(J3, c.Lambda3, c.A, c.B3, c.C3, c.g, qd, J3 @ qd, f_star, Gains(kvq=0.0), TaskMatrices.motion(3))
+    t1 = unified_torque(J3, c.Lambda3, c.A, c.B3, c.C3, c.g, qd, J3 @ qd, f_star, Gains(kvq=30.0), TaskMatrices.motion(3))
+    Jbar = c.A_inv @ J3.T @ c.Lambda3
+    np.testing.assert_allclose(t1 - t0, -30.0 * c.A @ (np.eye(6) - Jbar @ J3) @ qd, atol=1e-8)
+    assert qd @ (t1 - t0) <= 1e-12
+
+
+def test_singular_configuration_gives_bounded_finite_torque():
+    q = np.array([0.2, 0.8, -2.4, 0.3, 0.0, 0.1])  # q5 = 0: wrist singular
+    c = MQ.evaluate(q)
+    assert c.singular_dims6 == 1 and c.sigma_min6 < 1e-10
+    assert np.all(np.isfinite(c.Lambda6)) and np.abs(c.Lambda6).max() < 1e3
+    # the dropped direction is the one the arm cannot move in: Lambda6 annihilates it
+    _, _, Vt = np.linalg.svd(c.J6.T)
+    u_singular = Vt[-1]
+    assert np.linalg.norm(c.Lambda6 @ u_singular) < 1e-6 and abs(u_singular @ c.P6 @ u_singular) < 1e-9
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        qd = rng.uniform(-1, 1, 6)
+        tau = unified_torque(c.J6, c.Lambda6, c.A, c.B6, c.C6, c.g, qd, c.J6 @ qd, rng.uniform(-20, 20, 6), Gains(),
+                             TaskMatrices.motion(6))
+        assert np.all(np.isfinite(tau)) and np.abs(tau - c.g).max() < 2000
+    # approaching the singularity the blend is continuous
+    taus = []
+    for q5 in np.linspace(0.3, 0.0, 61):
+        qq = q.copy()
+        qq[4] = q5
+        cc = MQ.evaluate(qq)
+        taus.append(unified_torque(cc.J6, cc.Lambda6, cc.A, cc.B6, cc.C6, cc.g, np.zeros(6), np.zeros(6),
+                                   np.array([1.0, 0, 0, 0, 0, 1.0]), Gains(), TaskMatrices.motion(6)))
+    jumps = np.abs(np.diff(np.array(taus), axis=0)).max()
+    assert jumps < 2.0
+
+
+def test_so3_error_exp_log():
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        w = rng.uniform(-1, 1, 3)
+        w *= rng.uniform(0, 3.1) / np.linalg.norm(w)
+        np.testing.assert_allclose(log_so3(exp_so3(w)), w, atol=1e-9)
+        R_d = exp_so3(rng.uniform(-1, 1, 3))
+        R = exp_so3(w) @ R_d
+        e = orientation_error(R, R_d)
+        np.testing.assert_allclose(e, w, atol=1e-9)
+        assert np.linalg.norm(e) == pytest.approx(np.linalg.norm(w), abs=1e-9)
+    R_pi = exp_so3(np.array([0.0, 0.0, math.pi - 1e-7]))
+    assert np.linalg.norm(log_so3(R_pi)) == pytest.approx(math.pi, abs=1e-5)
+    assert np.allclose(orientation_error(R_pi, R_pi), 0.0)
+
+
+def test_motion_command_eq33():
+    ref = Reference(np.array([1.0, 0, 0]), np.zeros(3), np.array([0, 0, 2.0]), np.eye(3), np.zeros(3), np.zeros(3))
+    g = Gains(kp_pos=100, kv_pos=20, kp_ori=50, kv_ori=10)
+    f = motion_command(np.array([1.01, 0, 0]), exp_so3(np.array([0, 0, 0.1])), np.array([0.1, 0, 0]),
+                       np.array([0, 0, 1.0]), ref, g, 6)
+    np.testing.assert_allclose(f, [-100 * 0.01 - 20 * 0.1, 0, 2.0, 0, 0, -50 * 0.1 - 10 * 1.0])
+    assert motion_command(np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), ref, g, 3).shape == (3,)
+
+
+def test_task_matrices_select_complementary_subspaces():
+    tm = TaskMatrices.from_selection(np.eye(3), np.array([1, 1, 0]), np.eye(3), np.array([1, 1, 1]))
+    np.testing.assert_allclose(tm.omega + tm.omega_tilde, np.eye(6))
+    np.testing.assert_allclose(np.diag(tm.omega_tilde), [0, 0, 1, 0, 0, 0])
+    R = exp_so3(np.array([0.3, -0.2, 0.5]))
+    tm2 = TaskMatrices.from_selection(R, np.array([1, 1, 0]), np.eye(3), np.ones(3))
+    np.testing.assert_allclose(tm2.omega_tilde[:3, :3], np.outer(R[2], R[2]), atol=1e-12)  # force along z_f
+
+
+def test_joint_computed_torque_gives_the_commanded_acceleration():
+    q = REGULAR[0]
+    c = MQ.evaluate(q)
+    qd = np.array([0.3, -0.2, 0.1, 0.4, -0.5, 0.2])
+    tau = joint_computed_torque(c.A, c.Bj, c.Cj, c.g, q, qd, q, qd, np.full(6, 0.7), Gains())
+    qdd = pin.aba(ROBOT.model, ROBOT.model.createData(), q, qd, tau)
+    np.testing.assert_allclose(qdd, 0.7, atol=1e-8)
+
+
+def test_coefficients_message_round_trip_and_rejections():
+    c = MQ.evaluate(REGULAR[1])
+    payload = messages.COEFFICIENTS.encode(to_message(c, 7, 120, 0.12, 0.0003), 6)
+    d = messages.COEFFICIENTS.decode(payload, expect_n=6)
+    back = from_message(d)
+    np.testing.assert_allclose(back.Lambda6, c.Lambda6)
+    assert d["seq"] == 7 and d["cycle"] == 120
+    bad = bytearray(payload)
+    bad[-8:] = np.float64(np.nan).tobytes()
+    with pytest.raises(Exception, match="NaN"):
+        messages.COEFFICIENTS.decode(bytes(bad))
+    with pytest.raises(Exception, match="expected 3"):
+        messages.COEFFICIENTS.decode(payload, expect_n=3)
+    with pytest.raises(Exception, match="bytes, expected"):
+        messages.COEFFICIENTS.decode(payload[:-8])
+    with pytest.raises(Exception, match="tag"):
+        messages.JOINT_STATE.decode(payload)

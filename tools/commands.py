@@ -1,0 +1,168 @@
+"""The process subcommands of ``opspace``: plant, params, servo, router, run, task."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+from tools.cli import add_stack_arguments, command, load_stack
+
+
+def _out(args) -> Path | None:
+    if getattr(args, "out", None):
+        args.out.mkdir(parents=True, exist_ok=True)
+    return getattr(args, "out", None)
+
+
+def _process_args(p: argparse.ArgumentParser) -> None:
+    add_stack_arguments(p)
+    p.add_argument("--out", type=Path, metavar="DIR", help="write this process's result files here")
+
+
+# --- plant ---------------------------------------------------------------------------------------
+
+def _plant_args(p: argparse.ArgumentParser) -> None:
+    _process_args(p)
+    p.add_argument("--no-zenoh", action="store_true", help="run without zenoh (no debug truth, no liveliness)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of physics time")
+
+
+@command("plant", "the PUMA 560 behind six emulated CiA 402 drives and an F/T sensor on CAN", _plant_args)
+def _plant(args: argparse.Namespace) -> int:
+    from plant_emulator.process import PlantRun, run
+    from tools import rt
+    cfg = load_stack(args)
+    out = _out(args)
+    rt.apply_from_config(cfg, "plant")
+    return run(PlantRun(plant=cfg.plant, robot=cfg.load_robot(), bus=cfg.bus, topics=cfg.topics,
+                        zenoh=None if args.no_zenoh else cfg.zenoh, lockstep=cfg.mode == "lockstep",
+                        sync_period_s=cfg.servo_period_s, out_dir=out, duration_s=args.duration))
+
+
+# --- params --------------------------------------------------------------------------------------
+
+@command("params", "the parameter evaluation level: x, J, Lambda, B~, C~, g at the latest q (zenoh only)", _process_args)
+def _params(args: argparse.Namespace) -> int:
+    from controller.config import params_config
+    from controller.params.loop import ParamsRun, run
+    from tools import rt
+    cfg = load_stack(args)
+    rt.apply_from_config(cfg, "params")
+    return run(ParamsRun(cfg=params_config(cfg.params), robot=cfg.load_robot(), topics=cfg.topics, zenoh=cfg.zenoh,
+                         lockstep=cfg.mode == "lockstep", rate_hz=cfg.params_rate_hz, out_dir=_out(args)))
+
+
+# --- servo ---------------------------------------------------------------------------------------
+
+def _servo_args(p: argparse.ArgumentParser) -> None:
+    _process_args(p)
+    p.add_argument("--duration", type=float, metavar="S", help="live mode: stop after S seconds")
+
+
+@command("servo", "the servo control level: CiA 402 master, estimator, operational space law", _servo_args)
+def _servo(args: argparse.Namespace) -> int:
+    from controller.config import servo_config
+    from controller.servo.loop import ServoRun, run
+    from controller.servo.tasks import load_scenario
+    from tools import rt
+    cfg = load_stack(args)
+    rt.apply_from_config(cfg, "servo")
+    scenario = load_scenario(args.scenario) if args.scenario else None
+    every = max(1, round(cfg.servo_rate_hz / cfg.params_rate_hz))
+    return run(ServoRun(cfg=servo_config(cfg.servo), bus=cfg.bus, topics=cfg.topics, zenoh=cfg.zenoh,
+                        robot=cfg.load_robot(), lockstep=cfg.mode == "lockstep", period_s=cfg.servo_period_s,
+                        params_every=every, coefficient_delay=cfg.coefficient_delay_cycles, scenario=scenario,
+                        out_dir=_out(args), duration_s=args.duration))
+
+
+# --- router --------------------------------------------------------------------------------------
+
+def _router_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
+
+
+@command("router", "a zenoh router for the stack (loopback by default, multicast scouting off)", _router_args)
+def _router(args: argparse.Namespace) -> int:
+    import signal
+    from bus.topics import DEFAULT_ROUTER, ZenohConfig
+    from bus.zenoh_session import open_session
+    listen = tuple(args.listen or [DEFAULT_ROUTER])
+    session = open_session(ZenohConfig(mode="router", connect=(), listen=listen))
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"router ready: listening on {', '.join(listen)}", flush=True)
+    stop.wait()
+    session.close()
+    return 0
+
+
+# --- run -----------------------------------------------------------------------------------------
+
+def _run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", type=Path, help="scenario TOML file (see examples/ and docs/scenarios.md)")
+    add_stack_arguments(p)
+    p.add_argument("--report", type=Path, metavar="FILE.json", help="report path (default DIR/report.json)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="output directory (default out/<scenario>)")
+    p.add_argument("--quiet", action="store_true", help="do not echo the processes' output")
+    p.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds")
+
+
+@command("run", "run a scenario: emulator, params and servo as separate processes; write a JSON report", _run_args)
+def _run(args: argparse.Namespace) -> int:
+    from tools.cli import stack_overrides
+    from tools.runner import RunRequest, run_scenario, summary_lines
+    req = RunRequest(args.scenario, args.config, stack_overrides(args), args.out, args.report, not args.quiet, args.timeout)
+    report, code = run_scenario(req)
+    for line in summary_lines(report):
+        print(line)
+    return code
+
+
+# --- task ----------------------------------------------------------------------------------------
+
+def _task_args(p: argparse.ArgumentParser) -> None:
+    add_stack_arguments(p, timing_mode=False)
+    p.add_argument("kind", choices=("hold", "goto", "line", "circle", "joint_goto"))
+    p.add_argument("--json", metavar="FIELDS", default="{}", help='task fields as JSON, e.g. \'{"offset_m": [0, 0.1, 0]}\'')
+    p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--replace", action="store_true", help="replace the queued tasks instead of appending")
+    p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="wait this long for the servo's reply")
+
+
+@command("task", "send a task to a running servo over zenoh and print its reply", _task_args)
+def _task(args: argparse.Namespace) -> int:
+    from bus.zenoh_session import open_session
+    cfg = load_stack(args)
+    fields = json.loads(args.json)
+    fields["kind"] = args.kind
+    if args.duration is not None:
+        fields["duration_s"] = args.duration
+    msg = {"id": uuid.uuid4().hex[:8], "task": fields, "mode": "replace" if args.replace else "append"}
+    session = open_session(cfg.zenoh)
+    got = threading.Event()
+    reply: dict = {}
+
+    def on_reply(sample) -> None:
+        d = json.loads(sample.payload.to_bytes())
+        if d.get("id") == msg["id"]:
+            reply.update(d)
+            got.set()
+
+    sub = session.declare_subscriber(cfg.topics.task_reply, on_reply)
+    time.sleep(0.3)
+    session.put(cfg.topics.task_command, json.dumps(msg).encode())
+    ok = got.wait(args.timeout)
+    sub.undeclare()
+    session.close()
+    if not ok:
+        print(f"no reply from the servo within {args.timeout} s", file=sys.stderr)
+        return 1
+    print(("accepted: " if reply.get("accepted") else "rejected: ") + reply.get("message", ""))
+    return 0 if reply.get("accepted") else 2

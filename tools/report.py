@@ -1,0 +1,216 @@
+"""The scenario report (``report.json``) computed from a run's streams. Schema ``opspace.report/1``::
+
+    {
+      "schema": "opspace.report/1", "scenario": str, "mode": "lockstep" | "realtime",
+      "servo_rate_hz": float, "params_rate_hz": float, "coefficient_delay_cycles": int, "ok": bool,
+      "segments": [{"name", "kind", "space", "controller", "t_start_s", "t_end_s", "cycles",
+                    "pos_err_mm": {"rms", "max"}, "ori_err_deg": {"rms", "max"}, "final_pos_err_mm",
+                    "torque_saturated_cycles", "max_abs_torque_Nm": [...],
+                    "line_dev_mm": {"rms", "max"}            (line segments),
+                    "nonsingular_pos_err_mm": {"rms", "max"}, "singular_cycles"  (6-D segments),
+                    "self_motion": {"initial_rad_s", "final_rad_s"}  (position-only segments),
+                    "acceptance": {...}, "violations": [...]}],
+      "timing": {"servo_period_us": {p50, p99, p999, max}, "wakeup_lateness_us": {...},
+                 "deadline_misses": int, "skipped_cycles": int, "feedback_incomplete": int,
+                 "coefficient_age_ms": {...}, "bus_load": {"mean", "max"}, "modelled_feedback_us": {...}},
+      "faults": [...], "counters": {...},
+      "wallclock": {...}      # measurements of the host (compute times, real latencies): never
+    }                         # reproducible, so kept apart from everything else
+
+Errors are measured against ground truth: the emulator's true joint angles (debug topic) at each
+SYNC, through the true model's forward kinematics, against the servo's desired pose of the same
+cycle. In lockstep every number outside ``wallclock`` is a pure function of the scenario.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict
+
+import numpy as np
+import pinocchio as pin
+
+from controller.servo.law import exp_so3, log_so3
+from controller.servo.tasks import Acceptance, Scenario
+from robots.description import TOOL_FRAME, RobotDescription
+
+SCHEMA = "opspace.report/1"
+
+
+def pct(values: np.ndarray, scale: float = 1.0, digits: int = 3) -> dict[str, float]:
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"p50": math.nan, "p99": math.nan, "p999": math.nan, "max": math.nan, "n": 0}
+    q = np.percentile(v, [50, 99, 99.9])
+    return {"p50": round(float(q[0]) * scale, digits), "p99": round(float(q[1]) * scale, digits),
+            "p999": round(float(q[2]) * scale, digits), "max": round(float(v.max()) * scale, digits), "n": int(v.size)}
+
+
+def rms_max(x: np.ndarray, digits: int = 4) -> dict[str, float]:
+    x = np.asarray(x, float)
+    if x.size == 0:
+        return {"rms": math.nan, "max": math.nan}
+    return {"rms": round(float(np.sqrt(np.mean(x * x))), digits), "max": round(float(np.max(np.abs(x))), digits)}
+
+
+class TruthKinematics:
+    def __init__(self, robot: RobotDescription) -> None:
+        self.model = robot.model
+        self.data = self.model.createData()
+        self.frame = robot.frame_id(TOOL_FRAME)
+
+    def pose_and_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        pin.computeJointJacobians(self.model, self.data, q)
+        pin.updateFramePlacement(self.model, self.data, self.frame)
+        X = self.data.oMf[self.frame]
+        J = pin.getFrameJacobian(self.model, self.data, self.frame, pin.LOCAL_WORLD_ALIGNED)
+        return X.translation.copy(), X.rotation.copy(), J.copy()
+
+
+def _violations(seg: dict, acc: Acceptance) -> list[str]:
+    out = []
+    checks = [("pos_err_mm", "rms", acc.max_pos_rms_mm, "max_pos_rms_mm"), ("pos_err_mm", "max", acc.max_pos_max_mm, "max_pos_max_mm"),
+              ("ori_err_deg", "rms", acc.max_ori_rms_deg, "max_ori_rms_deg"), ("ori_err_deg", "max", acc.max_ori_max_deg, "max_ori_max_deg"),
+              ("nonsingular_pos_err_mm", "max", acc.max_nonsingular_pos_max_mm, "max_nonsingular_pos_max_mm")]
+    for key, stat, bound, name in checks:
+        if math.isfinite(bound):
+            v = seg.get(key, {}).get(stat, math.nan)
+            if not (v <= bound):
+                out.append(f"{name}: {v} > {bound}")
+    if math.isfinite(acc.max_final_pos_err_mm) and not (seg.get("final_pos_err_mm", math.nan) <= acc.max_final_pos_err_mm):
+        out.append(f"max_final_pos_err_mm: {seg.get('final_pos_err_mm')} > {acc.max_final_pos_err_mm}")
+    if seg["torque_saturated_cycles"] > acc.max_torque_saturated_cycles:
+        out.append(f"max_torque_saturated_cycles: {seg['torque_saturated_cycles']} > {acc.max_torque_saturated_cycles}")
+    return out
+
+
+def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_qd: list, kin: TruthKinematics,
+                    segments: list[dict], scenario: Scenario, period_s: float) -> list[dict]:
+    out = []
+    if not cols:
+        return out
+    cycles = cols["cycle"].astype(int)
+    seg_of = cols["segment"].astype(int)
+    for s in segments:
+        i = s["index"]
+        spec = scenario.tasks[i] if i < len(scenario.tasks) else None
+        sel = np.where(seg_of == i)[0]
+        entry = {"name": s["name"], "kind": s["kind"], "space": spec.space if spec else "pose",
+                 "controller": spec.controller if spec else "opspace", "cycles": int(sel.size)}
+        rows = [r for r in sel if int(cycles[r]) in truth_idx]
+        if not rows:
+            entry.update(missing=True, torque_saturated_cycles=0, violations=["no samples"])
+            out.append(entry)
+            continue
+        entry["t_start_s"] = round(float(cols["t_s"][rows[0]]), 6)
+        entry["t_end_s"] = round(float(cols["t_s"][rows[-1]]) + period_s, 6)
+        pos_err, ori_err, ns_err, line_dev = [], [], [], []
+        singular = 0
+        p_start, p_end = cols["p_des_m"][rows[0]], cols["p_des_m"][rows[-1]]
+        axis = p_end - p_start
+        axis_n = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-9 else None
+        for r in rows:
+            q = truth_q[truth_idx[int(cycles[r])]]
+            p, R, J = kin.pose_and_jacobian(q)
+            e = p - cols["p_des_m"][r]
+            pos_err.append(np.linalg.norm(e))
+            ori_err.append(np.linalg.norm(log_so3(R @ exp_so3(cols["r_des"][r]).T)))
+            if s["kind"] == "line" and axis_n is not None:
+                d = p - p_start
+                line_dev.append(np.linalg.norm(d - (d @ axis_n) * axis_n))
+            U, sv, _ = np.linalg.svd(J)
+            if sv[-1] / sv[0] < 1e-2:
+                singular += 1
+                u_p = U[:3, -1]
+                if np.linalg.norm(u_p) > 0.05:
+                    u_p = u_p / np.linalg.norm(u_p)
+                    e = e - (e @ u_p) * u_p
+            ns_err.append(np.linalg.norm(e))
+        pos = np.array(pos_err) * 1e3
+        entry["pos_err_mm"] = rms_max(pos)
+        entry["ori_err_deg"] = rms_max(np.degrees(ori_err))
+        entry["final_pos_err_mm"] = round(float(pos[-1]), 4)
+        entry["nonsingular_pos_err_mm"] = rms_max(np.array(ns_err) * 1e3)
+        entry["singular_cycles"] = singular
+        if line_dev:
+            entry["line_dev_mm"] = rms_max(np.array(line_dev) * 1e3)
+        sat = cols["saturated"][sel]
+        entry["torque_saturated_cycles"] = int(np.sum(sat > 0.5))
+        entry["max_abs_torque_Nm"] = np.round(np.abs(cols["tau_Nm"][sel]).max(axis=0), 3).tolist()
+        if entry["space"] == "position":
+            qd = np.array([truth_qd[truth_idx[int(cycles[r])]] for r in rows])
+            k0 = min(len(qd) - 1, int(round(0.15 / period_s)))
+            entry["self_motion"] = {"initial_rad_s": round(float(np.linalg.norm(qd[k0])), 5),
+                                    "final_rad_s": round(float(np.linalg.norm(qd[-1])), 5)}
+        acc = spec.acceptance if spec and spec.acceptance else scenario.acceptance
+        entry["acceptance"] = {k: v for k, v in asdict(acc).items() if isinstance(v, (int, float)) and math.isfinite(v)
+                               and v < 1e9}
+        entry["violations"] = _violations(entry, acc)
+        out.append(entry)
+    return out
+
+
+def build_report(*, scenario: Scenario, mode: str, servo_rate_hz: float, params_rate_hz: float, delay: int,
+                 collector, servo_result: dict | None, plant_status: dict | None, params_result: dict | None,
+                 robot: RobotDescription) -> dict:
+    period = 1.0 / servo_rate_hz
+    lockstep = mode == "lockstep"
+    cols = collector.task_columns()
+    truth_idx = collector.truth_by_sync()
+    segments = (servo_result or {}).get("segments", [])
+    seg = segment_metrics(cols, truth_idx, collector.truth_q, collector.truth_qd, TruthKinematics(robot), segments,
+                          scenario, period)
+    tim = collector.timing_columns("servo")
+    counters = (servo_result or {}).get("counters", {})
+    timing: dict = {"deadline_misses": int(counters.get("deadline_misses", 0)),
+                    "skipped_cycles": int(counters.get("skipped_cycles", 0)),
+                    "feedback_incomplete": int(counters.get("feedback_incomplete", 0))}
+    wall: dict = {}
+    if tim:
+        if lockstep:
+            timing["servo_period_us"] = {"p50": period * 1e6, "p99": period * 1e6, "p999": period * 1e6,
+                                         "max": period * 1e6, "virtual": True}
+            timing["wakeup_lateness_us"] = {"p50": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0, "virtual": True}
+            wall["servo_cycle_us"] = pct(tim["period_s"][1:], 1e6)
+        else:
+            timing["servo_period_us"] = pct(tim["period_s"][1:], 1e6)
+            timing["wakeup_lateness_us"] = pct(tim["woke_s"] - tim["scheduled_s"], 1e6)
+        timing["coefficient_age_ms"] = pct(tim["coeff_age_s"], 1e3)
+        wall["compute_us"] = pct(tim["compute_s"], 1e6)
+        wall["feedback_latency_us"] = pct(tim["feedback_latency_s"], 1e6)
+        wall["command_latency_us"] = pct(tim["command_latency_s"], 1e6)
+    ptim = collector.timing_columns("params")
+    if ptim:
+        wall["params_eval_us"] = pct(ptim["compute_s"], 1e6)
+    load = collector.load_columns()
+    if load:
+        timing["bus_load"] = {"mean": round(float(np.mean(load["load"])), 4), "max": round(float(np.max(load["load"])), 4)}
+        timing["modelled_feedback_us"] = pct(load["feedback_done_s"][load["feedback_done_s"] > 0], 1e6)
+    faults = list((servo_result or {}).get("faults", []))
+    for ev in collector.events:
+        if ev.get("type") == "emcy":
+            faults.append({"process": "plant", "node": ev.get("node"), "code": f"0x{int(ev.get('code', 0)):04X}",
+                           "source": ev.get("source"), "t_s": ev.get("t_s")})
+    faults += [{"rejection": r} for r in (servo_result or {}).get("rejections", [])]
+    complete = bool(seg) and len(seg) == len(scenario.tasks) and all(not s.get("missing") for s in seg)
+    ok = bool(servo_result and servo_result.get("ok")) and not faults and complete and \
+        all(not s["violations"] for s in seg)
+    report = {
+        "schema": SCHEMA, "scenario": scenario.name, "mode": mode, "servo_rate_hz": servo_rate_hz,
+        "params_rate_hz": params_rate_hz, "coefficient_delay_cycles": delay if lockstep else None, "ok": ok,
+        "segments": seg, "timing": timing, "faults": faults,
+        "counters": {"servo": counters, "plant": (plant_status or {}).get("counters", {}),
+                     "params": params_result or {}},
+        "wallclock": wall,
+    }
+    if not lockstep:
+        report["counters"]["plant"] = dict(report["counters"]["plant"])
+    else:
+        # lockstep: the plant's physics time, SYNC count and frame counters are deterministic, but
+        # a run's params/plant stop times are not: keep only what is a function of the scenario
+        report["wallclock"]["params"] = report["counters"].pop("params")
+        plant = report["counters"]["plant"]
+        report["wallclock"]["plant_counters"] = plant
+        report["counters"]["plant"] = {}
+    return report
