@@ -315,6 +315,10 @@ class PlantNode:
         """Sample every encoder and the F/T sensor at ``t``, send the TPDOs, then apply the
         commands latched during the last period (CST: received in period k, applied at SYNC k+1)."""
         self.sync_count += 1
+        if self.sync_count == 1:
+            # configuration traffic before the first SYNC has long finished on a real wire (in
+            # lockstep virtual time stood still meanwhile): the wire is idle at the first SYNC
+            self.wire.busy_until_s = min(self.wire.busy_until_s, t)
         dt_sync = t - self.last_sync_s if self.last_sync_s is not None else self.sync_period_s
         self.last_sync_s = t
         load = self.wire.new_period(t)

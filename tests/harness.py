@@ -101,6 +101,7 @@ def can_config(request: pytest.FixtureRequest) -> Iterator[BusConfig]:
     if t.kind == "vcan" and t.create:
         name = f"vcan{os.getpid() % 1000}x{n}"[:15]
         subprocess.run(["ip", "link", "add", "dev", name, "type", "vcan"], check=True)
+        subprocess.run(["ip", "link", "set", "dev", name, "mtu", "72"], check=True)  # CAN FD frames
         subprocess.run(["ip", "link", "set", "up", name], check=True)
         try:
             yield BusConfig(interface="socketcan", channel=name)
@@ -111,6 +112,25 @@ def can_config(request: pytest.FixtureRequest) -> Iterator[BusConfig]:
     else:
         group = f"239.74.{(os.getpid() >> 8) % 250 + 1}.{(os.getpid() + n) % 250 + 1}"
         yield BusConfig(interface="udp_loopback", channel=f"{group}:{free_udp_port()}")
+
+
+@pytest.fixture(scope="session")
+def session_can_config() -> Iterator[BusConfig]:
+    """One isolated bus shared by a session's scenario runs (each run uses it alone, in turn)."""
+    t = transport()
+    if t.kind == "vcan" and t.create:
+        name = f"vcan{os.getpid() % 1000}s"
+        subprocess.run(["ip", "link", "add", "dev", name, "type", "vcan"], check=True)
+        subprocess.run(["ip", "link", "set", "dev", name, "mtu", "72"], check=True)
+        subprocess.run(["ip", "link", "set", "up", name], check=True)
+        try:
+            yield BusConfig(interface="socketcan", channel=name, fd=True)
+        finally:
+            subprocess.run(["ip", "link", "del", name], capture_output=True)
+    elif t.kind == "vcan":
+        yield BusConfig(interface="socketcan", channel="vcan0", fd=True)
+    else:
+        yield BusConfig(interface="udp_loopback", channel=f"239.74.250.{os.getpid() % 250 + 1}:{free_udp_port()}", fd=True)
 
 
 @pytest.fixture

@@ -43,6 +43,8 @@ def add_stack_arguments(p: argparse.ArgumentParser, timing_mode: bool = True) ->
         m.add_argument("--realtime", dest="mode", action="store_const", const="realtime", help="monotonic clock (default)")
         g.add_argument("--servo-rate", type=float, metavar="HZ", help="servo / SYNC rate")
         g.add_argument("--params-rate", type=float, metavar="HZ", help="parameter evaluation rate")
+        g.add_argument("--coefficient-delay", type=int, metavar="CYCLES",
+                       help="lockstep: coefficients evaluated at cycle k are used from cycle k + CYCLES")
         g.add_argument("--preset", metavar="NAME", help="cosmos | classic-can | fd")
 
 
@@ -60,7 +62,8 @@ def stack_overrides(args: argparse.Namespace) -> dict[str, Any]:
         z["mode"] = args.zenoh_mode
     if z:
         out["zenoh"] = z
-    for arg, key in (("mode", "mode"), ("servo_rate", "servo_rate_hz"), ("params_rate", "params_rate_hz"), ("preset", "preset")):
+    for arg, key in (("mode", "mode"), ("servo_rate", "servo_rate_hz"), ("params_rate", "params_rate_hz"),
+                     ("coefficient_delay", "coefficient_delay_cycles"), ("preset", "preset")):
         value = getattr(args, arg, None)
         if value is not None:
             out[key] = value

@@ -18,6 +18,7 @@ Tables: ``[robot]``, ``[bus]``, ``[zenoh]``, ``[plant]``, ``[params]``, ``[servo
 
 from __future__ import annotations
 
+import json
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -93,10 +94,18 @@ class StackConfig:
 
 
 def read_toml(path: Path) -> dict[str, Any]:
+    """A configuration file: TOML, or JSON (what ``opspace run`` writes for its processes)."""
     try:
-        return tomllib.loads(path.read_text())
+        text = path.read_text()
     except OSError as exc:
         raise ConfigError(f"--config: cannot read {path}: {exc.strerror}") from exc
+    if path.suffix == ".json":
+        try:
+            return json.loads(text)
+        except ValueError as exc:
+            raise ConfigError(f"--config: {path} is not valid JSON: {exc}") from exc
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"--config: {path} is not valid TOML: {exc}") from exc
 
@@ -104,6 +113,12 @@ def read_toml(path: Path) -> dict[str, Any]:
 def resolve(config_file: Path | None = None, overrides: dict[str, Any] | None = None,
             base: dict[str, Any] | None = None) -> StackConfig:
     """Defaults <- preset <- file <- overrides, as a frozen :class:`StackConfig`."""
+    return from_mapping(StackConfig, merged_data(config_file, overrides, base))
+
+
+def merged_data(config_file: Path | None = None, overrides: dict[str, Any] | None = None,
+                base: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The raw merged tables behind :func:`resolve` (what a child process is handed)."""
     data: dict[str, Any] = dict(base or {})
     if config_file is not None:
         data = merge(data, read_toml(config_file))
@@ -119,4 +134,4 @@ def resolve(config_file: Path | None = None, overrides: dict[str, Any] | None = 
         bus = dict(data["bus"])
         bus.setdefault("fd", True)  # the stack's default bus is CAN FD 1/5 Mbit/s
         data["bus"] = bus
-    return from_mapping(StackConfig, data)
+    return data

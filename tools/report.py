@@ -8,7 +8,8 @@
                     "torque_saturated_cycles", "max_abs_torque_Nm": [...],
                     "line_dev_mm": {"rms", "max"}            (line segments),
                     "nonsingular_pos_err_mm": {"rms", "max"}, "singular_cycles"  (6-D segments),
-                    "self_motion": {"initial_rad_s", "final_rad_s"}  (position-only segments),
+                    "self_motion": {"peak_rad_s", "final_rad_s"}  (position-only segments: joint
+                                   speed, peak in the first 0.3 s and at the end),
                     "acceptance": {...}, "violations": [...]}],
       "timing": {"servo_period_us": {p50, p99, p999, max}, "wakeup_lateness_us": {...},
                  "deadline_misses": int, "skipped_cycles": int, "feedback_incomplete": int,
@@ -139,10 +140,9 @@ def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_
         entry["torque_saturated_cycles"] = int(np.sum(sat > 0.5))
         entry["max_abs_torque_Nm"] = np.round(np.abs(cols["tau_Nm"][sel]).max(axis=0), 3).tolist()
         if entry["space"] == "position":
-            qd = np.array([truth_qd[truth_idx[int(cycles[r])]] for r in rows])
-            k0 = min(len(qd) - 1, int(round(0.15 / period_s)))
-            entry["self_motion"] = {"initial_rad_s": round(float(np.linalg.norm(qd[k0])), 5),
-                                    "final_rad_s": round(float(np.linalg.norm(qd[-1])), 5)}
+            speed = np.linalg.norm(np.array([truth_qd[truth_idx[int(cycles[r])]] for r in rows]), axis=1)
+            early = speed[: max(1, int(round(0.3 / period_s)))]
+            entry["self_motion"] = {"peak_rad_s": round(float(early.max()), 5), "final_rad_s": round(float(speed[-1]), 5)}
         acc = spec.acceptance if spec and spec.acceptance else scenario.acceptance
         entry["acceptance"] = {k: v for k, v in asdict(acc).items() if isinstance(v, (int, float)) and math.isfinite(v)
                                and v < 1e9}

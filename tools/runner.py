@@ -26,7 +26,8 @@ from bus.zenoh_session import open_session
 from controller.servo.tasks import Scenario, load_scenario
 from robots.description import with_payload
 from tools.collector import Collector
-from tools.config import StackConfig, resolve
+from bus.settings import from_mapping
+from tools.config import StackConfig, merged_data
 from tools.report import build_report
 from tools.supervisor import ProcessSpec, Stack
 
@@ -48,39 +49,36 @@ class RunRequest:
     timeout_s: float | None = None
 
 
-def stack_for(scenario: Scenario, req: RunRequest) -> StackConfig:
+def stack_data(scenario: Scenario, req: RunRequest) -> dict[str, Any]:
+    """The whole merged configuration: defaults <- --config <- scenario [stack] <- overrides."""
     scenario_overrides = dict(scenario.stack)
     if scenario.initial_q:
         scenario_overrides = merge(scenario_overrides, {"plant": {"initial_q": scenario.initial_q}})
-    return resolve(req.config_file, merge(scenario_overrides, req.overrides))
+    return merged_data(req.config_file, merge(scenario_overrides, req.overrides))
 
 
-def process_args(stack: StackConfig, req: RunRequest, router: str) -> list[str]:
-    """The arguments every child gets: the same config, scenario and overrides, and our router."""
-    args = ["--scenario", str(req.scenario_path.resolve())]
-    if req.config_file:
-        args += ["--config", str(req.config_file.resolve())]
-    b = stack.bus
-    args += ["--can-interface", b.interface, "--can-channel", b.channel, "--bitrate", str(b.bitrate),
-             "--data-bitrate", str(b.data_bitrate), "--fd" if b.fd else "--no-fd",
-             "--zenoh-connect", router, "--robot-name", stack.robot.name,
-             "--servo-rate", repr(stack.servo_rate_hz), "--params-rate", repr(stack.params_rate_hz),
-             "--lockstep" if stack.mode == "lockstep" else "--realtime"]
-    return args
+def process_args(config_path: Path, req: RunRequest, router: str) -> list[str]:
+    """Every child reads the same resolved configuration file and connects to our router."""
+    return ["--config", str(config_path.resolve()), "--scenario", str(req.scenario_path.resolve()),
+            "--zenoh-connect", router]
 
 
 def run_scenario(req: RunRequest) -> tuple[dict, int]:
     scenario = load_scenario(req.scenario_path)
-    stack = stack_for(scenario, req)
+    data = stack_data(scenario, req)
+    data.setdefault("base_dir", str(Path.cwd()))  # relative robot paths stay relative to where we ran
+    stack = from_mapping(StackConfig, data)
     out = req.out_dir or Path("out") / scenario.name
     out.mkdir(parents=True, exist_ok=True)
+    config_path = out / "stack.json"
+    config_path.write_text(json.dumps(data, indent=1, default=_json_default))
     router = f"tcp/127.0.0.1:{free_port()}"
     session = open_session(ZenohConfig(mode="router", connect=(), listen=(router,)))
     robot = stack.load_robot()
     plant_robot = with_payload(robot, stack.plant.payload_kg, stack.plant.payload_com_m)
     collector = Collector(session, stack.topics, robot.nq)
     procs = Stack(stack.topics, out, session, echo=req.echo)
-    common = process_args(stack, req, router)
+    common = process_args(config_path, req, router)
     t_start = time.monotonic()
     servo_code = None
     try:

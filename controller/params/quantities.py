@@ -42,8 +42,8 @@ LWA = pin.LOCAL_WORLD_ALIGNED
 class SingularityPolicy:
     """Eigenvalue thresholds of Lambda^-1, relative to its largest eigenvalue."""
 
-    s_hi: float = 2e-3
-    s_lo: float = 2e-4
+    s_hi: float = 2e-4
+    s_lo: float = 2e-5
     enabled: bool = True  # False: the plain inverse (to show what sec. 6 avoids)
 
 

@@ -1,0 +1,113 @@
+"""Every example scenario, run with real processes in lockstep, and the controller's targets.
+
+Each scenario runs once per session (cached); several tests read the same report.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from tools.runner import RunRequest, run_scenario
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+_CACHE: dict[tuple, dict] = {}
+
+
+@pytest.fixture(scope="session")
+def run_lockstep(session_can_config, tmp_path_factory):
+    def run(path: Path, **stack) -> dict:
+        key = (str(path), json.dumps(stack, sort_keys=True))
+        if key not in _CACHE:
+            bus = {"interface": session_can_config.interface, "channel": session_can_config.channel}
+            overrides = {"mode": "lockstep", **stack, "bus": {**bus, **stack.get("bus", {})}}
+            out = tmp_path_factory.mktemp(path.stem)
+            report, _ = run_scenario(RunRequest(path, None, overrides, out, echo=False))
+            _CACHE[key] = report
+        return _CACHE[key]
+    return run
+
+
+def seg(report: dict, name: str) -> dict:
+    return next(s for s in report["segments"] if s["name"] == name)
+
+
+@pytest.mark.parametrize("path", sorted(EXAMPLES.glob("*.toml")), ids=lambda p: p.stem)
+def test_example_scenario_is_ok_in_lockstep(run_lockstep, path):
+    report = run_lockstep(path)
+    assert report["schema"] == "opspace.report/1" and report["mode"] == "lockstep"
+    assert report["ok"], json.dumps({k: report[k] for k in ("segments", "faults")}, indent=1)
+    for s in report["segments"]:
+        assert s["cycles"] > 0 and not s["violations"]
+        for key in ("pos_err_mm", "ori_err_deg"):
+            assert math.isfinite(s[key]["rms"]) and math.isfinite(s[key]["max"])
+
+
+def test_circle_targets(run_lockstep):
+    c = seg(run_lockstep(EXAMPLES / "circle.toml"), "circle")
+    assert c["pos_err_mm"]["rms"] <= 1.0 and c["pos_err_mm"]["max"] <= 3.0
+    assert c["ori_err_deg"]["rms"] <= 0.5
+    assert c["torque_saturated_cycles"] == 0
+
+
+def test_goto_final_error(run_lockstep):
+    g = seg(run_lockstep(EXAMPLES / "goto.toml"), "goto")
+    assert g["final_pos_err_mm"] < 0.5
+
+
+def test_paper_claim_coefficients_at_100hz_with_estimator(run_lockstep):
+    """Sec. 3: coefficients at 100 Hz (+ the estimator) cost at most 1.2x the RMS error of
+    coefficients evaluated every servo cycle."""
+    slow = seg(run_lockstep(EXAMPLES / "circle.toml"), "circle")
+    every = seg(run_lockstep(EXAMPLES / "circle.toml", params_rate_hz=1000.0, coefficient_delay_cycles=0), "circle")
+    ratio = slow["pos_err_mm"]["rms"] / every["pos_err_mm"]["rms"]
+    print(f"circle RMS: 100 Hz coefficients {slow['pos_err_mm']['rms']} mm, every cycle {every['pos_err_mm']['rms']} mm, "
+          f"ratio {ratio:.3f}")
+    assert ratio <= 1.2
+
+
+def test_redundant_self_motion_decays_only_with_null_space_damping(run_lockstep):
+    r = run_lockstep(EXAMPLES / "redundancy.toml")
+    damped, undamped = seg(r, "damped")["self_motion"], seg(r, "undamped")["self_motion"]
+    assert damped["final_rad_s"] < 0.1 * damped["peak_rad_s"]  # eq. 34: D(q) negative definite
+    assert undamped["peak_rad_s"] > 0.1
+    assert undamped["final_rad_s"] > 0.9 * undamped["peak_rad_s"]  # eq. 28-30: persists
+    for name in ("damped", "undamped"):
+        assert seg(r, name)["pos_err_mm"]["max"] < 1.0  # the end effector does not notice
+
+
+def test_line_through_wrist_singularity(run_lockstep):
+    r = run_lockstep(EXAMPLES / "singular_line.toml")
+    line = seg(r, "line_opspace")
+    assert line["singular_cycles"] > 0  # it really went through the singular region
+    assert line["nonsingular_pos_err_mm"]["max"] <= 2.0
+    assert line["torque_saturated_cycles"] == 0
+    assert max(line["max_abs_torque_Nm"]) <= 97.0 and all(math.isfinite(t) for t in line["max_abs_torque_Nm"])
+    pd = seg(r, "line_joint_pd")
+    assert math.isfinite(pd["line_dev_mm"]["max"]) and math.isfinite(line["line_dev_mm"]["max"])
+    print(f"line deviation: operational space {line['line_dev_mm']}, joint PD + gravity {pd['line_dev_mm']}")
+
+
+def test_unhandled_lambda_saturates_at_the_singularity(run_lockstep):
+    """The comparison of sec. 6: with the plain inverse the same line drives the wrist into its
+    torque limits; with the singular split it does not."""
+    handled = seg(run_lockstep(EXAMPLES / "singular_line.toml"), "line_opspace")
+    raw = seg(run_lockstep(EXAMPLES / "singular_line.toml", params={"singularity": {"enabled": False}}), "line_opspace")
+    print(f"saturated cycles: handled {handled['torque_saturated_cycles']}, unhandled {raw['torque_saturated_cycles']}; "
+          f"wrist torque max handled {max(handled['max_abs_torque_Nm'][3:])}, unhandled {max(raw['max_abs_torque_Nm'][3:])}")
+    assert raw["torque_saturated_cycles"] > 10 and handled["torque_saturated_cycles"] == 0
+    assert max(raw["max_abs_torque_Nm"][3:]) > 2 * max(handled["max_abs_torque_Nm"][3:])
+
+
+def test_lockstep_reports_are_reproducible(session_can_config, tmp_path):
+    bus = {"interface": session_can_config.interface, "channel": session_can_config.channel}
+    reports = []
+    for i in range(2):
+        report, _ = run_scenario(RunRequest(EXAMPLES / "goto.toml", None, {"mode": "lockstep", "bus": bus},
+                                            tmp_path / f"r{i}", echo=False))
+        report.pop("wallclock")
+        reports.append(json.dumps(report, sort_keys=True))
+    assert reports[0] == reports[1]
