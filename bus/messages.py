@@ -142,6 +142,7 @@ COEFFICIENTS = Schema(b"CFS1", 1, (
     Field("Bj", mat(lambda n: n, pairs)), Field("Cj", mat(lambda n: n, lambda n: n)),
     Field("g_Nm", joints), Field("A", mat(lambda n: n, lambda n: n)), Field("A_inv", mat(lambda n: n, lambda n: n)),
     Field("sigma_min6", scalar), Field("singular_dims6", scalar),
+    Field("dJ", lambda n, r: (n, 6, n)), Field("dg", mat(lambda n: n, lambda n: n)),
 ), "params -> servo: the dynamic coefficients of eq. 9-13, 22-26 at q (see controller/params/quantities.py)")
 
 TASK_STATE = Schema(b"TSK1", 1, (

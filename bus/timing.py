@@ -147,7 +147,144 @@ def fd_frame_bits(can_id: int, data: bytes, extended: bool = False, brs: bool = 
 
 def frame_bits(can_id: int, data: bytes, *, extended: bool = False, fd: bool = False, brs: bool = True,
                remote: bool = False, dlc: int | None = None) -> FrameBits:
-    return fd_frame_bits(can_id, data, extended, brs) if fd else classic_frame_bits(can_id, data, extended, remote, dlc)
+    """Exact bits of a frame; the fast, table-driven path (see :func:`fast_frame_bits`)."""
+    if remote:
+        return classic_frame_bits(can_id, data, extended, remote, dlc)
+    return fast_frame_bits(can_id, bytes(data), extended, fd, brs)
+
+
+# --- table-driven stuffing and CRC (the same arithmetic as above, a byte at a time) ------------
+#
+# Stuffing state after some bits: 0 = no bit yet, else 1 + 4*last_bit + (run - 1), run in 1..4
+# (a run of 5 inserts a stuff bit, which starts a run of 1 of the opposite value).
+
+def _step(state: int, bit: int) -> tuple[int, int]:
+    if state == 0:
+        return 1 + 4 * bit, 0
+    last, run = (state - 1) // 4, (state - 1) % 4 + 1
+    if bit != last:
+        return 1 + 4 * bit, 0
+    if run == 4:
+        return 1 + 4 * (1 - bit), 1
+    return state + 1, 0
+
+
+def _chunk_tables() -> dict[int, list[list[tuple[int, int, int]]]]:
+    """TABLE[width][state][value] = (state', stuff bits, 1 if the last bit caused a stuff)."""
+    tables: dict[int, list[list[tuple[int, int, int]]]] = {}
+    for width in range(1, 9):
+        rows = []
+        for state in range(9):
+            row = []
+            for value in range(1 << width):
+                st, n, last = state, 0, 0
+                for i in range(width - 1, -1, -1):
+                    st, k = _step(st, (value >> i) & 1)
+                    n += k
+                    last = k
+                row.append((st, n, last))
+            rows.append(row)
+        tables[width] = rows
+    return tables
+
+
+_TABLES = _chunk_tables()
+_T8 = _TABLES[8]
+
+
+def _crc15_table() -> list[int]:
+    table = []
+    for byte in range(256):
+        crc = byte << 7
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x4599) if crc & 0x4000 else (crc << 1)
+            crc &= 0x7FFF
+        table.append(crc)
+    return table
+
+
+_CRC15 = _crc15_table()
+
+
+def _bits_state(bits: Sequence[int], state: int = 0) -> tuple[int, int, int]:
+    n = last = 0
+    for b in bits:
+        state, k = _step(state, b)
+        n += k
+        last = k
+    return state, n, last
+
+
+def _crc15_bits(bits: Sequence[int], crc: int = 0) -> int:
+    for bit in bits:
+        nxt = bit ^ ((crc >> 14) & 1)
+        crc = (crc << 1) & 0x7FFF
+        if nxt:
+            crc ^= 0x4599
+    return crc
+
+
+_HEAD_CACHE: dict[tuple, tuple] = {}
+
+
+def _classic_head(can_id: int, extended: bool, n: int) -> tuple[int, int, int, int]:
+    """(stuff state, stuff bits, CRC register, bit count) after SOF..DLC of a data frame."""
+    key = (0, can_id, extended, n)
+    v = _HEAD_CACHE.get(key)
+    if v is None:
+        head = _header_bits(can_id, extended) + [0, 0, 0] + _bits(n, 4)
+        st, k, _ = _bits_state(head)
+        v = (st, k, _crc15_bits(head), len(head))
+        _HEAD_CACHE[key] = v
+    return v
+
+
+def _fd_head(can_id: int, extended: bool, n: int, brs: bool) -> tuple[int, int, int, int, int, int]:
+    """(state, arbitration-phase stuff, data-phase stuff so far, arbitration bits, data-phase
+    bits, 1 if the DLC's last bit caused a stuff)."""
+    key = (1, can_id, extended, n, brs)
+    v = _HEAD_CACHE.get(key)
+    if v is None:
+        arb = _header_bits(can_id, extended) + ([0, 0, 1, 0, 1 if brs else 0] if not extended else [0, 1, 0, 1 if brs else 0])
+        st, k_arb, _ = _bits_state(arb)
+        esi_dlc = [0] + _bits(fd_dlc(n), 4)
+        st, k_dat, last = _bits_state(esi_dlc, st)
+        v = (st, k_arb, k_dat, len(arb), len(esi_dlc), last)
+        _HEAD_CACHE[key] = v
+    return v
+
+
+def fast_frame_bits(can_id: int, data: bytes, extended: bool = False, fd: bool = False, brs: bool = True) -> FrameBits:
+    """Exact bits of a data frame, computed with cached headers and per-byte tables (a few us)."""
+    n = len(data)
+    T8 = _T8
+    if not fd:
+        if n > 8:
+            raise ValueError(f"classic CAN carries at most 8 data bytes, got {n}")
+        st, stuff, crc, nbits = _classic_head(can_id, extended, n)
+        for byte in data:
+            st, k, _ = T8[st][byte]
+            stuff += k
+            crc = ((crc << 8) & 0x7FFF) ^ _CRC15[((crc >> 7) ^ byte) & 0xFF]
+        st, k, _ = _TABLES[7][st][crc >> 8]
+        stuff += k
+        st, k, _ = T8[st][crc & 0xFF]
+        stuff += k
+        return FrameBits(nbits + 8 * n + 15 + stuff + 13, 0, stuff)
+    st, arb_stuff, data_stuff, arb_bits, head_data_bits, last = _fd_head(can_id, extended, n, brs)
+    for byte in data:
+        st, k, last = T8[st][byte]
+        data_stuff += k
+    if last:
+        data_stuff -= 1  # a stuff condition on the region's last bit is met by the fixed stuff bit
+    crc_len = 17 if n <= 16 else 21
+    fixed_field = 4 + crc_len
+    fixed_stuff = 1 + (fixed_field - 1) // 4
+    data_bits = head_data_bits + 8 * n + data_stuff + fixed_field + fixed_stuff + 1
+    nominal_bits = arb_bits + arb_stuff + 12
+    if not brs:
+        return FrameBits(nominal_bits + data_bits, 0, arb_stuff + data_stuff + fixed_stuff)
+    return FrameBits(nominal_bits, data_bits, arb_stuff + data_stuff + fixed_stuff)
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,12 @@ from bus.errors import InitError
 from bus.topics import ZenohConfig
 
 
+def congestion(lockstep: bool) -> zenoh.CongestionControl:
+    """BLOCK in lockstep (nothing lost, nothing has a deadline), DROP in real time (a loop must
+    never wait for a congested link; losing a telemetry record is the lesser evil)."""
+    return zenoh.CongestionControl.BLOCK if lockstep else zenoh.CongestionControl.DROP
+
+
 def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
     zc = zenoh.Config()
     for key, value in cfg.to_json5().items():

@@ -15,12 +15,14 @@ from controller.servo.law import Gains
 class ServoConfig:
     gains: Gains = field(default_factory=Gains)
     # feedback: how long after SYNC we wait for the TPDOs (real time), and when loss is a fault
-    feedback_timeout_fraction: float = 0.6
+    feedback_timeout_fraction: float = 0.85
     feedback_loss_fault_cycles: int = 10
     # coefficients older than this put the servo in safe hold (real time); lockstep waits instead
     coefficient_max_age_s: float = 0.1
     lockstep_stall_timeout_s: float = 20.0
     velocity_filter_hz: float = 50.0  # tracking observer bandwidth for qd from encoder increments
+    observer_model_acceleration: bool = True  # drive the observer with the model's acceleration
+    estimator: Literal["first_order", "second_order"] = "first_order"  # operational position estimator
     use_drive_velocity: bool = False  # enable TPDO2 and use the drives' velocity actual value
     friction_compensation: Literal["off", "desired", "measured"] = "desired"
     heartbeat_period_ms: int = 50

@@ -120,6 +120,9 @@ class PlantConfig:
     payload_com_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     nominal_sync_period_s: float = 0.001  # used only to pace real time before the first SYNC
     truth_every_n_syncs: int = 1  # debug ground truth on zenoh every N SYNCs (0 = off)
+    # real time: frames that finish on the modelled wire within this much of now go out together
+    # (the host's own wake-up jitter is larger; lockstep releases at once regardless)
+    release_resolution_s: float = 50e-6
     seed: int = 0
     drive: DriveConfig = field(default_factory=DriveConfig)
     friction: FrictionConfig = field(default_factory=FrictionConfig)

@@ -22,7 +22,9 @@ A controlword that names no transition from the current state is ignored and cou
 produced only in OPERATION_ENABLED (and the damping of a quick stop); the brake is open only then.
 
 Torque path: target (per mille of rated torque 0x6076) x rated x G -> link torque, clamped at
-max torque 0x6072, then a first-order current-loop lag with time constant ``current_loop_tau_s``.
+max torque 0x6072 (``torque_cmd_link_Nm``); the power stage that follows - a first-order
+current-loop lag with time constant ``current_loop_tau_s``, the braking of a quick stop, torque
+off in FAULT / SWITCH_ON_DISABLED - is integrated for all drives at once by the node.
 Encoder: ``floor(q G cpr / 2 pi)`` increments of the motor-side encoder (G signed).
 """
 
@@ -181,7 +183,7 @@ class Drive:
     controlword: int = 0
     target_permille: int = 0
     torque_cmd_link_Nm: float = 0.0
-    torque_link_Nm: float = 0.0  # after the current-loop lag
+    torque_link_Nm: float = 0.0  # after the current-loop lag (the node's power stage writes it at SYNC)
     saturated: bool = False
     # watchdogs
     last_sync_s: float | None = None
@@ -355,21 +357,6 @@ class Drive:
         self.error_register = register
         self.counters["faults"] += 1
         return EmcyRecord(self.p.node, t_s, code, register, source)
-
-    def motor_torque(self, qd_rad_s: float, alpha: float) -> float:
-        """Advance the current loop one physics step (``alpha = 1 - exp(-dt/tau)``); link N m."""
-        if self.state == State.OPERATION_ENABLED:
-            cmd = self.torque_cmd_link_Nm
-        elif self.state == State.QUICK_STOP_ACTIVE:
-            peak = abs(self.max_torque_permille * self.link_Nm_per_permille)
-            cmd = max(-peak, min(peak, -self.p.quick_stop_damping_Nms * qd_rad_s))
-        else:
-            cmd = 0.0
-        if self.state in (State.FAULT, State.FAULT_REACTION_ACTIVE, State.SWITCH_ON_DISABLED):
-            self.torque_link_Nm = 0.0  # power stage off: the current decays within a step
-        else:
-            self.torque_link_Nm += alpha * (cmd - self.torque_link_Nm)
-        return self.torque_link_Nm
 
     def quick_stop_done(self, qd_rad_s: float) -> None:
         """Option 2: once stopped, a quick stop ends in SWITCH_ON_DISABLED (brake closes)."""

@@ -76,6 +76,7 @@ class ArmDynamics:
         for _ in range(self.model.njoints):
             self.fext.append(pin.Force.Zero())
         self.tau_passive = np.zeros(n)
+        self._engaged_idx = np.zeros(0, dtype=int)
 
     # --- passive torques ---------------------------------------------------------------------
 
@@ -83,28 +84,34 @@ class ArmDynamics:
         s = np.tanh(qd / self.v_eps)
         return -(self.viscous * qd + np.where(s >= 0.0, self.tc_pos, self.tc_neg) * s)
 
-    def stop_torque(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    def stop_torque(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray | None:
+        """Hard-stop torque, or None when every joint is inside its limits (the usual case)."""
+        if (q <= self.q_max).all() and (q >= self.q_min).all():
+            return None
         over = q - self.q_max
         under = self.q_min - q
         tau = np.zeros(self.n)
         hi = over > 0.0
         lo = under > 0.0
-        if hi.any():
-            tau[hi] -= self.k_stop * over[hi] + self.c_stop * np.maximum(qd[hi], 0.0)
-        if lo.any():
-            tau[lo] += self.k_stop * under[lo] - self.c_stop * np.minimum(qd[lo], 0.0)
+        tau[hi] -= self.k_stop * over[hi] + self.c_stop * np.maximum(qd[hi], 0.0)
+        tau[lo] += self.k_stop * under[lo] - self.c_stop * np.minimum(qd[lo], 0.0)
         return tau
 
-    def brake_torque(self, state: ArmState) -> np.ndarray:
-        engaged = state.brake_engaged
-        if not engaged.any():
-            return np.zeros(self.n)
-        tau = -self.k_brake * (state.q_rad - state.brake_anchor_rad) - self.c_brake * state.qd_rad_s
-        slip = engaged & (np.abs(tau) > self.hold)
-        tau = np.where(slip, np.sign(tau) * self.hold, tau)
-        # a slipping brake drags its anchor along: its spring never stores more than the holding torque
-        state.brake_anchor_rad[slip] = state.q_rad[slip] + np.sign(tau[slip]) * self.hold[slip] / self.k_brake
-        return np.where(engaged, tau, 0.0)
+    def brake_torque(self, state: ArmState) -> np.ndarray | None:
+        """Brake torque of the engaged brakes, or None when none is engaged."""
+        idx = self._engaged_idx
+        if idx.size == 0:
+            return None
+        q, qd, anchor, hold = state.q_rad[idx], state.qd_rad_s[idx], state.brake_anchor_rad[idx], self.hold[idx]
+        tb = -self.k_brake * (q - anchor) - self.c_brake * qd
+        slip = np.abs(tb) > hold
+        if slip.any():
+            tb = np.where(slip, np.sign(tb) * hold, tb)
+            # a slipping brake drags its anchor along: its spring never stores more than the holding torque
+            state.brake_anchor_rad[idx[slip]] = q[slip] + tb[slip] / self.k_brake
+        tau = np.zeros(self.n)
+        tau[idx] = tb
+        return tau
 
     def set_brakes(self, state: ArmState, engaged: np.ndarray) -> None:
         """Close/open brakes; a brake that closes anchors at the current angle."""
@@ -112,6 +119,7 @@ class ArmDynamics:
         closing = engaged & ~state.brake_engaged
         state.brake_anchor_rad[closing] = state.q_rad[closing]
         state.brake_engaged[:] = engaged
+        self._engaged_idx = np.flatnonzero(engaged)
 
     # --- external wrench ---------------------------------------------------------------------
 
@@ -133,8 +141,15 @@ class ArmDynamics:
     def step(self, state: ArmState, tau_motor_Nm: np.ndarray, dt: float) -> None:
         """Advance ``state`` in place by ``dt`` (call :meth:`set_external_wrench` first if any)."""
         q, qd = state.q_rad, state.qd_rad_s
-        tau = tau_motor_Nm + self.friction_torque(qd) + self.stop_torque(q, qd) + self.brake_torque(state)
-        self.tau_passive = tau - tau_motor_Nm
+        passive = self.friction_torque(qd)
+        stops = self.stop_torque(q, qd)
+        if stops is not None:
+            passive += stops
+        brakes = self.brake_torque(state)
+        if brakes is not None:
+            passive += brakes
+        self.tau_passive = passive
+        tau = tau_motor_Nm + passive
         qdd = pin.aba(self.model, self.data, q, qd, tau, self.fext)
         qd += dt * qdd
         q += dt * qd

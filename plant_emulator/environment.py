@@ -38,6 +38,11 @@ def contact_wrench_W(planes: tuple[PlaneContact, ...], p_W: np.ndarray, v_W: np.
     return wrench
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for 3-vectors (np.cross costs ~20 us a call; this is the hot path of every SYNC)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def sensor_wrench_S(wrench_tool_W: np.ndarray, R_WS: np.ndarray, p_WS: np.ndarray, p_WT: np.ndarray,
                     payload_weight_W: np.ndarray | None = None, p_W_payload: np.ndarray | None = None) -> np.ndarray:
     """The wrench the tool side exerts on the sensor, in sensor frame S, about its origin.
@@ -45,8 +50,8 @@ def sensor_wrench_S(wrench_tool_W: np.ndarray, R_WS: np.ndarray, p_WS: np.ndarra
     Contact forces at the tool point (and a payload's weight at its centre of mass, if any) are
     carried through the rigid tool to the sensor."""
     f = wrench_tool_W[:3].copy()
-    tau = wrench_tool_W[3:] + np.cross(p_WT - p_WS, wrench_tool_W[:3])
+    tau = wrench_tool_W[3:] + cross(p_WT - p_WS, wrench_tool_W[:3])
     if payload_weight_W is not None and p_W_payload is not None:
         f += payload_weight_W
-        tau += np.cross(p_W_payload - p_WS, payload_weight_W)
+        tau += cross(p_W_payload - p_WS, payload_weight_W)
     return np.concatenate([R_WS.T @ f, R_WS.T @ tau])

@@ -91,6 +91,16 @@ class FaultInjector:
                 out.append(spec)
         return out
 
+    def next_event_s(self, t: float) -> float:
+        """The next physics time at which a timed fault starts or ends (inf if none)."""
+        times = []
+        for i, spec in enumerate(self.specs):
+            if spec.kind == "drive_fault" and i not in self._fired:
+                times.append(spec.at_s)
+            elif spec.kind == "bus_off":
+                times += [x for x in (spec.at_s, spec.at_s + spec.duration_s) if x > t]
+        return min(times, default=float("inf"))
+
     def encoder_offset(self, t: float, node: int) -> int:
         off = 0
         for i, spec in enumerate(self.specs):

@@ -130,6 +130,15 @@ class PlantNode:
         self.ft_frame = robot.frame_id(FT_SENSOR_FRAME)
         self.bus_off = False
         self._reported_internal: set[str] = set()
+        self._states: tuple = ()
+        self.pending_truth: dict | None = None
+        self.pending_ft: tuple | None = None
+        self._inc_per_rad = np.array([dr.p.increments_per_rad for dr in self.drives])
+        self._qs_damping = np.array([dr.p.quick_stop_damping_Nms for dr in self.drives])
+        limits = [dr.p.position_limit_inc for dr in self.drives]
+        self._limit_check = (np.array([min(l) for l in limits]), np.array([max(l) for l in limits])) \
+            if all(l is not None for l in limits) else None
+        self.refresh_drives()
 
     # --- time ------------------------------------------------------------------------------------
 
@@ -142,52 +151,121 @@ class PlantNode:
         for nid in self._node_ids():
             self._queue(self.t, ids.cob_id(ids.Function.HEARTBEAT, nid), codec.encode_heartbeat(ids.NmtState.BOOTUP))
             self.next_heartbeat_s[nid] = self.t
-        self._apply_brakes()
+        self.refresh_drives()
 
     def _node_ids(self) -> list[int]:
         return [dr.p.node for dr in self.drives] + ([ids.FT_NODE] if self.ft_dict else [])
 
     def advance(self, t_target_s: float) -> None:
-        """Integrate the arm in fixed steps up to ``t_target_s`` (physics time); watchdogs,
-        timed faults and heartbeats are evaluated at every step, in physics time."""
-        while self.state.t_s + 0.5 * self.dt <= t_target_s:
-            t = self.state.t_s
-            for spec in self.faults.due(t):
-                self._fault_drive(spec.node, spec.code, "injected")
-            bus_off = self.faults.bus_off(t)
-            if bus_off != self.bus_off:
-                self.bus_off = bus_off
-                if not bus_off:
-                    for dr in self.drives:
-                        self._send_emcy(EmcyRecord(dr.p.node, t, EMCY_BUS_OFF_RECOVERED, ERR_REG_COMMUNICATION, "bus_off"))
+        """Integrate the arm in fixed steps up to ``t_target_s`` (physics time).
+
+        The drives' power stages (current-loop lag, quick-stop braking, torque off) are integrated
+        for all joints at once every step. Everything that changes a drive's behaviour happens at a
+        known physics time - a SYNC watchdog deadline, a timed fault, a bus-off edge - so the step
+        loop only stops for those (at the step where they fall). Heartbeats and the heartbeat
+        consumer are handled once per call, at their exact due times."""
+        dt = self.dt
+        st = self.state
+        while st.t_s + 0.5 * dt <= t_target_s:
+            t = st.t_s
+            if t >= self._next_event_s:
+                self._timed_events(t)
+            tau = self.tau_motor
+            cmd = self._cmd
+            if self._any_quick_stop:
+                brake = np.clip(-self._qs_damping * st.qd_rad_s, -self._peak, self._peak)
+                cmd = np.where(self._quick_stop, brake, cmd)
+            tau += self.alpha * (cmd - tau)
+            tau[self._power_off] = 0.0
+            if self._limit_check is not None:
+                inc = st.q_rad * self._inc_per_rad
+                out = self._enabled & ((inc < self._limit_check[0]) | (inc > self._limit_check[1]))
+                if out.any():
+                    self._watchdog(t)
+            if self.cfg.contacts:
+                p, _, v = self.arm.tool_pose_and_velocity(st.q_rad, st.qd_rad_s)
+                self.f_ext_W = contact_wrench_W(self.cfg.contacts, p, v)
+                self.arm.set_external_wrench(st.q_rad, self.f_ext_W)
+            self.arm.step(st, tau, dt)
+        self._heartbeats(st.t_s)
+        self._heartbeat_consumers(st.t_s)
+        if self._any_quick_stop:
+            changed = False
             for j, dr in enumerate(self.drives):
-                rec = dr.check_watchdogs(t, self.state.q_rad[j])
+                before = dr.state
+                dr.quick_stop_done(st.qd_rad_s[j])
+                changed |= dr.state != before
+            if changed:
+                self.refresh_drives()
+
+    def refresh_commands(self) -> None:
+        """After a SYNC: the drives' new torque commands (states unchanged) into the step arrays."""
+        states = tuple(dr.state for dr in self.drives)
+        if states != self._states:
+            self.refresh_drives()
+            return
+        cmd = self._cmd
+        for j, dr in enumerate(self.drives):
+            cmd[j] = dr.torque_cmd_link_Nm if self._enabled[j] else 0.0
+
+    def refresh_drives(self) -> None:
+        """Mirror the drives' states into the arrays the step loop uses; close/open brakes."""
+        states = [dr.state for dr in self.drives]
+        self._states = tuple(states)
+        self._enabled = np.array([s == State.OPERATION_ENABLED for s in states])
+        self._quick_stop = np.array([s == State.QUICK_STOP_ACTIVE for s in states])
+        self._any_quick_stop = bool(self._quick_stop.any())
+        self._power_off = np.array([s in (State.FAULT, State.FAULT_REACTION_ACTIVE, State.SWITCH_ON_DISABLED)
+                                    for s in states])
+        self._cmd = np.where(self._enabled, [dr.torque_cmd_link_Nm for dr in self.drives], 0.0)
+        self._peak = np.abs([dr.max_torque_permille * dr.link_Nm_per_permille for dr in self.drives])
+        self.arm.set_brakes(self.state, np.array([dr.brake_engaged for dr in self.drives]))
+        self._next_event_s = min(self.faults.next_event_s(self.t),
+                                 min((dr.last_sync_s + dr.p.sync_timeout_s for dr in self.drives
+                                      if dr.state in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
+                                      and dr.p.sync_timeout_s > 0 and dr.last_sync_s is not None), default=math.inf))
+
+    def _timed_events(self, t: float) -> None:
+        for spec in self.faults.due(t):
+            self._fault_drive(spec.node, spec.code, "injected")
+        bus_off = self.faults.bus_off(t)
+        if bus_off != self.bus_off:
+            self.bus_off = bus_off
+            if not bus_off:
+                for dr in self.drives:
+                    self._send_emcy(EmcyRecord(dr.p.node, t, EMCY_BUS_OFF_RECOVERED, ERR_REG_COMMUNICATION, "bus_off"))
+        self._watchdog(t)
+
+    def _watchdog(self, t: float) -> None:
+        for j, dr in enumerate(self.drives):
+            rec = dr.check_watchdogs(t, self.state.q_rad[j])
+            if rec:
+                self._send_emcy(rec)
+        self.refresh_drives()
+
+    def _heartbeat_consumers(self, t: float) -> None:
+        for dr in self.drives:
+            if dr.heartbeat_consumer_ms > 0 and dr.last_master_heartbeat_s is not None \
+                    and t - dr.last_master_heartbeat_s > dr.heartbeat_consumer_ms * 1e-3:
+                trip = dr.last_master_heartbeat_s + dr.heartbeat_consumer_ms * 1e-3
+                rec = dr.check_watchdogs(trip + 1e-9, self.state.q_rad[dr.p.node - 1])
                 if rec:
                     self._send_emcy(rec)
-                self.tau_motor[j] = dr.motor_torque(self.state.qd_rad_s[j], self.alpha)
-                dr.quick_stop_done(self.state.qd_rad_s[j])
-            self._apply_brakes()
-            self._heartbeats(t)
-            if self.cfg.contacts:
-                p, _, v = self.arm.tool_pose_and_velocity(self.state.q_rad, self.state.qd_rad_s)
-                self.f_ext_W = contact_wrench_W(self.cfg.contacts, p, v)
-                self.arm.set_external_wrench(self.state.q_rad, self.f_ext_W)
-            self.arm.step(self.state, self.tau_motor, self.dt)
-
-    def _apply_brakes(self) -> None:
-        engaged = np.array([dr.brake_engaged for dr in self.drives])
-        self.arm.set_brakes(self.state, engaged)
+                self.refresh_drives()
 
     def _heartbeats(self, t: float) -> None:
+        """Queue every heartbeat due by ``t`` at its exact due time."""
         for nid in self._node_ids():
             period_ms = self.ft_heartbeat_ms if nid == ids.FT_NODE else self.drives[nid - 1].heartbeat_producer_ms
-            due = self.next_heartbeat_s.get(nid)
-            if period_ms <= 0 or due is None:
+            last = self.next_heartbeat_s.get(nid)
+            if period_ms <= 0 or last is None:
                 continue
-            if t >= due + period_ms * 1e-3:
-                self.next_heartbeat_s[nid] = due + period_ms * 1e-3 * math.floor((t - due) / (period_ms * 1e-3))
+            period = period_ms * 1e-3
+            while last + period <= t:
+                last += period
                 state = self.ft_nmt if nid == ids.FT_NODE else self.drives[nid - 1].nmt
-                self._queue(t, ids.cob_id(ids.Function.HEARTBEAT, nid), codec.encode_heartbeat(state))
+                self._queue(last, ids.cob_id(ids.Function.HEARTBEAT, nid), codec.encode_heartbeat(state))
+            self.next_heartbeat_s[nid] = last
 
     # --- receive ---------------------------------------------------------------------------------
 
@@ -271,6 +349,7 @@ class PlantNode:
             if not target.on_request(cid, data, t):
                 self.counters.inc("sdo_protocol_errors")
             self._flush_adapter(t)
+            self.refresh_drives()  # an SDO write may have changed a drive (controlword, limits)
         elif kind == "FT_CMD":
             cmd = codec.decode_ft_command(data, cid)
             if self.ft_nmt == ids.NmtState.OPERATIONAL:
@@ -307,7 +386,7 @@ class PlantNode:
                 dr.error_code = dr.error_register = 0
                 dr.heartbeat_consumer_ms = 0
             dr.on_nmt(new)
-        self._apply_brakes()
+        self.refresh_drives()
 
     # --- SYNC ------------------------------------------------------------------------------------
 
@@ -329,6 +408,7 @@ class PlantNode:
         for j, dr in enumerate(self.drives):
             dr.encoder_offset_inc = self.faults.encoder_offset(t, dr.p.node)
             dr.sample(q[j], t)
+            dr.torque_link_Nm = float(self.tau_motor[j])
         for j, dr in enumerate(self.drives):
             if dr.nmt == ids.NmtState.OPERATIONAL:
                 self._queue(t, 0x180 + dr.p.node, codec.encode_drive_feedback(dr.statusword, dr.position_inc))
@@ -337,30 +417,41 @@ class PlantNode:
             rec = dr.on_sync(t)
             if rec:
                 self._send_emcy(rec)
-        self._apply_brakes()
+        self.refresh_commands()
         if self.ft_dict is not None and self.cfg.ft_sensor.trigger == "sync" and self.ft_nmt == ids.NmtState.OPERATIONAL:
-            self._ft_sample(t, dt_sync)
+            # the sensor's frames come last in arbitration order: sample from the state at SYNC
+            # once the drives' frames are queued (see :meth:`after_sync`)
+            self.pending_ft = (t, dt_sync, self.state.q_rad.copy(), self.f_ext_W.copy())
         n_truth = self.cfg.truth_every_n_syncs
         if n_truth and self.sync_count % n_truth == 0:
-            self.sinks.truth(self.truth())
+            self.pending_truth = self.truth()  # published once the feedback is on the wire
 
-    def _ft_sample(self, t: float, dt: float) -> None:
-        self.wrench_S = self._sensor_wrench()
+    def after_sync(self) -> None:
+        """The SYNC work that can follow the first frame out: the F/T sample (state at SYNC)."""
+        if self.pending_ft is not None:
+            t, dt, q, f_ext = self.pending_ft
+            self.pending_ft = None
+            self._ft_sample(t, dt, q, f_ext)
+
+    def _ft_sample(self, t: float, dt: float, q: np.ndarray | None = None, f_ext: np.ndarray | None = None) -> None:
+        self.wrench_S = self._sensor_wrench(q if q is not None else self.state.q_rad,
+                                            f_ext if f_ext is not None else self.f_ext_W)
         counts, status, sample = self.ft.measure(self.wrench_S, dt)
         a, b = codec.encode_wrench(counts, status, sample)
         self._queue(t, 0x180 + ids.FT_NODE, a)
         self._queue(t, 0x280 + ids.FT_NODE, b)
 
-    def _sensor_wrench(self) -> np.ndarray:
+    def _sensor_wrench(self, q: np.ndarray, f_ext_W: np.ndarray) -> np.ndarray:
         data = self.arm.data
-        pin.forwardKinematics(self.arm.model, data, self.state.q_rad)
-        pin.updateFramePlacements(self.arm.model, data)
+        pin.forwardKinematics(self.arm.model, data, q)
+        pin.updateFramePlacement(self.arm.model, data, self.ft_frame)
+        pin.updateFramePlacement(self.arm.model, data, self.arm.tool_frame)
         X_WS = data.oMf[self.ft_frame]
         X_WT = data.oMf[self.arm.tool_frame]
         weight = np.array([0.0, 0.0, -9.81 * self.ft_payload]) if self.ft_payload else None
         com = (X_WT.act(np.asarray(self.cfg.payload_com_m, dtype=float))) if self.ft_payload else None
         # the environment pushes on the tool; the sensor reads what the tool side applies to it
-        return sensor_wrench_S(self.f_ext_W, X_WS.rotation, X_WS.translation, X_WT.translation, weight, com)
+        return sensor_wrench_S(f_ext_W, X_WS.rotation, X_WS.translation, X_WT.translation, weight, com)
 
     def _ft_command(self, cmd: int) -> bool:
         ok = self.ft.command(cmd)
@@ -381,7 +472,7 @@ class PlantNode:
         self.counters.inc("emcy_sent")
         manufacturer = struct.pack("<BI", FAULT_SOURCE.get(rec.source, 0), min(int(rec.t_s * 1e4), 0xFFFFFFFF))
         self._queue(rec.t_s, ids.cob_id(ids.Function.EMCY, rec.node), codec.encode_emergency(rec.error_code, rec.error_register, manufacturer))
-        self._apply_brakes()
+        self.refresh_drives()
         ev = {"type": "emcy", "t_s": rec.t_s, "node": rec.node, "code": rec.error_code, "register": rec.error_register,
               "source": rec.source, "sync_count": self.sync_count}
         if rec.node in ids.DRIVE_NODES[:len(self.drives)]:
@@ -408,6 +499,12 @@ class PlantNode:
 
     def next_release_s(self) -> float | None:
         return self.wire.next_release_s()
+
+    def background(self) -> None:
+        """Work without a deadline, done when nothing is waiting for the wire: ground truth."""
+        if self.pending_truth is not None and self.wire.queued == 0:
+            truth, self.pending_truth = self.pending_truth, None
+            self.sinks.truth(truth)
 
     def release(self, now_s: float) -> int:
         """Send every frame that has finished on the modelled wire by ``now_s``."""
@@ -446,8 +543,10 @@ class PlantNode:
     # --- reporting -------------------------------------------------------------------------------
 
     def truth(self) -> dict:
-        return {"t_s": self.t, "sync_count": self.sync_count, "q_rad": self.state.q_rad, "qd_rad_s": self.state.qd_rad_s,
-                "tau_applied_Nm": self.tau_motor, "f_ext_W": self.f_ext_W,
+        """The true state now (copies: it may be published later)."""
+        return {"t_s": self.t, "sync_count": self.sync_count, "q_rad": self.state.q_rad.copy(),
+                "qd_rad_s": self.state.qd_rad_s.copy(), "tau_applied_Nm": self.tau_motor.copy(),
+                "f_ext_W": self.f_ext_W.copy(),
                 "drive_state": [int(dr.state) for dr in self.drives],
                 "brake_engaged": [float(b) for b in self.state.brake_engaged]}
 

@@ -54,11 +54,13 @@ class PlantRun:
 
 class _ZenohSinks:
     def __init__(self, run: PlantRun, session) -> None:
+        from bus.zenoh_session import congestion
         t = run.topics
         self.n = run.robot.nq
-        self.truth_pub = session.declare_publisher(t.plant_truth)
-        self.load_pub = session.declare_publisher(t.bus_load)
-        self.event_pub = session.declare_publisher(t.plant_events)
+        cc = congestion(run.lockstep)
+        self.truth_pub = session.declare_publisher(t.plant_truth, congestion_control=cc)
+        self.load_pub = session.declare_publisher(t.bus_load, congestion_control=cc)
+        self.event_pub = session.declare_publisher(t.plant_events, congestion_control=cc)
         self.loads: list[tuple[int, PeriodLoad]] = []
         self.period = run.sync_period_s
 
@@ -146,18 +148,21 @@ def run(r: PlantRun, stop: threading.Event | None = None) -> int:
 
 
 def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun) -> None:
+    """Physics follows the monotonic clock; the loop sleeps until the next frame release (within
+    ``release_resolution_s``) or at most a SYNC period."""
     t0 = time.monotonic()
     tick = min(r.sync_period_s, 0.001)
+    slack = r.plant.release_resolution_s
     while not stop.is_set():
         now = time.monotonic() - t0
         if r.duration_s is not None and now >= r.duration_s:
             break
         node.advance(now)
-        node.release(now)
+        node.release(now + slack)
         wake = now + tick
         nxt = node.next_release_s()
         if nxt is not None:
-            wake = min(wake, nxt)
+            wake = min(wake, nxt - slack)
         msg = bus.recv(max(0.0, wake - (time.monotonic() - t0)))
         now = time.monotonic() - t0
         node.advance(now)
@@ -166,7 +171,10 @@ def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun) -> 
             # drain what already arrived without sleeping
             while (more := bus.recv(0.0)) is not None:
                 node.handle(more, now)
-        node.release(now)
+        node.release(now + slack)
+        node.after_sync()
+        node.release(time.monotonic() - t0 + slack)
+        node.background()
 
 
 def _lockstep_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun) -> None:
@@ -179,6 +187,8 @@ def _lockstep_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun) -> 
             node.handle(msg, (node.sync_count + 1) * r.sync_period_s)
         else:
             node.handle(msg, node.t)
+        node.after_sync()
         node.release(float("inf"))
+        node.background()
         if r.duration_s is not None and node.t >= r.duration_s:
             break

@@ -152,8 +152,10 @@ class Process:
         self.log_path = log
         self._log = open(log, "wb")
         full_env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
+        from tools.supervisor import die_with_parent
         self.proc = subprocess.Popen([sys.executable, "-m", "tools.cli", *args], cwd=REPO, stdout=self._log,
-                                     stderr=subprocess.STDOUT, env=full_env, start_new_session=True)
+                                     stderr=subprocess.STDOUT, env=full_env, start_new_session=True,
+                                     preexec_fn=die_with_parent)
 
     def output(self) -> str:
         self._log.flush()

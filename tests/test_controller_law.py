@@ -112,6 +112,22 @@ def test_redundant_position_task_is_dynamically_consistent(q):
     assert qd @ (t1 - t0) <= 1e-12
 
 
+@pytest.mark.parametrize("q", REGULAR)
+def test_precomputed_motion_law_is_eq32_term_for_term(q):
+    """The servo's per-coefficient-update form (K = J^T Lambda formed at the low rate) gives the
+    same torque as eq. 32 evaluated in full, for the 6-D and the redundant 3-D task."""
+    from controller.servo.law import MotionLaw
+    c = MQ.evaluate(q)
+    rng = np.random.default_rng(21)
+    for J, Lam, B, C, m in ((c.J6, c.Lambda6, c.B6, c.C6, 6), (c.J6[:3], c.Lambda3, c.B3, c.C3, 3)):
+        law = MotionLaw(J, Lam, c.A, B, C, c.g)
+        for kvq in (0.0, 17.0):
+            qd = rng.uniform(-1, 1, 6)
+            f = rng.uniform(-5, 5, m)
+            ref = unified_torque(J, Lam, c.A, B, C, c.g, qd, J @ qd, f, Gains(kvq=kvq), TaskMatrices.motion(m))
+            np.testing.assert_allclose(law.torque(qd, J @ qd, f, kvq, qd_products(qd)), ref, rtol=1e-12, atol=1e-10)
+
+
 def test_singular_configuration_gives_bounded_finite_torque():
     q = np.array([0.2, 0.8, -2.4, 0.3, 0.0, 0.1])  # q5 = 0: wrist singular
     c = MQ.evaluate(q)

@@ -91,17 +91,45 @@ def test_torque_path_cst_latch_saturation_and_lag():
     d.on_rpdo(0x0F, 500)
     assert d.torque_cmd_link_Nm == 0.0  # received in period k ...
     d.on_sync(0.001)  # ... applied at SYNC k+1
-    expected = 500 * 447e-6 * -62.6111  # per mille x rated (N m) x G
-    assert d.torque_cmd_link_Nm == pytest.approx(expected)
-    dt = 0.00025
-    alpha = 1 - math.exp(-dt / 0.0003)
-    taus = [d.motor_torque(0.0, alpha) for _ in range(4)]
-    assert taus[0] == pytest.approx(alpha * expected)
-    assert taus[-1] == pytest.approx(expected * (1 - math.exp(-0.001 / 0.0003)))
+    assert d.torque_cmd_link_Nm == pytest.approx(500 * 447e-6 * -62.6111)  # per mille x rated (N m) x G
     d.on_rpdo(0x0F, 30000)  # above max torque 0x6072 (2000 per mille): saturates, flagged
     d.on_sync(0.002)
     assert d.torque_cmd_link_Nm == pytest.approx(2000 * 447e-6 * -62.6111)
     assert d.statusword & 0x0800 and d.counters["saturated_commands"] == 1
+
+
+def test_power_stage_current_loop_lag_in_the_node():
+    """The node's power stage: torque rises as 1 - exp(-t/tau) after the SYNC that applies it."""
+    import can
+    from plant_emulator.config import PlantConfig
+    from plant_emulator.node import PlantNode
+    bus = can.Bus(interface="virtual", channel="lag-test", receive_own_messages=False)
+    try:
+        node = PlantNode(PlantConfig(), load_robot(), bus, BusTiming(1e6), 0.001, lockstep=True)
+        node.boot()
+        dr = node.drives[5]
+        dr.on_nmt(ids.NmtState.OPERATIONAL)
+        dr.set_mode(10)
+        for k, cw in enumerate((0x06, 0x0F), start=1):
+            dr.on_rpdo(cw, 0)
+            node.advance(k * 0.001)
+            node.on_sync(k * 0.001)
+        dr.on_rpdo(0x0F, 400)
+        node.advance(0.003)
+        node.on_sync(0.003)  # applies the command
+        target = 400 * dr.rated_torque_mNm * 1e-6 * dr.p.gear_ratio
+        assert node.tau_motor[5] == 0.0
+        node.advance(0.003 + 0.00025)
+        alpha = 1 - math.exp(-0.00025 / 0.0003)
+        assert node.tau_motor[5] == pytest.approx(alpha * target, rel=1e-12)
+        node.advance(0.004)
+        assert node.tau_motor[5] == pytest.approx(target * (1 - math.exp(-0.001 / 0.0003)), rel=1e-12)
+        dr.fault(0x1000, 1, 0.004, "injected")
+        node.refresh_drives()
+        node.advance(0.00425)
+        assert node.tau_motor[5] == 0.0  # power stage off in FAULT
+    finally:
+        bus.shutdown()
 
 
 def test_over_torque_fault_when_configured():

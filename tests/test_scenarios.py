@@ -58,15 +58,34 @@ def test_goto_final_error(run_lockstep):
     assert g["final_pos_err_mm"] < 0.5
 
 
+EVERY_CYCLE = {"params_rate_hz": 1000.0, "coefficient_delay_cycles": 1}  # a separate processor, every cycle
+SECOND_ORDER = {"servo": {"estimator": "second_order"}}
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "not reproduced here: with the paper's first-order estimator and coefficients 8-17 cycles old, the circle's "
+    "RMS is ~1.7x that with coefficients every cycle (which sits near the encoder-quantization floor, ~0.05 mm); "
+    "the stale Jacobian in the velocity estimate dominates. See docs/controller.md."))
 def test_paper_claim_coefficients_at_100hz_with_estimator(run_lockstep):
     """Sec. 3: coefficients at 100 Hz (+ the estimator) cost at most 1.2x the RMS error of
     coefficients evaluated every servo cycle."""
     slow = seg(run_lockstep(EXAMPLES / "circle.toml"), "circle")
-    every = seg(run_lockstep(EXAMPLES / "circle.toml", params_rate_hz=1000.0, coefficient_delay_cycles=0), "circle")
+    every = seg(run_lockstep(EXAMPLES / "circle.toml", **EVERY_CYCLE), "circle")
     ratio = slow["pos_err_mm"]["rms"] / every["pos_err_mm"]["rms"]
     print(f"circle RMS: 100 Hz coefficients {slow['pos_err_mm']['rms']} mm, every cycle {every['pos_err_mm']['rms']} mm, "
           f"ratio {ratio:.3f}")
     assert ratio <= 1.2
+
+
+def test_coefficient_rate_and_estimator_order(run_lockstep):
+    """What holds instead: fresh coefficients beat 100 Hz ones, and the second-order estimator
+    (dJ/dq, dg/dq from the parameter level) recovers most of the difference."""
+    first = seg(run_lockstep(EXAMPLES / "circle.toml"), "circle")["pos_err_mm"]["rms"]
+    second = seg(run_lockstep(EXAMPLES / "circle.toml", **SECOND_ORDER), "circle")["pos_err_mm"]["rms"]
+    every = seg(run_lockstep(EXAMPLES / "circle.toml", **EVERY_CYCLE), "circle")["pos_err_mm"]["rms"]
+    print(f"circle RMS: every cycle {every} mm, 100 Hz first-order estimator {first} mm ({first / every:.2f}x), "
+          f"100 Hz second-order {second} mm ({second / every:.2f}x)")
+    assert every < second < first
 
 
 def test_redundant_self_motion_decays_only_with_null_space_damping(run_lockstep):

@@ -113,3 +113,19 @@ def test_cycle_load_at_1khz_overloads_classic_1mbit():
     t_fd = sum(fd.duration_s(i, d) for i, d in frames)
     assert 1.2e-3 < t_classic < 1.6e-3  # -> classic CAN runs this cycle at 500 Hz (2 ms)
     assert t_fd < 0.8e-3  # -> CAN FD 1/5 Mbit/s fits it in 1 ms
+
+
+def test_table_driven_lengths_equal_the_bit_serial_ones():
+    """The emulator's fast path (cached headers, per-byte stuffing/CRC tables) is the same
+    arithmetic as the bit-serial reference, for classic and FD, base and extended ids."""
+    from bus.timing import FD_LENGTHS, fast_frame_bits, fd_frame_bits
+    rng = random.Random(7)
+    for _ in range(20000):
+        fd = rng.random() < 0.5
+        ext = rng.random() < 0.3
+        cid = rng.randint(0, 0x1FFFFFFF if ext else 0x7FF)
+        n = rng.choice(FD_LENGTHS) if fd else rng.randint(0, 8)
+        data = bytes(rng.choice([0, 255, rng.randint(0, 255)]) for _ in range(n))
+        brs = rng.random() < 0.7
+        ref = fd_frame_bits(cid, data, ext, brs) if fd else classic_frame_bits(cid, data, ext)
+        assert fast_frame_bits(cid, data, ext, fd, brs) == ref, (fd, ext, hex(cid), data.hex(), brs)

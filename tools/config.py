@@ -10,7 +10,7 @@ Top-level keys::
     mode = "realtime" | "lockstep"
     servo_rate_hz = 1000          # SYNC / servo rate
     params_rate_hz = 100          # parameter evaluation rate
-    coefficient_delay_cycles = 10 # lockstep: coefficients of cycle k are used from k + d
+    coefficient_delay_cycles = 8  # lockstep: coefficients of cycle k are used from k + d
 
 Tables: ``[robot]``, ``[bus]``, ``[zenoh]``, ``[plant]``, ``[params]``, ``[servo]``,
 ``[recorder]``, ``[supervisor]`` (see the dataclasses for every field and its default).
@@ -61,7 +61,9 @@ class StackConfig:
     preset: str = ""
     servo_rate_hz: float = 1000.0
     params_rate_hz: float = 100.0
-    coefficient_delay_cycles: int = 10
+    # d = 8 makes the lockstep coefficient age (d + 0..9 cycles, median 12.5 ms at 1 kHz) what the
+    # real-time stack measures on the reference 2-core machine (median 12.9 ms, docs/benchmarks.md)
+    coefficient_delay_cycles: int = 8
     robot: RobotConfig = field(default_factory=RobotConfig)
     bus: BusConfig = field(default_factory=lambda: BusConfig(fd=True))
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)

@@ -151,6 +151,27 @@ def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_
     return out
 
 
+def trace_arrays(collector, robot: RobotDescription) -> dict[str, np.ndarray]:
+    """Per-cycle arrays of a run (``DIR/trace.npz``): desired vs true pose, torques, segment."""
+    cols = collector.task_columns()
+    idx = collector.truth_by_sync()
+    if not cols:
+        return {}
+    kin = TruthKinematics(robot)
+    keep = [r for r in range(cols["cycle"].size) if int(cols["cycle"][r]) in idx]
+    p_true = np.zeros((len(keep), 3))
+    ori = np.zeros(len(keep))
+    q_true = np.zeros((len(keep), robot.nq))
+    for i, r in enumerate(keep):
+        q = collector.truth_q[idx[int(cols["cycle"][r])]]
+        p, R, _ = kin.pose_and_jacobian(q)
+        p_true[i], q_true[i] = p, q
+        ori[i] = np.linalg.norm(log_so3(R @ exp_so3(cols["r_des"][r]).T))
+    out = {k: v[keep] for k, v in cols.items()}
+    out.update(p_true_m=p_true, q_true_rad=q_true, ori_err_true_rad=ori)
+    return out
+
+
 def build_report(*, scenario: Scenario, mode: str, servo_rate_hz: float, params_rate_hz: float, delay: int,
                  collector, servo_result: dict | None, plant_status: dict | None, params_result: dict | None,
                  robot: RobotDescription) -> dict:

@@ -78,10 +78,19 @@ def apply(opts: RtOptions, process: str) -> RtReport:
     return rep
 
 
-def options_for(supervisor_table: dict, process: str) -> RtOptions:
-    table = supervisor_table.get("rt", {}).get(process, {})
+# Real-time defaults: the two loops with deadlines run SCHED_FIFO (the servo, the bus's master
+# clock, above the emulator); everything else keeps normal scheduling. Measured on this 2-core VM
+# (docs/benchmarks.md): SYNC -> last feedback frame p99 2.2 ms -> 0.82 ms with FIFO.
+REALTIME_DEFAULTS: dict[str, dict] = {"servo": {"sched_fifo_priority": 60},
+                                     "plant": {"sched_fifo_priority": 50}}
+
+
+def options_for(supervisor_table: dict, process: str, realtime: bool = True) -> RtOptions:
+    defaults = REALTIME_DEFAULTS.get(process, {}) if realtime else {}
+    table = {**defaults, **supervisor_table.get("rt", {}).get(process, {})}
     return from_mapping(RtOptions, table, f"supervisor.rt.{process}")
 
 
 def apply_from_config(cfg, process: str) -> RtReport:
-    return apply(options_for(cfg.supervisor, process), process)
+    """Apply ``[supervisor.rt.<process>]`` over the defaults (FIFO only matters in real time)."""
+    return apply(options_for(cfg.supervisor, process, cfg.mode == "realtime"), process)

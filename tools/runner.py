@@ -20,6 +20,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from bus.settings import merge
 from bus.topics import ZenohConfig
 from bus.zenoh_session import open_session
@@ -28,7 +30,7 @@ from robots.description import with_payload
 from tools.collector import Collector
 from bus.settings import from_mapping
 from tools.config import StackConfig, merged_data
-from tools.report import build_report
+from tools.report import build_report, trace_arrays
 from tools.supervisor import ProcessSpec, Stack
 
 
@@ -40,6 +42,8 @@ def free_port() -> int:
 
 @dataclass(frozen=True)
 class RunRequest:
+    """One scenario run (``wrap``: a command prefix per process, e.g. a profiler)."""
+
     scenario_path: Path
     config_file: Path | None
     overrides: dict[str, Any]
@@ -101,6 +105,9 @@ def run_scenario(req: RunRequest) -> tuple[dict, int]:
                           params_rate_hz=stack.params_rate_hz, delay=stack.coefficient_delay_cycles,
                           collector=collector, servo_result=servo_result, plant_status=_read_json(out / "plant-status.json"),
                           params_result=_read_json(out / "params-result.json"), robot=plant_robot)
+    trace = trace_arrays(collector, plant_robot)
+    if trace:
+        np.savez_compressed(out / "trace.npz", **trace)
     report["wallclock"]["run_s"] = round(time.monotonic() - t_start, 3)
     report["wallclock"]["exit_codes"] = codes
     if collector.rejected:

@@ -33,6 +33,15 @@ from bus.errors import InitError, TimeoutError_
 from bus.topics import Topics
 
 _PRINT_LOCK = threading.Lock()
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """preexec_fn: the child gets SIGINT when its parent dies, so no stack process outlives its
+    supervisor (or test). The servo then still brings the drives to a controlled stop."""
+    import ctypes
+    import ctypes.util
+    ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").prctl(_PR_SET_PDEATHSIG, signal.SIGINT)
 
 
 @dataclass(frozen=True)
@@ -99,7 +108,7 @@ class Stack:
         try:
             proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
                                     cwd=Path(__file__).resolve().parents[1], start_new_session=True, text=True,
-                                    bufsize=1)
+                                    bufsize=1, preexec_fn=die_with_parent)
         except OSError as exc:
             raise InitError(f"cannot start {spec.name}: {exc}") from exc
         child = Child(spec, proc, log, time.monotonic())

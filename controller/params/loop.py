@@ -5,8 +5,11 @@ at the latest q with the controller's own model (which may be deliberately wrong
 scale); publishes one coefficient message per evaluation, stamped with the cycle and time of the
 q it was evaluated at (so the servo knows their age), a sequence number and the evaluation time.
 
-* Real time: evaluations on absolute deadlines at ``params_rate_hz``, each at the newest joint
-  state received; a deadline with no new joint state is skipped (nothing new to evaluate).
+* Real time: event-driven - each joint state is evaluated as soon as it arrives (the servo
+  publishes them at the parameter rate), at most ``params_rate_hz`` times a second; if several
+  are waiting, only the newest is evaluated (older ones are counted as skipped). So the age of
+  the coefficients the servo uses is transport + evaluation + the wait for the next update, not
+  an extra unsynchronised timer period.
 * Lockstep: exactly one evaluation per joint state that asks for one (``evaluate = 1``), in order,
   so the servo can wait for the coefficients of cycle ``k - d`` deterministically.
 
@@ -54,8 +57,7 @@ def controller_model(robot: RobotDescription, cfg: ParamsConfig) -> RobotDescrip
 
 
 def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
-    from bus.zenoh_session import open_session
-    import zenoh
+    from bus.zenoh_session import congestion, open_session
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -76,12 +78,12 @@ def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
             print(f"params: rejected joint state: {exc}", file=sys.stderr, flush=True)
             return
         latest["js"] = d
-        if r.lockstep and d["evaluate"]:
+        if d["evaluate"]:
             inbox.put(d)
 
-    block = zenoh.CongestionControl.BLOCK
-    pub = session.declare_publisher(r.topics.coefficients, congestion_control=block)
-    timing_pub = session.declare_publisher(r.topics.timing("params"), congestion_control=block)
+    cc = congestion(r.lockstep)
+    pub = session.declare_publisher(r.topics.coefficients, congestion_control=cc)
+    timing_pub = session.declare_publisher(r.topics.timing("params"), congestion_control=cc)
     sub = session.declare_subscriber(r.topics.joint_state, on_joint_state)
     token = session.liveliness().declare_token(r.topics.alive("params"))
     print(f"params ready: {'lockstep' if r.lockstep else f'realtime {r.rate_hz:g} Hz'}, model {model.name} "
@@ -125,24 +127,26 @@ def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
                 now = time.monotonic()
                 evaluate(js, now, now, 0.0)
         else:
-            T = 1.0 / r.rate_hz
-            k = 0
-            last_cycle = None
+            min_interval = 1.0 / r.rate_hz
+            last_eval = -math.inf
             last_woke = math.nan
             while not stop.is_set():
-                t_sched = t0 + k * T
+                try:
+                    js = inbox.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                while True:  # only the newest waiting joint state is worth evaluating
+                    try:
+                        js = inbox.get_nowait()
+                        stats["skipped"] += 1
+                    except queue.Empty:
+                        break
                 now = time.monotonic()
-                if now < t_sched:
-                    time.sleep(t_sched - now)
-                woke = time.monotonic()
-                js = latest.get("js")
-                if js is not None and js["cycle"] != last_cycle:
-                    last_cycle = js["cycle"]
-                    evaluate(js, t_sched, woke, woke - last_woke if not math.isnan(last_woke) else T)
-                    last_woke = woke
-                else:
-                    stats["skipped"] += 1
-                k = max(k + 1, int((time.monotonic() - t0) / T) + 1)
+                if now - last_eval < 0.5 * min_interval:
+                    stats["skipped"] += 1  # the servo publishes faster than params_rate_hz
+                    continue
+                evaluate(js, now, now, now - last_woke if not math.isnan(last_woke) else min_interval)
+                last_eval = last_woke = now
     finally:
         flush()
         summary = {**stats, "rejected": rejected}

@@ -70,6 +70,8 @@ class Coefficients:
     A_inv: np.ndarray
     sigma_min6: float  # smallest eigenvalue of Lambda6^-1 relative to the largest
     singular_dims6: int  # directions with w(s) < 1
+    dJ: np.ndarray | None = None  # dJ[i] = dJ6/dq_i (n x 6 x n), for the second-order estimator
+    dg: np.ndarray | None = None  # dg/dq (n x n): g(q) = g(q_k) + dg (q - q_k) between evaluations
 
     @property
     def J3(self) -> np.ndarray:
@@ -170,14 +172,24 @@ class ModelQuantities:
         h_pair = np.column_stack([Jds[i][:, j] + Jds[j][:, i] for i, j in self.pairs])
         return b_unit, h_unit, b_pair, h_pair
 
+    def jacobian_derivatives(self, q: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+        """dJ6/dq_i by central differences (truncation error ~eps^2 ~ 1e-12)."""
+        out = np.empty((self.n, 6, self.n))
+        for i in range(self.n):
+            e = self._eye[i] * eps
+            out[i] = (self.kinematics(q + e)[2] - self.kinematics(q - e)[2]) / (2 * eps)
+        return out
+
     def evaluate(self, q: np.ndarray) -> Coefficients:
         q = np.asarray(q, dtype=float)
+        dJ = self.jacobian_derivatives(q)
         b_unit, h_unit, b_pair, h_pair = self.unit_products(q)
         p, R, J6 = self.kinematics(q)
         A = self.mass_matrix(q)
         A_inv = np.linalg.inv(A)
         A_inv = 0.5 * (A_inv + A_inv.T)
         g = pin.computeGeneralizedGravity(self.model, self.data, q).copy()
+        dg = pin.computeGeneralizedGravityDerivatives(self.model, self.data, q).copy()
         L6, P6, smin6, sdims6 = inverse_with_singularities(J6 @ A_inv @ J6.T, self.policy, (slice(0, 3), slice(3, 6)))
         J3 = J6[:3]
         L3, P3, _, _ = inverse_with_singularities(J3 @ A_inv @ J3.T, self.policy, (slice(0, 3),))
@@ -189,7 +201,7 @@ class ModelQuantities:
         B3 = b_pair - JtL3 @ h_pair[:3]
         return Coefficients(q=q.copy(), p_WE=p, R_WE=R, J6=J6, Lambda6=L6, P6=P6, B6=B6, C6=C6, Lambda3=L3, P3=P3,
                             B3=B3, C3=C3, Bj=b_pair, Cj=b_unit, g=g, A=A, A_inv=A_inv, sigma_min6=smin6,
-                            singular_dims6=sdims6)
+                            singular_dims6=sdims6, dJ=dJ, dg=dg)
 
 
 def to_message(c: Coefficients, seq: int, cycle: int, t_eval_s: float, eval_time_s: float) -> dict:
@@ -197,11 +209,14 @@ def to_message(c: Coefficients, seq: int, cycle: int, t_eval_s: float, eval_time
     return {"seq": seq, "cycle": cycle, "t_eval_s": t_eval_s, "eval_time_s": eval_time_s, "q_rad": c.q,
             "p_WE_m": c.p_WE, "R_WE": c.R_WE, "J6": c.J6, "Lambda6": c.Lambda6, "P6": c.P6, "B6": c.B6, "C6": c.C6,
             "Lambda3": c.Lambda3, "P3": c.P3, "B3": c.B3, "C3": c.C3, "Bj": c.Bj, "Cj": c.Cj, "g_Nm": c.g, "A": c.A, "A_inv": c.A_inv,
-            "sigma_min6": c.sigma_min6, "singular_dims6": c.singular_dims6}
+            "sigma_min6": c.sigma_min6, "singular_dims6": c.singular_dims6,
+            "dJ": c.dJ if c.dJ is not None else np.zeros((c.q.size, 6, c.q.size)),
+            "dg": c.dg if c.dg is not None else np.zeros((c.q.size, c.q.size))}
 
 
 def from_message(d: dict) -> Coefficients:
     return Coefficients(q=d["q_rad"], p_WE=d["p_WE_m"], R_WE=d["R_WE"], J6=d["J6"], Lambda6=d["Lambda6"], P6=d["P6"],
                         B6=d["B6"], C6=d["C6"], Lambda3=d["Lambda3"], P3=d["P3"], B3=d["B3"], C3=d["C3"], Bj=d["Bj"],
                         Cj=d["Cj"], g=d["g_Nm"],
-                        A=d["A"], A_inv=d["A_inv"], sigma_min6=d["sigma_min6"], singular_dims6=int(d["singular_dims6"]))
+                        A=d["A"], A_inv=d["A_inv"], sigma_min6=d["sigma_min6"], singular_dims6=int(d["singular_dims6"]),
+                        dJ=d["dJ"], dg=d["dg"])

@@ -2,16 +2,28 @@
 
 Joint state: the drives report motor encoder increments at each SYNC. ``q = inc / k`` with
 ``k = G cpr / 2 pi`` (signed, from the drive's SDO configuration). The velocity comes from a
-second-order tracking observer per joint (a "type 2" loop: no lag at constant velocity)::
+second-order tracking observer per joint, driven by the model's acceleration::
 
-    x_pred = x + dt v ;  e = q_meas - x_pred ;  x = x_pred + alpha e ;  v = v + (beta / dt) e
+    a = A^-1 (tau_applied - b(q, qd) - g - tau_friction(qd))       (from the coefficients)
+    x_pred = x + dt v + dt^2 a / 2 ;  v_pred = v + dt a
+    e = q_meas - x_pred ;  x = x_pred + alpha e ;  v = v_pred + (beta / dt) e
 
 with ``alpha = 2 zeta w dt``, ``beta = (w dt)^2``, zeta = 1 and ``w = 2 pi velocity_filter_hz``.
+Without the acceleration input this is a "type 2" loop, lag-free at constant velocity but lagging
+by about ``2 zeta a / w`` under an acceleration ``a`` (which the velocity gain would turn into a
+tracking error); with it, only the model's error is left to the loop. ``tau_applied`` is the
+torque acting over the last period: in cyclic synchronous torque mode the command of cycle k-2.
 A frame that did not arrive leaves the observer predicting (``q = x_pred``), and is counted.
 
 Operational position estimator (sec. 3 of the paper): between coefficient updates evaluated at
 ``q_k``, ``p = p(q_k) + J_v(q_k) (q - q_k)`` and ``R = exp(J_w(q_k) (q - q_k)) R(q_k)``, and
 ``xdot = J(q_k) qd``; so the servo needs no geometric model of its own.
+
+``second_order`` (an option beyond the paper) also uses ``dJ/dq`` from the parameter level:
+``J(q) = J_k + sum_i dJ_i dq_i`` and ``x = x_k + J_k dq + 1/2 (sum_i dJ_i dq_i) dq``. The
+first-order velocity ``J(q_k) qd`` is wrong to first order in ``dq``; at high speed, with
+coefficients 10-20 cycles old, the velocity gain turns that into a tracking error (see
+docs/controller.md for the measured figures).
 """
 
 from __future__ import annotations
@@ -26,40 +38,57 @@ from controller.servo.law import exp_so3
 
 class JointObserver:
     def __init__(self, n: int, dt: float, bandwidth_hz: float) -> None:
-        w = 2 * math.pi * bandwidth_hz
-        self.alpha = min(0.95, 2.0 * w * dt)
-        self.beta = (w * dt) ** 2
+        self.w = 2 * math.pi * bandwidth_hz
         self.dt = dt
         self.x = np.zeros(n)
         self.v = np.zeros(n)
         self.initialised = False
 
-    def update(self, q_meas: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """One sample; ``valid[j]`` False means joint j's frame is missing (predict only)."""
+    def update(self, q_meas: np.ndarray, valid: np.ndarray, accel: np.ndarray | None = None,
+               dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """One sample; ``valid[j]`` False means joint j's frame is missing (predict only);
+        ``accel`` the model's joint acceleration over the last period, if known; ``dt`` the time
+        since the last sample (real time: a skipped deadline makes it longer than the period)."""
         if not self.initialised:
             self.x[:] = q_meas
             self.initialised = bool(valid.all())
             return self.x.copy(), self.v.copy()
-        x_pred = self.x + self.dt * self.v
+        dt = self.dt if dt is None else dt
+        wdt = self.w * dt
+        alpha, beta = min(0.95, 2.0 * wdt), min(0.9, wdt * wdt)
+        a = accel if accel is not None else 0.0
+        x_pred = self.x + dt * self.v + 0.5 * dt * dt * a
+        v_pred = self.v + dt * a
         e = np.where(valid, q_meas - x_pred, 0.0)
-        self.x = x_pred + self.alpha * e
-        self.v = self.v + (self.beta / self.dt) * e
+        self.x = x_pred + alpha * e
+        self.v = v_pred + (beta / dt) * e
         q = np.where(valid, q_meas, x_pred)
         return q, self.v.copy()
 
 
 class OperationalEstimator:
-    def __init__(self) -> None:
+    def __init__(self, second_order: bool = False) -> None:
         self.c: Coefficients | None = None
+        self.second_order = second_order
+        self.J: np.ndarray | None = None  # the Jacobian at the last q given to pose()
 
     def set(self, c: Coefficients) -> None:
         self.c = c
+        self.J = c.J6
 
     def pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c = self.c
         dq = q - c.q
-        return c.p_WE + c.J6[:3] @ dq, exp_so3(c.J6[3:] @ dq) @ c.R_WE
+        if self.second_order and c.dJ is not None:
+            dJ = np.tensordot(dq, c.dJ, axes=(0, 0))  # sum_i dJ_i dq_i
+            self.J = c.J6 + dJ
+            dx = c.J6 @ dq + 0.5 * dJ @ dq
+        else:
+            self.J = c.J6
+            dx = c.J6 @ dq
+        return c.p_WE + dx[:3], exp_so3(dx[3:]) @ c.R_WE
 
     def twist(self, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        xd = self.c.J6 @ qd
+        """End-effector velocity with the Jacobian of the last :meth:`pose` call."""
+        xd = self.J @ qd
         return xd[:3], xd[3:]

@@ -103,12 +103,15 @@ def orientation_error(R: np.ndarray, R_d: np.ndarray) -> np.ndarray:
 
 
 def motion_command(p: np.ndarray, R: np.ndarray, v: np.ndarray, w: np.ndarray, ref: Reference, gains: Gains,
-                   m: int) -> np.ndarray:
-    """F_m* of eq. 33 (without its kvq term), for a 6-D (m=6) or position-only (m=3) task."""
+                   m: int, e_ori: np.ndarray | None = None) -> np.ndarray:
+    """F_m* of eq. 33 (without its kvq term), for a 6-D (m=6) or position-only (m=3) task;
+    ``e_ori`` = ``orientation_error(R, ref.R)`` when the caller already has it."""
     f_pos = ref.a_m_s2 - gains.kp_pos * (p - ref.p_m) - gains.kv_pos * (v - ref.v_m_s)
     if m == 3:
         return f_pos
-    f_ori = ref.dw_rad_s2 - gains.kp_ori * orientation_error(R, ref.R) - gains.kv_ori * (w - ref.w_rad_s)
+    if e_ori is None:
+        e_ori = orientation_error(R, ref.R)
+    f_ori = ref.dw_rad_s2 - gains.kp_ori * e_ori - gains.kv_ori * (w - ref.w_rad_s)
     return np.concatenate([f_pos, f_ori])
 
 
@@ -118,10 +121,11 @@ class TaskMatrices:
 
     omega: np.ndarray
     omega_tilde: np.ndarray
+    motion_only: bool = False  # Omega = I: the force terms vanish and the products are skipped
 
     @staticmethod
     def motion(m: int) -> "TaskMatrices":
-        return TaskMatrices(np.eye(m), np.zeros((m, m)))
+        return TaskMatrices(np.eye(m), np.zeros((m, m)), True)
 
     @staticmethod
     def from_selection(S_f: np.ndarray, sigma_f: np.ndarray, S_r: np.ndarray, sigma_r: np.ndarray) -> "TaskMatrices":
@@ -139,13 +143,17 @@ class TaskMatrices:
 def unified_torque(J: np.ndarray, Lam: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray, g: np.ndarray,
                    qd: np.ndarray, xdot: np.ndarray, f_m: np.ndarray, gains: Gains, tm: TaskMatrices,
                    f_a: np.ndarray | None = None, posture: np.ndarray | None = None,
-                   A_inv: np.ndarray | None = None) -> np.ndarray:
-    """eq. 32 (eq. 20 when J is square). ``posture`` is a joint-space acceleration for N^T A (.)."""
-    qq, q2 = qd_products(qd)
+                   A_inv: np.ndarray | None = None, products: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """eq. 32 (eq. 20 when J is square). ``posture`` is a joint-space acceleration for N^T A (.);
+    ``products`` = ``qd_products(qd)`` when the caller already has them."""
+    qq, q2 = products if products is not None else qd_products(qd)
     b_tilde = B @ qq + C @ q2
-    inner = tm.omega @ f_m - gains.kvf * (tm.omega_tilde @ xdot) + gains.kvq * xdot
+    if tm.motion_only:
+        inner = f_m + gains.kvq * xdot
+    else:
+        inner = tm.omega @ f_m - gains.kvf * (tm.omega_tilde @ xdot) + gains.kvq * xdot
     F = Lam @ inner
-    if f_a is not None:
+    if f_a is not None and not tm.motion_only:
         F = F + tm.omega_tilde @ f_a
     tau = J.T @ F - gains.kvq * (A @ qd) + b_tilde + g
     if posture is not None and A_inv is not None:
@@ -153,6 +161,27 @@ def unified_torque(J: np.ndarray, Lam: np.ndarray, A: np.ndarray, B: np.ndarray,
         N_T = np.eye(qd.size) - J.T @ Jbar.T
         tau = tau + N_T @ (A @ posture)
     return tau
+
+
+class MotionLaw:
+    """eq. 32 with Omega = I, with everything that depends only on q formed once per coefficient
+    update (the paper's point: such terms are paced by configuration changes, not by the servo):
+    ``K = J^T Lambda``. Per cycle it is then
+
+        Gamma = K (F_m* + kvq xdot) - kvq A qd + B~[qd qd] + C~[qd^2] + g
+
+    which is :func:`unified_torque` with ``Omega = I`` and no posture term, term for term (see
+    tests/test_controller_law.py); the general function remains the reference for Omega != I."""
+
+    def __init__(self, J: np.ndarray, Lam: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray, g: np.ndarray) -> None:
+        self.J = J
+        self.K = J.T @ Lam
+        self.A, self.B, self.C, self.g = A, B, C, g
+
+    def torque(self, qd: np.ndarray, xdot: np.ndarray, f_m: np.ndarray, kvq: float,
+               products: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        qq, q2 = products
+        return self.K @ (f_m + kvq * xdot) - kvq * (self.A @ qd) + self.B @ qq + self.C @ q2 + self.g
 
 
 def joint_computed_torque(A: np.ndarray, Bj: np.ndarray, Cj: np.ndarray, g: np.ndarray, q: np.ndarray, qd: np.ndarray,

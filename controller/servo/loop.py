@@ -48,11 +48,13 @@ from bus import codec, ids, messages
 from bus.errors import DecodeError, InitError, OpspaceError
 from bus.factory import BusConfig, open_bus
 from bus.topics import Topics, ZenohConfig
+from bus.zenoh_session import congestion
 from controller.config import ServoConfig
-from controller.params.quantities import Coefficients, ModelQuantities, from_message
+from controller.params.quantities import Coefficients, ModelQuantities, from_message, qd_products
 from controller.servo.estimator import JointObserver, OperationalEstimator
 from controller.servo.law import (
-    FrictionModel, Gains, Reference, TaskMatrices, joint_computed_torque, joint_pd_gravity, log_so3, motion_command,
+    FrictionModel, Gains, MotionLaw, Reference, TaskMatrices, joint_computed_torque, joint_pd_gravity, log_so3,
+    motion_command,
     orientation_error, saturate, unified_torque,
 )
 from controller.servo.master import NEXT_CONTROLWORD, Cia402Master, Feedback, drive_state
@@ -89,7 +91,11 @@ class ServoRun:
 
 
 class CoefficientInbox:
-    """Coefficients arriving from zenoh (another thread), validated, waiting for the loop."""
+    """Coefficients arriving from zenoh (another thread), waiting for the loop.
+
+    The zenoh callback only stores the raw payload (decoding ~5 kB of float64 holds the GIL for
+    a noticeable time); the loop validates and decodes it in :meth:`process`, which the real-time
+    loop calls after the cycle's commands are sent, in the slack before the next deadline."""
 
     def __init__(self, n: int) -> None:
         self.n = n
@@ -97,30 +103,44 @@ class CoefficientInbox:
         self.by_cycle: dict[int, Coefficients] = {}
         self.rejected: dict[str, int] = {}
         self.received = 0
+        self._raw: list[bytes] = []
         self._cv = threading.Condition()
 
     def on_sample(self, sample) -> None:
-        try:
-            d = messages.COEFFICIENTS.decode(sample.payload.to_bytes(), expect_n=self.n)
-        except DecodeError as exc:
-            with self._cv:
-                self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
-            print(f"servo: rejected coefficients: {exc}", file=sys.stderr, flush=True)
-            return
-        c = from_message(d)
         with self._cv:
-            self.received += 1
-            self.latest = (d["t_eval_s"], c)
-            self.by_cycle[int(d["cycle"])] = c
+            self._raw.append(sample.payload.to_bytes())
             self._cv.notify_all()
 
-    def wait_for(self, cycle: int, timeout: float) -> Coefficients | None:
+    def process(self) -> None:
         with self._cv:
-            self._cv.wait_for(lambda: cycle in self.by_cycle, timeout)
-            c = self.by_cycle.get(cycle)
-            for old in [k for k in self.by_cycle if k < cycle]:
-                del self.by_cycle[old]
-            return c
+            raw, self._raw = self._raw, []
+        for payload in raw:
+            try:
+                d = messages.COEFFICIENTS.decode(payload, expect_n=self.n)
+            except DecodeError as exc:
+                self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
+                print(f"servo: rejected coefficients: {exc}", file=sys.stderr, flush=True)
+                continue
+            self.received += 1
+            self.latest = (d["t_eval_s"], from_message(d))
+            self.by_cycle[int(d["cycle"])] = self.latest[1]
+
+    def wait_for(self, cycle: int, timeout: float) -> Coefficients | None:
+        deadline = time.monotonic() + timeout
+        while True:
+            self.process()
+            if cycle in self.by_cycle:
+                break
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            with self._cv:
+                if not self._raw:
+                    self._cv.wait(min(left, 0.5))
+        c = self.by_cycle.get(cycle)
+        for old in [k for k in self.by_cycle if k < cycle]:
+            del self.by_cycle[old]
+        return c
 
 
 class Ring:
@@ -152,7 +172,7 @@ class ServoLoop:
         self.master = Cia402Master(bus, run.bus.fd, self.n)
         self.coeffs = CoefficientInbox(self.n)
         self.observer = JointObserver(self.n, run.period_s, self.cfg.velocity_filter_hz)
-        self.op = OperationalEstimator()
+        self.op = OperationalEstimator(second_order=self.cfg.estimator == "second_order")
         self.fb = Feedback(self.n)
         self.mode = Mode.WAIT_COEFFS
         self.k = 0
@@ -168,11 +188,13 @@ class ServoLoop:
         self.hold_ref: Reference | None = None
         self.final_ref: Reference | None = None
         self.tau = np.zeros(self.n)
+        self.tau_history = (np.zeros(self.n), np.zeros(self.n))  # commands of cycles k-2, k-1
         self.cw = np.full(self.n, 0x06)
         self.settle = 0
         self.stop_cycles = 0
         self.feedback_missing = np.zeros(self.n, dtype=int)
-        self.counters = {"cycles": 0, "deadline_misses": 0, "feedback_incomplete": 0, "torque_saturated": 0,
+        self.counters = {"cycles": 0, "deadline_misses": 0, "feedback_incomplete": 0, "late_feedback_frames": 0,
+                         "torque_saturated": 0,
                          "stale_feedback_torque": 0, "safe_hold_cycles": 0, "coefficients_used": 0,
                          "skipped_cycles": 0}
         self.current_coeffs: Coefficients | None = None
@@ -191,7 +213,16 @@ class ServoLoop:
         self.last_woke = math.nan
         self._pubs: dict = {}
         self._subs: list = []
-        self._kick: tuple[int, np.ndarray] | None = None
+        self._motion = {3: TaskMatrices.motion(3), 6: TaskMatrices.motion(6)}
+        self._flush_pending: set[str] = set()
+        self.next_accel: np.ndarray | None = None
+        self._pending_record: tuple | None = None
+        self.last_sync = math.nan
+        self.dt = run.period_s
+        self.wrench_frames: tuple = (None, None)
+        self.products = (np.zeros(self.n * (self.n - 1) // 2), np.zeros(self.n))
+        self.pose = None
+        self.ori_err: np.ndarray | None = None
 
     # --- setup ---------------------------------------------------------------------------------
 
@@ -207,13 +238,14 @@ class ServoLoop:
                              cfg.workspace_radius_m, cfg.workspace_min_z_m, shoulder, r.q_min_rad, r.q_max_rad)
         if self.session is not None:
             t = self.run.topics
-            import zenoh
-            block = zenoh.CongestionControl.BLOCK
+            # lockstep: never lose a record (reports are complete and reproducible); real time:
+            # never wait for telemetry - a congested link drops records, the loop keeps its deadline
+            cc = congestion(self.run.lockstep)
             self._pubs = {
-                "joint_state": self.session.declare_publisher(t.joint_state, congestion_control=block),
-                "task_state": self.session.declare_publisher(t.task_state, congestion_control=block),
-                "timing": self.session.declare_publisher(t.timing("servo"), congestion_control=block),
-                "events": self.session.declare_publisher(t.servo_events, congestion_control=block),
+                "joint_state": self.session.declare_publisher(t.joint_state, congestion_control=cc),
+                "task_state": self.session.declare_publisher(t.task_state, congestion_control=cc),
+                "timing": self.session.declare_publisher(t.timing("servo"), congestion_control=cc),
+                "events": self.session.declare_publisher(t.servo_events, congestion_control=cc),
                 "task_reply": self.session.declare_publisher(t.task_reply),
             }
             self._subs = [self.session.declare_subscriber(t.coefficients, self.coeffs.on_sample),
@@ -249,39 +281,43 @@ class ServoLoop:
         self.k += 1
         k = self.k
         master.drain(fb)  # late frames of the last cycle: EMCY and heartbeats count, stale TPDOs are dropped
+        heard = fb.got_position.copy()  # a late TPDO still says the drive is alive
+        self.counters["late_feedback_frames"] += int(heard.sum())
         emcys = list(fb.emcy)
         t_sync = master.send_sync()
+        self._overlapped()  # the last cycle's records and background work, while the drives answer
         deadline = None if run.lockstep else t_sched + cfg.feedback_timeout_fraction * run.period_s
-        complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s)
+        complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
         t_fb = fb.last_frame_s
         emcys += fb.emcy
         if run.lockstep and not complete:
             self._fault("lockstep: feedback did not arrive within the stall timeout")
         if not complete:
             self.counters["feedback_incomplete"] += 1
-        self.feedback_missing = np.where(fb.got_position, 0, self.feedback_missing + 1)
+        # loss is silence: a drive that answered, even late, resets its count
+        self.feedback_missing = np.where(fb.got_position | heard, 0, self.feedback_missing + 1)
         if self.feedback_missing.max() >= cfg.feedback_loss_fault_cycles and self.mode not in (Mode.FAULT, Mode.DONE):
             self._fault(f"feedback lost from drive {int(np.argmax(self.feedback_missing)) + 1} for "
                         f"{int(self.feedback_missing.max())} cycles")
         q_meas = fb.position_inc / self.inc_per_rad
-        self.q, qd_obs = self.observer.update(q_meas, fb.got_position)
+        # time since the last sample: the period in lockstep; in real time what really elapsed
+        self.dt = run.period_s if run.lockstep or math.isnan(self.last_sync) else t_sync - self.last_sync
+        self.last_sync = t_sync
+        self.q, qd_obs = self.observer.update(q_meas, fb.got_position, self.next_accel, self.dt)
         self.qd = fb.velocity_inc_s / self.inc_per_rad if (cfg.use_drive_velocity and fb.got_velocity.all()) else qd_obs
-        if fb.wrench_a is not None and fb.wrench_b is not None:
-            fx, tx, fy, ty = fb.wrench_a
-            fz, tz, _, _ = fb.wrench_b
-            kf, kt = 1.0 / codec.FT_COUNTS_PER_N, 1.0 / codec.FT_COUNTS_PER_NM
-            self.wrench_S = np.array([fx * kf, fy * kf, fz * kf, tx * kt, ty * kt, tz * kt])
+        self.products = qd_products(self.qd)
+        self.pose = None  # estimated pose of this cycle, computed once when first needed
+        self.ori_err = None
+        self.wrench_frames = (fb.wrench_a, fb.wrench_b)
         for node, code, register, _ in emcys:
             if node <= self.n and code != 0 and self.mode not in (Mode.FAULT, Mode.DONE):
                 self._fault(f"EMCY from drive {node}: error code 0x{code:04X}, register 0x{register:02X}")
         states = [drive_state(int(sw)) for sw in fb.statusword]
         if "FAULT" in states and self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS):
             self._fault(f"drive {states.index('FAULT') + 1} reports FAULT")
-        # coefficients
-        if k % run.params_every == 0 and "joint_state" in self._pubs:
-            self._pubs["joint_state"].put(messages.JOINT_STATE.encode(
-                {"seq": k // run.params_every, "cycle": k, "t_s": t_sync if not run.lockstep else k * run.period_s,
-                 "q_rad": self.q, "qd_rad_s": self.qd, "tau_cmd_Nm": self.tau, "evaluate": 1.0}, self.n))
+        # coefficients (lockstep: the parameter level must see this cycle's q before we wait)
+        if k % run.params_every == 0 and run.lockstep:
+            self._publish_joint_state(t_sync)
         self._select_coefficients(t_sync)
         self._handle_tasks()
         self._update(states)
@@ -289,16 +325,58 @@ class ServoLoop:
         t_cmd = time.monotonic()
         torque_permille = np.where(self.nm_per_permille != 0, self.tau / self.nm_per_permille, 0.0)
         master.send_commands(self.cw, torque_permille)
+        t_sent = time.monotonic()
+        if k % run.params_every == 0 and not run.lockstep:
+            self._publish_joint_state(t_sync)
+        applies = self.tau if self.mode in (Mode.ENABLING, Mode.SETTLING, Mode.RUNNING, Mode.SAFE_HOLD, Mode.STOPPING) \
+            and self.cw[0] == 0x0F else np.zeros(self.n)
+        self.tau_history = (self.tau_history[1], applies.copy())
         if k % max(1, round(cfg.heartbeat_period_ms * 1e-3 / run.period_s)) == 0:
             master.send_heartbeat()
         if not complete and self.mode in (Mode.RUNNING, Mode.SETTLING, Mode.SAFE_HOLD, Mode.ENABLING):
             self.counters["stale_feedback_torque"] += 1
         self.counters["cycles"] += 1
-        t_end = time.monotonic()
-        missed = (not run.lockstep) and t_end > t_sched + run.period_s
+        # a miss: the commands were not on their way before the next SYNC
+        missed = (not run.lockstep) and t_sent > t_sched + run.period_s
         self.counters["deadline_misses"] += int(missed)
-        self._record(t_sched, woke, t_sync, t_fb, t_cmd, t_end, missed)
+        self._pending_record = (k, t_sched, woke, t_sync, t_fb, t_cmd, t_sent, missed, self.coefficient_age_s())
         return self.mode
+
+    def _publish_joint_state(self, t_sync: float) -> None:
+        if "joint_state" in self._pubs:
+            k, run = self.k, self.run
+            self._pubs["joint_state"].put(messages.JOINT_STATE.encode(
+                {"seq": k // run.params_every, "cycle": k, "t_s": t_sync if not run.lockstep else k * run.period_s,
+                 "q_rad": self.q, "qd_rad_s": self.qd, "tau_cmd_Nm": self.tau, "evaluate": 1.0}, self.n))
+
+    def _overlapped(self) -> None:
+        """Everything of the last cycle that has no deadline: its records, new coefficients, the
+        observer's next model acceleration, full batches. Runs right after SYNC, while the drives
+        sample and the feedback is on the wire (time the servo would otherwise spend waiting)."""
+        if self._pending_record is not None:
+            self._record(*self._pending_record)
+            self._pending_record = None
+        self.background()
+
+    def _model_acceleration(self) -> np.ndarray | None:
+        """The joint acceleration over the coming period, for the observer's next prediction: from
+        the model, this cycle's velocity and the torque acting over that period - the command
+        sent in the previous cycle (CST applies a command at the SYNC after it was sent). It only
+        needs what is known once this cycle's commands are out, so it runs in :meth:`background`."""
+        c = self.current_coeffs
+        if c is None or not self.cfg.observer_model_acceleration:
+            return None
+        qq, q2 = self.products
+        tau_acting = self.tau_history[0]
+        return c.A_inv @ (tau_acting - c.Bj @ qq - c.Cj @ q2 - c.g - self.friction.torque(self.qd))
+
+    def _wrench(self) -> None:
+        a, b = self.wrench_frames
+        if a is not None and b is not None:
+            fx, tx, fy, ty = a
+            fz, tz, _, _ = b
+            kf, kt = 1.0 / codec.FT_COUNTS_PER_N, 1.0 / codec.FT_COUNTS_PER_NM
+            self.wrench_S = np.array([fx * kf, fy * kf, fz * kf, tx * kt, ty * kt, tz * kt])
 
     # --- coefficients --------------------------------------------------------------------------
 
@@ -324,7 +402,17 @@ class ServoLoop:
         self.coeff_cycle = cycle
         self.coeff_t = t_eval
         self.op.set(c)
+        # joint velocity a task velocity asks for (dynamically consistent inverse), per task form
+        self.ff6 = c.A_inv @ c.J6.T @ c.Lambda6
+        self.ff3 = c.A_inv @ c.J6[:3].T @ c.Lambda3
+        self.laws = {6: MotionLaw(c.J6, c.Lambda6, c.A, c.B6, c.C6, c.g),
+                     3: MotionLaw(c.J6[:3], c.Lambda3, c.A, c.B3, c.C3, c.g)}
         self.counters["coefficients_used"] += 1
+
+    def estimated_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.pose is None:
+            self.pose = self.op.pose(self.q)
+        return self.pose
 
     def coefficient_age_s(self) -> float:
         if self.current_coeffs is None:
@@ -336,8 +424,7 @@ class ServoLoop:
     # --- tasks ---------------------------------------------------------------------------------
 
     def _plan_scenario(self) -> None:
-        c = self.current_coeffs
-        p, R = self.op.pose(self.q)
+        p, R = self.estimated_pose()
         self.hold_ref = Reference(p, np.zeros(3), np.zeros(3), R, np.zeros(3), np.zeros(3))
         self.final_ref = self.hold_ref
         sc = self.run.scenario
@@ -349,7 +436,6 @@ class ServoLoop:
             self.result["rejections"].append(str(exc))
             self.event("task_rejected", message=str(exc))
             self._fault(f"scenario rejected: {exc}")
-        del c
 
     def _handle_tasks(self) -> None:
         while True:
@@ -473,7 +559,7 @@ class ServoLoop:
             return self._opspace(self.final_ref, self.final_ref, 6, cfg.gains, None)
         seg = self.segments[self.seg_i]
         t = self.t_task
-        self.t_task += self.run.period_s
+        self.t_task += self.dt  # the task clock follows the SYNCs actually sent
         gains = cfg.gains if seg.spec.kvq is None else Gains(**{**cfg.gains.__dict__, "kvq": seg.spec.kvq})
         kick = None
         if seg.spec.perturb_qd_rad_s is not None and t < 0.1:
@@ -500,21 +586,27 @@ class ServoLoop:
     def _opspace(self, ref: Reference, _ref_record: Reference, m: int, gains: Gains, posture_kick) -> np.ndarray:
         c = self.current_coeffs
         self.ref_now = ref
-        p, R = self.op.pose(self.q)
+        p, R = self.estimated_pose()
         v, w = self.op.twist(self.qd)
-        f_m = motion_command(p, R, v, w, ref, gains, m)
+        self.ori_err = orientation_error(R, ref.R)
+        f_m = motion_command(p, R, v, w, ref, gains, m, self.ori_err)
+        J6 = self.op.J  # J(q_k), or J(q) to first order with the second-order estimator
         if m == 6:
-            J, Lam, B, C = c.J6, c.Lambda6, c.B6, c.C6
+            J, Lam, B, C = J6, c.Lambda6, c.B6, c.C6
             xdot = np.concatenate([v, w])
             xd_des = np.concatenate([ref.v_m_s, ref.w_rad_s])
         else:
-            J, Lam, B, C = c.J6[:3], c.Lambda3, c.B3, c.C3
+            J, Lam, B, C = J6[:3], c.Lambda3, c.B3, c.C3
             xdot = v
             xd_des = ref.v_m_s
-        tau = unified_torque(J, Lam, c.A, B, C, c.g, self.qd, xdot, f_m, gains, TaskMatrices.motion(m),
-                             posture=posture_kick, A_inv=c.A_inv)
-        # joint velocity the reference asks for (dynamically consistent inverse): friction feedforward
-        qd_des = c.A_inv @ J.T @ Lam @ xd_des
+        if posture_kick is None and not self.op.second_order:
+            tau = self.laws[m].torque(self.qd, xdot, f_m, gains.kvq, self.products)
+        else:
+            g = c.g + c.dg @ (self.q - c.q) if self.op.second_order and c.dg is not None else c.g
+            tau = unified_torque(J, Lam, c.A, B, C, g, self.qd, xdot, f_m, gains, self._motion[m],
+                                 posture=posture_kick, A_inv=c.A_inv, products=self.products)
+        # friction feedforward at the joint velocity the reference asks for
+        qd_des = (self.ff6 if m == 6 else self.ff3) @ xd_des
         return tau + self._friction(qd_des)
 
     def _enter_stopping(self) -> None:
@@ -522,7 +614,7 @@ class ServoLoop:
             self.mode = Mode.DONE
             return
         if self.current_coeffs is not None and self.observer.initialised:
-            p, R = self.op.pose(self.q)
+            p, R = self.estimated_pose()
             self.hold_ref = Reference(p, np.zeros(3), np.zeros(3), R, np.zeros(3), np.zeros(3))
         self.mode = Mode.STOPPING
         self.stop_cycles = 0
@@ -538,48 +630,62 @@ class ServoLoop:
 
     # --- records -------------------------------------------------------------------------------
 
-    def _record(self, t_sched, woke, t_sync, t_fb, t_cmd, t_end, missed) -> None:
+    def _record(self, k, t_sched, woke, t_sync, t_fb, t_cmd, t_end, missed, age) -> None:
+        """Cycle ``k``'s timing and task record (written during the next cycle's feedback wait,
+        from state that the next cycle has not touched yet)."""
         run = self.run
         tm = self.timing
         i = tm.i
         lock = run.lockstep
-        tm.cols["cycle"][i] = self.k
+        tm.cols["cycle"][i] = k
         tm.cols["scheduled_s"][i] = t_sched - self.t0
         tm.cols["woke_s"][i] = woke - self.t0
         tm.cols["period_s"][i] = (woke - self.last_woke) if not math.isnan(self.last_woke) else run.period_s
         tm.cols["compute_s"][i] = t_end - woke if not lock else t_end - t_sync
         tm.cols["feedback_latency_s"][i] = (t_fb - t_sync) if not math.isnan(t_fb) else math.nan
         tm.cols["command_latency_s"][i] = t_cmd - t_sync
-        tm.cols["coeff_age_s"][i] = self.coefficient_age_s()
+        tm.cols["coeff_age_s"][i] = age
         tm.cols["deadline_missed"][i] = float(missed)
         tm.i += 1
         self.last_woke = woke
         if tm.full():
-            self._flush_timing()
+            self._flush_pending.add("timing")
         ts = self.tasks
         j = ts.i
         ref = getattr(self, "ref_now", None)
-        ts.cols["cycle"][j] = self.k
-        ts.cols["t_s"][j] = self.k * run.period_s if lock else t_sync - self.t0
+        ts.cols["cycle"][j] = k
+        ts.cols["t_s"][j] = k * run.period_s if lock else t_sync - self.t0
         ts.cols["segment"][j] = self.seg_i if self.mode == Mode.RUNNING else -1
         ts.cols["mode"][j] = self.mode.value
         ts.cols["saturated"][j] = float(getattr(self, "saturated", False))
-        ts.cols["coeff_age_cycles"][j] = (self.k - self.coeff_cycle) if lock and self.coeff_cycle >= 0 else \
-            self.coefficient_age_s() / run.period_s if self.current_coeffs is not None else -1
+        ts.cols["coeff_age_cycles"][j] = age / run.period_s if math.isfinite(age) else -1
         if self.current_coeffs is not None and ref is not None:
-            p, R = self.op.pose(self.q)
+            p, R = self.estimated_pose()
             ts.cols["p_des_m"][j] = ref.p_m
             ts.cols["r_des"][j] = log_so3(ref.R)
             ts.cols["p_m"][j] = p
-            ts.cols["ori_err_rad"][j] = orientation_error(R, ref.R)
+            ts.cols["ori_err_rad"][j] = self.ori_err if self.ori_err is not None else orientation_error(R, ref.R)
         else:
             ts.cols["p_des_m"][j] = ts.cols["r_des"][j] = ts.cols["p_m"][j] = ts.cols["ori_err_rad"][j] = 0.0
         ts.cols["q_rad"][j] = self.q
         ts.cols["tau_Nm"][j] = self.tau
+        self._wrench()
         ts.cols["wrench_S"][j] = self.wrench_S
         ts.i += 1
         if ts.full():
+            self._flush_pending.add("tasks")
+
+    def background(self) -> None:
+        """Work that has no deadline: called after the cycle's commands went out (real time: in
+        the slack before the next SYNC). Decode new coefficients, prepare the observer's next
+        prediction, ship full record batches."""
+        self.next_accel = self._model_acceleration()
+        self.coeffs.process()
+        if "timing" in self._flush_pending:
+            self._flush_timing()
+        if "tasks" in self._flush_pending:
             self._flush_tasks()
+        self._flush_pending.clear()
 
     def _flush_timing(self) -> None:
         if self.timing.i and "timing" in self._pubs:
@@ -596,6 +702,9 @@ class ServoLoop:
             self.tasks.i = 0
 
     def finish(self) -> dict:
+        if self._pending_record is not None:
+            self._record(*self._pending_record)
+        self.coeffs.process()
         self._flush_timing()
         self._flush_tasks()
         out = dict(self.result)

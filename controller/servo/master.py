@@ -65,9 +65,9 @@ class Feedback:
         self.got_velocity = np.zeros(self.n, dtype=bool)
 
     def reset(self) -> None:
+        """A new cycle: drive feedback is per cycle; a wrench sample persists until a newer one."""
         self.got_position[:] = False
         self.got_velocity[:] = False
-        self.wrench_a = self.wrench_b = None
         self.emcy.clear()
         self.last_frame_s = math.nan
 
@@ -198,11 +198,15 @@ class Cia402Master:
             self.bus.send(msg)
         return sat
 
-    def collect(self, fb: Feedback, deadline_s: float | None, stall_s: float = 10.0) -> bool:
-        """Receive until every expected frame of this cycle arrived, or ``deadline_s`` (monotonic;
-        None = lockstep: wait, up to ``stall_s``). Returns True when complete."""
+    def collect(self, fb: Feedback, deadline_s: float | None, stall_s: float = 10.0, wait_for_ft: bool = False) -> bool:
+        """Receive until every drive's feedback of this cycle arrived, or ``deadline_s`` (monotonic;
+        None = lockstep: wait, up to ``stall_s``). Returns True when complete.
+
+        The F/T sensor's two frames come last in arbitration order; unless ``wait_for_ft``, the
+        cycle does not wait for them: a sample is used once both frames are in (this cycle or,
+        arriving late, the next), which keeps ~90 us of wire time off the control path."""
         fb.reset()
-        need_ft = self.ft_present
+        need_ft = self.ft_present and wait_for_ft
         need_vel = self.use_drive_velocity
         stall_end = time.monotonic() + stall_s
         while True:
@@ -250,10 +254,8 @@ class Cia402Master:
                 fb.last_frame_s = time.monotonic()
             elif cid == 0x180 + ids.FT_NODE:
                 fb.wrench_a = codec.decode_wrench_a(data, cid)
-                fb.last_frame_s = time.monotonic()
             elif cid == 0x280 + ids.FT_NODE:
                 fb.wrench_b = codec.decode_wrench_b(data, cid)
-                fb.last_frame_s = time.monotonic()
             elif base == 0x080 and node:
                 fb.emcy.append((node, *codec.decode_emergency(data, cid)))
                 self._count("emcy")
