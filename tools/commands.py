@@ -166,3 +166,19 @@ def _task(args: argparse.Namespace) -> int:
         return 1
     print(("accepted: " if reply.get("accepted") else "rejected: ") + reply.get("message", ""))
     return 0 if reply.get("accepted") else 2
+
+
+# --- bench ---------------------------------------------------------------------------------------
+
+def _bench_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("which", nargs="*", default=["transport", "plant", "stack", "analysis"],
+                   choices=("transport", "plant", "stack", "analysis"), help="benchmarks to run (default: all)")
+    p.add_argument("--out", type=Path, default=Path("out/bench"), metavar="DIR", help="where bench.json goes")
+    p.add_argument("--duration", type=float, default=60.0, metavar="S", help="length of each real-time stack run")
+
+
+@command("bench", "real-time figures (transport, emulator, full stack, analysis) printed and written to JSON", _bench_args)
+def _bench(args: argparse.Namespace) -> int:
+    from tools.bench import run
+    run(list(dict.fromkeys(args.which)), args.out, args.duration)
+    return 0

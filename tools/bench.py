@@ -1,0 +1,433 @@
+"""``opspace bench``: real-time figures, printed and written to JSON (never asserted in tests).
+
+* ``transport``: udp_loopback's per-frame send cost and a two-process round trip, beside
+  python-can's stock ``udp_multicast`` pinned the same way (loopback interface, TTL 0), in one run.
+* ``plant``: the emulator's CPU per SYNC period and the highest SYNC rate it sustains in real time
+  (every SYNC answered with all feedback frames before the next one, in >= 99.9 % of periods).
+* ``stack``: the full stack in real time (classic CAN 1 Mbit/s at 500 Hz, CAN FD 1/5 Mbit/s at
+  1 kHz, ``--duration`` each): deadline misses, SYNC period jitter, feedback latency, coefficient
+  age, CPU per process and the hypervisor steal time during the run (from /proc/stat). Python
+  canopen's own SYNC producer runs on the same bus in the same run (on an id the drives ignore)
+  and one listener timestamps both SYNC streams, so their jitter is compared like for like.
+
+Machine noise is part of the result: each figure comes with the steal time of its run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from bus.transport.udp_loopback import UdpLoopbackBus
+
+REPO = Path(__file__).resolve().parents[1]
+CANOPEN_SYNC_ID = 0x7E0  # not consumed by the emulated drives: counted as "not for us"
+
+
+def pct(values, scale: float = 1.0) -> dict[str, float]:
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"n": 0}
+    q = np.percentile(v, [50, 99, 99.9])
+    return {"p50": round(float(q[0]) * scale, 2), "p99": round(float(q[1]) * scale, 2),
+            "p999": round(float(q[2]) * scale, 2), "max": round(float(v.max()) * scale, 2), "n": int(v.size)}
+
+
+# --- CPU and steal sampling -----------------------------------------------------------------------
+
+def _cpu_times() -> tuple[int, int]:
+    f = open("/proc/stat").readline().split()
+    v = [int(x) for x in f[1:9]]
+    return v[7], sum(v)
+
+
+def _proc_ticks(pid: int) -> int:
+    try:
+        st = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        return int(st[11]) + int(st[12])
+    except OSError:
+        return 0
+
+
+@dataclass
+class CpuSampler:
+    """CPU per named process and the machine's steal time over an interval."""
+
+    pids: dict[str, int] = field(default_factory=dict)
+    _start: dict = field(default_factory=dict)
+
+    def start(self) -> None:
+        self._start = {"t": time.monotonic(), "steal": _cpu_times(), "procs": {n: _proc_ticks(p) for n, p in self.pids.items()}}
+
+    def stop(self) -> dict:
+        dt = time.monotonic() - self._start["t"]
+        s0, t0 = self._start["steal"]
+        s1, t1 = _cpu_times()
+        hz = os.sysconf("SC_CLK_TCK")
+        return {"steal_percent": round(100.0 * (s1 - s0) / max(1, t1 - t0), 2),
+                "cpu_percent_of_one_core": {n: round(100.0 * (_proc_ticks(p) - self._start["procs"][n]) / hz / dt, 1)
+                                            for n, p in self.pids.items()}}
+
+
+def find_stack_pids() -> dict[str, int]:
+    out = {}
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmd = open(f"/proc/{pid}/cmdline").read().split("\0")
+        except OSError:
+            continue
+        if "tools.cli" in cmd:
+            i = cmd.index("tools.cli") + 1
+            if i < len(cmd) and cmd[i] in ("plant", "params", "servo", "record", "router"):
+                out[cmd[i]] = int(pid)
+    return out
+
+
+# --- transport ------------------------------------------------------------------------------------
+
+_PINNED_CODE = r'''
+import socket, struct
+from can.interfaces.udp_multicast import bus as umb
+class Pinned(umb.GeneralPurposeUdpMulticastBus):
+    """python-can's stock socket set-up, with the group joined on loopback and sends pinned to it,
+    so nothing goes out of any other interface (the stock code joins on the default route)."""
+    def _create_socket(self, family):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((self.group, self.port))
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                        socket.inet_aton(self.group) + socket.inet_aton("127.0.0.1"))
+        self.timestamp_nanosecond = False
+        return sock
+def open_pinned(group, port):
+    original = umb.GeneralPurposeUdpMulticastBus
+    umb.GeneralPurposeUdpMulticastBus = Pinned
+    try:
+        return umb.UdpMulticastBus(channel=group, port=port, hop_limit=0, fd=True)
+    finally:
+        umb.GeneralPurposeUdpMulticastBus = original
+'''
+
+
+def _open_kind(kind: str, group: str, port: int) -> can.BusABC:
+    if kind == "udp_loopback":
+        return UdpLoopbackBus(channel=f"{group}:{port}", fd=True)
+    ns: dict = {}
+    exec(_PINNED_CODE, ns)
+    return ns["open_pinned"](group, port)
+
+
+_ECHO_CODE = r'''
+import sys, time, can
+sys.path.insert(0, {repo!r})
+from tools.bench import _open_kind
+bus = _open_kind({kind!r}, {group!r}, {port})
+print("echo ready", flush=True)
+end = time.monotonic() + {seconds}
+while time.monotonic() < end:
+    m = bus.recv(0.2)
+    if m is not None and m.arbitration_id == 0x123:
+        bus.send(can.Message(arbitration_id=0x321, data=m.data, is_extended_id=False))
+bus.shutdown()
+'''
+
+
+def bench_transport(frames: int = 20000, pings: int = 3000) -> dict:
+    out = {}
+    for i, kind in enumerate(("udp_loopback", "udp_multicast_pinned")):
+        group, port = f"239.74.240.{i + 1}", 43200 + i
+        tx = _open_kind(kind, group, port)
+        rx = _open_kind(kind, group, port)
+        msg = can.Message(arbitration_id=0x181, data=bytes(range(6)), is_extended_id=False)
+        t0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(frames):
+            tx.send(msg)
+        send_wall, send_cpu = (time.perf_counter() - t0) / frames, (time.process_time() - c0) / frames
+        got, t0, c0 = 0, time.perf_counter(), time.process_time()
+        while got < frames and rx.recv(0.5) is not None:
+            got += 1
+        recv_cpu = (time.process_time() - c0) / max(1, got)
+        rx.shutdown()
+        echo = subprocess.Popen([sys.executable, "-c", _ECHO_CODE.format(repo=str(REPO), kind=kind, group=group, port=port,
+                                                                       seconds=30)], stdout=subprocess.PIPE, text=True)
+        echo.stdout.readline()
+        rtt = []
+        for k in range(pings):
+            t = time.perf_counter()
+            tx.send(can.Message(arbitration_id=0x123, data=k.to_bytes(4, "little"), is_extended_id=False))
+            while (m := tx.recv(0.5)) is not None and m.arbitration_id != 0x321:
+                pass
+            if m is not None:
+                rtt.append(time.perf_counter() - t)
+        echo.kill()
+        echo.wait()
+        tx.shutdown()
+        out[kind] = {"send_us_per_frame": round(send_wall * 1e6, 2), "send_cpu_us_per_frame": round(send_cpu * 1e6, 2),
+                     "recv_cpu_us_per_frame": round(recv_cpu * 1e6, 2), "received": got, "sent": frames,
+                     "round_trip_us": pct(rtt, 1e6)}
+    a, b = out["udp_loopback"], out["udp_multicast_pinned"]
+    out["ratios"] = {"send_cpu": round(b["send_cpu_us_per_frame"] / max(a["send_cpu_us_per_frame"], 1e-9), 2),
+                     "recv_cpu": round(b["recv_cpu_us_per_frame"] / max(a["recv_cpu_us_per_frame"], 1e-9), 2),
+                     "round_trip_p50": round(b["round_trip_us"]["p50"] / a["round_trip_us"]["p50"], 2)}
+    return out
+
+
+# --- plant ----------------------------------------------------------------------------------------
+
+def _sync_master(channel: str, rate_hz: float, seconds: float, fd: bool) -> dict:
+    """A minimal master at ``rate_hz``: SYNC, collect all feedback, RPDOs; answers counted."""
+    bus = UdpLoopbackBus(channel=channel, fd=fd)
+    bus.send(can.Message(arbitration_id=0, data=bytes([1, 0]), is_extended_id=False))
+    time.sleep(0.2)
+    while bus.recv(0.02) is not None:
+        pass
+    T = 1.0 / rate_hz
+    want = {0x181, 0x182, 0x183, 0x184, 0x185, 0x186, 0x187, 0x287}
+    rpdo = [can.Message(arbitration_id=0x200 + n, data=bytes(4), is_extended_id=False, is_fd=fd) for n in range(1, 7)]
+    sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False, is_fd=fd)
+    n = int(seconds * rate_hz)
+    complete, last = 0, []
+    t0 = time.monotonic()
+    for k in range(n):
+        tk = t0 + k * T
+        d = tk - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+        ts = time.monotonic()
+        bus.send(sync)
+        seen = set()
+        deadline = tk + T
+        while seen != want:
+            m = bus.recv(max(0.0, deadline - time.monotonic()))
+            if m is None:
+                break
+            if m.arbitration_id in want:
+                seen.add(m.arbitration_id)
+        if seen == want:
+            complete += 1
+            last.append(time.monotonic() - ts)
+        for m in rpdo:
+            bus.send(m)
+    bus.shutdown()
+    return {"syncs": n, "complete": complete, "complete_fraction": round(complete / n, 5), "last_feedback_us": pct(last, 1e6)}
+
+
+def bench_plant(rates: tuple[float, ...] = (250, 500, 1000, 1500, 2000), seconds: float = 8.0) -> dict:
+    out = {"rates": {}}
+    for i, rate in enumerate(rates):
+        channel = f"239.74.241.{i + 1}:{43300 + i}"
+        plant = subprocess.Popen([sys.executable, "-m", "tools.cli", "plant", "--no-zenoh", "--can-channel", channel,
+                                  "--servo-rate", str(rate), "--duration", str(seconds + 30)], cwd=REPO,
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        while "plant ready" not in (plant.stdout.readline() or "plant ready"):
+            pass
+        sampler = CpuSampler({"plant": plant.pid})
+        sampler.start()
+        result = _sync_master(channel, rate, seconds, fd=True)
+        cpu = sampler.stop()
+        plant.terminate()
+        plant.wait(10)
+        share = cpu["cpu_percent_of_one_core"]["plant"]
+        result.update(cpu_percent=share, cpu_us_per_sync=round(share / 100.0 / rate * 1e6, 1),
+                      steal_percent=cpu["steal_percent"])
+        out["rates"][str(int(rate))] = result
+    sustained = [int(r) for r, v in out["rates"].items() if v["complete_fraction"] >= 0.999]
+    out["highest_sustained_sync_rate_hz"] = max(sustained, default=0)
+    return out
+
+
+# --- stack ----------------------------------------------------------------------------------------
+
+_LISTENER_CODE = r'''
+import socket, struct, sys, time, json
+group, port, seconds, out = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+s.setsockopt(socket.SOL_SOCKET, 35, 1)  # SO_TIMESTAMPNS: the kernel's arrival time of each datagram
+s.bind((group, port))
+s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + socket.inet_aton("127.0.0.1"))
+s.settimeout(0.5)
+times = {}
+print("listener ready", flush=True)
+end = time.monotonic() + seconds
+while time.monotonic() < end:
+    try:
+        data, anc, _, _ = s.recvmsg(80, socket.CMSG_SPACE(16))
+    except socket.timeout:
+        continue
+    can_id, length = struct.unpack_from("<IB", data)
+    if length == 0 and can_id in (0x080, {canopen_id}):
+        for level, kind, value in anc:
+            if level == socket.SOL_SOCKET and kind == 35:
+                sec, nsec = struct.unpack("=qq", value[:16])
+                times.setdefault(str(can_id), []).append(sec + nsec * 1e-9)
+json.dump(times, open(out, "w"))
+'''
+
+_PRODUCER_CODE = r'''
+import sys, time, canopen
+channel, period, seconds = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
+# normal scheduling, as a canopen user runs it (its cyclic send thread is busy enough that
+# SCHED_FIFO would starve the stack on two cores)
+net = canopen.Network()
+net.connect(interface="udp_loopback", channel=channel, fd=True)
+net.sync.cob_id = {canopen_id}
+print("producer ready", flush=True)
+net.sync.start(period)
+time.sleep(seconds)
+net.sync.stop()
+net.disconnect()
+'''
+
+
+def _jitter(times: list[float], period: float) -> dict:
+    t = np.asarray(times)
+    if t.size < 3:
+        return {"n": int(t.size)}
+    d = np.diff(t)
+    return {"period_us": pct(d, 1e6), "abs_jitter_us": pct(np.abs(d - period), 1e6), "n": int(t.size)}
+
+
+def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
+    """One real-time run of benchmarks/stack.toml with the named bus configuration."""
+    from tools.runner import RunRequest, run_scenario
+    rate, bus = {"classic-500": (500.0, {"fd": False, "bitrate": 1_000_000}),
+                 "fd-1000": (1000.0, {"fd": True, "bitrate": 1_000_000, "data_bitrate": 5_000_000})}[config]
+    channel = f"239.74.242.{1 if config.startswith('classic') else 2}:{43400 + (0 if config.startswith('classic') else 1)}"
+    group, port = channel.split(":")
+    times_file = out_dir / f"sync-times-{config}.json"
+    scenario = out_dir / f"stack-{config}.toml"
+    text = (REPO / "benchmarks" / "stack.toml").read_text()
+    scenario.write_text(text.replace("revolutions = 14.0", f"revolutions = {max(1.0, round(duration_s / 4.0))}"))
+    overrides = {"mode": "realtime", "servo_rate_hz": rate, "coefficient_delay_cycles": 8,
+                 "bus": {"interface": "udp_loopback", "channel": channel, **bus}}
+    sampler = CpuSampler()
+    cpu: dict = {}
+    window = max(4.0, duration_s - 4.0)
+    helpers: list[subprocess.Popen] = []
+
+    def watch() -> None:
+        # once the servo runs: listener and canopen's SYNC producer for a window, CPU over it
+        for _ in range(1200):
+            if "servo" in find_stack_pids():
+                break
+            time.sleep(0.1)
+        time.sleep(2.0)
+        listener = subprocess.Popen([sys.executable, "-c", _LISTENER_CODE.replace("{canopen_id}", str(CANOPEN_SYNC_ID)),
+                                     group, port, str(window), str(times_file)], stdout=subprocess.PIPE, text=True)
+        listener.stdout.readline()
+        producer = subprocess.Popen([sys.executable, "-c", _PRODUCER_CODE.replace("{canopen_id}", str(CANOPEN_SYNC_ID)),
+                                     channel, repr(1.0 / rate), str(window)], stdout=subprocess.PIPE, text=True)
+        producer.stdout.readline()
+        helpers.extend([listener, producer])
+        sampler.pids = {**find_stack_pids(), "canopen_sync": producer.pid}
+        sampler.start()
+        time.sleep(window)
+        cpu.update(sampler.stop())
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    report, _ = run_scenario(RunRequest(scenario, None, overrides, out_dir / config, echo=False,
+                                        timeout_s=duration_s * 4 + 120))
+    watcher.join(window + 30)
+    for h in helpers:
+        h.wait(30)
+    times = json.loads(times_file.read_text()) if times_file.exists() else {}
+    t = report["timing"]
+    wall = report["wallclock"]
+    ours = _jitter(times.get(str(0x080), []), 1.0 / rate)
+    theirs = _jitter(times.get(str(CANOPEN_SYNC_ID), []), 1.0 / rate)
+    cycles = report["counters"]["servo"].get("cycles", 0)
+    out = {
+        "config": config, "servo_rate_hz": rate, "bus": bus, "ok": report["ok"], "cycles": cycles,
+        "deadline_misses": t.get("deadline_misses"), "skipped_cycles": t.get("skipped_cycles"),
+        "miss_percent": round(100.0 * (t.get("deadline_misses", 0) or 0) / max(1, cycles), 3),
+        "feedback_incomplete": t.get("feedback_incomplete"),
+        "sync_period_us": t.get("servo_period_us"), "wakeup_lateness_us": t.get("wakeup_lateness_us"),
+        "feedback_latency_us": wall.get("feedback_latency_us"), "command_latency_us": wall.get("command_latency_us"),
+        "coefficient_age_ms": t.get("coefficient_age_ms"), "bus_load": t.get("bus_load"),
+        # SYNC intervals as timestamped by the kernel at a listener socket (send + loopback jitter)
+        "sync_jitter_listener": {"opspace": ours, "canopen_sync_producer": theirs},
+        **cpu,
+    }
+    if "abs_jitter_us" in ours and "abs_jitter_us" in theirs:
+        out["canopen_vs_opspace_jitter_ratio"] = {k: round(theirs["abs_jitter_us"][k] / max(ours["abs_jitter_us"][k], 1e-9), 2)
+                                                  for k in ("p50", "p99", "p999")}
+    out["errors"] = {s["name"]: s["pos_err_mm"] for s in report["segments"] if not s.get("missing")}
+    return out
+
+
+def machine() -> dict:
+    return {"python": platform.python_version(), "cores": os.cpu_count(), "kernel": platform.release(),
+            "sched_rt_runtime_us": Path("/proc/sys/kernel/sched_rt_runtime_us").read_text().strip()}
+
+
+def run(which: list[str], out_dir: Path, duration_s: float) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results: dict = {"schema": "opspace.bench/1", "machine": machine(), "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    if "transport" in which:
+        results["transport"] = bench_transport()
+        _print_transport(results["transport"])
+    if "plant" in which:
+        results["plant"] = bench_plant()
+        _print_plant(results["plant"])
+    if "stack" in which:
+        results["stack"] = {}
+        for config in ("classic-500", "fd-1000"):
+            results["stack"][config] = r = bench_stack(config, duration_s, out_dir)
+            _print_stack(r)
+    if "analysis" in which:
+        from tools.analysis.bench import bench_analysis
+        results["analysis"] = bench_analysis()
+        print(f"analysis: two-link workspace average (converged grid) in {results['analysis']['seconds']:.2f} s")
+    path = out_dir / "bench.json"
+    path.write_text(json.dumps(results, indent=1))
+    print(f"bench: figures written to {path}")
+    return results
+
+
+def _print_transport(r: dict) -> None:
+    print("transport (per frame; round trip = two processes, ping-pong):")
+    for kind in ("udp_loopback", "udp_multicast_pinned"):
+        v = r[kind]
+        print(f"  {kind:22s} send {v['send_cpu_us_per_frame']:6.2f} us CPU, receive {v['recv_cpu_us_per_frame']:6.2f} us CPU, "
+              f"round trip p50 {v['round_trip_us']['p50']:.0f} p99 {v['round_trip_us']['p99']:.0f} us")
+    print(f"  stock/udp_loopback ratios: {r['ratios']}")
+
+
+def _print_plant(r: dict) -> None:
+    print("emulator (real time, CAN FD 1/5 Mbit/s, minimal master):")
+    for rate, v in r["rates"].items():
+        print(f"  {rate:>5} Hz: {v['cpu_us_per_sync']:7.1f} us CPU per SYNC ({v['cpu_percent']:.0f} % of a core), "
+              f"complete feedback {100 * v['complete_fraction']:.2f} %, last frame p50 {v['last_feedback_us'].get('p50')} us, "
+              f"steal {v['steal_percent']} %")
+    print(f"  highest sustained SYNC rate: {r['highest_sustained_sync_rate_hz']} Hz")
+
+
+def _print_stack(r: dict) -> None:
+    p, lat = r["sync_period_us"] or {}, r["wakeup_lateness_us"] or {}
+    print(f"stack {r['config']} ({r['servo_rate_hz']:.0f} Hz, {r['cycles']} cycles): misses {r['deadline_misses']} "
+          f"({r['miss_percent']} %), skipped {r['skipped_cycles']}, period p50/p99/p99.9 "
+          f"{p.get('p50')}/{p.get('p99')}/{p.get('p999')} us, lateness p99 {lat.get('p99')} us")
+    print(f"  feedback latency {r['feedback_latency_us']}, coefficient age {r['coefficient_age_ms']} ms")
+    print(f"  CPU {r.get('cpu_percent_of_one_core')}, steal {r.get('steal_percent')} %")
+    print(f"  SYNC jitter at a listener: opspace {r['sync_jitter_listener']['opspace'].get('abs_jitter_us')}, "
+          f"canopen {r['sync_jitter_listener']['canopen_sync_producer'].get('abs_jitter_us')}; "
+          f"canopen/opspace {r.get('canopen_vs_opspace_jitter_ratio')}")
