@@ -6,6 +6,9 @@ router gets an :class:`InitError` naming the endpoints, instead of silently runn
 
 from __future__ import annotations
 
+import collections
+import os
+import threading
 import time
 
 import zenoh
@@ -40,3 +43,61 @@ def open_session(cfg: ZenohConfig, retry_s: float = 10.0) -> zenoh.Session:
             raise InitError(f"cannot open a zenoh {cfg.mode} session (connect {list(cfg.connect)}, "
                             f"listen {list(cfg.listen)}): {last}") from last
         time.sleep(0.2)
+
+
+def normal_scheduling() -> None:
+    """Put the calling thread back to SCHED_OTHER (threads inherit a loop's SCHED_FIFO)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
+
+
+class AsyncPublisher:
+    """Puts for a real-time loop, done by a worker thread at normal priority.
+
+    A zenoh ``put`` usually takes tens of microseconds but can block for milliseconds (a full
+    transmit queue, the first put on a link); a loop with deadlines must never wait for that. The
+    loop calls :meth:`put` (a deque append); the worker puts in order. At most ``limit`` payloads
+    wait; beyond that the oldest is dropped and counted (``dropped``)."""
+
+    def __init__(self, session: zenoh.Session, limit: int = 2000) -> None:
+        self._session = session
+        self._queue: collections.deque = collections.deque()
+        self._limit = limit
+        self._cv = threading.Condition()
+        self._stop = False
+        self.dropped = 0
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._thread = threading.Thread(target=self._run, daemon=True, name="zenoh-publisher")
+        self._thread.start()
+
+    def declare(self, key: str, congestion_control: zenoh.CongestionControl) -> str:
+        self._pubs[key] = self._session.declare_publisher(key, congestion_control=congestion_control)
+        return key
+
+    def put(self, key: str, payload: bytes) -> None:
+        with self._cv:
+            if len(self._queue) >= self._limit:
+                self._queue.popleft()
+                self.dropped += 1
+            self._queue.append((key, payload))
+            self._cv.notify()
+
+    def _run(self) -> None:
+        normal_scheduling()
+        while True:
+            with self._cv:
+                while not self._queue and not self._stop:
+                    self._cv.wait()
+                if not self._queue and self._stop:
+                    return
+                key, payload = self._queue.popleft()
+            self._pubs[key].put(payload)
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Send what is queued, then stop the worker."""
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        self._thread.join(timeout)

@@ -52,15 +52,30 @@ class PlantRun:
     gc_freeze: bool = True
 
 
+class _AsyncKey:
+    def __init__(self, pub, key: str) -> None:
+        self.pub, self.key = pub, key
+
+    def put(self, payload: bytes) -> None:
+        self.pub.put(self.key, payload)
+
+
 class _ZenohSinks:
     def __init__(self, run: PlantRun, session) -> None:
-        from bus.zenoh_session import congestion
+        from bus.zenoh_session import AsyncPublisher, congestion
         t = run.topics
         self.n = run.robot.nq
         cc = congestion(run.lockstep)
-        self.truth_pub = session.declare_publisher(t.plant_truth, congestion_control=cc)
-        self.load_pub = session.declare_publisher(t.bus_load, congestion_control=cc)
-        self.event_pub = session.declare_publisher(t.plant_events, congestion_control=cc)
+        # real time: a worker thread does the puts (ground truth is 1 kHz), never the loop
+        self.async_pub = None if run.lockstep else AsyncPublisher(session)
+        if self.async_pub is None:
+            self.truth_pub = session.declare_publisher(t.plant_truth, congestion_control=cc)
+            self.load_pub = session.declare_publisher(t.bus_load, congestion_control=cc)
+            self.event_pub = session.declare_publisher(t.plant_events, congestion_control=cc)
+        else:
+            a = self.async_pub
+            self.truth_pub, self.load_pub, self.event_pub = (_AsyncKey(a, a.declare(k, cc)) for k in
+                                                             (t.plant_truth, t.bus_load, t.plant_events))
         self.loads: list[tuple[int, PeriodLoad]] = []
         self.period = run.sync_period_s
 
@@ -104,6 +119,8 @@ def run(r: PlantRun, stop: threading.Event | None = None) -> int:
         sinks_z = _ZenohSinks(r, session)
 
     def on_event(ev: dict) -> None:
+        if not r.lockstep:
+            ev = {**ev, "t_mono_s": time.monotonic()}  # for cross-process timing (supervisor: death -> torque off)
         line = json.dumps(ev)
         print(f"plant: event {line}", file=sys.stderr, flush=True)
         if events_file:
@@ -128,11 +145,14 @@ def run(r: PlantRun, stop: threading.Event | None = None) -> int:
         if r.gc_freeze:
             gc.collect()
             gc.freeze()
+        sys.setswitchinterval(0.001)
         (_lockstep_loop if r.lockstep else _realtime_loop)(node, bus, stop, r)
     finally:
         status = node.status()
         if sinks_z:
             sinks_z.flush()
+            if sinks_z.async_pub is not None:
+                sinks_z.async_pub.close()
         if r.out_dir:
             (r.out_dir / "plant-status.json").write_text(json.dumps(status, indent=1, default=str))
         print("plant stopped: " + json.dumps({"t_s": round(status["t_s"], 6), "sync_count": status["sync_count"],

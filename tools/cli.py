@@ -28,10 +28,11 @@ def command(name: str, help_text: str, configure: Callable[[argparse.ArgumentPar
     return register
 
 
-def add_stack_arguments(p: argparse.ArgumentParser, timing_mode: bool = True) -> None:
+def add_stack_arguments(p: argparse.ArgumentParser, timing_mode: bool = True, scenario_option: bool = True) -> None:
     """--config, the bus overrides, zenoh endpoints, mode and rates."""
     p.add_argument("--config", type=Path, metavar="FILE.toml", help="stack configuration (defaults are embedded)")
-    p.add_argument("--scenario", type=Path, metavar="SCENARIO.toml", help="a scenario whose [stack] table applies")
+    if scenario_option:
+        p.add_argument("--scenario", type=Path, metavar="SCENARIO.toml", help="a scenario whose [stack] table applies")
     add_bus_arguments(p)
     g = p.add_argument_group("zenoh and timing (override the config file)")
     g.add_argument("--robot-name", metavar="NAME", help="namespace of every zenoh key (default puma560)")

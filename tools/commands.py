@@ -107,22 +107,104 @@ def _router(args: argparse.Namespace) -> int:
 
 def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", type=Path, help="scenario TOML file (see examples/ and docs/scenarios.md)")
-    add_stack_arguments(p)
+    add_stack_arguments(p, scenario_option=False)
     p.add_argument("--report", type=Path, metavar="FILE.json", help="report path (default DIR/report.json)")
     p.add_argument("--out", type=Path, metavar="DIR", help="output directory (default out/<scenario>)")
     p.add_argument("--quiet", action="store_true", help="do not echo the processes' output")
     p.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds")
+    p.add_argument("--record", action="store_true", help="also record to DIR/recording.rrd")
 
 
 @command("run", "run a scenario: emulator, params and servo as separate processes; write a JSON report", _run_args)
 def _run(args: argparse.Namespace) -> int:
     from tools.cli import stack_overrides
     from tools.runner import RunRequest, run_scenario, summary_lines
-    req = RunRequest(args.scenario, args.config, stack_overrides(args), args.out, args.report, not args.quiet, args.timeout)
+    req = RunRequest(args.scenario, args.config, stack_overrides(args), args.out, args.report, not args.quiet, args.timeout,
+                     record=args.record)
     report, code = run_scenario(req)
     for line in summary_lines(report):
         print(line)
     return code
+
+
+# --- up ------------------------------------------------------------------------------------------
+
+DEMO = Path(__file__).resolve().parents[1] / "examples" / "demo.toml"
+
+
+def _up_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", type=Path, default=None, metavar="SCENARIO.toml",
+                   help=f"what to run (default: the demo, {DEMO.relative_to(DEMO.parents[1])}); see --live")
+    p.add_argument("--live", action="store_true", help="no scenario: hold and take tasks (opspace task ...) until stopped")
+    add_stack_arguments(p, scenario_option=False)
+    p.add_argument("--duration", type=float, metavar="S", help="live mode: stop after S seconds")
+    p.add_argument("--out", type=Path, default=Path("out/up"), metavar="DIR", help="report, recording, logs (default out/up)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--no-record", action="store_true", help="no rerun recording")
+    g.add_argument("--connect", metavar="URL", help="stream the recording to a rerun viewer instead of DIR/recording.rrd")
+    g.add_argument("--serve", action="store_true", help="serve the recording over gRPC for a viewer")
+    p.add_argument("--quiet", action="store_true", help="do not echo the processes' output")
+
+
+@command("up", "the whole stack, supervised: emulator, params, servo, recorder; runs the demo by default", _up_args)
+def _up(args: argparse.Namespace) -> int:
+    from tools.cli import stack_overrides
+    from tools.runner import RunRequest, run_scenario, summary_lines
+    scenario = None if args.live else (args.scenario or DEMO)
+    overrides = stack_overrides(args)
+    overrides.setdefault("mode", "realtime")
+    req = RunRequest(scenario, args.config, overrides, args.out, None, not args.quiet, None,
+                     record=not args.no_record, record_connect=args.connect, record_serve=args.serve, supervise=True,
+                     fixed_router=True, duration_s=args.duration)
+    report, code = run_scenario(req)
+    print()
+    for line in summary_lines(report):
+        print(line)
+    rec = args.out / "recording.rrd"
+    if rec.exists():
+        from tools.stats import render, summarize
+        print()
+        print(render(summarize(rec)))
+        print(f"\nrecording: {rec}   report: {args.out / 'report.json'}   (rerun {rec} to view)")
+    return code
+
+
+# --- record --------------------------------------------------------------------------------------
+
+def _record_args(p: argparse.ArgumentParser) -> None:
+    add_stack_arguments(p, timing_mode=False)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--out", type=Path, metavar="FILE.rrd", help="write a recording file")
+    g.add_argument("--connect", metavar="URL", help="stream to a running rerun viewer (rerun+http://127.0.0.1:9876/proxy)")
+    g.add_argument("--serve", action="store_true", help="serve over gRPC; connect a viewer to it")
+    p.add_argument("--truth", action="store_true", help="also record the emulator's ground truth (debug)")
+    p.add_argument("--memory-report", type=Path, metavar="FILE.json", help="write rows per entity and peak RSS here")
+
+
+@command("record", "record the stack's zenoh streams to rerun (file, viewer or server) with a dashboard", _record_args)
+def _record(args: argparse.Namespace) -> int:
+    from tools.recorder import RecordRun, run
+    cfg = load_stack(args)
+    if not (args.out or args.connect or args.serve):
+        args.out = Path("out/recording.rrd")
+    return run(RecordRun(robot=cfg.load_robot(), topics=cfg.topics, zenoh=cfg.zenoh, out=args.out, connect=args.connect,
+                         serve=args.serve, truth=args.truth, memory_report=args.memory_report))
+
+
+# --- stats ---------------------------------------------------------------------------------------
+
+def _stats_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("recording", type=Path, help="a .rrd written by opspace record / opspace up")
+    p.add_argument("--json", action="store_true", help="print JSON")
+
+
+@command("stats", "timing summary of a recording: min/avg/p50/p99/p99.9/max, misses, lateness histogram", _stats_args)
+def _stats(args: argparse.Namespace) -> int:
+    from bus.errors import ConfigError
+    from tools.stats import main
+    if not args.recording.exists():
+        raise ConfigError(f"recording: {args.recording} does not exist")
+    return main(args.recording, args.json)
 
 
 # --- task ----------------------------------------------------------------------------------------

@@ -1,37 +1,64 @@
-"""``opspace run SCENARIO.toml``: emulator + parameter level + servo as separate processes,
-one scenario, one report.
+"""Launch, watch and stop a stack: ``opspace run`` (one scenario, one report) and ``opspace up``
+(the supervised stack with its recorder).
 
-Resolution: embedded defaults <- ``--config`` <- the scenario's ``[stack]`` table <- command line.
-The runner itself hosts the stack's zenoh router (loopback; a free port unless configured) and
-records the streams the report needs; the three processes are started in order (emulator,
-parameter level, servo), each ready before the next, and stopped in reverse order once the
-servo has finished the scenario (it ends with a controlled stop and disables the drives).
+Resolution: embedded defaults <- ``--config`` <- the scenario's ``[stack]`` table <- command
+line. The launcher hosts the stack's zenoh router itself (``opspace run``: a free loopback port;
+``opspace up``: ``[supervisor] router_listen``, default the stack's ``zenoh.connect`` endpoint
+``tcp/127.0.0.1:7447``, so ``opspace task`` finds it) and records what the report needs. The
+processes start in order - emulator, parameter level, recorder, servo - each ready (liveliness
+token) before the next, and every one reads the same resolved ``DIR/stack.json``.
 
-Output (``--out DIR``, default ``out/<scenario>``): ``report.json`` (see :mod:`tools.report`),
-one log per process, and each process's own result file.
+Supervision (``[supervisor.policy]``, per process ``stop`` | ``restart`` | ``ignore``; defaults:
+plant and servo ``stop``, params and record ``restart``): a process is *dead* when it exits before
+the run is over and *hung* when its liveliness token is lost for ``hung_after_s`` while it still
+runs (it is then killed). When the servo dies the drives' own watchdog takes torque off; the
+launcher reports the time from the death to the emulator's EMCY (``servo_death``).
+
+Exit codes: 0 the scenario ran and its report is ok; 1 it ran and is not ok; 3 a process died and
+its policy stopped the stack; 130 interrupted (the stack was still stopped cleanly).
 """
 
 from __future__ import annotations
 
 import json
+import signal
 import socket
+import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
-from bus.settings import merge
+from bus.settings import from_mapping, merge
 from bus.topics import ZenohConfig
 from bus.zenoh_session import open_session
 from controller.servo.tasks import Scenario, load_scenario
 from robots.description import with_payload
 from tools.collector import Collector
-from bus.settings import from_mapping
 from tools.config import StackConfig, merged_data
 from tools.report import build_report, trace_arrays
 from tools.supervisor import ProcessSpec, Stack
+
+Policy = Literal["stop", "restart", "ignore"]
+DEFAULT_POLICY: dict[str, Policy] = {"plant": "stop", "servo": "stop", "params": "restart", "record": "restart"}
+
+
+@dataclass(frozen=True)
+class ProcessOptions:
+    wrapper: tuple[str, ...] = ()  # command prefix, e.g. ["ip", "netns", "exec", "ns1"]
+    zenoh_connect: tuple[str, ...] = ()  # this process connects here instead (e.g. across a link)
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    router_listen: tuple[str, ...] = ()
+    policy: dict = field(default_factory=dict)
+    processes: dict = field(default_factory=dict)
+    rt: dict = field(default_factory=dict)  # consumed by tools/rt.py in each process
+    restart_limit: int = 3
+    hung_after_s: float = 3.0
 
 
 def free_port() -> int:
@@ -42,86 +69,195 @@ def free_port() -> int:
 
 @dataclass(frozen=True)
 class RunRequest:
-    """One scenario run (``wrap``: a command prefix per process, e.g. a profiler)."""
+    """One stack run. ``scenario_path`` None: live mode (the servo holds and takes tasks)."""
 
-    scenario_path: Path
+    scenario_path: Path | None
     config_file: Path | None
     overrides: dict[str, Any]
     out_dir: Path | None = None
     report_path: Path | None = None
     echo: bool = True
     timeout_s: float | None = None
+    record: bool = False
+    record_connect: str | None = None
+    record_serve: bool = False
+    supervise: bool = False
+    fixed_router: bool = False  # True: listen on the configured endpoints (opspace up)
+    duration_s: float | None = None  # live mode
 
 
-def stack_data(scenario: Scenario, req: RunRequest) -> dict[str, Any]:
+def stack_data(scenario: Scenario | None, req: RunRequest) -> dict[str, Any]:
     """The whole merged configuration: defaults <- --config <- scenario [stack] <- overrides."""
-    scenario_overrides = dict(scenario.stack)
-    if scenario.initial_q:
+    scenario_overrides: dict[str, Any] = dict(scenario.stack) if scenario else {}
+    if scenario and scenario.initial_q:
         scenario_overrides = merge(scenario_overrides, {"plant": {"initial_q": scenario.initial_q}})
     return merged_data(req.config_file, merge(scenario_overrides, req.overrides))
 
 
-def process_args(config_path: Path, req: RunRequest, router: str) -> list[str]:
-    """Every child reads the same resolved configuration file and connects to our router."""
-    return ["--config", str(config_path.resolve()), "--scenario", str(req.scenario_path.resolve()),
-            "--zenoh-connect", router]
+class Launch:
+    def __init__(self, req: RunRequest) -> None:
+        self.req = req
+        self.scenario = load_scenario(req.scenario_path) if req.scenario_path else None
+        data = stack_data(self.scenario, req)
+        data.setdefault("base_dir", str(Path.cwd()))  # relative robot paths stay relative to where we ran
+        self.stack: StackConfig = from_mapping(StackConfig, data)
+        self.sup = from_mapping(SupervisorConfig, self.stack.supervisor, "supervisor")
+        name = self.scenario.name if self.scenario else "live"
+        self.out = req.out_dir or Path("out") / name
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.config_path = self.out / "stack.json"
+        self.config_path.write_text(json.dumps(data, indent=1, default=_json_default))
+        if req.fixed_router:
+            self.listen = self.sup.router_listen or tuple(self.stack.zenoh.connect)
+        else:
+            self.listen = self.sup.router_listen or (f"tcp/127.0.0.1:{free_port()}",)
+        self.router = self.listen[0]
+        self.events: list[dict] = []
+        self.interrupted = threading.Event()
+        self.outcome: dict[str, Any] = {"restarts": {}, "dead": [], "hung": []}
+
+    def spec(self, name: str, *extra: str, ready_timeout: float = 60.0) -> ProcessSpec:
+        opts = from_mapping(ProcessOptions, self.sup.processes.get(name, {}), f"supervisor.processes.{name}")
+        args = [name, "--config", str(self.config_path.resolve()), "--zenoh-connect",
+                *(opts.zenoh_connect[:1] or (self.router,))]
+        if self.req.scenario_path and name in ("plant", "params", "servo"):
+            args += ["--scenario", str(self.req.scenario_path.resolve())]
+        policy = self.sup.policy.get(name, DEFAULT_POLICY.get(name, "stop"))
+        return ProcessSpec(name, (*args, *extra), ready_timeout_s=ready_timeout, policy=policy, wrapper=opts.wrapper)
+
+    def run(self) -> tuple[dict, int]:
+        req, stack = self.req, self.stack
+        session = open_session(ZenohConfig(mode="router", connect=(), listen=self.listen, tls=stack.zenoh.tls))
+        robot = stack.load_robot()
+        plant_robot = with_payload(robot, stack.plant.payload_kg, stack.plant.payload_com_m)
+        collector = Collector(session, stack.topics, robot.nq)
+        procs = Stack(stack.topics, self.out, session, echo=req.echo, on_event=lambda k, i: self.events.append({k: i}))
+        t_start = time.monotonic()
+        out = str(self.out)
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: self.interrupted.set())
+        stopped_by_policy = False
+        try:
+            procs.start(self.spec("plant", "--out", out))
+            procs.start(self.spec("params", "--out", out))
+            if req.record:
+                rec = ["--out", str(self.out / "recording.rrd"), "--memory-report", str(self.out / "record-memory.json")]
+                if req.record_connect:
+                    rec = ["--connect", req.record_connect]
+                elif req.record_serve:
+                    rec = ["--serve"]
+                procs.start(self.spec("record", *rec))
+            servo_extra = ["--out", out] + (["--duration", str(req.duration_s)] if req.duration_s else [])
+            procs.start(self.spec("servo", *servo_extra, ready_timeout=120.0))
+            stopped_by_policy = self.watch(procs)
+            time.sleep(0.3)  # let the last batches arrive
+        finally:
+            codes = procs.stop(order=["servo", "params", "plant", "record"])
+            procs.close()
+        report = self.report(collector, plant_robot, codes, t_start)
+        collector.close()
+        session.close()
+        if self.interrupted.is_set():
+            return report, 130
+        if stopped_by_policy:
+            return report, 3
+        return report, 0 if report["ok"] else 1
+
+    def watch(self, procs: Stack) -> bool:
+        """Until the servo finishes (or a stop): apply the policies. True if a policy stopped us."""
+        sc = self.scenario
+        budget = self.req.timeout_s or (_expected_duration(sc) * (20.0 if self.stack.mode == "lockstep" else 3.0) + 60.0
+                                        if sc else (self.req.duration_s or 1e9) + 60.0)
+        deadline = time.monotonic() + budget
+        lost_since: dict[str, float] = {}
+        while time.monotonic() < deadline:
+            if self.interrupted.is_set():
+                print("up: interrupted; stopping the stack (servo first)", flush=True)
+                return False
+            servo = procs.children.get("servo")
+            if servo is not None and servo.exit_code is not None:
+                if servo.exit_code in (0, 3) and not self.outcome["dead"]:
+                    return False  # finished (3: its result says not ok)
+                return self.on_death(procs, servo)
+            for name, child in list(procs.children.items()):
+                if child.exit_code is not None and name != "servo":
+                    if self.apply(procs, name, "dead"):
+                        return True
+            for name in procs.hung():
+                lost_since.setdefault(name, time.monotonic())
+                if time.monotonic() - lost_since[name] > self.sup.hung_after_s:
+                    lost_since.pop(name)
+                    procs.children[name].proc.kill()
+                    self.outcome["hung"].append(name)
+                    if self.apply(procs, name, "hung"):
+                        return True
+            for name in list(lost_since):
+                if name not in procs.hung():
+                    lost_since.pop(name)
+            time.sleep(0.05)
+        print(f"up: the run did not finish within {budget:.0f} s; stopping", flush=True)
+        return False
+
+    def apply(self, procs: Stack, name: str, why: str) -> bool:
+        child = procs.children[name]
+        policy = child.spec.policy
+        self.outcome["dead"].append({"process": name, "why": why, "exit_code": child.exit_code})
+        print(f"up: {name} is {why} (exit {child.exit_code}); policy: {policy}", flush=True)
+        if policy == "restart" and self.outcome["restarts"].get(name, 0) < self.sup.restart_limit:
+            self.outcome["restarts"][name] = self.outcome["restarts"].get(name, 0) + 1
+            procs.restart(name)
+            return False
+        if policy == "ignore":
+            procs.children.pop(name)
+            return False
+        return True
+
+    def on_death(self, procs: Stack, servo) -> bool:
+        """The servo died: give the drives' watchdog time to act, and measure it."""
+        died = servo.died_s or time.monotonic()
+        self.outcome["dead"].append({"process": "servo", "why": "dead", "exit_code": servo.exit_code})
+        print(f"up: servo died (exit {servo.exit_code}); waiting for the drives' watchdog", flush=True)
+        time.sleep(0.5)
+        self.outcome["servo_death"] = {"exit_code": servo.exit_code, "died_mono_s": died}
+        return servo.spec.policy != "ignore"
+
+    def report(self, collector: Collector, plant_robot, codes: dict, t_start: float) -> dict:
+        servo_result = _read_json(self.out / "servo-result.json")
+        sc = self.scenario or Scenario("live", ())
+        report = build_report(scenario=sc, mode=self.stack.mode, servo_rate_hz=self.stack.servo_rate_hz,
+                              params_rate_hz=self.stack.params_rate_hz, delay=self.stack.coefficient_delay_cycles,
+                              collector=collector, servo_result=servo_result,
+                              plant_status=_read_json(self.out / "plant-status.json"),
+                              params_result=_read_json(self.out / "params-result.json"), robot=plant_robot)
+        death = self.outcome.get("servo_death")
+        if death:
+            offs = [e for e in collector.events if e.get("type") == "emcy" and e.get("t_mono_s")
+                    and e["t_mono_s"] >= death["died_mono_s"] - 0.5]
+            if offs:
+                first = min(e["t_mono_s"] for e in offs)
+                death["torque_off_after_death_ms"] = round(1e3 * (first - death["died_mono_s"]), 2)
+                death["torque_off_codes"] = sorted({f"0x{int(e['code']):04X}" for e in offs})
+            report["servo_death"] = death
+        report["supervisor"] = {"restarts": self.outcome["restarts"], "dead": self.outcome["dead"],
+                                "hung": self.outcome["hung"], "exit_codes": codes}
+        trace = trace_arrays(collector, plant_robot)
+        if trace:
+            np.savez_compressed(self.out / "trace.npz", **trace)
+        report["wallclock"]["run_s"] = round(time.monotonic() - t_start, 3)
+        if collector.rejected:
+            report["wallclock"]["rejected_messages"] = dict(collector.rejected)
+        path = self.req.report_path or self.out / "report.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=1, default=_json_default))
+        return report
 
 
 def run_scenario(req: RunRequest) -> tuple[dict, int]:
-    scenario = load_scenario(req.scenario_path)
-    data = stack_data(scenario, req)
-    data.setdefault("base_dir", str(Path.cwd()))  # relative robot paths stay relative to where we ran
-    stack = from_mapping(StackConfig, data)
-    out = req.out_dir or Path("out") / scenario.name
-    out.mkdir(parents=True, exist_ok=True)
-    config_path = out / "stack.json"
-    config_path.write_text(json.dumps(data, indent=1, default=_json_default))
-    router = f"tcp/127.0.0.1:{free_port()}"
-    session = open_session(ZenohConfig(mode="router", connect=(), listen=(router,)))
-    robot = stack.load_robot()
-    plant_robot = with_payload(robot, stack.plant.payload_kg, stack.plant.payload_com_m)
-    collector = Collector(session, stack.topics, robot.nq)
-    procs = Stack(stack.topics, out, session, echo=req.echo)
-    common = process_args(config_path, req, router)
-    t_start = time.monotonic()
-    servo_code = None
-    try:
-        procs.start(ProcessSpec("plant", ("plant", *common, "--out", str(out))))
-        procs.start(ProcessSpec("params", ("params", *common, "--out", str(out))))
-        procs.start(ProcessSpec("servo", ("servo", *common, "--out", str(out)), ready_timeout_s=120.0))
-        budget = req.timeout_s or _expected_duration(scenario, stack) * (20.0 if stack.mode == "lockstep" else 3.0) + 60.0
-        child = procs.wait_any_exit(("servo", "plant", "params"), timeout=budget)
-        if child is None:
-            print(f"run: the scenario did not finish within {budget:.0f} s; stopping", flush=True)
-        elif child.spec.name != "servo":
-            print(f"run: {child.spec.name} exited (code {child.exit_code}) before the servo finished", flush=True)
-        time.sleep(0.3)  # let the last batches arrive
-    finally:
-        codes = procs.stop(order=["servo", "params", "plant"])
-        procs.close()
-        servo_code = codes.get("servo")
-    servo_result = _read_json(out / "servo-result.json")
-    report = build_report(scenario=scenario, mode=stack.mode, servo_rate_hz=stack.servo_rate_hz,
-                          params_rate_hz=stack.params_rate_hz, delay=stack.coefficient_delay_cycles,
-                          collector=collector, servo_result=servo_result, plant_status=_read_json(out / "plant-status.json"),
-                          params_result=_read_json(out / "params-result.json"), robot=plant_robot)
-    trace = trace_arrays(collector, plant_robot)
-    if trace:
-        np.savez_compressed(out / "trace.npz", **trace)
-    report["wallclock"]["run_s"] = round(time.monotonic() - t_start, 3)
-    report["wallclock"]["exit_codes"] = codes
-    if collector.rejected:
-        report["wallclock"]["rejected_messages"] = dict(collector.rejected)
-    collector.close()
-    session.close()
-    path = req.report_path or out / "report.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(report, indent=1, default=_json_default))
-    del servo_code
-    return report, 0 if report["ok"] else 1
+    return Launch(req).run()
 
 
-def _expected_duration(scenario: Scenario, stack: StackConfig) -> float:
+def _expected_duration(scenario: Scenario) -> float:
     total = 0.0
     for t in scenario.tasks:
         if t.kind == "circle":
@@ -139,7 +275,6 @@ def _read_json(path: Path) -> dict | None:
 
 
 def _json_default(o):
-    import numpy as np
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
@@ -164,9 +299,9 @@ def summary_lines(report: dict) -> list[str]:
         lines.append(f"  timing: period p50 {t['servo_period_us']['p50']:.1f} p99 {t['servo_period_us']['p99']:.1f} "
                      f"max {t['servo_period_us']['max']:.1f} us, misses {t['deadline_misses']}, "
                      f"coefficient age p50 {t.get('coefficient_age_ms', {}).get('p50', float('nan')):.2f} ms")
+    if report.get("servo_death"):
+        lines.append(f"  servo died: torque off {report['servo_death'].get('torque_off_after_death_ms')} ms later "
+                     f"({report['servo_death'].get('torque_off_codes')})")
     for f in report["faults"]:
         lines.append(f"  fault: {f}")
     return lines
-
-
-__all__ = ["RunRequest", "run_scenario", "summary_lines", "replace"]

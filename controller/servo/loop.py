@@ -48,7 +48,7 @@ from bus import codec, ids, messages
 from bus.errors import DecodeError, InitError, OpspaceError
 from bus.factory import BusConfig, open_bus
 from bus.topics import Topics, ZenohConfig
-from bus.zenoh_session import congestion
+from bus.zenoh_session import AsyncPublisher, congestion, normal_scheduling
 from controller.config import ServoConfig
 from controller.params.quantities import Coefficients, ModelQuantities, from_message, qd_products
 from controller.servo.estimator import JointObserver, OperationalEstimator
@@ -143,6 +143,16 @@ class CoefficientInbox:
         return c
 
 
+class _Async:
+    """A publisher-like handle onto an :class:`AsyncPublisher` (same ``put`` as zenoh's)."""
+
+    def __init__(self, pub: AsyncPublisher, key: str) -> None:
+        self.pub, self.key = pub, key
+
+    def put(self, payload: bytes) -> None:
+        self.pub.put(self.key, payload)
+
+
 class Ring:
     """Fixed-size per-cycle records (no allocation per cycle), flushed in batches."""
 
@@ -217,6 +227,9 @@ class ServoLoop:
         self._flush_pending: set[str] = set()
         self.next_accel: np.ndarray | None = None
         self._pending_record: tuple | None = None
+        self._planner_thread: threading.Thread | None = None
+        self.async_pub: AsyncPublisher | None = None
+        self._slowest: list[tuple[float, int, list[int]]] = []
         self.last_sync = math.nan
         self.dt = run.period_s
         self.wrench_frames: tuple = (None, None)
@@ -241,13 +254,13 @@ class ServoLoop:
             # lockstep: never lose a record (reports are complete and reproducible); real time:
             # never wait for telemetry - a congested link drops records, the loop keeps its deadline
             cc = congestion(self.run.lockstep)
-            self._pubs = {
-                "joint_state": self.session.declare_publisher(t.joint_state, congestion_control=cc),
-                "task_state": self.session.declare_publisher(t.task_state, congestion_control=cc),
-                "timing": self.session.declare_publisher(t.timing("servo"), congestion_control=cc),
-                "events": self.session.declare_publisher(t.servo_events, congestion_control=cc),
-                "task_reply": self.session.declare_publisher(t.task_reply),
-            }
+            keys = {"joint_state": t.joint_state, "task_state": t.task_state, "timing": t.timing("servo"),
+                    "events": t.servo_events, "task_reply": t.task_reply}
+            if self.run.lockstep:
+                self._pubs = {name: self.session.declare_publisher(key, congestion_control=cc) for name, key in keys.items()}
+            else:  # real time: puts by a worker thread, never in the loop
+                self.async_pub = AsyncPublisher(self.session)
+                self._pubs = {name: _Async(self.async_pub, self.async_pub.declare(key, cc)) for name, key in keys.items()}
             self._subs = [self.session.declare_subscriber(t.coefficients, self.coeffs.on_sample),
                           self.session.declare_subscriber(t.task_command, self._on_task_command),
                           self.session.declare_subscriber(t.control, self._on_control)]
@@ -280,14 +293,19 @@ class ServoLoop:
         run, cfg, master, fb = self.run, self.cfg, self.master, self.fb
         self.k += 1
         k = self.k
+        ph = [time.perf_counter()]  # phase stamps: drain, sync, overlapped, collect, estimate, law, send
         master.drain(fb)  # late frames of the last cycle: EMCY and heartbeats count, stale TPDOs are dropped
         heard = fb.got_position.copy()  # a late TPDO still says the drive is alive
         self.counters["late_feedback_frames"] += int(heard.sum())
         emcys = list(fb.emcy)
+        ph.append(time.perf_counter())
         t_sync = master.send_sync()
+        ph.append(time.perf_counter())
         self._overlapped()  # the last cycle's records and background work, while the drives answer
+        ph.append(time.perf_counter())
         deadline = None if run.lockstep else t_sched + cfg.feedback_timeout_fraction * run.period_s
         complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
+        ph.append(time.perf_counter())
         t_fb = fb.last_frame_s
         emcys += fb.emcy
         if run.lockstep and not complete:
@@ -318,14 +336,18 @@ class ServoLoop:
         # coefficients (lockstep: the parameter level must see this cycle's q before we wait)
         if k % run.params_every == 0 and run.lockstep:
             self._publish_joint_state(t_sync)
+        ph.append(time.perf_counter())
         self._select_coefficients(t_sync)
         self._handle_tasks()
         self._update(states)
+        ph.append(time.perf_counter())
         # write
         t_cmd = time.monotonic()
         torque_permille = np.where(self.nm_per_permille != 0, self.tau / self.nm_per_permille, 0.0)
         master.send_commands(self.cw, torque_permille)
         t_sent = time.monotonic()
+        ph.append(time.perf_counter())
+        self._note_slow(k, ph)
         if k % run.params_every == 0 and not run.lockstep:
             self._publish_joint_state(t_sync)
         applies = self.tau if self.mode in (Mode.ENABLING, Mode.SETTLING, Mode.RUNNING, Mode.SAFE_HOLD, Mode.STOPPING) \
@@ -341,6 +363,17 @@ class ServoLoop:
         self.counters["deadline_misses"] += int(missed)
         self._pending_record = (k, t_sched, woke, t_sync, t_fb, t_cmd, t_sent, missed, self.coefficient_age_s())
         return self.mode
+
+    PHASES = ("drain", "sync", "overlapped", "collect", "estimate", "law", "send")
+
+    def _note_slow(self, k: int, ph: list[float]) -> None:
+        """Keep the phase breakdown of the slowest cycles (servo-result.json: ``slowest_cycles``)."""
+        total = ph[-1] - ph[0]
+        slow = self._slowest
+        if len(slow) < 10 or total > slow[-1][0]:
+            slow.append((total, k, [round((b - a) * 1e6) for a, b in zip(ph, ph[1:])]))
+            slow.sort(key=lambda x: -x[0])
+            del slow[10:]
 
     def _publish_joint_state(self, t_sync: float) -> None:
         if "joint_state" in self._pubs:
@@ -423,19 +456,19 @@ class ServoLoop:
 
     # --- tasks ---------------------------------------------------------------------------------
 
-    def _plan_scenario(self) -> None:
-        p, R = self.estimated_pose()
+    def _plan_scenario(self, p: np.ndarray, R: np.ndarray, q: np.ndarray) -> None:
+        """Runs in a worker thread (normal priority) while the loop keeps the drives disabled."""
+        normal_scheduling()
         self.hold_ref = Reference(p, np.zeros(3), np.zeros(3), R, np.zeros(3), np.zeros(3))
         self.final_ref = self.hold_ref
         sc = self.run.scenario
         if sc is None:
             return
         try:
-            self.segments = plan_all(sc.tasks, p, R, self.q, self.limits, self.planner, self.run.period_s)
+            self.segments = plan_all(sc.tasks, p, R, q, self.limits, self.planner, self.run.period_s)
         except TaskRejected as exc:
             self.result["rejections"].append(str(exc))
             self.event("task_rejected", message=str(exc))
-            self._fault(f"scenario rejected: {exc}")
 
     def _handle_tasks(self) -> None:
         while True:
@@ -479,9 +512,16 @@ class ServoLoop:
             self.tau[:] = 0.0
             if self.stop_requested.is_set():
                 self.mode = Mode.DONE
-            elif c is not None and self.observer.initialised:
-                self._plan_scenario()
-                if self.mode != Mode.FAULT:
+            elif c is not None and self.observer.initialised and self._planner_thread is None:
+                # planning and validating a scenario takes tens of ms: never inside a cycle
+                p, R = self.estimated_pose()
+                self._planner_thread = threading.Thread(target=self._plan_scenario, args=(p, R, self.q.copy()),
+                                                        daemon=True, name="planner")
+                self._planner_thread.start()
+            elif self._planner_thread is not None and not self._planner_thread.is_alive():
+                if self.result["rejections"]:
+                    self._fault(f"scenario rejected: {self.result['rejections'][0]}")
+                else:
                     self.mode = Mode.ENABLING
                     self.event("enabling")
             return
@@ -710,6 +750,8 @@ class ServoLoop:
         out = dict(self.result)
         out.update(counters=dict(self.counters), master=dict(self.master.counters),
                    coefficients={"received": self.coeffs.received, "rejected": dict(self.coeffs.rejected)},
+                   slowest_cycles=[{"cycle": k, "total_us": round(t * 1e6), "phases_us": dict(zip(self.PHASES, ph))}
+                                   for t, k, ph in self._slowest],
                    mode=self.mode.name, segments=[{"index": s.index, "name": s.name, "kind": s.spec.kind,
                                                     "duration_s": s.duration} for s in self.segments])
         if self.segments and self.seg_i < len(self.segments) and self.mode != Mode.FAULT and self.run.scenario:
@@ -743,6 +785,7 @@ def run(r: ServoRun, stop: threading.Event | None = None) -> int:
               f"{r.bus.describe()}, F/T sensor {'present' if loop.master.ft_present else 'absent'}", flush=True)
         gc.collect()
         gc.freeze()
+        sys.setswitchinterval(0.001)  # another thread holding the GIL delays the loop by at most ~1 ms
         (_lockstep if r.lockstep else _realtime)(loop, r, stop)
     finally:
         result = loop.finish()
@@ -752,6 +795,9 @@ def run(r: ServoRun, stop: threading.Event | None = None) -> int:
             (r.out_dir / "servo-result.json").write_text(json.dumps(result, indent=1, default=str))
         print("servo stopped: " + json.dumps({k: result[k] for k in ("ok", "mode", "counters", "faults")}, default=str),
               flush=True)
+        if loop.async_pub is not None:
+            loop.async_pub.close()
+            result["counters"]["telemetry_dropped"] = loop.async_pub.dropped
         if token is not None:
             token.undeclare()
         if session is not None:

@@ -346,7 +346,7 @@ def _validate_joint_speed(seg: Segment, where: str, limits: Limits) -> None:
 
 def _validate_cartesian(seg: Segment, where: str, limits: Limits, dt: float) -> None:
     motion = max(seg.duration - seg.spec.settle_s, 0.0)
-    times = np.linspace(0.0, motion, max(2, int(motion / 0.01) + 1))
+    times = np.linspace(0.0, motion, max(2, int(motion / 0.02) + 1))
     vmax = wmax = amax = 0.0
     for t in times:
         r = seg.reference(t)

@@ -1,0 +1,286 @@
+"""``opspace record``: the stack's zenoh streams into a rerun recording (file or viewer).
+
+Inputs (zenoh, under ``opspace/<robot>/``): the servo's task records and timing batches, the
+parameter level's timing, the emulator's bus load, every process's events and, optionally, the
+emulator's ground truth. Output: a rerun recording - ``DIR/recording.rrd`` (``--out``), a
+viewer (``--connect URL``) or a gRPC server a viewer connects to (``--serve``) - with a blueprint:
+
+* ``arm``: the PUMA 560 in 3-D from its URDF, its joints following the *measured* angles;
+  ``paths/desired`` and ``paths/measured`` (estimated) end-effector positions;
+* ``timing/servo/*``: period, wake-up lateness, compute, SYNC -> feedback, SYNC -> command,
+  coefficient age; ``timing/params/eval_us``; ``timing/bus/load``; ``timing/histogram``;
+* ``torque/joint<i>`` with ``torque/limit<i>``; ``wrench/*`` (F/T sensor, sensor frame);
+* ``events``: text log of the processes' events (faults, EMCY, segments, safe hold).
+
+Every series arrives in batches and is logged column-wise (``rr.send_columns``), one call per
+entity per batch, so the recorder's work and memory do not grow with the rate. Timeline:
+``time`` (seconds of servo time: SYNC count x period in lockstep, monotonic since start in
+real time). Before its first message the recorder has logged the robot model and the blueprint.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+from rerun.urdf import UrdfTree
+
+from bus import messages
+from bus.errors import DecodeError
+from bus.topics import Topics, ZenohConfig
+from robots.description import RobotDescription
+
+APP_ID = "opspace-hil"
+HIST_EDGES_US = np.array([0, 25, 50, 100, 200, 400, 800, 1600, 3200, 6400, 12800, 1e9])
+
+
+@dataclass(frozen=True)
+class RecordRun:
+    robot: RobotDescription
+    topics: Topics
+    zenoh: ZenohConfig
+    out: Path | None = None
+    connect: str | None = None
+    serve: bool = False
+    truth: bool = False
+    memory_report: Path | None = None
+
+
+def blueprint(n: int) -> rrb.Blueprint:
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(name="arm", origin="/", contents=["/arm/**", "/paths/**"]),
+                rrb.TextLogView(name="events", origin="/events"),
+                row_shares=[3, 1],
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="servo timing (us)", origin="/timing/servo"),
+                rrb.TimeSeriesView(name="coefficient age (ms), params eval (us), bus load",
+                                   contents=["/timing/coeff_age_ms", "/timing/params/**", "/timing/bus/**"]),
+                rrb.BarChartView(name="servo wake-up lateness histogram", origin="/timing/histogram"),
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="joint torques vs limits (N m)", origin="/torque"),
+                rrb.TimeSeriesView(name="wrench (sensor frame)", origin="/wrench"),
+                rrb.TimeSeriesView(name="position error (mm)", origin="/error"),
+            ),
+            column_shares=[2, 2, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+class Recorder:
+    def __init__(self, rec: rr.RecordingStream, robot: RobotDescription) -> None:
+        self.rec = rec
+        self.robot = robot
+        self.n = robot.nq
+        self.lock = threading.Lock()
+        self.counts: dict[str, int] = {}
+        self.hist = np.zeros(HIST_EDGES_US.size - 1)
+        self.rejected = 0
+        self.tree = UrdfTree.from_file_path(robot.urdf_path, entity_path_prefix="arm")
+        self.joints = [j for j in self.tree.joints() if j.joint_type in ("revolute", "continuous", "prismatic")]
+
+    def start(self) -> None:
+        rr.send_blueprint(blueprint(self.n), recording=self.rec)
+        self.tree.log_urdf_to_recording(self.rec)
+        for j in range(self.n):
+            lim = float(self.robot.drives.torque_limit_Nm[j])
+            rr.log(f"torque/limit{j + 1}", rr.SeriesLines(colors=[200, 60, 60], names=f"limit {j + 1}"), static=True,
+                   recording=self.rec)
+            rr.send_columns(f"torque/limit{j + 1}", indexes=[rr.TimeColumn("time", duration=[0.0])],
+                            columns=rr.Scalars.columns(scalars=[lim]), recording=self.rec)
+
+    def _count(self, entity: str, rows: int) -> None:
+        self.counts[entity] = self.counts.get(entity, 0) + rows
+
+    def _scalars(self, entity: str, t: np.ndarray, values: np.ndarray) -> None:
+        keep = np.isfinite(values)
+        if not keep.any():
+            return
+        rr.send_columns(entity, indexes=[rr.TimeColumn("time", duration=t[keep])],
+                        columns=rr.Scalars.columns(scalars=values[keep]), recording=self.rec)
+        self._count(entity, int(keep.sum()))
+
+    # --- streams ---------------------------------------------------------------------------------
+
+    def on_task(self, sample) -> None:
+        try:
+            d = messages.TASK_STATE.decode(sample.payload.to_bytes(), expect_n=self.n)
+        except DecodeError:
+            self.rejected += 1
+            return
+        t = np.asarray(d["t_s"])
+        running = d["mode"] >= 1.0
+        with self.lock:
+            q = d["q_rad"]
+            for j, joint in enumerate(self.joints[: self.n]):
+                rr.send_columns(f"arm/joints/{joint.name}", indexes=[rr.TimeColumn("time", duration=t)],
+                                columns=joint.compute_transform_columns(q[:, j], clamp=False), recording=self.rec)
+                self._count(f"arm/joints/{joint.name}", t.size)
+                self._scalars(f"torque/joint{j + 1}", t, d["tau_Nm"][:, j])
+            if running.any():
+                tt = t[running]
+                for name, key in (("desired", "p_des_m"), ("measured", "p_m")):
+                    rr.send_columns(f"paths/{name}", indexes=[rr.TimeColumn("time", duration=tt)],
+                                    columns=rr.Points3D.columns(positions=d[key][running]), recording=self.rec)
+                    self._count(f"paths/{name}", tt.size)
+                self._scalars("error/position_mm", tt, 1e3 * np.linalg.norm(d["p_m"][running] - d["p_des_m"][running], axis=1))
+                self._scalars("error/orientation_deg", tt, np.degrees(np.linalg.norm(d["ori_err_rad"][running], axis=1)))
+            w = d["wrench_S"]
+            for k, name in enumerate(("Fx_N", "Fy_N", "Fz_N", "Tx_Nm", "Ty_Nm", "Tz_Nm")):
+                self._scalars(f"wrench/{name}", t, w[:, k])
+
+    def on_timing(self, process: str, sample) -> None:
+        try:
+            d = messages.TIMING.decode(sample.payload.to_bytes())
+        except DecodeError:
+            self.rejected += 1
+            return
+        t = np.asarray(d["scheduled_s"])
+        with self.lock:
+            if process == "servo":
+                late = (d["woke_s"] - d["scheduled_s"]) * 1e6
+                self._scalars("timing/servo/period_us", t, d["period_s"] * 1e6)
+                self._scalars("timing/servo/lateness_us", t, late)
+                self._scalars("timing/servo/compute_us", t, d["compute_s"] * 1e6)
+                self._scalars("timing/servo/feedback_latency_us", t, d["feedback_latency_s"] * 1e6)
+                self._scalars("timing/servo/command_latency_us", t, d["command_latency_s"] * 1e6)
+                self._scalars("timing/servo/deadline_missed", t, d["deadline_missed"])
+                self._scalars("timing/coeff_age_ms", t, d["coeff_age_s"] * 1e3)
+                self.hist += np.histogram(np.clip(late[np.isfinite(late)], 0, None), HIST_EDGES_US)[0]
+                rr.log("timing/histogram", rr.BarChart(self.hist), recording=self.rec)
+            else:
+                self._scalars(f"timing/{process}/eval_us", t, d["compute_s"] * 1e6)
+                self._scalars(f"timing/{process}/period_us", t, d["period_s"] * 1e6)
+
+    def on_bus_load(self, sample) -> None:
+        try:
+            d = messages.BUS_LOAD.decode(sample.payload.to_bytes())
+        except DecodeError:
+            self.rejected += 1
+            return
+        with self.lock:
+            self._scalars("timing/bus/load", np.asarray(d["t_s"]), d["load"])
+            self._scalars("timing/bus/feedback_done_us", np.asarray(d["t_s"]), d["feedback_done_s"] * 1e6)
+
+    def on_truth(self, sample) -> None:
+        try:
+            d = messages.PLANT_TRUTH.decode(sample.payload.to_bytes(), expect_n=self.n)
+        except DecodeError:
+            self.rejected += 1
+            return
+        with self.lock:
+            t = np.array([d["t_s"]])
+            for j in range(self.n):
+                self._scalars(f"debug/truth/q{j + 1}_rad", t, np.array([d["q_rad"][j]]))
+
+    def on_event(self, sample) -> None:
+        try:
+            ev = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            self.rejected += 1
+            return
+        level = "ERROR" if ev.get("type") in ("fault", "emcy") else "INFO"
+        with self.lock:
+            rr.set_time("time", duration=float(ev.get("t_s", 0.0)), recording=self.rec)
+            rr.log("events", rr.TextLog(json.dumps(ev, default=str), level=level), recording=self.rec)
+            self._count("events", 1)
+
+
+def _rss_mb() -> float:
+    for line in open("/proc/self/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def run(r: RecordRun, stop: threading.Event | None = None) -> int:
+    from bus.zenoh_session import open_session
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    rec = rr.RecordingStream(APP_ID, recording_id=f"{r.topics.robot}-{int(time.time())}")
+    if r.out is not None:
+        r.out.parent.mkdir(parents=True, exist_ok=True)
+        rec.save(str(r.out))
+    elif r.connect:
+        rec.connect_grpc(r.connect)
+    elif r.serve:
+        rec.serve_grpc()
+    recorder = Recorder(rec, r.robot)
+    recorder.start()
+    session = open_session(r.zenoh)
+    t = r.topics
+    subs = [session.declare_subscriber(t.task_state, recorder.on_task),
+            session.declare_subscriber(t.timing("servo"), lambda s: recorder.on_timing("servo", s)),
+            session.declare_subscriber(t.timing("params"), lambda s: recorder.on_timing("params", s)),
+            session.declare_subscriber(t.bus_load, recorder.on_bus_load),
+            session.declare_subscriber(t.servo_events, recorder.on_event),
+            session.declare_subscriber(t.plant_events, recorder.on_event)]
+    if r.truth:
+        subs.append(session.declare_subscriber(t.plant_truth, recorder.on_truth))
+    token = session.liveliness().declare_token(t.alive("record"))
+    where = r.out or r.connect or "a gRPC server (--serve)"
+    print(f"record ready: recording to {where}", flush=True)
+    peak = 0.0
+    try:
+        while not stop.wait(1.0):
+            peak = max(peak, _rss_mb())
+    finally:
+        for s in subs:
+            s.undeclare()
+        token.undeclare()
+        session.close()
+        rec.flush()
+        rec.disconnect()
+        summary = {"rows": dict(sorted(recorder.counts.items())), "rejected": recorder.rejected,
+                   "peak_rss_mb": round(max(peak, _rss_mb()), 1), "file": str(r.out) if r.out else None}
+        if r.memory_report:
+            r.memory_report.write_text(json.dumps(summary, indent=1))
+        print("record stopped: " + json.dumps({k: summary[k] for k in ("rejected", "peak_rss_mb", "file")}), flush=True)
+    return 0
+
+
+def entity_rows(path: Path) -> dict[str, int]:
+    """Rows per entity in an ``.rrd`` file (rerun's own reader)."""
+    from rerun.chunk import RrdReader
+    counts: dict[str, int] = {}
+    for chunk in RrdReader(path).stream():
+        counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
+    return counts
+
+
+def read_scalars(path: Path, prefix: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``{entity: (time_s, values)}`` for the scalar series under ``prefix`` in an ``.rrd``."""
+    from rerun.chunk import RrdReader
+    out: dict[str, list] = {}
+    for chunk in RrdReader(path).stream():
+        entity = chunk.entity_path
+        if not entity.startswith(prefix) or chunk.is_static or "time" not in chunk.timeline_names:
+            continue
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        col = next((c for c in names if c.endswith("Scalars:scalars")), None)
+        if col is None:
+            continue
+        t = batch.column("time").to_numpy(zero_copy_only=False).astype("timedelta64[ns]").astype(np.int64) * 1e-9
+        v = np.array([x[0] if x is not None and len(x) else np.nan for x in batch.column(col).to_pylist()])
+        out.setdefault(entity, []).append((t, v))
+    result = {}
+    for entity, parts in out.items():
+        t = np.concatenate([p[0] for p in parts])
+        v = np.concatenate([p[1] for p in parts])
+        order = np.argsort(t, kind="stable")
+        result[entity] = (t[order], v[order])
+    return result
