@@ -128,5 +128,14 @@ def test_lockstep_reports_are_reproducible(session_can_config, tmp_path):
         report, _ = run_scenario(RunRequest(EXAMPLES / "goto.toml", None, {"mode": "lockstep", "bus": bus},
                                             tmp_path / f"r{i}", echo=False))
         report.pop("wallclock")
-        reports.append(json.dumps(report, sort_keys=True))
-    assert reports[0] == reports[1]
+        reports.append(report)
+    differing = _differences(reports[0], reports[1])
+    assert not differing, differing[:10]
+
+
+def _differences(a, b, path: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b)) for d in _differences(a.get(k), b.get(k), f"{path}/{k}")]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _differences(x, y, f"{path}[{i}]")]
+    return [] if a == b else [f"{path}: {a!r} != {b!r}"]

@@ -294,6 +294,7 @@ class ServoLoop:
         self.k += 1
         k = self.k
         ph = [time.perf_counter()]  # phase stamps: drain, sync, overlapped, collect, estimate, law, send
+        fb.reset()
         master.drain(fb)  # late frames of the last cycle: EMCY and heartbeats count, stale TPDOs are dropped
         heard = fb.got_position.copy()  # a late TPDO still says the drive is alive
         self.counters["late_feedback_frames"] += int(heard.sum())
@@ -513,11 +514,15 @@ class ServoLoop:
             if self.stop_requested.is_set():
                 self.mode = Mode.DONE
             elif c is not None and self.observer.initialised and self._planner_thread is None:
-                # planning and validating a scenario takes tens of ms: never inside a cycle
+                # planning and validating a scenario takes tens of ms: in real time never inside a
+                # cycle (a worker thread); in lockstep inline (no deadlines, and the cycle count
+                # must not depend on how long the host took)
                 p, R = self.estimated_pose()
                 self._planner_thread = threading.Thread(target=self._plan_scenario, args=(p, R, self.q.copy()),
                                                         daemon=True, name="planner")
                 self._planner_thread.start()
+                if self.run.lockstep:
+                    self._planner_thread.join()
             elif self._planner_thread is not None and not self._planner_thread.is_alive():
                 if self.result["rejections"]:
                     self._fault(f"scenario rejected: {self.result['rejections'][0]}")
