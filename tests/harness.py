@@ -158,7 +158,8 @@ class Process:
                                      preexec_fn=die_with_parent)
 
     def output(self) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text(errors="replace")
 
     def wait_for_output(self, text: str, timeout: float = 30.0) -> None:

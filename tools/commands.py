@@ -264,3 +264,49 @@ def _bench(args: argparse.Namespace) -> int:
     from tools.bench import run
     run(list(dict.fromkeys(args.which)), args.out, args.duration)
     return 0
+
+
+# --- bus -----------------------------------------------------------------------------------------
+
+def _bus_only(p: argparse.ArgumentParser) -> None:
+    from bus.factory import add_bus_arguments
+    p.add_argument("--config", type=Path, metavar="FILE.toml", help="stack configuration; its [bus] table applies")
+    add_bus_arguments(p)
+
+
+def _bus_args(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="bus_command", metavar="ACTION", required=True)
+    d = sub.add_parser("dump", help="record every frame to .log (candump), .asc or .blf; --decode prints them via the DBC",
+                       description="Record the CAN bus. The writer follows the file's extension (.log, .asc, .blf).")
+    _bus_only(d)
+    d.add_argument("--out", type=Path, metavar="FILE", help="capture file: .log, .asc or .blf")
+    d.add_argument("--decode", action="store_true", help="print each frame decoded through bus/opspace.dbc")
+    d.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    r = sub.add_parser("replay", help="play a capture back onto the bus with its original timing",
+                       description="Play a .log/.asc/.blf capture back onto the bus with its original timing.")
+    r.add_argument("capture", type=Path, help="a file written by opspace bus dump (or candump -l, CANalyzer)")
+    _bus_only(r)
+    r.add_argument("--speed", type=float, default=1.0, metavar="X", help="time scale (2 = twice as fast)")
+    r.add_argument("--from-nodes", action="store_true",
+                   help="only the frames the drives and F/T sensor sent (play the emulator's part to a servo)")
+    ld = sub.add_parser("load", help="bus utilisation per period from the frames seen (exact bit lengths)",
+                        description="Bus utilisation per period, from exact frame lengths including bit stuffing.")
+    _bus_only(ld)
+    ld.add_argument("--period", type=float, default=1.0, metavar="S", help="reporting period (default 1 s)")
+    ld.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+
+
+@command("bus", "CAN bus capture (dump), replay and utilisation (load)", _bus_args)
+def _bus(args: argparse.Namespace) -> int:
+    from bus.errors import ConfigError
+    from tools import busdump
+    cfg = load_stack(args)
+    if args.bus_command == "dump":
+        return busdump.dump(cfg.bus, args.out, args.decode, args.duration)
+    if args.bus_command == "replay":
+        if not args.speed > 0:
+            raise ConfigError(f"--speed: {args.speed} must be > 0")
+        return busdump.replay(cfg.bus, args.capture, args.speed, args.from_nodes)
+    if not args.period > 0:
+        raise ConfigError(f"--period: {args.period} must be > 0")
+    return busdump.load(cfg.bus, args.period, args.duration)
