@@ -112,8 +112,11 @@ class ZenohConfig:
     connect: tuple[str, ...] = (DEFAULT_ROUTER,)
     listen: tuple[str, ...] = ()
     tls: TlsConfig | None = None
+    lease_ms: int = 10_000  # a peer silent this long (a stopped or hung process) is dropped
 
     def __post_init__(self) -> None:
+        if not 200 <= self.lease_ms <= 600_000:
+            raise ConfigError(f"zenoh.lease_ms: {self.lease_ms} is out of range; allowed: 200..600000")
         for option, endpoints in (("zenoh.connect", self.connect), ("zenoh.listen", self.listen)):
             for ep in endpoints:
                 if not _ENDPOINT.match(ep):
@@ -122,7 +125,7 @@ class ZenohConfig:
             raise ConfigError("zenoh.connect: a client needs at least one endpoint to connect to")
 
     def as_router(self, listen: tuple[str, ...]) -> "ZenohConfig":
-        return ZenohConfig(mode="router", connect=(), listen=listen, tls=self.tls)
+        return ZenohConfig(mode="router", connect=(), listen=listen, tls=self.tls, lease_ms=self.lease_ms)
 
     def to_json5(self) -> dict[str, str]:
         """Key -> JSON5 value pairs for ``zenoh.Config.insert_json5`` (pure: no zenoh import)."""
@@ -132,6 +135,7 @@ class ZenohConfig:
             "listen/endpoints": json.dumps(list(self.listen)),
             "scouting/multicast/enabled": "false",
             "scouting/gossip/enabled": "false" if self.mode == "client" else "true",
+            "transport/link/tx/lease": str(self.lease_ms),
         }
         if self.tls is not None:
             t = self.tls

@@ -31,6 +31,7 @@ class ServoConfig:
     safe_hold_kv: float = 20.0
     stop_timeout_s: float = 1.0
     settle_cycles: int = 20  # after all drives report OPERATION ENABLED, before the first task
+    enable_timeout_s: float = 2.0  # ENABLING longer than this (a drive that will not enable): FAULT
     ft_bias_on_start: bool = True
     joint_pd_kp_Nm_rad: tuple[float, ...] = (2500.0, 4000.0, 1500.0, 200.0, 150.0, 100.0)
     joint_pd_kd_Nms_rad: tuple[float, ...] = (120.0, 200.0, 60.0, 6.0, 5.0, 3.0)

@@ -14,6 +14,7 @@ import pinocchio as pin
 import pytest
 
 from bus import messages
+from bus.errors import DecodeError
 from controller.params.quantities import ModelQuantities, from_message, qd_products, to_message
 from controller.servo.law import (
     Gains, Reference, TaskMatrices, exp_so3, joint_computed_torque, log_so3, motion_command, orientation_error,
@@ -215,3 +216,21 @@ def test_coefficients_message_round_trip_and_rejections():
         messages.COEFFICIENTS.decode(payload[:-8])
     with pytest.raises(Exception, match="tag"):
         messages.JOINT_STATE.decode(payload)
+
+
+@pytest.mark.parametrize("field, corrupt, reason", [
+    ("R_WE", lambda m: m * 1.01, "not a rotation matrix"),
+    ("R_WE", lambda m: -m, "not a rotation matrix"),
+    ("A", lambda m: m + np.triu(np.ones_like(m), 1), "not symmetric"),
+    ("A", lambda m: m - 2 * np.diag(np.diag(m)), "non-positive diagonal"),
+    ("A_inv", lambda m: 1.1 * m, "not the inverse of A"),
+    ("Lambda6", lambda m: m + np.triu(np.full_like(m, 0.1), 1), "not symmetric"),
+    ("Lambda3", lambda m: m + np.triu(np.full_like(m, 0.1), 1), "not symmetric"),
+])
+def test_finite_but_wrong_coefficients_are_rejected_by_field(field, corrupt, reason):
+    d = messages.COEFFICIENTS.decode(messages.COEFFICIENTS.encode(to_message(MQ.evaluate(REGULAR[0]), 1, 1, 0, 0), 6))
+    from_message(d)  # the genuine message passes
+    d[field] = corrupt(d[field].copy())
+    with pytest.raises(DecodeError, match=reason) as info:
+        from_message(d)
+    assert f"CFS1.{field}" in str(info.value)

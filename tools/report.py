@@ -214,7 +214,8 @@ def build_report(*, scenario: Scenario, mode: str, servo_rate_hz: float, params_
             faults.append({"process": "plant", "node": ev.get("node"), "code": f"0x{int(ev.get('code', 0)):04X}",
                            "source": ev.get("source"), "t_s": ev.get("t_s")})
     faults += [{"rejection": r} for r in (servo_result or {}).get("rejections", [])]
-    complete = bool(seg) and len(seg) == len(scenario.tasks) and all(not s.get("missing") for s in seg)
+    # a scenario must have run every task; a live run (no scenario tasks) whatever it was sent
+    complete = all(not s.get("missing") for s in seg) and (len(seg) == len(scenario.tasks) if scenario.tasks else True)
     ok = bool(servo_result and servo_result.get("ok")) and not faults and complete and \
         all(not s["violations"] for s in seg)
     report = {

@@ -4,7 +4,8 @@
 Resolution: embedded defaults <- ``--config`` <- the scenario's ``[stack]`` table <- command
 line. The launcher hosts the stack's zenoh router itself (``opspace run``: a free loopback port;
 ``opspace up``: ``[supervisor] router_listen``, default the stack's ``zenoh.connect`` endpoint
-``tcp/127.0.0.1:7447``, so ``opspace task`` finds it) and records what the report needs. The
+``tcp/127.0.0.1:7447``, so ``opspace task`` finds it; ``host_router = false``: it joins the network
+at ``zenoh.connect`` instead, so several arms share one router) and records what the report needs. The
 processes start in order - emulator, parameter level, recorder, servo - each ready (liveliness
 token) before the next, and every one reads the same resolved ``DIR/stack.json``.
 
@@ -12,7 +13,9 @@ Supervision (``[supervisor.policy]``, per process ``stop`` | ``restart`` | ``ign
 plant and servo ``stop``, params and record ``restart``): a process is *dead* when it exits before
 the run is over and *hung* when its liveliness token is lost for ``hung_after_s`` while it still
 runs (it is then killed). When the servo dies the drives' own watchdog takes torque off; the
-launcher reports the time from the death to the emulator's EMCY (``servo_death``).
+launcher reports the time from the death to the emulator's first EMCY (``servo_death``, every
+death in ``servo_deaths``). A restarted servo resets the drives' faults and holds the pose where
+the arm is (live mode), or starts its scenario again.
 
 Exit codes: 0 the scenario ran and its report is ok; 1 it ran and is not ok; 3 a process died and
 its policy stopped the stack; 130 interrupted (the stack was still stopped cleanly).
@@ -32,7 +35,6 @@ from typing import Any, Literal
 import numpy as np
 
 from bus.settings import from_mapping, merge
-from bus.topics import ZenohConfig
 from bus.zenoh_session import open_session
 from controller.servo.tasks import Scenario, load_scenario
 from robots.description import with_payload
@@ -53,6 +55,7 @@ class ProcessOptions:
 
 @dataclass(frozen=True)
 class SupervisorConfig:
+    host_router: bool = True  # False: join the zenoh network at zenoh.connect (several arms, one router)
     router_listen: tuple[str, ...] = ()
     policy: dict = field(default_factory=dict)
     processes: dict = field(default_factory=dict)
@@ -107,14 +110,19 @@ class Launch:
         self.out.mkdir(parents=True, exist_ok=True)
         self.config_path = self.out / "stack.json"
         self.config_path.write_text(json.dumps(data, indent=1, default=_json_default))
-        if req.fixed_router:
-            self.listen = self.sup.router_listen or tuple(self.stack.zenoh.connect)
+        if not self.sup.host_router:
+            self.listen = ()
+            self.router = self.stack.zenoh.connect[0]
         else:
-            self.listen = self.sup.router_listen or (f"tcp/127.0.0.1:{free_port()}",)
-        self.router = self.listen[0]
+            if req.fixed_router:
+                self.listen = self.sup.router_listen or tuple(self.stack.zenoh.connect)
+            else:
+                self.listen = self.sup.router_listen or (f"tcp/127.0.0.1:{free_port()}",)
+            self.router = self.listen[0]
         self.events: list[dict] = []
         self.interrupted = threading.Event()
-        self.outcome: dict[str, Any] = {"restarts": {}, "dead": [], "hung": []}
+        self.outcome: dict[str, Any] = {"restarts": {}, "dead": [], "hung": [], "servo_deaths": []}
+        self.servo_killed = False  # the supervisor killed a hung servo: its exit is a death
 
     def spec(self, name: str, *extra: str, ready_timeout: float = 60.0) -> ProcessSpec:
         opts = from_mapping(ProcessOptions, self.sup.processes.get(name, {}), f"supervisor.processes.{name}")
@@ -127,11 +135,12 @@ class Launch:
 
     def run(self) -> tuple[dict, int]:
         req, stack = self.req, self.stack
-        session = open_session(ZenohConfig(mode="router", connect=(), listen=self.listen, tls=stack.zenoh.tls))
+        session = open_session(stack.zenoh.as_router(self.listen) if self.listen else stack.zenoh)
         robot = stack.load_robot()
         plant_robot = with_payload(robot, stack.plant.payload_kg, stack.plant.payload_com_m)
         collector = Collector(session, stack.topics, robot.nq)
-        procs = Stack(stack.topics, self.out, session, echo=req.echo, on_event=lambda k, i: self.events.append({k: i}))
+        procs = self.procs = Stack(stack.topics, self.out, session, echo=req.echo,
+                                   on_event=lambda k, i: self.events.append({k: i}))
         t_start = time.monotonic()
         out = str(self.out)
         if threading.current_thread() is threading.main_thread():
@@ -175,21 +184,28 @@ class Launch:
             if self.interrupted.is_set():
                 print("up: interrupted; stopping the stack (servo first)", flush=True)
                 return False
-            servo = procs.children.get("servo")
-            if servo is not None and servo.exit_code is not None:
-                if servo.exit_code in (0, 3) and not self.outcome["dead"]:
-                    return False  # finished (3: its result says not ok)
-                return self.on_death(procs, servo)
+            # the others first: a dead emulator also ends the servo (feedback lost -> FAULT)
             for name, child in list(procs.children.items()):
                 if child.exit_code is not None and name != "servo":
                     if self.apply(procs, name, "dead"):
                         return True
+            servo = procs.children.get("servo")
+            if servo is not None and servo.exit_code is not None:
+                if servo.exit_code in (0, 3) and not self.servo_killed:
+                    return False  # finished by itself (3: its result says not ok)
+                verdict = self.on_death(procs, servo)
+                if verdict is not None:
+                    return verdict
+                continue
             for name in procs.hung():
                 lost_since.setdefault(name, time.monotonic())
                 if time.monotonic() - lost_since[name] > self.sup.hung_after_s:
                     lost_since.pop(name)
                     procs.children[name].proc.kill()
                     self.outcome["hung"].append(name)
+                    if name == "servo":
+                        self.servo_killed = True  # its exit is a death, handled above
+                        continue
                     if self.apply(procs, name, "hung"):
                         return True
             for name in list(lost_since):
@@ -213,14 +229,22 @@ class Launch:
             return False
         return True
 
-    def on_death(self, procs: Stack, servo) -> bool:
-        """The servo died: give the drives' watchdog time to act, and measure it."""
+    def on_death(self, procs: Stack, servo) -> bool | None:
+        """The servo died: give the drives' watchdog time to act, and measure it. Returns whether
+        a policy stopped the run, or None when the servo was restarted (keep watching)."""
         died = servo.died_s or time.monotonic()
         self.outcome["dead"].append({"process": "servo", "why": "dead", "exit_code": servo.exit_code})
         print(f"up: servo died (exit {servo.exit_code}); waiting for the drives' watchdog", flush=True)
         time.sleep(0.5)
-        self.outcome["servo_death"] = {"exit_code": servo.exit_code, "died_mono_s": died}
-        return servo.spec.policy != "ignore"
+        self.outcome["servo_deaths"].append({"exit_code": servo.exit_code, "died_mono_s": died})
+        policy = servo.spec.policy
+        if policy == "restart" and self.outcome["restarts"].get("servo", 0) < self.sup.restart_limit:
+            self.outcome["restarts"]["servo"] = self.outcome["restarts"].get("servo", 0) + 1
+            print("up: restarting the servo (it resets the drives' faults and holds)", flush=True)
+            procs.restart("servo")
+            self.servo_killed = False
+            return None
+        return policy != "ignore"
 
     def report(self, collector: Collector, plant_robot, codes: dict, t_start: float) -> dict:
         servo_result = _read_json(self.out / "servo-result.json")
@@ -230,15 +254,18 @@ class Launch:
                               collector=collector, servo_result=servo_result,
                               plant_status=_read_json(self.out / "plant-status.json"),
                               params_result=_read_json(self.out / "params-result.json"), robot=plant_robot)
-        death = self.outcome.get("servo_death")
-        if death:
+        deaths = self.outcome["servo_deaths"]
+        for death in deaths:
             offs = [e for e in collector.events if e.get("type") == "emcy" and e.get("t_mono_s")
                     and e["t_mono_s"] >= death["died_mono_s"] - 0.5]
             if offs:
                 first = min(e["t_mono_s"] for e in offs)
                 death["torque_off_after_death_ms"] = round(1e3 * (first - death["died_mono_s"]), 2)
-                death["torque_off_codes"] = sorted({f"0x{int(e['code']):04X}" for e in offs})
-            report["servo_death"] = death
+                death["torque_off_codes"] = sorted({f"0x{int(e['code']):04X}" for e in offs
+                                                    if e["t_mono_s"] - first < 0.1})
+        if deaths:
+            report["servo_death"] = deaths[0]
+            report["servo_deaths"] = deaths
         report["supervisor"] = {"restarts": self.outcome["restarts"], "dead": self.outcome["dead"],
                                 "hung": self.outcome["hung"], "exit_codes": codes}
         trace = trace_arrays(collector, plant_robot)

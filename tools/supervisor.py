@@ -102,7 +102,7 @@ class Stack:
     # --- start ---------------------------------------------------------------------------------
 
     def start(self, spec: ProcessSpec) -> Child:
-        log = open(self.out_dir / f"{spec.name}.log", "w")
+        log = open(self.out_dir / f"{spec.name}.log", "a" if spec.name in self.children else "w")
         env = dict(os.environ, PYTHONUNBUFFERED="1", **dict(spec.env))
         cmd = [*spec.wrapper, sys.executable, "-m", "tools.cli", *spec.args]
         try:

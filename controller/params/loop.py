@@ -22,8 +22,10 @@ from __future__ import annotations
 import gc
 import json
 import math
+import os
 import queue
 import signal
+import socket
 import sys
 import threading
 import time
@@ -149,7 +151,7 @@ def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
                 last_eval = last_woke = now
     finally:
         flush()
-        summary = {**stats, "rejected": rejected}
+        summary = {**stats, "rejected": rejected, "host": _where()}
         if r.out_dir:
             (r.out_dir / "params-result.json").write_text(json.dumps(summary, indent=1))
         print("params stopped: " + json.dumps(summary), flush=True)
@@ -157,3 +159,12 @@ def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
         sub.undeclare()
         session.close()
     return 0
+
+
+def _where() -> dict:
+    """Where this level ran (it may be another host or network namespace than the servo)."""
+    try:
+        netns = os.readlink("/proc/self/ns/net")
+    except OSError:
+        netns = None
+    return {"hostname": socket.gethostname(), "pid": os.getpid(), "net_namespace": netns}

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from bus.errors import DecodeError
 from robots.description import TOOL_FRAME, RobotDescription
 
 LWA = pin.LOCAL_WORLD_ALIGNED
@@ -214,7 +215,26 @@ def to_message(c: Coefficients, seq: int, cycle: int, t_eval_s: float, eval_time
             "dg": c.dg if c.dg is not None else np.zeros((c.q.size, c.q.size))}
 
 
+def _symmetric(name: str, M: np.ndarray, rel: float = 1e-6) -> None:
+    if np.abs(M - M.T).max() > rel * max(1.0, np.abs(M).max()):
+        raise DecodeError(f"CFS1.{name}", "is not symmetric")
+
+
 def from_message(d: dict) -> Coefficients:
+    """The coefficients of a decoded message, after the checks a finite-but-wrong message fails:
+    ``R_WE`` a rotation, ``A`` and ``Lambda`` symmetric, ``A`` positive on its diagonal and
+    ``A_inv`` its inverse. Raises :class:`DecodeError` naming the field (cost: ~20 us)."""
+    R = d["R_WE"]
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+        raise DecodeError("CFS1.R_WE", "is not a rotation matrix")
+    A = d["A"]
+    _symmetric("A", A)
+    if (np.diag(A) <= 0).any():
+        raise DecodeError("CFS1.A", "has a non-positive diagonal entry (not a kinetic energy matrix)")
+    if np.abs(A @ d["A_inv"] - np.eye(A.shape[0])).max() > 1e-6:
+        raise DecodeError("CFS1.A_inv", "is not the inverse of A")
+    _symmetric("Lambda6", d["Lambda6"])
+    _symmetric("Lambda3", d["Lambda3"])
     return Coefficients(q=d["q_rad"], p_WE=d["p_WE_m"], R_WE=d["R_WE"], J6=d["J6"], Lambda6=d["Lambda6"], P6=d["P6"],
                         B6=d["B6"], C6=d["C6"], Lambda3=d["Lambda3"], P3=d["P3"], B3=d["B3"], C3=d["C3"], Bj=d["Bj"],
                         Cj=d["Cj"], g=d["g_Nm"],

@@ -14,7 +14,9 @@ Declared behaviour (modes):
   torque, brakes closed; SYNC already runs;
 * ENABLING: each drive is stepped to OPERATION_ENABLED while commanding the hold torque at the
   current pose (gravity from the first coefficients), so the arm does not drop when its brakes
-  open; then SETTLING for ``settle_cycles``; then RUNNING the tasks;
+  open. A drive found in FAULT here (left by an earlier master, e.g. its watchdog after a servo
+  crash) gets one fault reset (event ``fault_reset``); a new EMCY, or not all drives enabled
+  within ``enable_timeout_s``, is a FAULT. Then SETTLING for ``settle_cycles``; then RUNNING the tasks;
 * coefficients older than ``coefficient_max_age_s`` (real time): SAFE_HOLD, a joint-space hold
   at the angles where it began, with the last coefficients' A and g; the task clock pauses and
   resumes when fresh coefficients arrive. In lockstep the servo waits for the coefficients of
@@ -61,6 +63,10 @@ from controller.servo.master import NEXT_CONTROLWORD, Cia402Master, Feedback, dr
 from controller.servo.planning import Planner
 from controller.servo.tasks import Limits, Scenario, Segment, TaskRejected, parse_task, plan, plan_all
 from robots.description import RobotDescription
+
+# A fault reset (controlword 0x80) takes effect at the drive's next SYNC and shows in the feedback
+# one SYNC later; a drive still in FAULT this many cycles after its reset will not recover.
+FAULT_RESET_CYCLES = 10
 
 
 class Mode(Enum):
@@ -117,13 +123,14 @@ class CoefficientInbox:
         for payload in raw:
             try:
                 d = messages.COEFFICIENTS.decode(payload, expect_n=self.n)
+                c = from_message(d)
             except DecodeError as exc:
                 self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
                 print(f"servo: rejected coefficients: {exc}", file=sys.stderr, flush=True)
                 continue
             self.received += 1
-            self.latest = (d["t_eval_s"], from_message(d))
-            self.by_cycle[int(d["cycle"])] = self.latest[1]
+            self.latest = (d["t_eval_s"], c)
+            self.by_cycle[int(d["cycle"])] = c
 
     def wait_for(self, cycle: int, timeout: float) -> Coefficients | None:
         deadline = time.monotonic() + timeout
@@ -195,6 +202,8 @@ class ServoLoop:
         self.seg_i = 0
         self.t_task = 0.0
         self.hold_q: np.ndarray | None = None
+        self.enable_cycles = 0
+        self.fault_resets: dict[int, int] = {}  # drive index -> ENABLING cycle of its fault reset
         self.hold_ref: Reference | None = None
         self.final_ref: Reference | None = None
         self.tau = np.zeros(self.n)
@@ -332,7 +341,7 @@ class ServoLoop:
             if node <= self.n and code != 0 and self.mode not in (Mode.FAULT, Mode.DONE):
                 self._fault(f"EMCY from drive {node}: error code 0x{code:04X}, register 0x{register:02X}")
         states = [drive_state(int(sw)) for sw in fb.statusword]
-        if "FAULT" in states and self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS):
+        if "FAULT" in states and self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS, Mode.ENABLING):
             self._fault(f"drive {states.index('FAULT') + 1} reports FAULT")
         # coefficients (lockstep: the parameter level must see this cycle's q before we wait)
         if k % run.params_every == 0 and run.lockstep:
@@ -528,6 +537,7 @@ class ServoLoop:
                     self._fault(f"scenario rejected: {self.result['rejections'][0]}")
                 else:
                     self.mode = Mode.ENABLING
+                    self.enable_cycles, self.fault_resets = 0, {}
                     self.event("enabling")
             return
         if mode in (Mode.FAULT, Mode.DONE):
@@ -548,6 +558,17 @@ class ServoLoop:
             self.mode = mode = self.safe_from
             self.event("resume", coefficient_age_s=self.coefficient_age_s())
         if mode == Mode.ENABLING:
+            self.enable_cycles += 1
+            for j, s in enumerate(states):
+                if s == "FAULT" and j not in self.fault_resets:
+                    self.fault_resets[j] = self.enable_cycles
+                    self.event("fault_reset", drive=j + 1)
+                elif s == "FAULT" and self.enable_cycles - self.fault_resets[j] > FAULT_RESET_CYCLES:
+                    self._fault(f"drive {j + 1} stays in FAULT after a fault reset")
+                    return
+            if self.enable_cycles * self.run.period_s > cfg.enable_timeout_s:
+                self._fault(f"drives not OPERATION_ENABLED within {cfg.enable_timeout_s} s: {states}")
+                return
             self.cw[:] = [NEXT_CONTROLWORD[s] for s in states]
             self.tau = self._opspace(self.hold_ref, self.hold_ref, 6, cfg.gains, None)
             if all(s == "OPERATION_ENABLED" for s in states):

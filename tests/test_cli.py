@@ -1,0 +1,102 @@
+"""The ``opspace`` command line: every subcommand's help, and bad values named with what is allowed.
+
+Parsing and configuration resolution are pure, so these run ``tools.cli.main`` in-process; a bad
+value must stop the command before it opens a bus, a zenoh session or a process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tools.cli import build_parser, main
+
+from tests.harness import REPO
+
+
+def subcommands(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    out = []
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                out.append((*prefix, name))
+                out += subcommands(sub, (*prefix, name))
+    return out
+
+
+ALL = subcommands(build_parser())
+
+
+def run(capsys, *argv: str) -> tuple[int, str]:
+    with pytest.raises(SystemExit) as info:
+        main(list(argv))
+    captured = capsys.readouterr()
+    return int(info.value.code or 0), captured.out + captured.err
+
+
+def test_the_console_script_lists_every_subcommand():
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "--help"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0
+    for name in ("plant", "params", "servo", "router", "run", "up", "record", "stats", "task", "bench", "bus", "analyze"):
+        assert name in r.stdout, name
+
+
+@pytest.mark.parametrize("argv", ALL, ids=" ".join)
+def test_every_subcommand_has_help(capsys, argv):
+    code, text = run(capsys, *argv, "--help")
+    assert code == 0
+    assert text.startswith("usage: opspace " + " ".join(argv))
+
+
+PROCESS_COMMANDS = [a for a in ALL if a[0] in ("plant", "params", "servo", "record") or a[:2] in
+                    (("bus", "dump"), ("bus", "load"))]
+
+
+@pytest.mark.parametrize("argv", PROCESS_COMMANDS, ids=" ".join)
+@pytest.mark.parametrize("option, value, message", [
+    ("--can-interface", "nocan", "--can-interface: 'nocan' is not a python-can interface; allowed: "),
+    ("--bitrate", "-5", "--bitrate"),
+    ("--bitrate", "fast", "--bitrate"),
+    ("--data-bitrate", "99000000", "--data-bitrate"),
+])
+def test_bad_bus_options_are_named(capsys, argv, option, value, message):
+    code, text = run(capsys, *argv, option, value)
+    assert code == 2
+    assert message in text
+
+
+def test_bad_channel_for_the_interface(capsys):
+    code, text = run(capsys, "plant", "--can-interface", "udp_loopback", "--can-channel", "10.0.0.1:5000")
+    assert code == 2 and "--can-channel" in text
+    code, text = run(capsys, "plant", "--can-interface", "socketcan", "--can-channel", "not a name!")
+    assert code == 2 and "--can-channel: 'not a name!' is not a network interface name" in text
+
+
+def test_broken_config_files_are_reported_with_where(capsys, tmp_path: Path):
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[bus\ninterface = 1\n")
+    code, text = run(capsys, "plant", "--config", str(broken))
+    assert code == 2 and str(broken) in text
+    unknown = tmp_path / "unknown.toml"
+    unknown.write_text("[bus]\nbitrat = 500000\n")
+    code, text = run(capsys, "servo", "--config", str(unknown))
+    assert code == 2 and "bitrat" in text
+    wrong_type = tmp_path / "type.toml"
+    wrong_type.write_text('servo_rate_hz = "fast"\n')
+    code, text = run(capsys, "params", "--config", str(wrong_type))
+    assert code == 2 and "servo_rate_hz" in text
+    code, text = run(capsys, "plant", "--config", str(tmp_path / "missing.toml"))
+    assert code == 2 and "missing.toml" in text
+
+
+def test_bad_zenoh_and_timing_options(capsys):
+    code, text = run(capsys, "params", "--zenoh-connect", "http://example")
+    assert code == 2 and "'http://example' is not a zenoh endpoint" in text
+    code, text = run(capsys, "servo", "--preset", "turbo")
+    assert code == 2 and "preset: 'turbo' is not a preset; allowed: " in text
+    code, text = run(capsys, "run", str(REPO / "examples" / "goto.toml"), "--servo-rate", "-1")
+    assert code == 2 and "servo_rate_hz" in text

@@ -1,0 +1,247 @@
+"""The supervisor (``opspace up``) with real processes: a recorded run read back from disk, and
+the declared outcome of killing or stopping each process.
+
+The kill tests run in real time (a dead process is a real-time event) at a modest servo rate;
+they assert outcomes - exit codes, restarts, watchdog torque-off, safe hold and resume - never
+wall-clock bounds. The measured time from servo death to torque-off is printed for the notes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from tools.recorder import entity_rows
+from tools.runner import Launch, RunRequest
+
+from tests.harness import REPO, bus_args, free_tcp_port
+
+EXAMPLES = REPO / "examples"
+
+
+def opspace(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tools.cli", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+# --- opspace up: the recorded run ----------------------------------------------------------------
+
+def test_up_records_a_run_that_reads_back_and_has_stats(can_config, tmp_path):
+    out = tmp_path / "up"
+    r = opspace("up", "--scenario", str(EXAMPLES / "goto.toml"), "--lockstep", "--out", str(out), "--quiet",
+                "--zenoh-connect", f"tcp/127.0.0.1:{free_tcp_port()}", *bus_args(can_config))
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "scenario goto (lockstep" in r.stdout and "deadline misses: servo" in r.stdout
+    report = json.loads((out / "report.json").read_text())
+    assert report["schema"] == "opspace.report/1" and report["ok"]
+    cycles = json.loads((out / "servo-result.json").read_text())["counters"]["cycles"]
+    assert cycles > 2000
+
+    rows = entity_rows(out / "recording.rrd")
+    # the dashboard's entities, each with one row per servo cycle where it is per cycle
+    for j in range(1, 7):
+        assert rows[f"/arm/joints/joint{j}"] == cycles
+        assert rows[f"/torque/joint{j}"] == cycles
+        assert rows[f"/torque/limit{j}"] >= 1
+    for e in ("period_us", "lateness_us", "compute_us", "feedback_latency_us", "command_latency_us", "deadline_missed"):
+        assert rows[f"/timing/servo/{e}"] == cycles, e
+    for e in ("/wrench/Fx_N", "/wrench/Tz_Nm"):
+        assert rows[e] == cycles
+    running = rows["/paths/desired"]
+    assert 0.9 * cycles < running <= cycles and rows["/paths/measured"] == running == rows["/error/position_mm"]
+    assert abs(rows["/timing/bus/load"] - cycles) <= 1
+    assert rows["/timing/params/eval_us"] >= cycles // 10 - 2
+    assert rows["/events"] >= 5 and rows["/timing/histogram"] >= 1
+    assert any(k.startswith("/arm/puma560/visual_geometries/link6") for k in rows)
+    memory = json.loads((out / "record-memory.json").read_text())
+    assert memory["rejected"] == 0 and memory["peak_rss_mb"] > 0
+
+    s = opspace("stats", str(out / "recording.rrd"), "--json", timeout=120)
+    assert s.returncode == 0, s.stderr
+    stats = json.loads(s.stdout)
+    by = {(x["loop"], x["series"]): x for x in stats["series"]}
+    assert by[("servo", "period")]["n"] == cycles
+    assert by[("servo", "coefficient age")]["p50"] == pytest.approx(report["timing"]["coefficient_age_ms"]["p50"], abs=1.0)
+    assert stats["deadline_misses"]["cycles"] == cycles
+    assert sum(b["count"] for b in stats["lateness_histogram_us"]) == cycles
+    text = opspace("stats", str(out / "recording.rrd"), timeout=120)
+    assert text.returncode == 0 and "p99.9" in text.stdout and "lateness histogram" in text.stdout
+
+
+# --- killing processes -----------------------------------------------------------------------------
+
+class LiveStack:
+    """``opspace up --live`` in a thread, real time, so the test can kill its processes."""
+
+    def __init__(self, can_config, tmp_path: Path, duration_s: float, policy: dict | None = None,
+                 supervisor: dict | None = None) -> None:
+        overrides = {"mode": "realtime", "servo_rate_hz": 250.0, "params_rate_hz": 50.0,
+                     "bus": {"interface": can_config.interface, "channel": can_config.channel},
+                     "zenoh": {"connect": [f"tcp/127.0.0.1:{free_tcp_port()}"], "lease_ms": 1000},
+                     "supervisor": {"policy": policy or {}, "hung_after_s": 1.0, **(supervisor or {})}}
+        self.launch = Launch(RunRequest(None, None, overrides, tmp_path / "up", echo=False, supervise=True,
+                                        fixed_router=True, duration_s=duration_s))
+        self.result: list = []
+        self.thread = threading.Thread(target=lambda: self.result.append(self.launch.run()), daemon=True)
+        self.thread.start()
+
+    def child(self, name: str):
+        return self.launch.procs.children[name]
+
+    def wait_for(self, name: str, text: str, timeout: float = 90.0, after: int = 0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            procs = getattr(self.launch, "procs", None)
+            if procs is not None and name in procs.children:
+                log = (self.launch.out / f"{name}.log").read_text(errors="replace")
+                if log.count(text) > after:
+                    return
+            if self.result:
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"{name}: {text!r} not seen within {timeout} s")
+
+    def finish(self, timeout: float = 120.0) -> tuple[dict, int]:
+        self.thread.join(timeout)
+        assert self.result, "the supervised stack did not finish"
+        return self.result[0]
+
+
+def test_servo_killed_watchdog_takes_torque_off_and_policy_stops(can_config, tmp_path):
+    stack = LiveStack(can_config, tmp_path, duration_s=60)
+    stack.wait_for("servo", "servo: enabled")
+    time.sleep(0.5)
+    os.kill(stack.child("servo").proc.pid, signal.SIGKILL)
+    report, code = stack.finish()
+    assert code == 3
+    death = report["servo_death"]
+    assert death["exit_code"] == -signal.SIGKILL
+    assert death["torque_off_after_death_ms"] > 0, death  # the EMCY follows the death
+    assert "0x8100" in death["torque_off_codes"], death  # SYNC loss (CiA 301 communication error)
+    print(f"servo death -> torque off: {death['torque_off_after_death_ms']} ms ({death['torque_off_codes']})")
+    assert {"process": "servo", "why": "dead", "exit_code": -9} in report["supervisor"]["dead"]
+
+
+def test_servo_killed_and_restarted_resets_the_faults_and_holds(can_config, tmp_path):
+    stack = LiveStack(can_config, tmp_path, duration_s=6, policy={"servo": "restart"})
+    stack.wait_for("servo", "servo: enabled")
+    time.sleep(0.5)
+    os.kill(stack.child("servo").proc.pid, signal.SIGKILL)
+    stack.wait_for("servo", "servo: enabled", after=1)
+    report, code = stack.finish()
+    log = (stack.launch.out / "servo.log").read_text()
+    assert report["supervisor"]["restarts"] == {"servo": 1}
+    assert "servo: fault_reset" in log.split("servo ready")[-1]  # the new servo found its drives in FAULT
+    assert report["servo_deaths"][0]["torque_off_after_death_ms"] > 0
+    # the restarted servo held and stopped cleanly; the run itself is not ok: its drives faulted
+    servo = json.loads((stack.launch.out / "servo-result.json").read_text())
+    assert servo["ok"] and servo["mode"] == "DONE" and not servo["faults"], servo["faults"]
+    assert code == 1 and not report["ok"]
+    assert {f["code"] for f in report["faults"]} == {"0x8100"} and {f["node"] for f in report["faults"]} >= set(range(1, 7))
+
+
+def test_plant_killed_policy_stops_the_stack(can_config, tmp_path):
+    stack = LiveStack(can_config, tmp_path, duration_s=60)
+    stack.wait_for("servo", "servo: enabled")
+    os.kill(stack.child("plant").proc.pid, signal.SIGKILL)
+    report, code = stack.finish()
+    assert code == 3
+    dead = report["supervisor"]["dead"]
+    assert dead[0]["process"] == "plant" and dead[0]["exit_code"] == -signal.SIGKILL
+    # the servo lost its feedback: a fault, then a clean exit when the supervisor stopped it
+    assert report["supervisor"]["exit_codes"]["servo"] in (0, 3)
+
+
+def test_params_hung_is_killed_and_restarted_while_the_servo_holds(can_config, tmp_path):
+    stack = LiveStack(can_config, tmp_path, duration_s=12)
+    stack.wait_for("servo", "servo: enabled")
+    time.sleep(0.5)
+    os.kill(stack.child("params").proc.pid, signal.SIGSTOP)  # hung: alive, silent
+    stack.wait_for("servo", "servo: safe_hold")
+    stack.wait_for("params", "params ready", after=1)
+    stack.wait_for("servo", "servo: resume")
+    report, code = stack.finish()
+    assert code == 0, json.dumps(report["supervisor"])
+    sup = report["supervisor"]
+    assert sup["hung"] == ["params"] and sup["restarts"] == {"params": 1}
+    servo = json.loads((stack.launch.out / "servo-result.json").read_text())
+    assert servo["counters"]["safe_hold_cycles"] > 0 and servo["ok"]
+
+
+def test_params_killed_is_restarted(can_config, tmp_path):
+    stack = LiveStack(can_config, tmp_path, duration_s=8)
+    stack.wait_for("servo", "servo: enabled")
+    os.kill(stack.child("params").proc.pid, signal.SIGKILL)
+    stack.wait_for("params", "params ready", after=1)
+    report, code = stack.finish()
+    assert code == 0
+    assert report["supervisor"]["restarts"] == {"params": 1}
+    assert report["supervisor"]["dead"][0] == {"process": "params", "why": "dead", "exit_code": -signal.SIGKILL}
+
+
+# --- a live stack's inputs: tasks and malformed coefficients ---------------------------------------
+
+def zenoh_endpoint(stack: LiveStack) -> str:
+    return stack.launch.stack.zenoh.connect[0]
+
+
+def test_live_tasks_are_accepted_or_rejected_with_a_reason(can_config, tmp_path):
+    stack = LiveStack(can_config, tmp_path, duration_s=20)
+    stack.wait_for("servo", "servo: enabled")
+    common = ["--zenoh-connect", zenoh_endpoint(stack), "--timeout", "10"]
+    ok = opspace("task", "goto", "--json", '{"offset_m": [0.0, 0.03, 0.0]}', "--duration", "1.0", *common)
+    assert ok.returncode == 0 and ok.stdout.startswith("accepted: queued as segment"), ok.stdout + ok.stderr
+    far = opspace("task", "goto", "--json", '{"offset_m": [3.0, 0.0, 0.0]}', "--duration", "1.0", *common)
+    assert far.returncode == 2 and far.stdout.startswith("rejected: "), far.stdout + far.stderr
+    assert "workspace" in far.stdout or "reach" in far.stdout, far.stdout
+    typo = opspace("task", "goto", "--json", '{"ofset_m": [0.0, 0.03, 0.0]}', *common)
+    assert typo.returncode == 2 and "ofset_m" in typo.stdout, typo.stdout
+    report, code = stack.finish()
+    assert code == 1 and not report["ok"]  # a run with rejected tasks says so
+    assert len([f for f in report["faults"] if "rejection" in f]) == 2
+    assert [s["kind"] for s in report["segments"]] == ["goto"]  # only the accepted task ran
+    assert not report["segments"][0].get("missing") and report["segments"][0]["cycles"] > 0
+
+
+def test_malformed_coefficients_are_rejected_counted_and_never_used(can_config, tmp_path):
+    import numpy as np
+    from bus import messages
+    from bus.topics import ZenohConfig
+    from bus.zenoh_session import open_session
+    from controller.params.quantities import ModelQuantities, to_message
+    from robots.description import load_robot
+
+    stack = LiveStack(can_config, tmp_path, duration_s=6)
+    stack.wait_for("servo", "servo: enabled")
+    mq = ModelQuantities(load_robot())
+    c = mq.evaluate(np.zeros(6))
+    good = messages.COEFFICIENTS.encode(to_message(c, 10**6, 10**6, 1e9, 0.0), 6)
+    nan = bytearray(good)
+    nan[-8:] = np.float64(np.nan).tobytes()
+    wrong_rotation = to_message(c, 10**6, 10**6, 1e9, 0.0)
+    wrong_rotation["R_WE"] = 2.0 * c.R_WE
+    five_joints = bytearray(good)
+    struct.pack_into("<H", five_joints, 6, 5)  # header: tag (4 s), version (H), n (H), records (I)
+    bad = {"short": good[:10], "truncated": good[:-8], "NaN": bytes(nan), "joints": bytes(five_joints),
+           "rotation": messages.COEFFICIENTS.encode(wrong_rotation, 6), "tag": b"JST1" + good[4:]}
+    session = open_session(ZenohConfig(mode="client", connect=(zenoh_endpoint(stack),)))
+    key = stack.launch.stack.topics.coefficients
+    for _ in range(3):
+        for payload in bad.values():
+            session.put(key, payload)
+    session.close()
+    report, code = stack.finish()
+    servo = json.loads((stack.launch.out / "servo-result.json").read_text())
+    rejected = servo["coefficients"]["rejected"]
+    assert sum(rejected.values()) == 3 * len(bad), rejected
+    assert any("NaN" in r for r in rejected) and any("rotation" in r for r in rejected)
+    assert servo["ok"] and not servo["faults"] and code == 0
