@@ -61,7 +61,7 @@ class DriveTable:
 @dataclass(frozen=True)
 class RobotDescription:
     name: str
-    urdf_path: Path
+    urdf_path: Path | None  # None: a model built in code (e.g. tools/analysis/twolink.py)
     model: pin.Model = field(repr=False, compare=False)
     drives: DriveTable = field(repr=False)
     q_min_rad: np.ndarray = field(repr=False)

@@ -181,16 +181,18 @@ class ModelQuantities:
             out[i] = (self.kinematics(q + e)[2] - self.kinematics(q - e)[2]) / (2 * eps)
         return out
 
-    def evaluate(self, q: np.ndarray) -> Coefficients:
+    def evaluate(self, q: np.ndarray, derivatives: bool = True) -> Coefficients:
+        """All coefficients at ``q``; ``derivatives=False`` skips dJ/dq and dg/dq (the servo's
+        second-order estimator needs them, the performance analysis does not): about half the cost."""
         q = np.asarray(q, dtype=float)
-        dJ = self.jacobian_derivatives(q)
+        dJ = self.jacobian_derivatives(q) if derivatives else None
         b_unit, h_unit, b_pair, h_pair = self.unit_products(q)
         p, R, J6 = self.kinematics(q)
         A = self.mass_matrix(q)
         A_inv = np.linalg.inv(A)
         A_inv = 0.5 * (A_inv + A_inv.T)
         g = pin.computeGeneralizedGravity(self.model, self.data, q).copy()
-        dg = pin.computeGeneralizedGravityDerivatives(self.model, self.data, q).copy()
+        dg = pin.computeGeneralizedGravityDerivatives(self.model, self.data, q).copy() if derivatives else None
         L6, P6, smin6, sdims6 = inverse_with_singularities(J6 @ A_inv @ J6.T, self.policy, (slice(0, 3), slice(3, 6)))
         J3 = J6[:3]
         L3, P3, _, _ = inverse_with_singularities(J3 @ A_inv @ J3.T, self.policy, (slice(0, 3),))
