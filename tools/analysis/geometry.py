@@ -50,8 +50,9 @@ def inscribed_radius(M: np.ndarray) -> float:
     return float(np.abs(normals @ M).sum(axis=1).min())
 
 
-def brute_force_radius(M: np.ndarray, directions: int = 20000, seed: int = 0) -> float:
-    """``min_u h(u)`` over many unit directions (an upper bound converging to the radius)."""
+def brute_force_radius(M: np.ndarray, directions: int = 20000, seed: int = 0, refine: int = 8) -> float:
+    """``min_u h(u)`` over many unit directions, then a Nelder-Mead descent from the ``refine``
+    best of them: an upper bound on the radius that never looks at a facet."""
     M = np.asarray(M, dtype=float)
     m = M.shape[0]
     if m == 2:
@@ -60,7 +61,19 @@ def brute_force_radius(M: np.ndarray, directions: int = 20000, seed: int = 0) ->
     else:
         u = np.random.default_rng(seed).normal(size=(directions, m))
         u /= np.linalg.norm(u, axis=1, keepdims=True)
-    return float(np.abs(u @ M).sum(axis=1).min())
+    h = np.abs(u @ M).sum(axis=1)
+    best = float(h.min())
+    if refine:
+        from scipy.optimize import minimize
+
+        def support(x: np.ndarray) -> float:
+            return float(np.abs(x @ M).sum() / np.linalg.norm(x))
+
+        for k in np.argsort(h)[:refine]:
+            sol = minimize(support, u[k], method="Nelder-Mead", options={"xatol": 1e-12, "fatol": 1e-14,
+                                                                       "maxiter": 4000 * m})
+            best = min(best, float(sol.fun))
+    return best
 
 
 def zonogon_vertices(M: np.ndarray) -> np.ndarray:
