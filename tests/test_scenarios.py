@@ -40,6 +40,9 @@ def test_example_scenario_is_ok_in_lockstep(run_lockstep, path):
     report = run_lockstep(path)
     assert report["schema"] == "opspace.report/1" and report["mode"] == "lockstep"
     assert report["ok"], json.dumps({k: report[k] for k in ("segments", "faults")}, indent=1)
+    # stopped cleanly: every drive shut down (torque off, brakes on), none left enabled
+    assert len(report["drives_at_end"]) == 6
+    assert set(report["drives_at_end"].values()) <= {"READY_TO_SWITCH_ON", "SWITCH_ON_DISABLED"}, report["drives_at_end"]
     for s in report["segments"]:
         assert s["cycles"] > 0 and not s["violations"]
         for key in ("pos_err_mm", "ori_err_deg"):

@@ -83,8 +83,8 @@ class LiveStack:
     """``opspace up --live`` in a thread, real time, so the test can kill its processes."""
 
     def __init__(self, can_config, tmp_path: Path, duration_s: float, policy: dict | None = None,
-                 supervisor: dict | None = None) -> None:
-        overrides = {"mode": "realtime", "servo_rate_hz": 250.0, "params_rate_hz": 50.0,
+                 supervisor: dict | None = None, plant: dict | None = None) -> None:
+        overrides = {"mode": "realtime", "servo_rate_hz": 250.0, "params_rate_hz": 50.0, "plant": plant or {},
                      "bus": {"interface": can_config.interface, "channel": can_config.channel},
                      "zenoh": {"connect": [f"tcp/127.0.0.1:{free_tcp_port()}"], "lease_ms": 1000},
                      "supervisor": {"policy": policy or {}, "hung_after_s": 1.0, **(supervisor or {})}}
@@ -161,8 +161,15 @@ def test_plant_killed_policy_stops_the_stack(can_config, tmp_path):
     assert report["supervisor"]["exit_codes"]["servo"] in (0, 3)
 
 
+# Restarting params is a CPU burst (interpreter, pinocchio, zenoh) on a 2-vCPU machine that also
+# runs the plant, the servo and pytest; it can stall the servo past the drives' 20 ms SYNC
+# watchdog, which then rightly faults the drives. These tests are about the supervisor, so
+# their drives allow a longer SYNC gap; the watchdog itself is tested in the plant's tests.
+PATIENT_DRIVES = {"drive": {"sync_timeout_s": 0.25}}
+
+
 def test_params_hung_is_killed_and_restarted_while_the_servo_holds(can_config, tmp_path):
-    stack = LiveStack(can_config, tmp_path, duration_s=12)
+    stack = LiveStack(can_config, tmp_path, duration_s=12, plant=PATIENT_DRIVES)
     stack.wait_for("servo", "servo: enabled")
     time.sleep(0.5)
     os.kill(stack.child("params").proc.pid, signal.SIGSTOP)  # hung: alive, silent
@@ -178,7 +185,7 @@ def test_params_hung_is_killed_and_restarted_while_the_servo_holds(can_config, t
 
 
 def test_params_killed_is_restarted(can_config, tmp_path):
-    stack = LiveStack(can_config, tmp_path, duration_s=8)
+    stack = LiveStack(can_config, tmp_path, duration_s=8, plant=PATIENT_DRIVES)
     stack.wait_for("servo", "servo: enabled")
     os.kill(stack.child("params").proc.pid, signal.SIGKILL)
     stack.wait_for("params", "params ready", after=1)

@@ -15,6 +15,8 @@
                  "deadline_misses": int, "skipped_cycles": int, "feedback_incomplete": int,
                  "coefficient_age_ms": {...}, "bus_load": {"mean", "max"}, "modelled_feedback_us": {...}},
       "faults": [...], "counters": {...},
+      "drives_at_end": {"1": "READY_TO_SWITCH_ON", ...},   # each drive's CiA 402 state when the
+                                # plant stopped; one left enabled is a fault and the run is not ok
       "wallclock": {...}      # measurements of the host (compute times, real latencies): never
     }                         # reproducible, so kept apart from everything else
 
@@ -36,6 +38,7 @@ from controller.servo.tasks import Acceptance, Scenario
 from robots.description import TOOL_FRAME, RobotDescription
 
 SCHEMA = "opspace.report/1"
+ENABLED_STATES = ("OPERATION_ENABLED", "QUICK_STOP_ACTIVE", "SWITCHED_ON")
 
 
 def pct(values: np.ndarray, scale: float = 1.0, digits: int = 3) -> dict[str, float]:
@@ -214,6 +217,12 @@ def build_report(*, scenario: Scenario, mode: str, servo_rate_hz: float, params_
             faults.append({"process": "plant", "node": ev.get("node"), "code": f"0x{int(ev.get('code', 0)):04X}",
                            "source": ev.get("source"), "t_s": ev.get("t_s")})
     faults += [{"rejection": r} for r in (servo_result or {}).get("rejections", [])]
+    # how the drives were left: a run that ends with a drive still enabled (torque on, brakes
+    # open, nobody producing SYNC) did not stop cleanly, whatever else it achieved
+    drives_at_end = {node: d.get("state") for node, d in sorted((plant_status or {}).get("drives", {}).items())}
+    left_enabled = [int(n) for n, st in drives_at_end.items() if st in ENABLED_STATES]
+    if left_enabled:
+        faults.append({"process": "plant", "drives_left_enabled": left_enabled})
     # a scenario must have run every task; a live run (no scenario tasks) whatever it was sent
     complete = all(not s.get("missing") for s in seg) and (len(seg) == len(scenario.tasks) if scenario.tasks else True)
     ok = bool(servo_result and servo_result.get("ok")) and not faults and complete and \
@@ -221,7 +230,7 @@ def build_report(*, scenario: Scenario, mode: str, servo_rate_hz: float, params_
     report = {
         "schema": SCHEMA, "scenario": scenario.name, "mode": mode, "servo_rate_hz": servo_rate_hz,
         "params_rate_hz": params_rate_hz, "coefficient_delay_cycles": delay if lockstep else None, "ok": ok,
-        "segments": seg, "timing": timing, "faults": faults,
+        "segments": seg, "timing": timing, "faults": faults, "drives_at_end": drives_at_end,
         "counters": {"servo": counters, "plant": (plant_status or {}).get("counters", {}),
                      "params": params_result or {}},
         "wallclock": wall,

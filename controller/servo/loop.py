@@ -67,6 +67,7 @@ from robots.description import RobotDescription
 # A fault reset (controlword 0x80) takes effect at the drive's next SYNC and shows in the feedback
 # one SYNC later; a drive still in FAULT this many cycles after its reset will not recover.
 FAULT_RESET_CYCLES = 10
+SHUTDOWN_ACK_CYCLES = 20  # cycles for every drive to report the shutdown (it needs 2: latched at SYNC)
 
 
 class Mode(Enum):
@@ -210,7 +211,7 @@ class ServoLoop:
         self.tau_history = (np.zeros(self.n), np.zeros(self.n))  # commands of cycles k-2, k-1
         self.cw = np.full(self.n, 0x06)
         self.settle = 0
-        self.stop_cycles = 0
+        self.stop_cycles = self.shutdown_cycles = 0
         self.feedback_missing = np.zeros(self.n, dtype=int)
         self.counters = {"cycles": 0, "deadline_misses": 0, "feedback_incomplete": 0, "late_feedback_frames": 0,
                          "torque_saturated": 0,
@@ -591,15 +592,23 @@ class ServoLoop:
         elif mode == Mode.RUNNING:
             self.tau = self._running()
         elif mode == Mode.STOPPING:
-            self.tau = self._opspace(self.hold_ref, self.hold_ref, 6, cfg.gains, None)
             self.stop_cycles += 1
-            still = np.abs(self.qd).max() < 0.02
-            if (still and self.stop_cycles > 5) or self.stop_cycles * self.run.period_s > cfg.stop_timeout_s:
+            if self.shutdown_cycles == 0:
+                self.tau = self._opspace(self.hold_ref, self.hold_ref, 6, cfg.gains, None)
+                still = np.abs(self.qd).max() < 0.02
+                if (still and self.stop_cycles > 5) or self.stop_cycles * self.run.period_s > cfg.stop_timeout_s:
+                    self.shutdown_cycles = 1
+            if self.shutdown_cycles:
+                # one way: once shut down, never re-enable (the unbraked wrist moving as its torque
+                # goes off must not read as "not still" and send 0x0F again)
                 self.cw[:] = 0x06  # shutdown: torque off, brakes on
                 self.tau[:] = 0.0
                 if all(s in ("READY_TO_SWITCH_ON", "SWITCH_ON_DISABLED") for s in states):
                     self.mode = Mode.DONE
                     self.event("stopped")
+                elif self.shutdown_cycles > SHUTDOWN_ACK_CYCLES:
+                    self._fault(f"drives did not acknowledge the shutdown within {SHUTDOWN_ACK_CYCLES} cycles: {states}")
+                self.shutdown_cycles += 1
         self.tau, sat = saturate(self.tau, self.torque_limit)
         if sat:
             self.counters["torque_saturated"] += 1
@@ -683,7 +692,7 @@ class ServoLoop:
             p, R = self.estimated_pose()
             self.hold_ref = Reference(p, np.zeros(3), np.zeros(3), R, np.zeros(3), np.zeros(3))
         self.mode = Mode.STOPPING
-        self.stop_cycles = 0
+        self.stop_cycles = self.shutdown_cycles = 0
         self.event("stopping")
 
     def _fault(self, why: str) -> None:
