@@ -379,7 +379,7 @@ def machine() -> dict:
             "sched_rt_runtime_us": Path("/proc/sys/kernel/sched_rt_runtime_us").read_text().strip()}
 
 
-def run(which: list[str], out_dir: Path, duration_s: float) -> dict:
+def run(which: list[str], out_dir: Path, duration_s: float, recorder_run_s: float = 600.0) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     results: dict = {"schema": "opspace.bench/1", "machine": machine(), "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     if "transport" in which:
@@ -397,6 +397,12 @@ def run(which: list[str], out_dir: Path, duration_s: float) -> dict:
         from tools.analysis.bench import bench_analysis
         results["analysis"] = bench_analysis()
         print(f"analysis: two-link workspace average (converged grid) in {results['analysis']['seconds']:.2f} s")
+    if "recorder" in which:
+        from tools.recorder_bench import bench_recorder
+        results["recorder"] = r = bench_recorder(out_dir, recorder_run_s)
+        print(f"recorder: {r['run_s']:.0f} s at {r['rate_hz']:.0f} Hz ({r['total_rows_in_file']} rows, {r['file_mb']} MB file): "
+              f"peak RSS {r['recorder_peak_rss_mb']} MB (idle {r['recorder_idle_rss_mb']} MB, target < {r['target_mb']} MB); "
+              f"rows sent {r['rows_sent']} -> in file {r['rows_in_file']}")
     path = out_dir / "bench.json"
     path.write_text(json.dumps(results, indent=1))
     print(f"bench: figures written to {path}")

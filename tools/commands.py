@@ -253,16 +253,19 @@ def _task(args: argparse.Namespace) -> int:
 # --- bench ---------------------------------------------------------------------------------------
 
 def _bench_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("which", nargs="*", default=["transport", "plant", "stack", "analysis"],
-                   choices=("transport", "plant", "stack", "analysis"), help="benchmarks to run (default: all)")
+    p.add_argument("which", nargs="*", default=["transport", "plant", "stack", "analysis", "recorder"],
+                   choices=("transport", "plant", "stack", "analysis", "recorder"), help="benchmarks to run (default: all)")
     p.add_argument("--out", type=Path, default=Path("out/bench"), metavar="DIR", help="where bench.json goes")
     p.add_argument("--duration", type=float, default=60.0, metavar="S", help="length of each real-time stack run")
+    p.add_argument("--recorder-run", type=float, default=600.0, metavar="S",
+                   help="servo time of the recorder-memory run at 1 kHz, fed 10x faster than real time (default 600)")
 
 
-@command("bench", "real-time figures (transport, emulator, full stack, analysis) printed and written to JSON", _bench_args)
+@command("bench", "real-time figures (transport, emulator, full stack, analysis, recorder memory) printed and written "
+                  "to JSON", _bench_args)
 def _bench(args: argparse.Namespace) -> int:
     from tools.bench import run
-    run(list(dict.fromkeys(args.which)), args.out, args.duration)
+    run(list(dict.fromkeys(args.which)), args.out, args.duration, args.recorder_run)
     return 0
 
 

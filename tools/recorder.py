@@ -12,8 +12,9 @@ viewer (``--connect URL``) or a gRPC server a viewer connects to (``--serve``) -
 * ``torque/joint<i>`` with ``torque/limit<i>``; ``wrench/*`` (F/T sensor, sensor frame);
 * ``events``: text log of the processes' events (faults, EMCY, segments, safe hold).
 
-Every series arrives in batches and is logged column-wise (``rr.send_columns``), one call per
-entity per batch, so the recorder's work and memory do not grow with the rate. Timeline:
+Every series arrives in batches and is logged column-wise (``rr.send_columns``); batches are
+coalesced to ~1000 rows (or ``FLUSH_PERIOD_S``) before logging, one call per entity per
+coalesced batch, so the recorder's work per row is small and does not grow with the rate. Timeline:
 ``time`` (seconds of servo time: SYNC count x period in lockstep, monotonic since start in
 real time). Before its first message the recorder has logged the robot model and the blueprint.
 """
@@ -38,6 +39,7 @@ from bus.topics import Topics, ZenohConfig
 from robots.description import RobotDescription
 
 APP_ID = "opspace-hil"
+FLUSH_PERIOD_S = 0.5  # pending batches reach the recording (and a live viewer) at least this often
 HIST_EDGES_US = np.array([0, 25, 50, 100, 200, 400, 800, 1600, 3200, 6400, 12800, 1e9])
 
 
@@ -79,14 +81,25 @@ def blueprint(n: int) -> rrb.Blueprint:
 
 
 class Recorder:
-    def __init__(self, rec: rr.RecordingStream, robot: RobotDescription) -> None:
+    """Decodes the stack's batches and logs them column-wise to ``rec``.
+
+    Incoming batches (50-100 records each from the servo) are held per stream and logged
+    together once ``coalesce_rows`` records are pending or :meth:`flush` is called (the run
+    loop calls it every ``FLUSH_PERIOD_S``): each ``send_columns`` call costs the same whatever
+    its length, and the rerun SDK's memory grows per call as well as per row (rerun issue
+    #12623), so a 10x larger call makes the recorder ~6x cheaper in CPU and its memory growth
+    several times smaller (``opspace bench recorder``)."""
+
+    def __init__(self, rec: rr.RecordingStream, robot: RobotDescription, coalesce_rows: int = 1000) -> None:
         self.rec = rec
         self.robot = robot
         self.n = robot.nq
+        self.coalesce_rows = coalesce_rows
         self.lock = threading.Lock()
         self.counts: dict[str, int] = {}
         self.hist = np.zeros(HIST_EDGES_US.size - 1)
         self.rejected = 0
+        self.pending: dict[str, list[dict]] = {}
         self.tree = UrdfTree.from_file_path(robot.urdf_path, entity_path_prefix="arm")
         self.joints = [j for j in self.tree.joints() if j.joint_type in ("revolute", "continuous", "prismatic")]
 
@@ -111,6 +124,30 @@ class Recorder:
                         columns=rr.Scalars.columns(scalars=values[keep]), recording=self.rec)
         self._count(entity, int(keep.sum()))
 
+    # --- coalescing ------------------------------------------------------------------------------
+
+    def _hold(self, stream: str, d: dict) -> None:
+        """Queue a decoded batch (under the lock); log the stream once enough rows are pending."""
+        batches = self.pending.setdefault(stream, [])
+        batches.append(d)
+        if sum(b["records"] for b in batches) >= self.coalesce_rows:
+            self._log(stream)
+
+    def _log(self, stream: str) -> None:
+        batches = self.pending.pop(stream, [])
+        if not batches:
+            return
+        d = batches[0] if len(batches) == 1 else {
+            k: np.concatenate([b[k] for b in batches]) for k, v in batches[0].items() if isinstance(v, np.ndarray)}
+        {"task": self._log_task, "servo": self._log_servo_timing, "bus_load": self._log_bus_load}.get(
+            stream, lambda d: self._log_loop_timing(stream, d))(d)
+
+    def flush(self) -> None:
+        """Log everything pending (periodically, so a live viewer lags by at most the period)."""
+        with self.lock:
+            for stream in list(self.pending):
+                self._log(stream)
+
     # --- streams ---------------------------------------------------------------------------------
 
     def on_task(self, sample) -> None:
@@ -119,26 +156,29 @@ class Recorder:
         except DecodeError:
             self.rejected += 1
             return
+        with self.lock:
+            self._hold("task", d)
+
+    def _log_task(self, d: dict) -> None:
         t = np.asarray(d["t_s"])
         running = d["mode"] >= 1.0
-        with self.lock:
-            q = d["q_rad"]
-            for j, joint in enumerate(self.joints[: self.n]):
-                rr.send_columns(f"arm/joints/{joint.name}", indexes=[rr.TimeColumn("time", duration=t)],
-                                columns=joint.compute_transform_columns(q[:, j], clamp=False), recording=self.rec)
-                self._count(f"arm/joints/{joint.name}", t.size)
-                self._scalars(f"torque/joint{j + 1}", t, d["tau_Nm"][:, j])
-            if running.any():
-                tt = t[running]
-                for name, key in (("desired", "p_des_m"), ("measured", "p_m")):
-                    rr.send_columns(f"paths/{name}", indexes=[rr.TimeColumn("time", duration=tt)],
-                                    columns=rr.Points3D.columns(positions=d[key][running]), recording=self.rec)
-                    self._count(f"paths/{name}", tt.size)
-                self._scalars("error/position_mm", tt, 1e3 * np.linalg.norm(d["p_m"][running] - d["p_des_m"][running], axis=1))
-                self._scalars("error/orientation_deg", tt, np.degrees(np.linalg.norm(d["ori_err_rad"][running], axis=1)))
-            w = d["wrench_S"]
-            for k, name in enumerate(("Fx_N", "Fy_N", "Fz_N", "Tx_Nm", "Ty_Nm", "Tz_Nm")):
-                self._scalars(f"wrench/{name}", t, w[:, k])
+        q = d["q_rad"]
+        for j, joint in enumerate(self.joints[: self.n]):
+            rr.send_columns(f"arm/joints/{joint.name}", indexes=[rr.TimeColumn("time", duration=t)],
+                            columns=joint.compute_transform_columns(q[:, j], clamp=False), recording=self.rec)
+            self._count(f"arm/joints/{joint.name}", t.size)
+            self._scalars(f"torque/joint{j + 1}", t, d["tau_Nm"][:, j])
+        if running.any():
+            tt = t[running]
+            for name, key in (("desired", "p_des_m"), ("measured", "p_m")):
+                rr.send_columns(f"paths/{name}", indexes=[rr.TimeColumn("time", duration=tt)],
+                                columns=rr.Points3D.columns(positions=d[key][running]), recording=self.rec)
+                self._count(f"paths/{name}", tt.size)
+            self._scalars("error/position_mm", tt, 1e3 * np.linalg.norm(d["p_m"][running] - d["p_des_m"][running], axis=1))
+            self._scalars("error/orientation_deg", tt, np.degrees(np.linalg.norm(d["ori_err_rad"][running], axis=1)))
+        w = d["wrench_S"]
+        for k, name in enumerate(("Fx_N", "Fy_N", "Fz_N", "Tx_Nm", "Ty_Nm", "Tz_Nm")):
+            self._scalars(f"wrench/{name}", t, w[:, k])
 
     def on_timing(self, process: str, sample) -> None:
         try:
@@ -146,22 +186,26 @@ class Recorder:
         except DecodeError:
             self.rejected += 1
             return
-        t = np.asarray(d["scheduled_s"])
         with self.lock:
-            if process == "servo":
-                late = (d["woke_s"] - d["scheduled_s"]) * 1e6
-                self._scalars("timing/servo/period_us", t, d["period_s"] * 1e6)
-                self._scalars("timing/servo/lateness_us", t, late)
-                self._scalars("timing/servo/compute_us", t, d["compute_s"] * 1e6)
-                self._scalars("timing/servo/feedback_latency_us", t, d["feedback_latency_s"] * 1e6)
-                self._scalars("timing/servo/command_latency_us", t, d["command_latency_s"] * 1e6)
-                self._scalars("timing/servo/deadline_missed", t, d["deadline_missed"])
-                self._scalars("timing/coeff_age_ms", t, d["coeff_age_s"] * 1e3)
-                self.hist += np.histogram(np.clip(late[np.isfinite(late)], 0, None), HIST_EDGES_US)[0]
-                rr.log("timing/histogram", rr.BarChart(self.hist), recording=self.rec)
-            else:
-                self._scalars(f"timing/{process}/eval_us", t, d["compute_s"] * 1e6)
-                self._scalars(f"timing/{process}/period_us", t, d["period_s"] * 1e6)
+            self._hold(process, d)
+
+    def _log_servo_timing(self, d: dict) -> None:
+        t = np.asarray(d["scheduled_s"])
+        late = (d["woke_s"] - d["scheduled_s"]) * 1e6
+        self._scalars("timing/servo/period_us", t, d["period_s"] * 1e6)
+        self._scalars("timing/servo/lateness_us", t, late)
+        self._scalars("timing/servo/compute_us", t, d["compute_s"] * 1e6)
+        self._scalars("timing/servo/feedback_latency_us", t, d["feedback_latency_s"] * 1e6)
+        self._scalars("timing/servo/command_latency_us", t, d["command_latency_s"] * 1e6)
+        self._scalars("timing/servo/deadline_missed", t, d["deadline_missed"])
+        self._scalars("timing/coeff_age_ms", t, d["coeff_age_s"] * 1e3)
+        self.hist += np.histogram(np.clip(late[np.isfinite(late)], 0, None), HIST_EDGES_US)[0]
+        rr.log("timing/histogram", rr.BarChart(self.hist), recording=self.rec)
+
+    def _log_loop_timing(self, process: str, d: dict) -> None:
+        t = np.asarray(d["scheduled_s"])
+        self._scalars(f"timing/{process}/eval_us", t, d["compute_s"] * 1e6)
+        self._scalars(f"timing/{process}/period_us", t, d["period_s"] * 1e6)
 
     def on_bus_load(self, sample) -> None:
         try:
@@ -170,8 +214,12 @@ class Recorder:
             self.rejected += 1
             return
         with self.lock:
-            self._scalars("timing/bus/load", np.asarray(d["t_s"]), d["load"])
-            self._scalars("timing/bus/feedback_done_us", np.asarray(d["t_s"]), d["feedback_done_s"] * 1e6)
+            self._hold("bus_load", d)
+
+    def _log_bus_load(self, d: dict) -> None:
+        t = np.asarray(d["t_s"])
+        self._scalars("timing/bus/load", t, d["load"])
+        self._scalars("timing/bus/feedback_done_us", t, d["feedback_done_s"] * 1e6)
 
     def on_truth(self, sample) -> None:
         try:
@@ -235,13 +283,15 @@ def run(r: RecordRun, stop: threading.Event | None = None) -> int:
     print(f"record ready: recording to {where}", flush=True)
     peak = 0.0
     try:
-        while not stop.wait(1.0):
+        while not stop.wait(FLUSH_PERIOD_S):
+            recorder.flush()
             peak = max(peak, _rss_mb())
     finally:
         for s in subs:
             s.undeclare()
         token.undeclare()
         session.close()
+        recorder.flush()
         rec.flush()
         rec.disconnect()
         summary = {"rows": dict(sorted(recorder.counts.items())), "rejected": recorder.rejected,
