@@ -100,3 +100,14 @@ def test_bad_zenoh_and_timing_options(capsys):
     assert code == 2 and "preset: 'turbo' is not a preset; allowed: " in text
     code, text = run(capsys, "run", str(REPO / "examples" / "goto.toml"), "--servo-rate", "-1")
     assert code == 2 and "servo_rate_hz" in text
+
+
+def test_bench_without_arguments_selects_every_benchmark(capsys):
+    """A '*' positional must parse when nothing is given (Python 3.11's argparse checks the empty
+    list against ``choices`` as one value and refuses it), and refuse an unknown name."""
+    from tools.commands import BENCHMARKS
+    args = build_parser().parse_args(["bench"])
+    assert args.which == [] and BENCHMARKS == ("transport", "plant", "stack", "analysis", "recorder")
+    assert build_parser().parse_args(["bench", "analysis", "recorder"]).which == ["analysis", "recorder"]
+    code, text = run(capsys, "bench", "nonsense")
+    assert code == 2 and "nonsense" in text and "transport" in text

@@ -252,9 +252,20 @@ def _task(args: argparse.Namespace) -> int:
 
 # --- bench ---------------------------------------------------------------------------------------
 
+BENCHMARKS = ("transport", "plant", "stack", "analysis", "recorder")
+
+
+def _benchmark(name: str) -> str:
+    if name not in BENCHMARKS:
+        raise argparse.ArgumentTypeError(f"invalid choice: {name!r} (choose from {', '.join(BENCHMARKS)})")
+    return name
+
+
 def _bench_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("which", nargs="*", default=["transport", "plant", "stack", "analysis", "recorder"],
-                   choices=("transport", "plant", "stack", "analysis", "recorder"), help="benchmarks to run (default: all)")
+    # validated by type, not choices: Python 3.11's argparse checks an empty '*' positional
+    # against the choices as one value and refuses it
+    p.add_argument("which", nargs="*", type=_benchmark, metavar="{" + ",".join(BENCHMARKS) + "}",
+                   help="benchmarks to run (default: all)")
     p.add_argument("--out", type=Path, default=Path("out/bench"), metavar="DIR", help="where bench.json goes")
     p.add_argument("--duration", type=float, default=60.0, metavar="S", help="length of each real-time stack run")
     p.add_argument("--recorder-run", type=float, default=600.0, metavar="S",
@@ -265,7 +276,7 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
                   "to JSON", _bench_args)
 def _bench(args: argparse.Namespace) -> int:
     from tools.bench import run
-    run(list(dict.fromkeys(args.which)), args.out, args.duration, args.recorder_run)
+    run(list(dict.fromkeys(args.which or BENCHMARKS)), args.out, args.duration, args.recorder_run)
     return 0
 
 
