@@ -53,8 +53,50 @@ def normal_scheduling() -> None:
         pass
 
 
+def just_below_the_loop() -> None:
+    """A helper thread of a SCHED_FIFO loop that takes the GIL: one FIFO priority below the loop
+    (inherited at creation), not SCHED_OTHER. At normal priority, any other process can preempt
+    it while it holds the GIL, and the loop then waits for the GIL for a whole CFS time slice
+    (priority inversion; measured as multi-millisecond stalls of the servo). Below the loop it
+    never delays it by more than the interpreter's switch interval; it only ever blocks, never
+    spins. Outside FIFO this does nothing."""
+    try:
+        if os.sched_getscheduler(0) == os.SCHED_FIFO:
+            prio = os.sched_getparam(0).sched_priority
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
+    except (OSError, AttributeError):
+        pass
+
+
+def helper_threads_below_the_loop() -> int:
+    """Call from a SCHED_FIFO loop's thread once its helpers exist (zenoh's runtime threads,
+    which inherit the loop's priority when the session opens after it): move every other thread
+    of the process at that priority one below it. At equal FIFO priority a helper that wakes on
+    the loop's CPU keeps it until it blocks, and FIFO does not time-slice, so the loop would wait
+    behind it. Returns how many threads were moved."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_FIFO:
+            return 0
+        prio = os.sched_getparam(0).sched_priority
+        me = threading.get_native_id()
+        moved = 0
+        for name in os.listdir("/proc/self/task"):
+            tid = int(name)
+            if tid == me:
+                continue
+            try:
+                if os.sched_getscheduler(tid) == os.SCHED_FIFO and os.sched_getparam(tid).sched_priority >= prio:
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
+                    moved += 1
+            except OSError:
+                continue  # the thread has exited
+        return moved
+    except (OSError, AttributeError):
+        return 0
+
+
 class AsyncPublisher:
-    """Puts for a real-time loop, done by a worker thread at normal priority.
+    """Puts for a real-time loop, done by a worker thread just below the loop's priority.
 
     A zenoh ``put`` usually takes tens of microseconds but can block for milliseconds (a full
     transmit queue, the first put on a link); a loop with deadlines must never wait for that. The
@@ -85,7 +127,7 @@ class AsyncPublisher:
             self._cv.notify()
 
     def _run(self) -> None:
-        normal_scheduling()
+        just_below_the_loop()
         while True:
             with self._cv:
                 while not self._queue and not self._stop:

@@ -29,6 +29,7 @@ import numpy as np
 from bus import messages
 from bus.factory import BusConfig, open_bus
 from bus.timing import BusTiming
+from bus.zenoh_session import helper_threads_below_the_loop
 from bus.topics import Topics, ZenohConfig
 from plant_emulator.config import PlantConfig
 from plant_emulator.node import PlantNode, Sinks
@@ -145,7 +146,8 @@ def run(r: PlantRun, stop: threading.Event | None = None) -> int:
         if r.gc_freeze:
             gc.collect()
             gc.freeze()
-        sys.setswitchinterval(0.001)
+        sys.setswitchinterval(0.0002)  # the GIL comes back from a helper thread within 0.2 ms
+        helper_threads_below_the_loop()
         (_lockstep_loop if r.lockstep else _realtime_loop)(node, bus, stop, r)
     finally:
         status = node.status()

@@ -8,14 +8,21 @@ reported as ``opspace <cmd>: error: <option>: <what is wrong>; allowed: ...`` wi
 
 from __future__ import annotations
 
-import argparse
-import sys
-from collections.abc import Callable
-from pathlib import Path
-from typing import Any
+import os
 
-from bus.errors import ConfigError, OpspaceError
-from bus.factory import add_bus_arguments, bus_overrides
+# Before numpy loads: one BLAS thread. The loops' matrices are tiny (6 x 21 at most), and an
+# OpenBLAS worker thread at normal priority that a SCHED_FIFO loop had to wait for would stall
+# it whenever another process preempted the worker.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+from bus.errors import ConfigError, OpspaceError  # noqa: E402
+from bus.factory import add_bus_arguments, bus_overrides  # noqa: E402
 
 Handler = Callable[[argparse.Namespace], int]
 _COMMANDS: list[tuple[str, str, Callable[[argparse.ArgumentParser], None], Handler]] = []

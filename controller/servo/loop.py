@@ -50,7 +50,7 @@ from bus import codec, ids, messages
 from bus.errors import DecodeError, InitError, OpspaceError
 from bus.factory import BusConfig, open_bus
 from bus.topics import Topics, ZenohConfig
-from bus.zenoh_session import AsyncPublisher, congestion, normal_scheduling
+from bus.zenoh_session import AsyncPublisher, congestion, helper_threads_below_the_loop, normal_scheduling
 from controller.config import ServoConfig
 from controller.params.quantities import Coefficients, ModelQuantities, from_message, qd_products
 from controller.servo.estimator import JointObserver, OperationalEstimator
@@ -68,6 +68,8 @@ from robots.description import RobotDescription
 # one SYNC later; a drive still in FAULT this many cycles after its reset will not recover.
 FAULT_RESET_CYCLES = 10
 SHUTDOWN_ACK_CYCLES = 20  # cycles for every drive to report the shutdown (it needs 2: latched at SYNC)
+PHASE_WINDOW = 8192  # cycles of phase times kept for the percentiles
+SWITCH_INTERVAL_S = 0.0002  # the GIL is taken back from a helper thread within this (default 5 ms)
 
 
 class Mode(Enum):
@@ -240,6 +242,7 @@ class ServoLoop:
         self._planner_thread: threading.Thread | None = None
         self.async_pub: AsyncPublisher | None = None
         self._slowest: list[tuple[float, int, list[int]]] = []
+        self._phases = np.zeros((PHASE_WINDOW, len(self.PHASES)))  # per-cycle phase times (s), ring
         self.last_sync = math.nan
         self.dt = run.period_s
         self.wrench_frames: tuple = (None, None)
@@ -377,9 +380,20 @@ class ServoLoop:
 
     PHASES = ("drain", "sync", "overlapped", "collect", "estimate", "law", "send")
 
+    def _phase_percentiles(self) -> dict:
+        rows = self._phases if self.k >= PHASE_WINDOW else self._phases[1:self.k + 1]  # cycle k is row k % W
+        if rows.shape[0] == 0:
+            return {}
+        q = np.percentile(rows, [50, 99], axis=0) * 1e6
+        return {name: {"p50": round(float(q[0, i]), 1), "p99": round(float(q[1, i]), 1)} for i, name in enumerate(self.PHASES)}
+
     def _note_slow(self, k: int, ph: list[float]) -> None:
-        """Keep the phase breakdown of the slowest cycles (servo-result.json: ``slowest_cycles``)."""
+        """Keep the phase breakdown of every cycle (the last ``PHASE_WINDOW``, for the percentiles
+        of servo-result.json's ``phase_us``) and of the slowest ten (``slowest_cycles``)."""
         total = ph[-1] - ph[0]
+        row = self._phases[k % PHASE_WINDOW]
+        for i in range(len(self.PHASES)):
+            row[i] = ph[i + 1] - ph[i]
         slow = self._slowest
         if len(slow) < 10 or total > slow[-1][0]:
             slow.append((total, k, [round((b - a) * 1e6) for a, b in zip(ph, ph[1:])]))
@@ -787,6 +801,7 @@ class ServoLoop:
                    coefficients={"received": self.coeffs.received, "rejected": dict(self.coeffs.rejected)},
                    slowest_cycles=[{"cycle": k, "total_us": round(t * 1e6), "phases_us": dict(zip(self.PHASES, ph))}
                                    for t, k, ph in self._slowest],
+                   phase_us=self._phase_percentiles(),
                    mode=self.mode.name, segments=[{"index": s.index, "name": s.name, "kind": s.spec.kind,
                                                     "duration_s": s.duration} for s in self.segments])
         if self.segments and self.seg_i < len(self.segments) and self.mode != Mode.FAULT and self.run.scenario:
@@ -820,7 +835,8 @@ def run(r: ServoRun, stop: threading.Event | None = None) -> int:
               f"{r.bus.describe()}, F/T sensor {'present' if loop.master.ft_present else 'absent'}", flush=True)
         gc.collect()
         gc.freeze()
-        sys.setswitchinterval(0.001)  # another thread holding the GIL delays the loop by at most ~1 ms
+        sys.setswitchinterval(SWITCH_INTERVAL_S)  # another thread holding the GIL delays the loop by at most this
+        helper_threads_below_the_loop()
         (_lockstep if r.lockstep else _realtime)(loop, r, stop)
     finally:
         result = loop.finish()
