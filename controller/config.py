@@ -30,6 +30,9 @@ class ServoConfig:
     safe_hold_kp: float = 100.0  # joint-space hold in safe hold (1/s^2)
     safe_hold_kv: float = 20.0
     stop_timeout_s: float = 1.0
+    # plausibility: beyond these the servo faults (quick stop) instead of computing on
+    max_joint_speed_rad_s: float = 10.0  # estimated joint speed (the PUMA 560's joints reach ~4-8 rad/s)
+    max_following_error_m: float = 0.05  # estimated position vs desired, while running a task
     settle_cycles: int = 20  # after all drives report OPERATION ENABLED, before the first task
     enable_timeout_s: float = 2.0  # ENABLING longer than this (a drive that will not enable): FAULT
     ft_bias_on_start: bool = True
@@ -45,6 +48,8 @@ class ServoConfig:
     workspace_min_z_m: float = 0.15
 
     def __post_init__(self) -> None:
+        if not self.max_joint_speed_rad_s > 0 or not self.max_following_error_m > 0:
+            raise ConfigError("servo.max_joint_speed_rad_s and servo.max_following_error_m must be > 0")
         if not 0.1 <= self.feedback_timeout_fraction <= 0.95:
             raise ConfigError("servo.feedback_timeout_fraction: allowed 0.1 to 0.95 of the period")
 

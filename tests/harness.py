@@ -176,6 +176,16 @@ class Process:
         if self.proc.poll() is None:
             os.killpg(self.proc.pid, sig)
 
+    def wait_exit(self, timeout: float = 30.0) -> int:
+        """For a process that ends on its own: its exit code (a SIGINT sent while it finalizes
+        would kill it with the default handler, -2)."""
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{self.args[0]}: still running after {timeout} s:\n{self.output()[-4000:]}") from None
+        self._log.close()
+        return self.proc.returncode
+
     def stop(self, timeout: float = 10.0) -> int:
         if self.proc.poll() is None:
             self.signal(signal.SIGINT)

@@ -76,7 +76,7 @@ def test_dump_replay_round_trip_reproduces_the_frames(spawn, fd_bus, tmp_path):
     load.wait_for_output("bus load ready", timeout=60)
     replay = spawn("bus", "replay", str(original), *bus_args(fd_bus), "--speed", "2", name="replay")
     replay.wait_for_output("bus replay done", timeout=120)
-    assert replay.stop() == 0
+    assert replay.wait_exit() == 0  # it ends on its own once the capture is played
     assert f"bus replay done: {len(recorded)} frames" in replay.output()
     time.sleep(0.3)  # frames still in flight to the dumps
     for d in dumps:

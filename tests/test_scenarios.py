@@ -142,3 +142,13 @@ def _differences(a, b, path: str = "") -> list[str]:
     if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
         return [d for i, (x, y) in enumerate(zip(a, b)) for d in _differences(x, y, f"{path}[{i}]")]
     return [] if a == b else [f"{path}: {a!r} != {b!r}"]
+
+
+def test_following_error_faults_cleanly(run_lockstep):
+    """A plausibility bound crossed while running: the servo faults in that very cycle (quick
+    stop, then disable) instead of computing on; the run reports it and no drive is left enabled."""
+    r = run_lockstep(EXAMPLES / "goto.toml", servo={"max_following_error_m": 1e-6})
+    assert not r["ok"]
+    reasons = [f.get("reason", "") for f in r["faults"]]
+    assert any(x.startswith("following error") for x in reasons), r["faults"]
+    assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, r["drives_at_end"]

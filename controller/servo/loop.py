@@ -24,8 +24,11 @@ Declared behaviour (modes):
 * a TPDO that did not arrive by the feedback deadline: the joint's observer predicts its angle,
   the cycle is counted as ``feedback_incomplete`` (and the torque computed from predicted data is
   counted, never silent); ``feedback_loss_fault_cycles`` in a row -> FAULT;
-* any drive in FAULT, or an EMCY from a drive: FAULT - quick stop to all drives, then disable;
-  the run ends with the fault reported;
+* any drive in FAULT, an EMCY from a drive, an implausible joint speed estimate
+  (``max_joint_speed_rad_s``), a following error beyond ``max_following_error_m``, or a law that
+  fails (NaN, overflow): FAULT in that very cycle - quick stop to all drives while the arm moves
+  (at most ``FAULT_QUICK_STOP_S``), then disable voltage (brakes on); the run ends, with the fault
+  reported, once the drives say so;
 * a stop request (SIGINT/SIGTERM, scenario done): STOPPING - hold the current pose until the arm
   is still (or ``stop_timeout_s``), then shutdown (drives READY_TO_SWITCH_ON, brakes on) - DONE.
 """
@@ -68,6 +71,8 @@ from robots.description import RobotDescription
 # one SYNC later; a drive still in FAULT this many cycles after its reset will not recover.
 FAULT_RESET_CYCLES = 10
 SHUTDOWN_ACK_CYCLES = 20  # cycles for every drive to report the shutdown (it needs 2: latched at SYNC)
+FAULT_QUICK_STOP_S = 0.3  # fault reaction: quick stop at most this long, then disable voltage
+FAULT_EXIT_S = 2.0  # the loop ends this long after a fault even if a drive never reports disabled
 PHASE_WINDOW = 8192  # cycles of phase times kept for the percentiles
 SWITCH_INTERVAL_S = 0.0002  # the GIL is taken back from a helper thread within this (default 5 ms)
 
@@ -214,6 +219,8 @@ class ServoLoop:
         self.cw = np.full(self.n, 0x06)
         self.settle = 0
         self.stop_cycles = self.shutdown_cycles = 0
+        self.fault_cycles = 0
+        self.drive_states: list[str] = []
         self.feedback_missing = np.zeros(self.n, dtype=int)
         self.counters = {"cycles": 0, "deadline_misses": 0, "feedback_incomplete": 0, "late_feedback_frames": 0,
                          "torque_saturated": 0,
@@ -353,7 +360,14 @@ class ServoLoop:
         ph.append(time.perf_counter())
         self._select_coefficients(t_sync)
         self._handle_tasks()
-        self._update(states)
+        try:
+            self._update(states)
+        except (ArithmeticError, ValueError) as exc:  # includes numpy's LinAlgError: never a crash
+            self._fault(f"control law failed: {exc!r}")
+        if self.mode != Mode.FAULT and not np.isfinite(self.tau).all():
+            self._fault("non-finite torque from the control law")
+        if self.mode == Mode.FAULT:
+            self._fault_outputs(states)  # the cycle that detects a fault already sends the quick stop
         ph.append(time.perf_counter())
         # write
         t_cmd = time.monotonic()
@@ -556,11 +570,15 @@ class ServoLoop:
                     self.event("enabling")
             return
         if mode in (Mode.FAULT, Mode.DONE):
-            self.tau[:] = 0.0
-            self.cw[:] = 0x02 if mode == Mode.FAULT and any(s == "OPERATION_ENABLED" for s in states) else 0x06
+            self._fault_outputs(states)
             return
         if not np.isfinite(self.q).all() or not np.isfinite(self.qd).all():
             self._fault("non-finite joint state")
+            return
+        if np.abs(self.qd).max() > cfg.max_joint_speed_rad_s:
+            j = int(np.argmax(np.abs(self.qd)))
+            self._fault(f"joint {j + 1} velocity estimate {self.qd[j]:.2f} rad/s beyond the plausible "
+                        f"{cfg.max_joint_speed_rad_s} rad/s")
             return
         if not self.run.lockstep and mode in (Mode.RUNNING, Mode.SETTLING, Mode.SAFE_HOLD) \
                 and self.coefficient_age_s() > cfg.coefficient_max_age_s:
@@ -676,6 +694,9 @@ class ServoLoop:
         c = self.current_coeffs
         self.ref_now = ref
         p, R = self.estimated_pose()
+        err = float(np.linalg.norm(p - ref.p_m))
+        if self.mode == Mode.RUNNING and err > self.cfg.max_following_error_m:
+            self._fault(f"following error {1e3 * err:.1f} mm beyond {1e3 * self.cfg.max_following_error_m:.1f} mm")
         v, w = self.op.twist(self.qd)
         self.ori_err = orientation_error(R, ref.R)
         f_m = motion_command(p, R, v, w, ref, gains, m, self.ori_err)
@@ -709,10 +730,31 @@ class ServoLoop:
         self.stop_cycles = self.shutdown_cycles = 0
         self.event("stopping")
 
+    def _fault_outputs(self, states: list[str]) -> None:
+        """No torque from the law. DONE: shutdown. FAULT, the CiA 402 fault reaction in two steps:
+        quick stop (the drives brake the joints) while the arm still moves, for at most
+        ``FAULT_QUICK_STOP_S``; then disable voltage (switch on disabled: power stage off, brakes
+        on), the state the run ends in (:attr:`drives_safe`)."""
+        self.tau[:] = 0.0
+        if self.mode != Mode.FAULT:
+            self.cw[:] = 0x06
+            return
+        self.fault_cycles += 1
+        moving = not np.isfinite(self.qd).all() or np.abs(self.qd).max() > 0.05
+        braking = self.fault_cycles * self.run.period_s < FAULT_QUICK_STOP_S and (self.fault_cycles <= 3 or moving)
+        self.cw[:] = 0x02 if braking else 0x00
+        self.drive_states = list(states)
+
+    @property
+    def drives_safe(self) -> bool:
+        """No drive enabled or braking any more (after a fault, or at the end)."""
+        return not any(s in ("OPERATION_ENABLED", "QUICK_STOP_ACTIVE", "SWITCHED_ON") for s in self.drive_states)
+
     def _fault(self, why: str) -> None:
         if self.mode == Mode.FAULT:
             return
         self.mode = Mode.FAULT
+        self.fault_cycles = 0
         self.result["ok"] = False
         self.result["faults"].append({"cycle": self.k, "reason": why})
         self.event("fault", reason=why)
@@ -865,8 +907,8 @@ def _lockstep(loop: ServoLoop, r: ServoRun, stop: threading.Event) -> None:
         now = time.monotonic()
         loop.step(now, now)
         if loop.mode == Mode.FAULT and loop.k > 0:
-            # quick stop, then a few cycles for the drives to report it
-            for _ in range(5):
+            # the fault reaction (quick stop, disable voltage) until the drives report it
+            while not loop.drives_safe and loop.fault_cycles * r.period_s < FAULT_EXIT_S:
                 now = time.monotonic()
                 loop.step(now, now)
             break
@@ -878,7 +920,6 @@ def _realtime(loop: ServoLoop, r: ServoRun, stop: threading.Event) -> None:
     T = r.period_s
     loop.t0 = t0 = time.monotonic() + 0.01
     k = 0
-    fault_cycles = 0
     while loop.mode != Mode.DONE:
         if stop.is_set():
             loop.stop_requested.set()
@@ -888,10 +929,8 @@ def _realtime(loop: ServoLoop, r: ServoRun, stop: threading.Event) -> None:
             time.sleep(t_sched - now)
         woke = time.monotonic()
         loop.step(t_sched, woke)
-        if loop.mode == Mode.FAULT:
-            fault_cycles += 1
-            if fault_cycles > 10:
-                break
+        if loop.mode == Mode.FAULT and (loop.drives_safe or loop.fault_cycles * T >= FAULT_EXIT_S):
+            break
         if r.duration_s is not None and woke - t0 >= r.duration_s:
             loop.stop_requested.set()
         # next absolute deadline; an overrun skips deadlines instead of bursting SYNCs
