@@ -19,7 +19,11 @@ class DriveConfig:
     current_loop_tau_s: float = 0.0003  # first-order current (torque) loop lag, 0x2000
     rated_torque_fraction: float = 0.5  # motor rated torque 0x6076 = this x peak (link-side limit / |G|)
     rpdo_watchdog_periods: int = 5  # SYNC periods without an RPDO before a fault (0x2001); 0 = off
-    sync_timeout_s: float = 0.02  # no SYNC for this long while enabled -> fault (0x2002); 0 = off
+    # no SYNC for this long while enabled -> fault (0x2002); 0 = off. 50 ms: the shared 2-vCPU
+    # reference machine stalls a process for 10-20 ms now and then (docs/benchmarks.md, machine
+    # floor), which at 20 ms faulted about one 60 s run in three; on a dedicated real-time host
+    # a few SYNC periods is the usual setting
+    sync_timeout_s: float = 0.05
     heartbeat_producer_ms: int = 100  # 0x1017
     quick_stop_option: int = 6  # 0x605A: 2 -> switch on disabled after stopping, 6 -> stay in quick stop
     quick_stop_damping_Nms: tuple[float, ...] = (60.0, 120.0, 40.0, 3.0, 3.0, 3.0)

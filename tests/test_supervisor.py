@@ -162,7 +162,7 @@ def test_plant_killed_policy_stops_the_stack(can_config, tmp_path):
 
 
 # Restarting params is a CPU burst (interpreter, pinocchio, zenoh) on a 2-vCPU machine that also
-# runs the plant, the servo and pytest; it can stall the servo past the drives' 20 ms SYNC
+# runs the plant, the servo and pytest; it can stall the servo past the drives' SYNC
 # watchdog, which then rightly faults the drives. These tests are about the supervisor, so
 # their drives allow a longer SYNC gap; the watchdog itself is tested in the plant's tests.
 PATIENT_DRIVES = {"drive": {"sync_timeout_s": 0.25}}

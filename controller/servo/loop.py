@@ -360,13 +360,14 @@ class ServoLoop:
         ph.append(time.perf_counter())
         self._select_coefficients(t_sync)
         self._handle_tasks()
+        was_fault = self.mode == Mode.FAULT
         try:
             self._update(states)
         except (ArithmeticError, ValueError) as exc:  # includes numpy's LinAlgError: never a crash
             self._fault(f"control law failed: {exc!r}")
         if self.mode != Mode.FAULT and not np.isfinite(self.tau).all():
             self._fault("non-finite torque from the control law")
-        if self.mode == Mode.FAULT:
+        if self.mode == Mode.FAULT and not was_fault:
             self._fault_outputs(states)  # the cycle that detects a fault already sends the quick stop
         ph.append(time.perf_counter())
         # write
