@@ -91,6 +91,22 @@ def test_coefficient_rate_and_estimator_order(run_lockstep):
     assert every < second < first
 
 
+def test_coefficient_rate_alone_and_latency_alone(run_lockstep):
+    """The claim's two factors apart (the default couples them: 100 Hz and 8 cycles late). The
+    rate alone, coefficients at 100 Hz used as soon as evaluated, costs at most 1.2x with the
+    second-order estimator; the latency is the larger factor."""
+    every = seg(run_lockstep(EXAMPLES / "circle.toml", **EVERY_CYCLE), "circle")["pos_err_mm"]["rms"]
+    fresh = {"params_rate_hz": 100.0, "coefficient_delay_cycles": 1}
+    rate_only_1 = seg(run_lockstep(EXAMPLES / "circle.toml", **fresh), "circle")["pos_err_mm"]["rms"]
+    rate_only_2 = seg(run_lockstep(EXAMPLES / "circle.toml", **fresh, **SECOND_ORDER), "circle")["pos_err_mm"]["rms"]
+    late_only = seg(run_lockstep(EXAMPLES / "circle.toml", params_rate_hz=1000.0, coefficient_delay_cycles=8),
+                    "circle")["pos_err_mm"]["rms"]
+    print(f"circle RMS vs every cycle ({every} mm): rate alone {rate_only_1 / every:.2f}x (first order), "
+          f"{rate_only_2 / every:.2f}x (second order); latency alone {late_only / every:.2f}x")
+    assert rate_only_2 / every <= 1.2
+    assert late_only > rate_only_1 > every
+
+
 def test_redundant_self_motion_decays_only_with_null_space_damping(run_lockstep):
     r = run_lockstep(EXAMPLES / "redundancy.toml")
     damped, undamped = seg(r, "damped")["self_motion"], seg(r, "undamped")["self_motion"]
