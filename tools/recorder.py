@@ -150,14 +150,18 @@ class Recorder:
 
     # --- streams ---------------------------------------------------------------------------------
 
-    def on_task(self, sample) -> None:
+    def _take(self, schema: messages.Schema, stream: str, sample, expect_n: int | None = None) -> None:
+        """Decode a batch (a malformed one is counted in ``rejected``) and queue it."""
         try:
-            d = messages.TASK_STATE.decode(sample.payload.to_bytes(), expect_n=self.n)
+            d = schema.decode(sample.payload.to_bytes(), expect_n=expect_n)
         except DecodeError:
             self.rejected += 1
             return
         with self.lock:
-            self._hold("task", d)
+            self._hold(stream, d)
+
+    def on_task(self, sample) -> None:
+        self._take(messages.TASK_STATE, "task", sample, self.n)
 
     def _log_task(self, d: dict) -> None:
         t = np.asarray(d["t_s"])
@@ -181,13 +185,7 @@ class Recorder:
             self._scalars(f"wrench/{name}", t, w[:, k])
 
     def on_timing(self, process: str, sample) -> None:
-        try:
-            d = messages.TIMING.decode(sample.payload.to_bytes())
-        except DecodeError:
-            self.rejected += 1
-            return
-        with self.lock:
-            self._hold(process, d)
+        self._take(messages.TIMING, process, sample)
 
     def _log_servo_timing(self, d: dict) -> None:
         t = np.asarray(d["scheduled_s"])
@@ -208,13 +206,7 @@ class Recorder:
         self._scalars(f"timing/{process}/period_us", t, d["period_s"] * 1e6)
 
     def on_bus_load(self, sample) -> None:
-        try:
-            d = messages.BUS_LOAD.decode(sample.payload.to_bytes())
-        except DecodeError:
-            self.rejected += 1
-            return
-        with self.lock:
-            self._hold("bus_load", d)
+        self._take(messages.BUS_LOAD, "bus_load", sample)
 
     def _log_bus_load(self, d: dict) -> None:
         t = np.asarray(d["t_s"])
