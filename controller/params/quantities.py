@@ -28,6 +28,7 @@ the mixed units of the 6-D case do not matter.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,9 +85,14 @@ def pair_index(n: int) -> list[tuple[int, int]]:
     return [(i, j) for i in range(n) for j in range(i + 1, n)]
 
 
+@functools.cache
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.triu_indices(n, 1)  # row-major i < j: the order of pair_index
+
+
 def qd_products(qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """eq. 13: ([qd qd], [qd^2])."""
-    i, j = np.triu_indices(qd.size, 1)
+    """eq. 13: ([qd qd], [qd^2]) (the index pairs are built once per n: this runs every servo cycle)."""
+    i, j = _pairs(qd.size)
     return qd[i] * qd[j], qd * qd
 
 
