@@ -215,15 +215,6 @@ def _bits_state(bits: Sequence[int], state: int = 0) -> tuple[int, int, int]:
     return state, n, last
 
 
-def _crc15_bits(bits: Sequence[int], crc: int = 0) -> int:
-    for bit in bits:
-        nxt = bit ^ ((crc >> 14) & 1)
-        crc = (crc << 1) & 0x7FFF
-        if nxt:
-            crc ^= 0x4599
-    return crc
-
-
 _HEAD_CACHE: dict[tuple, tuple] = {}
 
 
@@ -234,7 +225,7 @@ def _classic_head(can_id: int, extended: bool, n: int) -> tuple[int, int, int, i
     if v is None:
         head = _header_bits(can_id, extended) + [0, 0, 0] + _bits(n, 4)
         st, k, _ = _bits_state(head)
-        v = (st, k, _crc15_bits(head), len(head))
+        v = (st, k, crc15(head), len(head))
         _HEAD_CACHE[key] = v
     return v
 

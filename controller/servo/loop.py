@@ -819,19 +819,19 @@ class ServoLoop:
             self._flush_tasks()
         self._flush_pending.clear()
 
-    def _flush_timing(self) -> None:
-        if self.timing.i and "timing" in self._pubs:
-            r = self.timing.i
-            self._pubs["timing"].put(messages.TIMING.encode(self.timing.take(), self.n, r))
+    def _flush(self, ring: Ring, topic: str, schema: messages.Schema) -> None:
+        """Ship a ring's records as one batch (or drop them when nobody publishes)."""
+        if ring.i and topic in self._pubs:
+            r = ring.i
+            self._pubs[topic].put(schema.encode(ring.take(), self.n, r))
         else:
-            self.timing.i = 0
+            ring.i = 0
+
+    def _flush_timing(self) -> None:
+        self._flush(self.timing, "timing", messages.TIMING)
 
     def _flush_tasks(self) -> None:
-        if self.tasks.i and "task_state" in self._pubs:
-            r = self.tasks.i
-            self._pubs["task_state"].put(messages.TASK_STATE.encode(self.tasks.take(), self.n, r))
-        else:
-            self.tasks.i = 0
+        self._flush(self.tasks, "task_state", messages.TASK_STATE)
 
     def finish(self) -> dict:
         if self._pending_record is not None:
