@@ -111,12 +111,16 @@ class CoefficientInbox:
     a noticeable time); the loop validates and decodes it in :meth:`process`, which the real-time
     loop calls after the cycle's commands are sent, in the slack before the next deadline."""
 
+    BACKLOG = 256  # payloads waiting at most (a flood beyond the rate the loop decodes)
+    PER_CYCLE = 2  # real time: payloads decoded per cycle (the parameter level sends one per 2-10)
+
     def __init__(self, n: int) -> None:
         self.n = n
         self.latest: tuple[float, Coefficients] | None = None  # (t_eval_s, coefficients)
         self.by_cycle: dict[int, Coefficients] = {}
         self.rejected: dict[str, int] = {}
         self.received = 0
+        self.dropped = 0
         self._raw: list[bytes] = []
         self._cv = threading.Condition()
 
@@ -125,9 +129,16 @@ class CoefficientInbox:
             self._raw.append(sample.payload.to_bytes())
             self._cv.notify_all()
 
-    def process(self) -> None:
+    def process(self, limit: int | None = None) -> None:
+        """Decode and validate what arrived, oldest first; at most ``limit`` payloads per call
+        (real time: a burst, ~0.3 ms each, must not stall a cycle; the rest wait for the next).
+        A backlog beyond ``BACKLOG`` payloads drops its oldest, counted in ``dropped``."""
         with self._cv:
-            raw, self._raw = self._raw, []
+            if len(self._raw) > self.BACKLOG:
+                self.dropped += len(self._raw) - self.BACKLOG
+                del self._raw[: len(self._raw) - self.BACKLOG]
+            k = len(self._raw) if limit is None else min(limit, len(self._raw))
+            raw, self._raw = self._raw[:k], self._raw[k:]
         for payload in raw:
             try:
                 d = messages.COEFFICIENTS.decode(payload, expect_n=self.n)
@@ -812,7 +823,7 @@ class ServoLoop:
         the slack before the next SYNC). Decode new coefficients, prepare the observer's next
         prediction, ship full record batches."""
         self.next_accel = self._model_acceleration()
-        self.coeffs.process()
+        self.coeffs.process(None if self.run.lockstep else CoefficientInbox.PER_CYCLE)
         if "timing" in self._flush_pending:
             self._flush_timing()
         if "tasks" in self._flush_pending:
@@ -841,7 +852,8 @@ class ServoLoop:
         self._flush_tasks()
         out = dict(self.result)
         out.update(counters=dict(self.counters), master=dict(self.master.counters),
-                   coefficients={"received": self.coeffs.received, "rejected": dict(self.coeffs.rejected)},
+                   coefficients={"received": self.coeffs.received, "rejected": dict(self.coeffs.rejected),
+                                 "dropped": self.coeffs.dropped},
                    slowest_cycles=[{"cycle": k, "total_us": round(t * 1e6), "phases_us": dict(zip(self.PHASES, ph))}
                                    for t, k, ph in self._slowest],
                    phase_us=self._phase_percentiles(),
