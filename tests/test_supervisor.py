@@ -221,6 +221,7 @@ def test_live_tasks_are_accepted_or_rejected_with_a_reason(can_config, tmp_path)
 
 def test_malformed_coefficients_are_rejected_counted_and_never_used(can_config, tmp_path):
     import numpy as np
+    import zenoh
     from bus import messages
     from bus.topics import ZenohConfig
     from bus.zenoh_session import open_session
@@ -241,10 +242,15 @@ def test_malformed_coefficients_are_rejected_counted_and_never_used(can_config, 
     bad = {"short": good[:10], "truncated": good[:-8], "NaN": bytes(nan), "joints": bytes(five_joints),
            "rotation": messages.COEFFICIENTS.encode(wrong_rotation, 6), "tag": b"JST1" + good[4:]}
     session = open_session(ZenohConfig(mode="client", connect=(zenoh_endpoint(stack),)))
-    key = stack.launch.stack.topics.coefficients
+    # BLOCK: a burst of ~7 kB puts must all arrive (zenoh's default DROPs when a queue is full, and
+    # closing a session right after a put may drop it): the test is about what the servo does with
+    # what it receives, so it waits until the servo has seen every one before closing.
+    pub = session.declare_publisher(stack.launch.stack.topics.coefficients,
+                                    congestion_control=zenoh.CongestionControl.BLOCK)
     for _ in range(3):
         for payload in bad.values():
-            session.put(key, payload)
+            pub.put(payload)
+    stack.wait_for("servo", "servo: rejected coefficients", timeout=30.0, after=3 * len(bad) - 1)
     session.close()
     report, code = stack.finish()
     servo = json.loads((stack.launch.out / "servo-result.json").read_text())
