@@ -107,6 +107,13 @@ class BusConfig:
                 "the FD data phase cannot be slower than arbitration"
             )
 
+    @property
+    def host_clock_timestamps(self) -> bool:
+        """True when received frames are stamped on this host's wall clock when they arrived
+        (socketcan and udp_loopback: the kernel's receive time; virtual: the send time), so they
+        can be compared with ``time.time()``. Other adapters may stamp on their own clock."""
+        return self.interface in OUR_INTERFACES
+
     def describe(self) -> str:
         kind = f"CAN FD {self.bitrate // 1000}k/{self.data_bitrate // 1000}k" if self.fd else f"CAN {self.bitrate // 1000}k"
         return f"{self.interface}:{self.channel} ({kind})"

@@ -234,3 +234,38 @@ def test_finite_but_wrong_coefficients_are_rejected_by_field(field, corrupt, rea
     with pytest.raises(DecodeError, match=reason) as info:
         from_message(d)
     assert f"CFS1.{field}" in str(info.value)
+
+
+def test_observer_applies_late_frames_as_the_sample_of_their_own_sync():
+    """A frame past its deadline, applied in the next cycle, leaves the observer exactly where an
+    on-time frame would have; dropping it instead leaves it predicting open loop."""
+    from controller.servo.estimator import JointObserver
+
+    dt, n = 1e-3, 2
+    t = np.arange(200) * dt
+    q = np.stack([0.3 + 0.8 * t + 2.0 * t**2, -0.1 + np.sin(5 * t)], axis=1)  # accelerating joints
+    on_time, late, dropped = (JointObserver(n, dt, 40.0) for _ in range(3))
+    all_in = np.ones(n, dtype=bool)
+    late_mask = np.array([True, False])  # joint 1's frames miss every other deadline
+    for k in range(len(t)):
+        qo, vo = on_time.update(q[k], all_in)
+        missing = k % 2 == 1 and k > 0
+        prev_late = k % 2 == 0 and k > 1  # the frame that missed cycle k - 1 arrives now
+        valid = ~late_mask if missing else all_in
+        ql, vl = late.update(q[k], valid, late_q=q[k - 1] if prev_late else None,
+                             late_valid=late_mask if prev_late else None)
+        dropped.update(q[k], valid)
+        if not missing:
+            np.testing.assert_allclose(vl, vo, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(ql, qo, rtol=0, atol=1e-12)
+    assert abs(dropped.v[0] - late.v[0]) > 1e-4  # the dropped frames are a real loss
+    # a late frame is used only for a joint that was predicted: an on-time joint is left alone
+    obs = JointObserver(n, dt, 40.0)
+    obs.update(q[0], all_in)
+    obs.update(q[1], all_in)
+    obs.update(q[2], all_in, late_q=q[1] + 1.0, late_valid=all_in)
+    ref = JointObserver(n, dt, 40.0)
+    for k in range(3):
+        ref.update(q[k], all_in)
+    np.testing.assert_array_equal(obs.x, ref.x)
+    np.testing.assert_array_equal(obs.v, ref.v)

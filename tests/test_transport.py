@@ -68,6 +68,49 @@ def _igmp_memberships() -> dict[str, set[str]]:
     return out
 
 
+def test_own_echoes_are_dropped_in_the_kernel(can_config):
+    """With the socket filter attached, the receive queue never holds our own datagrams (read
+    straight from the socket, below python-can), and every other member's still arrive."""
+    if can_config.interface != "udp_loopback":
+        pytest.skip("udp_loopback specific")
+    a = UdpLoopbackBus(channel=can_config.channel)
+    b = UdpLoopbackBus(channel=can_config.channel, receive_own_messages=True)  # no filter: sees both
+    try:
+        assert a.kernel_own_filter and not b.kernel_own_filter
+        for i in range(4):
+            a.send(can.Message(arbitration_id=0x100 + i, data=b"a", is_extended_id=False))
+            b.send(can.Message(arbitration_id=0x200 + i, data=b"b", is_extended_id=False))
+        time.sleep(0.1)
+
+        def raw(bus: UdpLoopbackBus) -> list[tuple[int, int]]:
+            out = []
+            while True:
+                try:
+                    datagram, (_, port) = bus._rx.recvfrom(128)
+                except BlockingIOError:
+                    return out
+                out.append((struct.unpack_from("<I", datagram)[0], port))
+
+        got_a, got_b = raw(a), raw(b)
+        assert [cid for cid, _ in got_a] == [0x200, 0x201, 0x202, 0x203]
+        assert all(port == b._own[1] for _, port in got_a)
+        assert sorted(cid for cid, _ in got_b) == [0x100, 0x101, 0x102, 0x103, 0x200, 0x201, 0x202, 0x203]
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_receive_timestamp_is_the_kernels_queue_time(bus_pair):
+    """As on a raw CAN socket: stamped when the datagram was queued (wall clock), not when read."""
+    a, b = bus_pair
+    before = time.time()
+    a.send(can.Message(arbitration_id=0x181, data=b"x", is_extended_id=False))
+    after = time.time()
+    time.sleep(0.2)
+    m = b.recv(1.0)
+    assert m is not None and before <= m.timestamp <= after
+
+
 def test_receive_own_messages(can_config):
     if can_config.interface != "udp_loopback":
         pytest.skip("udp_loopback specific")
@@ -195,3 +238,41 @@ def test_bus_overrides_pick_defaults_for_a_new_interface():
     class Args:
         can_interface, can_channel, bitrate, fd, data_bitrate = "virtual", None, 500_000, None, None
     assert bus_overrides(Args()) == {"interface": "virtual", "channel": "", "bitrate": 500_000}
+
+
+def test_master_sorts_frames_stamped_before_its_sync_as_late(bus_pair, can_config):
+    """The real master against frames from another bus member: TPDO1s queued before the SYNC
+    are the previous cycle's (``got_late``), whenever read; those after it are this cycle's."""
+    from bus import codec
+    from controller.servo.master import Cia402Master, Feedback
+
+    master_bus, drive_bus = bus_pair
+    master = Cia402Master(master_bus, can_config.fd, 3, can_config.host_clock_timestamps)
+    assert master.host_clock_timestamps
+
+    def tpdo(node: int, pos: int) -> None:
+        drive_bus.send(can.Message(arbitration_id=0x180 + node, data=codec.encode_drive_feedback(0x0237, pos),
+                                   is_extended_id=False))
+
+    tpdo(1, 100)
+    tpdo(2, 200)
+    time.sleep(0.05)
+    master.send_sync()
+    tpdo(1, 101)
+    tpdo(3, 301)
+    fb = Feedback(3)
+    fb.reset()
+    complete = master.collect(fb, time.monotonic() + 0.5)
+    assert not complete  # drive 2 did not answer this SYNC
+    assert fb.got_late.tolist() == [True, True, False] and fb.late_position_inc[:2].tolist() == [100, 200]
+    assert fb.got_position.tolist() == [True, False, True]
+    assert fb.position_inc[[0, 2]].tolist() == [101, 301]
+    # an adapter stamping on its own clock: the master drains the queue before its SYNC instead
+    other = Cia402Master(master_bus, can_config.fd, 3, host_clock_timestamps=False)
+    tpdo(2, 202)
+    time.sleep(0.05)
+    fb.reset()
+    other.drain(fb)
+    other.send_sync()
+    assert fb.got_late.tolist() == [False, True, False] and fb.late_position_inc[1] == 202
+    assert not fb.got_position.any()

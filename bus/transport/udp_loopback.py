@@ -17,7 +17,16 @@ which, exactly as a raw CAN socket does. ``can_id`` carries the EFF/RTR/ERR flag
 Own echo: multicast loopback hands every datagram to every member socket, the sender's
 included. Each bus sends from its own socket bound to ``127.0.0.1:<ephemeral>``, so a datagram
 whose source is that address is our own; it is dropped unless ``receive_own_messages=True``
-(then delivered with ``is_rx=False``, as socketcan does).
+(then delivered with ``is_rx=False``, as socketcan does). On Linux the drop happens in the
+kernel, by a four-instruction socket filter on the UDP source port (:func:`own_echo_filter`):
+an echo then neither wakes the receiver nor costs it a ``recvmsg`` - a servo sending eight
+frames a cycle would otherwise read eight of its own back every cycle. Where the filter cannot
+be attached (``kernel_own_filter`` False), the same test runs in Python.
+
+``Message.timestamp`` is the kernel's receive time (``SO_TIMESTAMPNS``, wall clock), as on a
+raw CAN socket: when the datagram was queued, not when it was read, so a reader can tell which
+frames arrived before an instant of its own (the servo tells a previous cycle's late feedback
+from this cycle's that way).
 
 Limits (measure before you rely on it): no flow control and no arbitration, so a burst larger
 than the receive buffer drops frames; the kernel's drop count is read with ``SO_RXQ_OVFL`` and
@@ -27,6 +36,7 @@ emulator models it); bitrate arguments are accepted and ignored, like on vcan.
 
 from __future__ import annotations
 
+import ctypes
 import errno
 import ipaddress
 import select
@@ -55,7 +65,10 @@ _CANFD_FRAME = struct.Struct("<IBBBB64s")  # can_id, len, flags, __res0, __res1,
 _SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 _IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
 _RCVBUF_BYTES = 4 * 1024 * 1024
-_CMSG_SPACE = socket.CMSG_SPACE(4)
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # == SCM_TIMESTAMPNS
+_TIMESPEC = struct.Struct("@ll")
+_CMSG_SPACE = socket.CMSG_SPACE(4) + socket.CMSG_SPACE(_TIMESPEC.size)
+_SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
 
 
 def parse_channel(channel: str | None, port: int | None = None) -> tuple[str, int]:
@@ -80,6 +93,28 @@ def parse_channel(channel: str | None, port: int | None = None) -> tuple[str, in
     if not 1 <= port <= 65535:
         raise ValueError(f"udp_loopback channel {text!r}: port {port} is out of range 1..65535")
     return group, port
+
+
+def own_echo_filter(source_port: int) -> list[tuple[int, int, int, int]]:
+    """Classic BPF (``struct sock_filter``: code, jt, jf, k) dropping datagrams whose UDP source
+    port is ``source_port``. A UDP socket's filter sees the packet from its UDP header on, so
+    ``ldh [0]`` is the source port (in host order, as BPF loads it)."""
+    return [
+        (0x28, 0, 0, 0),                   # ldh [0]
+        (0x15, 0, 1, source_port),         # jeq #source_port ? next : accept
+        (0x06, 0, 0, 0),                   # ret #0: drop
+        (0x06, 0, 0, 0xFFFFFFFF),          # accept: ret #all
+    ]
+
+
+def _attach_filter(sock: socket.socket, program: list[tuple[int, int, int, int]]) -> bool:
+    """``SO_ATTACH_FILTER`` (the kernel copies the program, so the buffer may go afterwards)."""
+    code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *ins) for ins in program))
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, struct.pack("HL", len(program), ctypes.addressof(code)))
+    except OSError:
+        return False
+    return True
 
 
 def pack_frame(msg: Message) -> bytes:
@@ -168,6 +203,8 @@ class UdpLoopbackBus(BusABC):
             self._close_sockets()
             raise can.CanInitializationError(f"udp_loopback {self._channel}: cannot open sockets: {exc}") from exc
         self._own = self._tx.getsockname()
+        # True when the kernel drops our own echoes before they reach the receive queue
+        self.kernel_own_filter = not self._receive_own and _attach_filter(self._rx, own_echo_filter(self._own[1]))
         super().__init__(channel=self._channel, **kwargs)
 
     # --- sockets -------------------------------------------------------------------------------
@@ -180,6 +217,7 @@ class UdpLoopbackBus(BusABC):
         except (OSError, AttributeError):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
         sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)  # receive time from the kernel, as socketcan
         # Only datagrams for this group, never other groups joined elsewhere on the host.
         sock.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
         sock.bind(self._dest)
@@ -232,14 +270,19 @@ class UdpLoopbackBus(BusABC):
                 continue
             except OSError as exc:
                 raise can.CanOperationError(f"udp_loopback {self._channel}: receive failed: {exc}") from exc
-            now = time.time()
+            stamp = None
             for level, kind, value in ancdata:
-                if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(value) >= 4:
+                if level != socket.SOL_SOCKET:
+                    continue
+                if kind == _SO_RXQ_OVFL and len(value) >= 4:
                     self.rx_dropped = struct.unpack("=I", value[:4])[0]
+                elif kind == _SO_TIMESTAMPNS and len(value) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(value)
+                    stamp = sec + nsec * 1e-9
             own = source == self._own
             if own and not self._receive_own:
                 continue
-            msg = unpack_frame(datagram, now, self._channel)
+            msg = unpack_frame(datagram, time.time() if stamp is None else stamp, self._channel)
             if msg is None:
                 self.rx_invalid += 1
                 continue

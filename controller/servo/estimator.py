@@ -14,6 +14,12 @@ by about ``2 zeta a / w`` under an acceleration ``a`` (which the velocity gain w
 tracking error); with it, only the model's error is left to the loop. ``tau_applied`` is the
 torque acting over the last period: in cyclic synchronous torque mode the command of cycle k-2.
 A frame that did not arrive leaves the observer predicting (``q = x_pred``), and is counted.
+A frame that arrives after the cycle's feedback deadline is not lost: it is the sample of the
+previous SYNC, so the next cycle first applies it to the state at that SYNC (the correction the
+observer would have made had it been on time, one cycle later) and then predicts on. Without
+this, a joint whose frames run late for many cycles drifts open loop and snaps back when a frame
+is in time again, and the velocity gain turns the snap into a spike (seen at 1 kHz on an
+overloaded machine: a 10 rad/s velocity estimate on a wrist holding still).
 
 Operational position estimator (sec. 3 of the paper): between coefficient updates evaluated at
 ``q_k``, ``p = p(q_k) + J_v(q_k) (q - q_k)`` and ``R = exp(J_w(q_k) (q - q_k)) R(q_k)``, and
@@ -43,25 +49,42 @@ class JointObserver:
         self.x = np.zeros(n)
         self.v = np.zeros(n)
         self.initialised = False
+        self.predicted = np.zeros(n, dtype=bool)  # joints whose last sample was a prediction only
+        self._last_dt = dt
+
+    def _gains(self, dt: float) -> tuple[float, float]:
+        wdt = self.w * dt
+        return min(0.95, 2.0 * wdt), min(0.9, wdt * wdt)
 
     def update(self, q_meas: np.ndarray, valid: np.ndarray, accel: np.ndarray | None = None,
-               dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+               dt: float | None = None, late_q: np.ndarray | None = None,
+               late_valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """One sample; ``valid[j]`` False means joint j's frame is missing (predict only);
         ``accel`` the model's joint acceleration over the last period, if known; ``dt`` the time
-        since the last sample (real time: a skipped deadline makes it longer than the period)."""
+        since the last sample (real time: a skipped deadline makes it longer than the period).
+        ``late_q``/``late_valid``: frames of the previous sample that arrived after its deadline;
+        used for the joints that were predicted then, before this sample's prediction."""
         if not self.initialised:
             self.x[:] = q_meas
             self.initialised = bool(valid.all())
             return self.x.copy(), self.v.copy()
+        if late_q is not None and late_valid is not None:
+            use = late_valid & self.predicted
+            if use.any():
+                alpha, beta = self._gains(self._last_dt)
+                e = np.where(use, late_q - self.x, 0.0)
+                self.x = self.x + alpha * e
+                self.v = self.v + (beta / self._last_dt) * e
         dt = self.dt if dt is None else dt
-        wdt = self.w * dt
-        alpha, beta = min(0.95, 2.0 * wdt), min(0.9, wdt * wdt)
+        alpha, beta = self._gains(dt)
         a = accel if accel is not None else 0.0
         x_pred = self.x + dt * self.v + 0.5 * dt * dt * a
         v_pred = self.v + dt * a
         e = np.where(valid, q_meas - x_pred, 0.0)
         self.x = x_pred + alpha * e
         self.v = v_pred + (beta / dt) * e
+        self.predicted = ~valid
+        self._last_dt = dt
         q = np.where(valid, q_meas, x_pred)
         return q, self.v.copy()
 

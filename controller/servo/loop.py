@@ -23,7 +23,9 @@ Declared behaviour (modes):
   cycle ``k - d`` instead, so the coefficient latency is exactly ``d`` cycles;
 * a TPDO that did not arrive by the feedback deadline: the joint's observer predicts its angle,
   the cycle is counted as ``feedback_incomplete`` (and the torque computed from predicted data is
-  counted, never silent); ``feedback_loss_fault_cycles`` in a row -> FAULT;
+  counted, never silent); when it arrives late, the next cycle applies it to the observer as the
+  sample of its own SYNC (``late_feedback_frames``); ``feedback_loss_fault_cycles`` in a row
+  without any frame -> FAULT;
 * any drive in FAULT, an EMCY from a drive, an implausible joint speed estimate
   (``max_joint_speed_rad_s``), a following error beyond ``max_following_error_m``, or a law that
   fails (NaN, overflow): FAULT in that very cycle - quick stop to all drives while the arm moves
@@ -205,7 +207,7 @@ class ServoLoop:
         self.n = run.robot.nq
         self.bus = bus
         self.session = session
-        self.master = Cia402Master(bus, run.bus.fd, self.n)
+        self.master = Cia402Master(bus, run.bus.fd, self.n, run.bus.host_clock_timestamps)
         self.coeffs = CoefficientInbox(self.n)
         self.observer = JointObserver(self.n, run.period_s, self.cfg.velocity_filter_hz)
         self.op = OperationalEstimator(second_order=self.cfg.estimator == "second_order")
@@ -326,10 +328,8 @@ class ServoLoop:
         k = self.k
         ph = [time.perf_counter()]  # phase stamps: drain, sync, overlapped, collect, estimate, law, send
         fb.reset()
-        master.drain(fb)  # late frames of the last cycle: EMCY and heartbeats count, stale TPDOs are dropped
-        heard = fb.got_position.copy()  # a late TPDO still says the drive is alive
-        self.counters["late_feedback_frames"] += int(heard.sum())
-        emcys = list(fb.emcy)
+        if not master.host_clock_timestamps:
+            master.drain(fb)  # the last cycle's late frames, before the SYNC (else collect sorts them)
         ph.append(time.perf_counter())
         t_sync = master.send_sync()
         ph.append(time.perf_counter())
@@ -339,7 +339,11 @@ class ServoLoop:
         complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
         ph.append(time.perf_counter())
         t_fb = fb.last_frame_s
-        emcys += fb.emcy
+        emcys = fb.emcy
+        heard = fb.got_late  # a late TPDO still says the drive is alive, and is the sample of the last SYNC
+        late_q = fb.late_position_inc / self.inc_per_rad
+        self.counters["late_feedback_frames"] += int(heard.sum())
+        fb.statusword[:] = np.where(fb.got_position | ~heard, fb.statusword, fb.late_statusword)
         if run.lockstep and not complete:
             self._fault("lockstep: feedback did not arrive within the stall timeout")
         if not complete:
@@ -353,7 +357,7 @@ class ServoLoop:
         # time since the last sample: the period in lockstep; in real time what really elapsed
         self.dt = run.period_s if run.lockstep or math.isnan(self.last_sync) else t_sync - self.last_sync
         self.last_sync = t_sync
-        self.q, qd_obs = self.observer.update(q_meas, fb.got_position, self.next_accel, self.dt)
+        self.q, qd_obs = self.observer.update(q_meas, fb.got_position, self.next_accel, self.dt, late_q, heard)
         self.qd = fb.velocity_inc_s / self.inc_per_rad if (cfg.use_drive_velocity and fb.got_velocity.all()) else qd_obs
         self.products = qd_products(self.qd)
         self.pose = None  # estimated pose of this cycle, computed once when first needed

@@ -56,6 +56,10 @@ class Feedback:
     wrench_b: tuple[int, ...] | None = None
     emcy: list[tuple[int, int, int, bytes]] = field(default_factory=list)
     last_frame_s: float = math.nan
+    # TPDO1s that answered the previous SYNC but arrived after its deadline
+    late_position_inc: np.ndarray = field(init=False)
+    late_statusword: np.ndarray = field(init=False)
+    got_late: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         self.position_inc = np.zeros(self.n)
@@ -63,19 +67,30 @@ class Feedback:
         self.statusword = np.zeros(self.n, dtype=np.int64)
         self.got_position = np.zeros(self.n, dtype=bool)
         self.got_velocity = np.zeros(self.n, dtype=bool)
+        self.late_position_inc = np.zeros(self.n)
+        self.late_statusword = np.zeros(self.n, dtype=np.int64)
+        self.got_late = np.zeros(self.n, dtype=bool)
 
     def reset(self) -> None:
         """A new cycle: drive feedback is per cycle; a wrench sample persists until a newer one."""
         self.got_position[:] = False
         self.got_velocity[:] = False
+        self.got_late[:] = False
         self.emcy.clear()
         self.last_frame_s = math.nan
 
 
 class Cia402Master:
-    def __init__(self, bus: can.BusABC, fd: bool, n_drives: int = 6) -> None:
+    """``host_clock_timestamps``: the bus stamps received frames on this host's wall clock (see
+    :attr:`bus.factory.BusConfig.host_clock_timestamps`). Then a frame stamped before this
+    cycle's SYNC went out is the previous cycle's, whenever it is read, and :meth:`collect`
+    sorts it so while it waits; otherwise :meth:`drain` must read the queue before the SYNC."""
+
+    def __init__(self, bus: can.BusABC, fd: bool, n_drives: int = 6, host_clock_timestamps: bool = False) -> None:
         self.bus = bus
         self.fd = fd
+        self.host_clock_timestamps = host_clock_timestamps
+        self.t_sync_wall = math.inf  # wall-clock time just before the last SYNC was sent
         self.nodes = ids.DRIVE_NODES[:n_drives]
         self.n = n_drives
         self.drives: list[DriveInfo] = []
@@ -178,6 +193,7 @@ class Cia402Master:
         self.send(ids.NMT_ID, codec.encode_nmt(command, node))
 
     def send_sync(self) -> float:
+        self.t_sync_wall = time.time()
         self.bus.send(self._sync)
         self.cycle += 1
         return time.monotonic()
@@ -204,8 +220,8 @@ class Cia402Master:
 
         The F/T sensor's two frames come last in arbitration order; unless ``wait_for_ft``, the
         cycle does not wait for them: a sample is used once both frames are in (this cycle or,
-        arriving late, the next), which keeps ~90 us of wire time off the control path."""
-        fb.reset()
+        arriving late, the next), which keeps ~90 us of wire time off the control path.
+        With host-clock timestamps, frames stamped before the SYNC are sorted as late."""
         need_ft = self.ft_present and wait_for_ft
         need_vel = self.use_drive_velocity
         stall_end = time.monotonic() + stall_s
@@ -226,14 +242,15 @@ class Cia402Master:
             msg = self.bus.recv(timeout)
             if msg is None:
                 continue
-            self._on_frame(msg, fb)
+            self._on_frame(msg, fb, self.host_clock_timestamps and msg.timestamp < self.t_sync_wall)
 
     def drain(self, fb: Feedback) -> None:
-        """Take whatever is already queued (late feedback, EMCY, heartbeats) without waiting."""
+        """Before the SYNC: take whatever is already queued (late feedback, EMCY, heartbeats)
+        without waiting; the drives' frames among it are the previous cycle's."""
         while (msg := self.bus.recv(0.0)) is not None:
-            self._on_frame(msg, fb)
+            self._on_frame(msg, fb, True)
 
-    def _on_frame(self, msg: can.Message, fb: Feedback) -> None:
+    def _on_frame(self, msg: can.Message, fb: Feedback, late: bool = False) -> None:
         cid = msg.arbitration_id
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
             self._count("rx_ignored")
@@ -243,11 +260,18 @@ class Cia402Master:
         try:
             if base == 0x180 and 1 <= node <= self.n:
                 sw, pos = codec.decode_drive_feedback(data, cid)
+                if late:
+                    fb.late_statusword[node - 1] = sw
+                    fb.late_position_inc[node - 1] = pos
+                    fb.got_late[node - 1] = True
+                    return
                 fb.statusword[node - 1] = sw
                 fb.position_inc[node - 1] = pos
                 fb.got_position[node - 1] = True
                 fb.last_frame_s = time.monotonic()
             elif base == 0x280 and 1 <= node <= self.n:
+                if late:
+                    return  # a late velocity is of no use: the observer's own estimate has moved on
                 vel, _ = codec.decode_drive_feedback2(data, cid)
                 fb.velocity_inc_s[node - 1] = vel
                 fb.got_velocity[node - 1] = True
