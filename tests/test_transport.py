@@ -276,3 +276,33 @@ def test_master_sorts_frames_stamped_before_its_sync_as_late(bus_pair, can_confi
     other.send_sync()
     assert fb.got_late.tolist() == [False, True, False] and fb.late_position_inc[1] == 202
     assert not fb.got_position.any()
+
+
+def test_burst_is_one_datagram_and_arrives_frame_by_frame_in_order(bus_pair, can_config):
+    if can_config.interface != "udp_loopback":
+        pytest.skip("udp_loopback specific")
+    from bus.transport.udp_loopback import MAX_BURST, pack_burst, unpack_datagram
+
+    a, b = bus_pair
+    six = [can.Message(arbitration_id=0x201 + i, data=bytes([i, 0, 0x10, 0]), is_extended_id=False) for i in range(6)]
+    datagram = pack_burst(six)
+    assert datagram[:8] == bytes.fromhex("ffffffff06000000") and len(datagram) == 8 + 6 * 16
+    assert datagram[8:24] == pack_frame(six[0]) and datagram[-16:] == pack_frame(six[5])
+    assert unpack_datagram(datagram[:-1], 0.0, None) is None  # a count that does not match the size
+    fd = can.Message(arbitration_id=0x181, data=bytes(range(12)), is_extended_id=False, is_fd=True)
+    with pytest.raises(ValueError, match="one kind"):
+        pack_burst([six[0], fd])
+    with pytest.raises(ValueError, match="1 to"):
+        pack_burst(six * 3)
+    a.send_burst(six * 3)  # 18 frames: two datagrams, order kept
+    got = _recv_all(b)
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in six * 3]
+    assert len({m.timestamp for m in got[:MAX_BURST]}) == 1 and all(m.is_rx for m in got)
+    assert a.recv(0.1) is None  # nor are bursts echoed to their sender
+    # a burst-shaped datagram with a wrong count is counted as invalid, and nothing else is lost
+    bad = bytearray(pack_burst(six[:2]))
+    bad[4] = 3
+    a._tx.sendto(bytes(bad), (b._group, b._port))
+    a.send(six[0])
+    got = _recv_all(b)
+    assert [m.arbitration_id for m in got] == [0x201] and b.rx_invalid == 1

@@ -14,6 +14,13 @@ Wire format: one datagram per frame in the SocketCAN layout, little endian: ``st
 (16 bytes) for classic frames and ``struct canfd_frame`` (72 bytes) for CAN FD, the size telling
 which, exactly as a raw CAN socket does. ``can_id`` carries the EFF/RTR/ERR flags.
 
+Bursts: :meth:`UdpLoopbackBus.send_burst` puts up to ``MAX_BURST`` frames of one kind that a
+node queues at the same instant (a master's RPDOs of one cycle, as loaded into an adapter's TX
+FIFO) in one datagram: an 8-byte header (``can_id`` field 0xFFFFFFFF, which no frame can carry:
+an FD remote error frame; then the count and the kind) followed by the frames in the layout above.
+One datagram instead of six is one ``sendto`` and one wake-up of every member instead of six;
+receivers hand the frames out one by one, in order, with the same timestamp.
+
 Own echo: multicast loopback hands every datagram to every member socket, the sender's
 included. Each bus sends from its own socket bound to ``127.0.0.1:<ephemeral>``, so a datagram
 whose source is that address is our own; it is dropped unless ``receive_own_messages=True``
@@ -43,6 +50,7 @@ import select
 import socket
 import struct
 import time
+from collections import deque
 from typing import Any
 
 import can
@@ -62,6 +70,10 @@ CANFD_FDF = 0x04
 
 _CAN_FRAME = struct.Struct("<IBBBB8s")     # can_id, len, __pad, __res0, len8_dlc, data[8]
 _CANFD_FRAME = struct.Struct("<IBBBB64s")  # can_id, len, flags, __res0, __res1, data[64]
+_BURST = struct.Struct("<IHBB")            # 0xFFFFFFFF, count, kind (0 classic, 1 FD), 0
+BURST_MAGIC = 0xFFFFFFFF
+MAX_BURST = 16
+_MAX_DATAGRAM = _BURST.size + MAX_BURST * _CANFD_FRAME.size
 _SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 _IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
 _RCVBUF_BYTES = 4 * 1024 * 1024
@@ -134,6 +146,36 @@ def pack_frame(msg: Message) -> bytes:
     return _CAN_FRAME.pack(can_id, length, 0, 0, 0, data)
 
 
+def pack_burst(msgs: list[Message]) -> bytes:
+    """One datagram for up to ``MAX_BURST`` frames that are all classic or all FD."""
+    if not 1 <= len(msgs) <= MAX_BURST:
+        raise ValueError(f"a burst holds 1 to {MAX_BURST} frames, not {len(msgs)}")
+    fd = msgs[0].is_fd
+    if any(m.is_fd != fd for m in msgs):
+        raise ValueError("a burst holds frames of one kind (all classic or all CAN FD)")
+    return _BURST.pack(BURST_MAGIC, len(msgs), int(fd), 0) + b"".join(pack_frame(m) for m in msgs)
+
+
+def unpack_datagram(datagram: bytes, timestamp: float, channel: str | None) -> list[Message] | None:
+    """The frames of a single-frame or burst datagram; ``None`` if it is neither."""
+    if len(datagram) >= _BURST.size:
+        magic, count, kind, _ = _BURST.unpack_from(datagram)
+        if magic == BURST_MAGIC:
+            size = _CANFD_FRAME.size if kind == 1 else _CAN_FRAME.size
+            if kind > 1 or not 1 <= count <= MAX_BURST or len(datagram) != _BURST.size + count * size:
+                return None
+            out = []
+            for i in range(count):
+                start = _BURST.size + i * size
+                msg = unpack_frame(datagram[start:start + size], timestamp, channel)
+                if msg is None:
+                    return None
+                out.append(msg)
+            return out
+    msg = unpack_frame(datagram, timestamp, channel)
+    return None if msg is None else [msg]
+
+
 def unpack_frame(datagram: bytes, timestamp: float, channel: str | None) -> Message | None:
     """Inverse of :func:`pack_frame`; ``None`` for a datagram that is not a CAN frame."""
     size = len(datagram)
@@ -195,6 +237,7 @@ class UdpLoopbackBus(BusABC):
         self._channel = f"{self._group}:{self._port}"
         self.rx_dropped = 0
         self.rx_invalid = 0
+        self._pending: deque[Message] = deque()  # the rest of a received burst
         self._rx = self._tx = None
         try:
             self._rx = self._open_rx()
@@ -249,12 +292,30 @@ class UdpLoopbackBus(BusABC):
         except (OSError, struct.error) as exc:
             raise can.CanOperationError(f"udp_loopback {self._channel}: send failed: {exc}") from exc
 
+    def send_burst(self, msgs: list[Message]) -> None:
+        """Send frames queued at the same instant as one datagram (see the module's docstring);
+        more than ``MAX_BURST``, or of mixed kinds, go in several."""
+        if any(m.is_fd for m in msgs) and self._can_protocol is not CanProtocol.CAN_FD:
+            raise can.CanOperationError("cannot send a CAN FD frame on a classic udp_loopback bus (open it with fd=True)")
+        i = 0
+        try:
+            while i < len(msgs):
+                j = i + 1
+                while j < len(msgs) and j - i < MAX_BURST and msgs[j].is_fd == msgs[i].is_fd:
+                    j += 1
+                self._tx.sendto(pack_burst(msgs[i:j]) if j - i > 1 else pack_frame(msgs[i]), self._dest)
+                i = j
+        except (OSError, struct.error) as exc:
+            raise can.CanOperationError(f"udp_loopback {self._channel}: send failed: {exc}") from exc
+
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
+        if self._pending:
+            return self._pending.popleft(), False
         deadline = None if timeout is None else time.monotonic() + timeout
         rx = self._rx
         while True:
             try:
-                datagram, ancdata, _, source = rx.recvmsg(_CANFD_FRAME.size + 1, _CMSG_SPACE)
+                datagram, ancdata, _, source = rx.recvmsg(_MAX_DATAGRAM + 1, _CMSG_SPACE)
             except BlockingIOError:
                 remaining = None if deadline is None else deadline - time.monotonic()
                 if remaining is not None and remaining <= 0:
@@ -282,14 +343,16 @@ class UdpLoopbackBus(BusABC):
             own = source == self._own
             if own and not self._receive_own:
                 continue
-            msg = unpack_frame(datagram, time.time() if stamp is None else stamp, self._channel)
-            if msg is None:
+            msgs = unpack_datagram(datagram, time.time() if stamp is None else stamp, self._channel)
+            if msgs is None:
                 self.rx_invalid += 1
                 continue
-            if msg.is_fd and self._can_protocol is not CanProtocol.CAN_FD:
+            if msgs[0].is_fd and self._can_protocol is not CanProtocol.CAN_FD:
                 continue
-            msg.is_rx = not own
-            return msg, False
+            for msg in msgs:
+                msg.is_rx = not own
+            self._pending.extend(msgs[1:])
+            return msgs[0], False
 
     def fileno(self) -> int:
         return self._rx.fileno()

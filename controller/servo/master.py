@@ -91,6 +91,7 @@ class Cia402Master:
         self.fd = fd
         self.host_clock_timestamps = host_clock_timestamps
         self.t_sync_wall = math.inf  # wall-clock time just before the last SYNC was sent
+        self._send_burst = getattr(bus, "send_burst", None)
         self.nodes = ids.DRIVE_NODES[:n_drives]
         self.n = n_drives
         self.drives: list[DriveInfo] = []
@@ -205,13 +206,18 @@ class Cia402Master:
         self.send(0x200 + ids.FT_NODE, codec.encode_ft_command(command))
 
     def send_commands(self, controlwords: np.ndarray, torque_permille: np.ndarray) -> int:
-        """One RPDO1 per drive; returns how many torques saturated at the i16 range."""
+        """One RPDO1 per drive, queued at once (as one burst where the bus offers ``send_burst``,
+        e.g. udp_loopback; frame by frame elsewhere); returns how many torques saturated."""
         sat = 0
         for j, msg in enumerate(self._rpdo):
             data, s = codec.encode_drive_command(int(controlwords[j]), float(torque_permille[j]))
             msg.data = bytearray(data)
             sat += s
-            self.bus.send(msg)
+        if self._send_burst is not None:
+            self._send_burst(self._rpdo)
+        else:
+            for msg in self._rpdo:
+                self.bus.send(msg)
         return sat
 
     def collect(self, fb: Feedback, deadline_s: float | None, stall_s: float = 10.0, wait_for_ft: bool = False) -> bool:
