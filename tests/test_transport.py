@@ -289,6 +289,7 @@ def test_burst_is_one_datagram_and_arrives_frame_by_frame_in_order(bus_pair, can
     assert datagram[:8] == bytes.fromhex("ffffffff06000000") and len(datagram) == 8 + 6 * 16
     assert datagram[8:24] == pack_frame(six[0]) and datagram[-16:] == pack_frame(six[5])
     assert unpack_datagram(datagram[:-1], 0.0, None) is None  # a count that does not match the size
+    assert unpack_datagram(datagram[:6], 0.0, None) is None  # a header cut short
     fd = can.Message(arbitration_id=0x181, data=bytes(range(12)), is_extended_id=False, is_fd=True)
     with pytest.raises(ValueError, match="one kind"):
         pack_burst([six[0], fd])

@@ -73,6 +73,7 @@ _CANFD_FRAME = struct.Struct("<IBBBB64s")  # can_id, len, flags, __res0, __res1,
 _BURST = struct.Struct("<IHBB")            # 0xFFFFFFFF, count, kind (0 classic, 1 FD), 0
 BURST_MAGIC = 0xFFFFFFFF
 MAX_BURST = 16
+_BURST_PREFIX = BURST_MAGIC.to_bytes(4, "little")
 _MAX_DATAGRAM = _BURST.size + MAX_BURST * _CANFD_FRAME.size
 _SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 _IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
@@ -158,20 +159,21 @@ def pack_burst(msgs: list[Message]) -> bytes:
 
 def unpack_datagram(datagram: bytes, timestamp: float, channel: str | None) -> list[Message] | None:
     """The frames of a single-frame or burst datagram; ``None`` if it is neither."""
-    if len(datagram) >= _BURST.size:
-        magic, count, kind, _ = _BURST.unpack_from(datagram)
-        if magic == BURST_MAGIC:
-            size = _CANFD_FRAME.size if kind == 1 else _CAN_FRAME.size
-            if kind > 1 or not 1 <= count <= MAX_BURST or len(datagram) != _BURST.size + count * size:
+    if datagram[:4] == _BURST_PREFIX:  # no frame has this can_id (see the module's docstring)
+        if len(datagram) < _BURST.size:
+            return None
+        _, count, kind, _ = _BURST.unpack_from(datagram)
+        size = _CANFD_FRAME.size if kind == 1 else _CAN_FRAME.size
+        if kind > 1 or not 1 <= count <= MAX_BURST or len(datagram) != _BURST.size + count * size:
+            return None
+        out = []
+        for i in range(count):
+            start = _BURST.size + i * size
+            msg = unpack_frame(datagram[start:start + size], timestamp, channel)
+            if msg is None:
                 return None
-            out = []
-            for i in range(count):
-                start = _BURST.size + i * size
-                msg = unpack_frame(datagram[start:start + size], timestamp, channel)
-                if msg is None:
-                    return None
-                out.append(msg)
-            return out
+            out.append(msg)
+        return out
     msg = unpack_frame(datagram, timestamp, channel)
     return None if msg is None else [msg]
 
