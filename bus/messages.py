@@ -160,11 +160,12 @@ TIMING = Schema(b"TIM1", 1, (
     Field("coeff_age_s", per_record, nan_ok=True), Field("deadline_missed", per_record),
 ), "any loop -> tools: a batch of per-cycle timing records (NaN where a column does not apply)")
 
-PLANT_TRUTH = Schema(b"TRU1", 1, (
-    Field("t_s", scalar), Field("sync_count", scalar),
-    Field("q_rad", joints), Field("qd_rad_s", joints), Field("tau_applied_Nm", joints),
-    Field("f_ext_W", vec(6)), Field("drive_state", joints), Field("brake_engaged", joints),
-), "plant -> tools (DEBUG, ground truth a real robot does not have)")
+PLANT_TRUTH = Schema(b"TRU1", 2, (
+    Field("t_s", per_record), Field("sync_count", per_record),
+    Field("q_rad", lambda n, r: (r, n)), Field("qd_rad_s", lambda n, r: (r, n)),
+    Field("tau_applied_Nm", lambda n, r: (r, n)), Field("f_ext_W", lambda n, r: (r, 6)),
+    Field("drive_state", lambda n, r: (r, n)), Field("brake_engaged", lambda n, r: (r, n)),
+), "plant -> tools (DEBUG, ground truth a real robot does not have): a batch of per-SYNC records")
 
 BUS_LOAD = Schema(b"BUS1", 1, (
     Field("sync_count", per_record), Field("t_s", per_record), Field("busy_s", per_record),

@@ -37,6 +37,8 @@ from plant_emulator.wire import PeriodLoad
 from robots.description import RobotDescription, with_payload
 
 BUS_LOAD_BATCH = 100
+TRUTH_BATCH = 20  # real time: SYNCs of ground truth per message (lockstep: one, so tests can wait for a SYNC's)
+_TRUTH_FIELDS = tuple(f.name for f in messages.PLANT_TRUTH.fields)
 
 
 @dataclass(frozen=True)
@@ -79,9 +81,22 @@ class _ZenohSinks:
                                                              (t.plant_truth, t.bus_load, t.plant_events))
         self.loads: list[tuple[int, PeriodLoad]] = []
         self.period = run.sync_period_s
+        self.truths: list[dict] = []
+        self.truth_batch = 1 if run.lockstep else TRUTH_BATCH
 
     def truth(self, v: dict) -> None:
-        self.truth_pub.put(messages.PLANT_TRUTH.encode(v, self.n))
+        """Batched: at 1 kHz one message per SYNC cost the emulator an encode and a put per
+        millisecond, and every subscriber a decode."""
+        self.truths.append(v)
+        if len(self.truths) >= self.truth_batch:
+            self.flush_truth()
+
+    def flush_truth(self) -> None:
+        if not self.truths:
+            return
+        cols = {k: np.array([t[k] for t in self.truths], dtype=float) for k in _TRUTH_FIELDS}
+        self.truth_pub.put(messages.PLANT_TRUTH.encode(cols, self.n, len(self.truths)))
+        self.truths.clear()
 
     def bus_load(self, load: PeriodLoad, sync_count: int) -> None:
         self.loads.append((sync_count, load))
@@ -153,6 +168,7 @@ def run(r: PlantRun, stop: threading.Event | None = None) -> int:
         status = node.status()
         if sinks_z:
             sinks_z.flush()
+            sinks_z.flush_truth()
             if sinks_z.async_pub is not None:
                 sinks_z.async_pub.close()
         if r.out_dir:

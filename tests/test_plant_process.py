@@ -55,7 +55,8 @@ class TruthCollector:
 
     def _truth(self, sample) -> None:
         d = messages.PLANT_TRUTH.decode(sample.payload.to_bytes())
-        self.by_sync[int(d["sync_count"])] = d
+        for i, sync in enumerate(d["sync_count"]):
+            self.by_sync[int(sync)] = {k: (v[i] if isinstance(v, np.ndarray) else v) for k, v in d.items()}
 
     def _load(self, sample) -> None:
         self.loads.append(messages.BUS_LOAD.decode(sample.payload.to_bytes()))

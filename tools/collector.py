@@ -63,12 +63,12 @@ class Collector:
         d = self._decode(messages.PLANT_TRUTH, sample)
         if d is not None:
             with self.lock:
-                self.truth_sync.append(int(d["sync_count"]))
-                self.truth_q.append(d["q_rad"].copy())
-                self.truth_qd.append(d["qd_rad_s"].copy())
-                self.truth_tau.append(d["tau_applied_Nm"].copy())
-                self.truth_t.append(d["t_s"])
-                self.truth_state.append(d["drive_state"].copy())
+                self.truth_sync.extend(int(s) for s in d["sync_count"])
+                self.truth_q.extend(d["q_rad"])
+                self.truth_qd.extend(d["qd_rad_s"])
+                self.truth_tau.extend(d["tau_applied_Nm"])
+                self.truth_t.extend(float(t) for t in d["t_s"])
+                self.truth_state.extend(d["drive_state"])
 
     def _load(self, sample) -> None:
         d = self._decode(messages.BUS_LOAD, sample)

@@ -220,9 +220,9 @@ class Recorder:
             self.rejected += 1
             return
         with self.lock:
-            t = np.array([d["t_s"]])
+            t = np.asarray(d["t_s"])
             for j in range(self.n):
-                self._scalars(f"debug/truth/q{j + 1}_rad", t, np.array([d["q_rad"][j]]))
+                self._scalars(f"debug/truth/q{j + 1}_rad", t, d["q_rad"][:, j])
 
     def on_event(self, sample) -> None:
         try:
