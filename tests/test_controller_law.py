@@ -170,6 +170,14 @@ def test_so3_error_exp_log():
     R_pi = exp_so3(np.array([0.0, 0.0, math.pi - 1e-7]))
     assert np.linalg.norm(log_so3(R_pi)) == pytest.approx(math.pi, abs=1e-5)
     assert np.allclose(orientation_error(R_pi, R_pi), 0.0)
+    # against pinocchio's own exp3/log3 (an independent implementation), tiny angles included
+    for scale in (0.0, 1e-12, 1e-7, 1e-3, 0.7, 2.5, math.pi - 1e-3):
+        for _ in range(20):
+            w = rng.normal(size=3)
+            w *= scale / np.linalg.norm(w)
+            np.testing.assert_allclose(exp_so3(w), pin.exp3(w), rtol=0, atol=1e-14)
+            if 0 < scale:
+                np.testing.assert_allclose(log_so3(pin.exp3(w)), pin.log3(pin.exp3(w)), rtol=0, atol=1e-9)
 
 
 def test_motion_command_eq33():

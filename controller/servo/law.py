@@ -65,19 +65,27 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    K = skew(w)
-    if th < 1e-9:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + math.sin(th) / th * K + (1.0 - math.cos(th)) / (th * th) * K @ K
+    """Rodrigues: ``I + a K + b K^2`` with ``K = skew(w)``, ``K^2 = w w^T - |w|^2 I``, written out
+    in floats (one array built instead of a dozen 3x3 temporaries: 14 -> ~3 us, every servo cycle)."""
+    x, y, z = (float(c) for c in w)
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-18:
+        a, b = 1.0, 0.5
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    return np.array([[1.0 - b * (y * y + z * z), bxy - a * z, bxz + a * y],
+                     [bxy + a * z, 1.0 - b * (x * x + z * z), byz - a * x],
+                     [bxz - a * y, byz + a * x, 1.0 - b * (x * x + y * y)]])
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:
     """Rotation vector of R (angle * axis), robust near 0 and pi."""
-    c = (np.trace(R) - 1.0) / 2.0
-    c = min(1.0, max(-1.0, c))
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    c = min(1.0, max(-1.0, (r00 + r11 + r22 - 1.0) / 2.0))
     th = math.acos(c)
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    v = np.array([r21 - r12, r02 - r20, r10 - r01])
     if th < 1e-6:
         return 0.5 * v
     if math.pi - th < 1e-4:
@@ -214,5 +222,5 @@ class FrictionModel:
 
 def saturate(tau: np.ndarray, limit: np.ndarray) -> tuple[np.ndarray, bool]:
     """Clip to the drives' peak torque; ``(clipped, any joint was clipped)``."""
-    out = np.clip(tau, -limit, limit)
-    return out, bool(np.any(out != tau))
+    out = np.minimum(np.maximum(tau, -limit), limit)  # np.clip's wrapper costs 3x the two ufuncs
+    return out, bool((out != tau).any())
