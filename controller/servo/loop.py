@@ -341,9 +341,11 @@ class ServoLoop:
         t_fb = fb.last_frame_s
         emcys = fb.emcy
         heard = fb.got_late  # a late TPDO still says the drive is alive, and is the sample of the last SYNC
-        late_q = fb.late_position_inc / self.inc_per_rad
-        self.counters["late_feedback_frames"] += int(heard.sum())
-        fb.statusword[:] = np.where(fb.got_position | ~heard, fb.statusword, fb.late_statusword)
+        late_q = None
+        if heard.any():
+            late_q = fb.late_position_inc / self.inc_per_rad
+            self.counters["late_feedback_frames"] += int(heard.sum())
+            fb.statusword[:] = np.where(fb.got_position | ~heard, fb.statusword, fb.late_statusword)
         if run.lockstep and not complete:
             self._fault("lockstep: feedback did not arrive within the stall timeout")
         if not complete:
@@ -588,10 +590,11 @@ class ServoLoop:
         if mode in (Mode.FAULT, Mode.DONE):
             self._fault_outputs(states)
             return
-        if not np.isfinite(self.q).all() or not np.isfinite(self.qd).all():
+        speed = np.abs(self.qd).max()
+        if not math.isfinite(speed) or not np.isfinite(self.q).all():
             self._fault("non-finite joint state")
             return
-        if np.abs(self.qd).max() > cfg.max_joint_speed_rad_s:
+        if speed > cfg.max_joint_speed_rad_s:
             j = int(np.argmax(np.abs(self.qd)))
             self._fault(f"joint {j + 1} velocity estimate {self.qd[j]:.2f} rad/s beyond the plausible "
                         f"{cfg.max_joint_speed_rad_s} rad/s")
@@ -710,7 +713,8 @@ class ServoLoop:
         c = self.current_coeffs
         self.ref_now = ref
         p, R = self.estimated_pose()
-        err = float(np.linalg.norm(p - ref.p_m))
+        d = p - ref.p_m
+        err = math.sqrt(float(d @ d))
         if self.mode == Mode.RUNNING and err > self.cfg.max_following_error_m:
             self._fault(f"following error {1e3 * err:.1f} mm beyond {1e3 * self.cfg.max_following_error_m:.1f} mm")
         v, w = self.op.twist(self.qd)
