@@ -91,6 +91,13 @@ def test_broken_config_files_are_reported_with_where(capsys, tmp_path: Path):
     assert code == 2 and "servo_rate_hz" in text
     code, text = run(capsys, "plant", "--config", str(tmp_path / "missing.toml"))
     assert code == 2 and "missing.toml" in text
+    # a controller table is checked by `opspace run` before any process starts
+    bad_servo = tmp_path / "servo.toml"
+    bad_servo.write_text('[servo]\npipelined = "maybe"\n')
+    code, text = run(capsys, "run", str(REPO / "examples" / "goto.toml"), "--config", str(bad_servo),
+                     "--out", str(tmp_path / "out"))
+    assert code == 2 and "servo.pipelined: 'maybe' is not allowed; allowed: 'auto', 'on', 'off'" in text
+    assert not (tmp_path / "out" / "servo.log").exists()
 
 
 def test_bad_zenoh_and_timing_options(capsys):

@@ -52,6 +52,27 @@ class JointObserver:
         self.predicted = np.zeros(n, dtype=bool)  # joints whose last sample was a prediction only
         self._last_dt = dt
 
+    def correct_late(self, late_q: np.ndarray | None, late_valid: np.ndarray | None) -> None:
+        """Apply frames of the last sample that came after its deadline, to the state at that
+        sample, for the joints that were only predicted then."""
+        if late_q is None or late_valid is None or not self.initialised:
+            return
+        use = late_valid & self.predicted
+        if use.any():
+            alpha, beta = self._gains(self._last_dt)
+            e = np.where(use, late_q - self.x, 0.0)
+            self.x = self.x + alpha * e
+            self.v = self.v + (beta / self._last_dt) * e
+
+    def predict(self, accel: np.ndarray | None = None, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The state ``dt`` after the last sample, without committing it (pipelined servo: the law
+        runs on this before the sample arrives; :meth:`update` then predicts the same way)."""
+        if not self.initialised:
+            return self.x.copy(), self.v.copy()
+        dt = self.dt if dt is None else dt
+        a = accel if accel is not None else 0.0
+        return self.x + dt * self.v + 0.5 * dt * dt * a, self.v + dt * a
+
     def _gains(self, dt: float) -> tuple[float, float]:
         wdt = self.w * dt
         return min(0.95, 2.0 * wdt), min(0.9, wdt * wdt)
@@ -68,18 +89,10 @@ class JointObserver:
             self.x[:] = q_meas
             self.initialised = bool(valid.all())
             return self.x.copy(), self.v.copy()
-        if late_q is not None and late_valid is not None:
-            use = late_valid & self.predicted
-            if use.any():
-                alpha, beta = self._gains(self._last_dt)
-                e = np.where(use, late_q - self.x, 0.0)
-                self.x = self.x + alpha * e
-                self.v = self.v + (beta / self._last_dt) * e
+        self.correct_late(late_q, late_valid)
         dt = self.dt if dt is None else dt
         alpha, beta = self._gains(dt)
-        a = accel if accel is not None else 0.0
-        x_pred = self.x + dt * self.v + 0.5 * dt * dt * a
-        v_pred = self.v + dt * a
+        x_pred, v_pred = self.predict(accel, dt)
         e = np.where(valid, q_meas - x_pred, 0.0)
         self.x = x_pred + alpha * e
         self.v = v_pred + (beta / dt) * e

@@ -263,6 +263,11 @@ class ServoLoop:
         self.async_pub: AsyncPublisher | None = None
         self._slowest: list[tuple[float, int, list[int]]] = []
         self._phases = np.zeros((PHASE_WINDOW, len(self.PHASES)))  # per-cycle phase times (s), ring
+        self._ph = np.zeros(len(self.PHASES))  # this cycle's phase times (s)
+        self._t_mark = 0.0
+        self.pipelined = self.cfg.pipelined == "on" or (self.cfg.pipelined == "auto" and not run.lockstep)
+        self._last_complete = True
+        self.drive_states_now: list[str] = [drive_state(0)] * self.n  # before the first TPDO
         self.last_sync = math.nan
         self.dt = run.period_s
         self.wrench_frames: tuple = (None, None)
@@ -322,59 +327,139 @@ class ServoLoop:
 
     def step(self, t_sched: float, woke: float) -> Mode:
         """One servo cycle: SYNC, read, update, write. ``t_sched``/``woke`` on the monotonic clock
-        (real time); in lockstep both are the virtual time."""
+        (real time); in lockstep both are the virtual time.
+
+        Same-cycle (default): SYNC, wait for this SYNC's TPDOs, estimate, law, RPDOs - the torque
+        applied at SYNC k+1 comes from the samples of SYNC k. Pipelined (``servo.pipelined``):
+        SYNC, law on the observer's prediction to this SYNC (from the samples up to SYNC k-1),
+        RPDOs at once; then this SYNC's TPDOs correct the observer. One period more latency, and
+        the wait for the wire off the deadline path (see docs/controller.md)."""
         run, cfg, master, fb = self.run, self.cfg, self.master, self.fb
         self.k += 1
         k = self.k
-        ph = [time.perf_counter()]  # phase stamps: drain, sync, overlapped, collect, estimate, law, send
+        ph = self._ph
+        ph[:] = 0.0
+        self._t_mark = time.perf_counter()
         fb.reset()
-        if not master.host_clock_timestamps:
-            master.drain(fb)  # the last cycle's late frames, before the SYNC (else collect sorts them)
-        ph.append(time.perf_counter())
+        host_ts = master.host_clock_timestamps
+        if not host_ts:
+            master.drain(fb)  # the last cycle's late frames, before the SYNC (else they are sorted by time)
+        self._mark(0)
         t_sync = master.send_sync()
-        ph.append(time.perf_counter())
-        self._overlapped()  # the last cycle's records and background work, while the drives answer
-        ph.append(time.perf_counter())
-        deadline = None if run.lockstep else t_sched + cfg.feedback_timeout_fraction * run.period_s
-        complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
-        ph.append(time.perf_counter())
-        t_fb = fb.last_frame_s
-        emcys = fb.emcy
-        heard = fb.got_late  # a late TPDO still says the drive is alive, and is the sample of the last SYNC
-        late_q = None
-        if heard.any():
-            late_q = fb.late_position_inc / self.inc_per_rad
-            self.counters["late_feedback_frames"] += int(heard.sum())
-            fb.statusword[:] = np.where(fb.got_position | ~heard, fb.statusword, fb.late_statusword)
+        # time since the last sample: the period in lockstep; in real time what really elapsed
+        self.dt = run.period_s if run.lockstep or math.isnan(self.last_sync) else t_sync - self.last_sync
+        self.last_sync = t_sync
+        self._mark(1)
+        if self.pipelined and host_ts:
+            master.drain(fb)  # the law needs the late frames now; sorted by their time against the SYNC's
+            self._mark(0)
+        fraction = cfg.pipelined_feedback_fraction if self.pipelined else cfg.feedback_timeout_fraction
+        deadline = None if run.lockstep else t_sched + fraction * run.period_s
+        if self.pipelined:
+            late_q = self._take_late()
+            self.observer.correct_late(late_q, fb.got_late)
+            x, v = self.observer.predict(self.next_accel, self.dt)
+            self._set_state(x, v)
+            if self.counters["cycles"] and not self._last_complete and self._acting():
+                self.counters["stale_feedback_torque"] += 1
+            self._mark(4)
+            t_cmd, t_sent = self._act_and_write(k, t_sync, self.drive_states_now)
+            self.background()
+            self._mark(2)
+            complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
+            self._mark(3)
+            self._sense(complete, None)
+            self.next_accel = self._model_acceleration()  # over the coming period (see _model_acceleration)
+            self._mark(4)
+            if k % run.params_every == 0 and not run.lockstep:
+                self._publish_joint_state(t_sync)
+        else:
+            self._overlapped()  # the last cycle's records and background work, while the drives answer
+            self._mark(2)
+            complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
+            self._mark(3)
+            late_q = self._take_late()
+            self._sense(complete, late_q)
+            if not complete and self._acting():
+                self.counters["stale_feedback_torque"] += 1
+            self._mark(4)
+            t_cmd, t_sent = self._act_and_write(k, t_sync, self.drive_states_now)
+            if k % run.params_every == 0 and not run.lockstep:
+                self._publish_joint_state(t_sync)
+        self._last_complete = complete
+        self._note_slow(k)
+        if k % max(1, round(cfg.heartbeat_period_ms * 1e-3 / run.period_s)) == 0:
+            master.send_heartbeat()
+        self.counters["cycles"] += 1
+        # a miss: the commands were not on their way before the next SYNC
+        missed = (not run.lockstep) and t_sent > t_sched + run.period_s
+        self.counters["deadline_misses"] += int(missed)
+        self._pending_record = (k, t_sched, woke, t_sync, fb.last_frame_s, t_cmd, t_sent, missed, self.coefficient_age_s())
+        if self.pipelined:  # this cycle's state is final now: record it (off the deadline path)
+            self._record(*self._pending_record)
+            self._pending_record = None
+        return self.mode
+
+    def _mark(self, phase: int) -> None:
+        now = time.perf_counter()
+        self._ph[phase] += now - self._t_mark
+        self._t_mark = now
+
+    def _acting(self) -> bool:
+        return self.mode in (Mode.RUNNING, Mode.SETTLING, Mode.SAFE_HOLD, Mode.ENABLING)
+
+    def _take_late(self) -> np.ndarray | None:
+        """The previous SYNC's TPDO1s that came after its deadline: counted, their statuswords
+        taken, and their angles returned for the observer (None when there were none)."""
+        fb = self.fb
+        heard = fb.got_late
+        if not heard.any():
+            return None
+        self.counters["late_feedback_frames"] += int(heard.sum())
+        fb.statusword[:] = np.where(fb.got_position | ~heard, fb.statusword, fb.late_statusword)
+        return fb.late_position_inc / self.inc_per_rad
+
+    def _set_state(self, q: np.ndarray, qd: np.ndarray) -> None:
+        self.q, self.qd = q, qd
+        self.products = qd_products(qd)
+        self.pose = None  # estimated pose of this cycle, computed once when first needed
+        self.ori_err = None
+
+    def _sense(self, complete: bool, late_q: np.ndarray | None) -> None:
+        """What this SYNC's frames say: faults (EMCY, drive FAULT, silence), the drives' states,
+        and the joint state (same-cycle: for this cycle's law; pipelined: for the next's)."""
+        run, cfg, fb = self.run, self.cfg, self.fb
         if run.lockstep and not complete:
             self._fault("lockstep: feedback did not arrive within the stall timeout")
         if not complete:
             self.counters["feedback_incomplete"] += 1
         # loss is silence: a drive that answered, even late, resets its count
-        self.feedback_missing = np.where(fb.got_position | heard, 0, self.feedback_missing + 1)
+        self.feedback_missing = np.where(fb.got_position | fb.got_late, 0, self.feedback_missing + 1)
         if self.feedback_missing.max() >= cfg.feedback_loss_fault_cycles and self.mode not in (Mode.FAULT, Mode.DONE):
             self._fault(f"feedback lost from drive {int(np.argmax(self.feedback_missing)) + 1} for "
                         f"{int(self.feedback_missing.max())} cycles")
         q_meas = fb.position_inc / self.inc_per_rad
-        # time since the last sample: the period in lockstep; in real time what really elapsed
-        self.dt = run.period_s if run.lockstep or math.isnan(self.last_sync) else t_sync - self.last_sync
-        self.last_sync = t_sync
-        self.q, qd_obs = self.observer.update(q_meas, fb.got_position, self.next_accel, self.dt, late_q, heard)
-        self.qd = fb.velocity_inc_s / self.inc_per_rad if (cfg.use_drive_velocity and fb.got_velocity.all()) else qd_obs
-        self.products = qd_products(self.qd)
-        self.pose = None  # estimated pose of this cycle, computed once when first needed
-        self.ori_err = None
+        q, qd_obs = self.observer.update(q_meas, fb.got_position, self.next_accel, self.dt, late_q, fb.got_late)
+        qd = fb.velocity_inc_s / self.inc_per_rad if (cfg.use_drive_velocity and fb.got_velocity.all()) else qd_obs
+        if self.pipelined:
+            self.q, self.qd = q, qd  # recorded and published; the next law predicts on from the observer
+        else:
+            self._set_state(q, qd)
         self.wrench_frames = (fb.wrench_a, fb.wrench_b)
-        for node, code, register, _ in emcys:
+        for node, code, register, _ in fb.emcy:
             if node <= self.n and code != 0 and self.mode not in (Mode.FAULT, Mode.DONE):
                 self._fault(f"EMCY from drive {node}: error code 0x{code:04X}, register 0x{register:02X}")
         states = [drive_state(int(sw)) for sw in fb.statusword]
         if "FAULT" in states and self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS, Mode.ENABLING):
             self._fault(f"drive {states.index('FAULT') + 1} reports FAULT")
+        self.drive_states_now = states
+
+    def _act_and_write(self, k: int, t_sync: float, states: list[str]) -> tuple[float, float]:
+        """Coefficients, tasks, the law per mode, and the RPDOs; returns (t_cmd, t_sent)."""
+        run, master = self.run, self.master
         # coefficients (lockstep: the parameter level must see this cycle's q before we wait)
         if k % run.params_every == 0 and run.lockstep:
             self._publish_joint_state(t_sync)
-        ph.append(time.perf_counter())
         self._select_coefficients(t_sync)
         self._handle_tasks()
         was_fault = self.mode == Mode.FAULT
@@ -386,29 +471,16 @@ class ServoLoop:
             self._fault("non-finite torque from the control law")
         if self.mode == Mode.FAULT and not was_fault:
             self._fault_outputs(states)  # the cycle that detects a fault already sends the quick stop
-        ph.append(time.perf_counter())
-        # write
+        self._mark(5)
         t_cmd = time.monotonic()
         torque_permille = np.where(self.nm_per_permille != 0, self.tau / self.nm_per_permille, 0.0)
         master.send_commands(self.cw, torque_permille)
         t_sent = time.monotonic()
-        ph.append(time.perf_counter())
-        self._note_slow(k, ph)
-        if k % run.params_every == 0 and not run.lockstep:
-            self._publish_joint_state(t_sync)
+        self._mark(6)
         applies = self.tau if self.mode in (Mode.ENABLING, Mode.SETTLING, Mode.RUNNING, Mode.SAFE_HOLD, Mode.STOPPING) \
             and self.cw[0] == 0x0F else np.zeros(self.n)
         self.tau_history = (self.tau_history[1], applies.copy())
-        if k % max(1, round(cfg.heartbeat_period_ms * 1e-3 / run.period_s)) == 0:
-            master.send_heartbeat()
-        if not complete and self.mode in (Mode.RUNNING, Mode.SETTLING, Mode.SAFE_HOLD, Mode.ENABLING):
-            self.counters["stale_feedback_torque"] += 1
-        self.counters["cycles"] += 1
-        # a miss: the commands were not on their way before the next SYNC
-        missed = (not run.lockstep) and t_sent > t_sched + run.period_s
-        self.counters["deadline_misses"] += int(missed)
-        self._pending_record = (k, t_sched, woke, t_sync, t_fb, t_cmd, t_sent, missed, self.coefficient_age_s())
-        return self.mode
+        return t_cmd, t_sent
 
     PHASES = ("drain", "sync", "overlapped", "collect", "estimate", "law", "send")
 
@@ -419,16 +491,15 @@ class ServoLoop:
         q = np.percentile(rows, [50, 99], axis=0) * 1e6
         return {name: {"p50": round(float(q[0, i]), 1), "p99": round(float(q[1, i]), 1)} for i, name in enumerate(self.PHASES)}
 
-    def _note_slow(self, k: int, ph: list[float]) -> None:
+    def _note_slow(self, k: int) -> None:
         """Keep the phase breakdown of every cycle (the last ``PHASE_WINDOW``, for the percentiles
         of servo-result.json's ``phase_us``) and of the slowest ten (``slowest_cycles``)."""
-        total = ph[-1] - ph[0]
-        row = self._phases[k % PHASE_WINDOW]
-        for i in range(len(self.PHASES)):
-            row[i] = ph[i + 1] - ph[i]
+        ph = self._ph
+        self._phases[k % PHASE_WINDOW] = ph
+        total = float(ph.sum())
         slow = self._slowest
         if len(slow) < 10 or total > slow[-1][0]:
-            slow.append((total, k, [round((b - a) * 1e6) for a, b in zip(ph, ph[1:])]))
+            slow.append((total, k, [round(x * 1e6) for x in ph.tolist()]))
             slow.sort(key=lambda x: -x[0])
             del slow[10:]
 
@@ -456,7 +527,7 @@ class ServoLoop:
         c = self.current_coeffs
         if c is None or not self.cfg.observer_model_acceleration:
             return None
-        qq, q2 = self.products
+        qq, q2 = qd_products(self.qd)  # this cycle's measured qd (pipelined: the law's is a prediction)
         tau_acting = self.tau_history[0]
         return c.A_inv @ (tau_acting - c.Bj @ qq - c.Cj @ q2 - c.g - self.friction.torque(self.qd))
 
@@ -830,7 +901,8 @@ class ServoLoop:
         """Work that has no deadline: called after the cycle's commands went out (real time: in
         the slack before the next SYNC). Decode new coefficients, prepare the observer's next
         prediction, ship full record batches."""
-        self.next_accel = self._model_acceleration()
+        if not self.pipelined:  # pipelined: computed right after the observer's update
+            self.next_accel = self._model_acceleration()
         self.coeffs.process(None if self.run.lockstep else CoefficientInbox.PER_CYCLE)
         if "timing" in self._flush_pending:
             self._flush_timing()

@@ -251,10 +251,12 @@ class Cia402Master:
             self._on_frame(msg, fb, self.host_clock_timestamps and msg.timestamp < self.t_sync_wall)
 
     def drain(self, fb: Feedback) -> None:
-        """Before the SYNC: take whatever is already queued (late feedback, EMCY, heartbeats)
-        without waiting; the drives' frames among it are the previous cycle's."""
+        """Take whatever is already queued (late feedback, EMCY, heartbeats) without waiting.
+        Before this cycle's SYNC, the drives' frames among it are the previous cycle's; after it,
+        with host-clock timestamps, those stamped before the SYNC are."""
+        host = self.host_clock_timestamps
         while (msg := self.bus.recv(0.0)) is not None:
-            self._on_frame(msg, fb, True)
+            self._on_frame(msg, fb, not host or msg.timestamp < self.t_sync_wall)
 
     def _on_frame(self, msg: can.Message, fb: Feedback, late: bool = False) -> None:
         cid = msg.arbitration_id
