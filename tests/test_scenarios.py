@@ -56,6 +56,19 @@ def test_circle_targets(run_lockstep):
     assert c["torque_saturated_cycles"] == 0
 
 
+def test_pipelined_servo_tracks_as_the_same_cycle_one(run_lockstep):
+    """The real-time default computes each torque from the observer's prediction to the SYNC
+    (one period more latency); in lockstep (default: same-cycle) it must track the circle within
+    the same targets, and no worse than 10 % of the same-cycle order."""
+    same = seg(run_lockstep(EXAMPLES / "circle.toml"), "circle")
+    report = run_lockstep(EXAMPLES / "circle.toml", servo={"pipelined": "on"})
+    piped = seg(report, "circle")
+    assert report["ok"] and piped["torque_saturated_cycles"] == 0
+    assert piped["pos_err_mm"]["rms"] <= 1.1 * same["pos_err_mm"]["rms"]
+    assert piped["pos_err_mm"]["max"] <= 1.1 * same["pos_err_mm"]["max"]
+    assert piped["ori_err_deg"]["rms"] <= 1.1 * same["ori_err_deg"]["rms"] + 1e-3
+
+
 def test_goto_final_error(run_lockstep):
     g = seg(run_lockstep(EXAMPLES / "goto.toml"), "goto")
     assert g["final_pos_err_mm"] < 0.5

@@ -106,7 +106,7 @@ def _router(args: argparse.Namespace) -> int:
 # --- run -----------------------------------------------------------------------------------------
 
 def _run_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", type=Path, help="scenario TOML file (see examples/ and docs/scenarios.md)")
+    p.add_argument("scenario", type=Path, help="scenario TOML file (see examples/ and docs/controller.md, Scenarios and reports)")
     add_stack_arguments(p, scenario_option=False)
     p.add_argument("--report", type=Path, metavar="FILE.json", help="report path (default DIR/report.json)")
     p.add_argument("--out", type=Path, metavar="DIR", help="output directory (default out/<scenario>)")

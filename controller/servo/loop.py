@@ -75,6 +75,7 @@ FAULT_RESET_CYCLES = 10
 SHUTDOWN_ACK_CYCLES = 20  # cycles for every drive to report the shutdown (it needs 2: latched at SYNC)
 FAULT_QUICK_STOP_S = 0.3  # fault reaction: quick stop at most this long, then disable voltage
 FAULT_EXIT_S = 2.0  # the loop ends this long after a fault even if a drive never reports disabled
+LATE_START_FRACTION = 0.5  # an overrun shorter than this of a period starts the next cycle late, not skipped
 PHASE_WINDOW = 8192  # cycles of phase times kept for the percentiles
 SWITCH_INTERVAL_S = 0.0002  # the GIL is taken back from a helper thread within this (default 5 ms)
 
@@ -268,6 +269,8 @@ class ServoLoop:
         self.pipelined = self.cfg.pipelined == "on" or (self.cfg.pipelined == "auto" and not run.lockstep)
         self._last_complete = True
         self.drive_states_now: list[str] = [drive_state(0)] * self.n  # before the first TPDO
+        self._statusword_key = b""
+        self._states: list[str] = []
         self.last_sync = math.nan
         self.dt = run.period_s
         self.wrench_frames: tuple = (None, None)
@@ -449,7 +452,11 @@ class ServoLoop:
         for node, code, register, _ in fb.emcy:
             if node <= self.n and code != 0 and self.mode not in (Mode.FAULT, Mode.DONE):
                 self._fault(f"EMCY from drive {node}: error code 0x{code:04X}, register 0x{register:02X}")
-        states = [drive_state(int(sw)) for sw in fb.statusword]
+        key = fb.statusword.tobytes()
+        if key != self._statusword_key:  # decoded only when a statusword changed
+            self._statusword_key = key
+            self._states = [drive_state(int(sw)) for sw in fb.statusword]
+        states = self._states
         if "FAULT" in states and self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS, Mode.ENABLING):
             self._fault(f"drive {states.index('FAULT') + 1} reports FAULT")
         self.drive_states_now = states
@@ -1026,11 +1033,13 @@ def _realtime(loop: ServoLoop, r: ServoRun, stop: threading.Event) -> None:
             break
         if r.duration_s is not None and woke - t0 >= r.duration_s:
             loop.stop_requested.set()
-        # next absolute deadline; an overrun skips deadlines instead of bursting SYNCs
+        # next absolute deadline. An overrun into less than LATE_START_FRACTION of the next period
+        # starts that cycle at once (its SYNC late: better for the drives than a SYNC missing for a
+        # whole period); a longer one skips deadlines, never bursting SYNCs to catch up
         k_next = k + 1
         late = time.monotonic() - (t0 + k_next * T)
-        if late > 0:
-            skip = int(late // T) + 1
+        if late > LATE_START_FRACTION * T:
+            skip = int(late // T) + (1 if late % T > LATE_START_FRACTION * T else 0)
             loop.counters["skipped_cycles"] += skip
             k_next += skip
         k = k_next
