@@ -16,7 +16,9 @@ class ServoConfig:
     gains: Gains = field(default_factory=Gains)
     # feedback: how long after SYNC we wait for the TPDOs (real time), and when loss is a fault
     feedback_timeout_fraction: float = 0.85
-    feedback_loss_fault_cycles: int = 10
+    # no frame at all from a drive for this long: FAULT (40 ms: 10 cycles at 250 Hz, 40 at 1 kHz;
+    # under the drives' own 50 ms SYNC watchdog, above this VM's stalls of tens of ms)
+    feedback_loss_fault_s: float = 0.04
     # coefficients older than this put the servo in safe hold (real time); lockstep waits instead
     coefficient_max_age_s: float = 0.1
     lockstep_stall_timeout_s: float = 20.0
@@ -54,6 +56,8 @@ class ServoConfig:
     workspace_min_z_m: float = 0.15
 
     def __post_init__(self) -> None:
+        if not self.feedback_loss_fault_s > 0:
+            raise ConfigError("servo.feedback_loss_fault_s must be > 0")
         if not self.max_joint_speed_rad_s > 0 or not self.max_following_error_m > 0:
             raise ConfigError("servo.max_joint_speed_rad_s and servo.max_following_error_m must be > 0")
         for name in ("feedback_timeout_fraction", "pipelined_feedback_fraction"):

@@ -24,7 +24,7 @@ Declared behaviour (modes):
 * a TPDO that did not arrive by the feedback deadline: the joint's observer predicts its angle,
   the cycle is counted as ``feedback_incomplete`` (and the torque computed from predicted data is
   counted, never silent); when it arrives late, the next cycle applies it to the observer as the
-  sample of its own SYNC (``late_feedback_frames``); ``feedback_loss_fault_cycles`` in a row
+  sample of its own SYNC (``late_feedback_frames``); ``feedback_loss_fault_s`` in a row
   without any frame -> FAULT;
 * any drive in FAULT, an EMCY from a drive, an implausible joint speed estimate
   (``max_joint_speed_rad_s``), a following error beyond ``max_following_error_m``, or a law that
@@ -270,6 +270,7 @@ class ServoLoop:
         self._last_complete = True
         self.drive_states_now: list[str] = [drive_state(0)] * self.n  # before the first TPDO
         self._statusword_key = b""
+        self.loss_fault_cycles = max(1, math.ceil(self.cfg.feedback_loss_fault_s / run.period_s - 1e-9))
         self._states: list[str] = []
         self.last_sync = math.nan
         self.dt = run.period_s
@@ -438,7 +439,7 @@ class ServoLoop:
             self.counters["feedback_incomplete"] += 1
         # loss is silence: a drive that answered, even late, resets its count
         self.feedback_missing = np.where(fb.got_position | fb.got_late, 0, self.feedback_missing + 1)
-        if self.feedback_missing.max() >= cfg.feedback_loss_fault_cycles and self.mode not in (Mode.FAULT, Mode.DONE):
+        if self.feedback_missing.max() >= self.loss_fault_cycles and self.mode not in (Mode.FAULT, Mode.DONE):
             self._fault(f"feedback lost from drive {int(np.argmax(self.feedback_missing)) + 1} for "
                         f"{int(self.feedback_missing.max())} cycles")
         q_meas = fb.position_inc / self.inc_per_rad
