@@ -31,7 +31,6 @@ class ServoConfig:
     # the wait for the feedback wire off the deadline path. "auto": on in real time, off in
     # lockstep (no deadlines there, so the freshest data wins). docs/controller.md
     pipelined: Literal["auto", "on", "off"] = "auto"
-    pipelined_feedback_fraction: float = 0.75  # pipelined: TPDOs waited for until this of the period
     friction_compensation: Literal["off", "desired", "measured"] = "desired"
     heartbeat_period_ms: int = 50
     drive_heartbeat_consumer_ms: int = 0  # written to each drive's 0x1016 (0 = off)
@@ -60,9 +59,8 @@ class ServoConfig:
             raise ConfigError("servo.feedback_loss_fault_s must be > 0")
         if not self.max_joint_speed_rad_s > 0 or not self.max_following_error_m > 0:
             raise ConfigError("servo.max_joint_speed_rad_s and servo.max_following_error_m must be > 0")
-        for name in ("feedback_timeout_fraction", "pipelined_feedback_fraction"):
-            if not 0.1 <= getattr(self, name) <= 0.95:
-                raise ConfigError(f"servo.{name}: allowed 0.1 to 0.95 of the period")
+        if not 0.1 <= self.feedback_timeout_fraction <= 0.95:
+            raise ConfigError("servo.feedback_timeout_fraction: allowed 0.1 to 0.95 of the period")
 
 
 @dataclass(frozen=True)

@@ -357,8 +357,7 @@ class ServoLoop:
         if self.pipelined and host_ts:
             master.drain(fb)  # the law needs the late frames now; sorted by their time against the SYNC's
             self._mark(0)
-        fraction = cfg.pipelined_feedback_fraction if self.pipelined else cfg.feedback_timeout_fraction
-        deadline = None if run.lockstep else t_sched + fraction * run.period_s
+        deadline = None if run.lockstep else t_sched + cfg.feedback_timeout_fraction * run.period_s
         if self.pipelined:
             late_q = self._take_late()
             self.observer.correct_late(late_q, fb.got_late)
