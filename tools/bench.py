@@ -270,7 +270,7 @@ s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
 s.setsockopt(socket.SOL_SOCKET, 35, 1)  # SO_TIMESTAMPNS: the kernel's arrival time of each datagram
 try:  # the listener runs at normal priority beside two FIFO loops: a deep queue, so a starved
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUFFORCE, 8 << 20)  # listener loses no SYNC
+    s.setsockopt(socket.SOL_SOCKET, 33, 8 << 20)  # SO_RCVBUFFORCE: the listener loses no SYNC
 except OSError:
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
 s.bind((group, port))
@@ -361,6 +361,8 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
     group, port = channel.split(":")
     times_file = out_dir / f"sync-times-{config}.json"
     probe_file = out_dir / f"probe-{config}.json"
+    for stale in (times_file, probe_file):  # never report a previous run's figures
+        stale.unlink(missing_ok=True)
     scenario = out_dir / f"stack-{config}.toml"
     text = (REPO / "benchmarks" / "stack.toml").read_text()
     scenario.write_text(text.replace("revolutions = 14.0", f"revolutions = {max(1.0, round(duration_s / 4.0))}"))

@@ -75,6 +75,7 @@ FAULT_RESET_CYCLES = 10
 SHUTDOWN_ACK_CYCLES = 20  # cycles for every drive to report the shutdown (it needs 2: latched at SYNC)
 FAULT_QUICK_STOP_S = 0.3  # fault reaction: quick stop at most this long, then disable voltage
 FAULT_EXIT_S = 2.0  # the loop ends this long after a fault even if a drive never reports disabled
+START_COEFFICIENT_TOLERANCE_RAD = 0.01  # first coefficients must be evaluated this close to the arm's q
 LATE_START_FRACTION = 0.5  # an overrun shorter than this of a period starts the next cycle late, not skipped
 PHASE_WINDOW = 8192  # cycles of phase times kept for the percentiles
 SWITCH_INTERVAL_S = 0.0002  # the GIL is taken back from a helper thread within this (default 5 ms)
@@ -511,7 +512,7 @@ class ServoLoop:
             del slow[10:]
 
     def _publish_joint_state(self, t_sync: float) -> None:
-        if "joint_state" in self._pubs:
+        if "joint_state" in self._pubs and self.observer.initialised:  # never a partial first sample
             k, run = self.k, self.run
             self._pubs["joint_state"].put(messages.JOINT_STATE.encode(
                 {"seq": k // run.params_every, "cycle": k, "t_s": t_sync if not run.lockstep else k * run.period_s,
@@ -647,7 +648,10 @@ class ServoLoop:
             self.tau[:] = 0.0
             if self.stop_requested.is_set():
                 self.mode = Mode.DONE
-            elif c is not None and self.observer.initialised and self._planner_thread is None:
+            elif c is not None and self.observer.initialised and self._planner_thread is None \
+                    and np.abs(self.q - c.q).max() < START_COEFFICIENT_TOLERANCE_RAD:
+                # the estimator extrapolates from q_k: plan from coefficients evaluated where the
+                # arm is (a start-up sample with frames missing may have been evaluated elsewhere)
                 # planning and validating a scenario takes tens of ms: in real time never inside a
                 # cycle (a worker thread); in lockstep inline (no deadlines, and the cycle count
                 # must not depend on how long the host took)
