@@ -118,3 +118,18 @@ def test_bench_without_arguments_selects_every_benchmark(capsys):
     assert build_parser().parse_args(["bench", "analysis", "recorder"]).which == ["analysis", "recorder"]
     code, text = run(capsys, "bench", "nonsense")
     assert code == 2 and "nonsense" in text and "transport" in text
+
+
+def test_realtime_options_defaults_validation_and_nice_in_a_real_process(tmp_path: Path):
+    from bus.errors import ConfigError
+    from tools.rt import options_for
+    assert options_for({}, "servo").sched_fifo_priority == 60
+    assert options_for({}, "params").nice == -5 and options_for({}, "params", realtime=False).nice == 0
+    assert options_for({"rt": {"params": {"nice": 0}}}, "params").nice == 0  # the table wins
+    with pytest.raises(ConfigError, match="supervisor.rt.params.nice: 40; allowed -20 to 19"):
+        options_for({"rt": {"params": {"nice": 40}}}, "params")
+    code = ("import os; from tools.rt import RtOptions, apply; "
+            "r = apply(RtOptions(nice=3, timer_slack_ns=0), 'probe'); "
+            "print(r.applied, os.getpriority(os.PRIO_PROCESS, 0))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "['nice 3'] 3"

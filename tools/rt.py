@@ -6,6 +6,7 @@ permitted: ...``) and the process carries on. Configure per process under
 
     [supervisor.rt.servo]
     sched_fifo_priority = 50     # 0 = normal scheduling (default)
+    nice = -5                    # normal scheduling only: a larger CPU share (-20..19)
     cpu_affinity = [1]
     mlockall = true
     timer_slack_ns = 1000        # default for every loop: wake-ups within ~1 us of the deadline
@@ -24,6 +25,7 @@ import os
 import sys
 from dataclasses import dataclass, field
 
+from bus.errors import ConfigError
 from bus.settings import from_mapping
 
 PR_SET_TIMERSLACK = 29
@@ -33,6 +35,7 @@ MCL_CURRENT, MCL_FUTURE = 1, 2
 @dataclass(frozen=True)
 class RtOptions:
     sched_fifo_priority: int = 0
+    nice: int = 0
     cpu_affinity: tuple[int, ...] = ()
     mlockall: bool = False
     timer_slack_ns: int = 1000
@@ -67,6 +70,12 @@ def apply(opts: RtOptions, process: str) -> RtReport:
             rep.applied.append("mlockall")
         else:
             rep.refused.append(f"mlockall not permitted: {os.strerror(ctypes.get_errno())}")
+    if opts.nice and opts.sched_fifo_priority <= 0:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, opts.nice)
+            rep.applied.append(f"nice {opts.nice}")
+        except OSError as exc:
+            rep.refused.append(f"nice {opts.nice} not permitted: {exc.strerror}")
     if opts.sched_fifo_priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(opts.sched_fifo_priority))
@@ -79,16 +88,22 @@ def apply(opts: RtOptions, process: str) -> RtReport:
 
 
 # Real-time defaults: the two loops with deadlines run SCHED_FIFO (the servo, the bus's master
-# clock, above the emulator); everything else keeps normal scheduling. Measured on this 2-core VM
+# clock, above the emulator); everything else keeps normal scheduling, the parameter level with a
+# larger share of what the two loops leave (at 1 kHz they take 1.35 of 2 cores, and at nice 0 it
+# was starved beside the tools: coefficient age p99 82 ms). Measured on this 2-core VM
 # (docs/benchmarks.md): SYNC -> last feedback frame p99 2.2 ms -> 0.82 ms with FIFO.
 REALTIME_DEFAULTS: dict[str, dict] = {"servo": {"sched_fifo_priority": 60},
-                                     "plant": {"sched_fifo_priority": 50}}
+                                     "plant": {"sched_fifo_priority": 50},
+                                     "params": {"nice": -5}}
 
 
 def options_for(supervisor_table: dict, process: str, realtime: bool = True) -> RtOptions:
     defaults = REALTIME_DEFAULTS.get(process, {}) if realtime else {}
     table = {**defaults, **supervisor_table.get("rt", {}).get(process, {})}
-    return from_mapping(RtOptions, table, f"supervisor.rt.{process}")
+    opts = from_mapping(RtOptions, table, f"supervisor.rt.{process}")
+    if not -20 <= opts.nice <= 19:
+        raise ConfigError(f"supervisor.rt.{process}.nice: {opts.nice}; allowed -20 to 19")
+    return opts
 
 
 def apply_from_config(cfg, process: str) -> RtReport:
