@@ -342,22 +342,21 @@ class ServoLoop:
         run, cfg, master, fb = self.run, self.cfg, self.master, self.fb
         self.k += 1
         k = self.k
-        ph = self._ph
-        ph[:] = 0.0
+        self._ph[:] = 0.0
         self._t_mark = time.perf_counter()
         fb.reset()
         host_ts = master.host_clock_timestamps
         if not host_ts:
             master.drain(fb)  # the last cycle's late frames, before the SYNC (else they are sorted by time)
-        self._mark(0)
+        self._mark("drain")
         t_sync = master.send_sync()
         # time since the last sample: the period in lockstep; in real time what really elapsed
         self.dt = run.period_s if run.lockstep or math.isnan(self.last_sync) else t_sync - self.last_sync
         self.last_sync = t_sync
-        self._mark(1)
+        self._mark("sync")
         if self.pipelined and host_ts:
             master.drain(fb)  # the law needs the late frames now; sorted by their time against the SYNC's
-            self._mark(0)
+            self._mark("drain")
         deadline = None if run.lockstep else t_sched + cfg.feedback_timeout_fraction * run.period_s
         if self.pipelined:
             late_q = self._take_late()
@@ -366,27 +365,27 @@ class ServoLoop:
             self._set_state(x, v)
             if self.counters["cycles"] and not self._last_complete and self._acting():
                 self.counters["stale_feedback_torque"] += 1
-            self._mark(4)
+            self._mark("estimate")
             t_cmd, t_sent = self._act_and_write(k, t_sync, self.drive_states_now)
             self.background()
-            self._mark(2)
+            self._mark("overlapped")
             complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
-            self._mark(3)
+            self._mark("collect")
             self._sense(complete, None)
             self.next_accel = self._model_acceleration()  # over the coming period (see _model_acceleration)
-            self._mark(4)
+            self._mark("estimate")
             if k % run.params_every == 0 and not run.lockstep:
                 self._publish_joint_state(t_sync)
         else:
             self._overlapped()  # the last cycle's records and background work, while the drives answer
-            self._mark(2)
+            self._mark("overlapped")
             complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
-            self._mark(3)
+            self._mark("collect")
             late_q = self._take_late()
             self._sense(complete, late_q)
             if not complete and self._acting():
                 self.counters["stale_feedback_torque"] += 1
-            self._mark(4)
+            self._mark("estimate")
             t_cmd, t_sent = self._act_and_write(k, t_sync, self.drive_states_now)
             if k % run.params_every == 0 and not run.lockstep:
                 self._publish_joint_state(t_sync)
@@ -404,9 +403,10 @@ class ServoLoop:
             self._pending_record = None
         return self.mode
 
-    def _mark(self, phase: int) -> None:
+    def _mark(self, phase: str) -> None:
+        """The time since the last mark goes to ``phase`` (one of :attr:`PHASES`)."""
         now = time.perf_counter()
-        self._ph[phase] += now - self._t_mark
+        self._ph[self._PHASE_INDEX[phase]] += now - self._t_mark
         self._t_mark = now
 
     def _acting(self) -> bool:
@@ -479,18 +479,19 @@ class ServoLoop:
             self._fault("non-finite torque from the control law")
         if self.mode == Mode.FAULT and not was_fault:
             self._fault_outputs(states)  # the cycle that detects a fault already sends the quick stop
-        self._mark(5)
+        self._mark("law")
         t_cmd = time.monotonic()
         torque_permille = np.where(self.nm_per_permille != 0, self.tau / self.nm_per_permille, 0.0)
         master.send_commands(self.cw, torque_permille)
         t_sent = time.monotonic()
-        self._mark(6)
+        self._mark("send")
         applies = self.tau if self.mode in (Mode.ENABLING, Mode.SETTLING, Mode.RUNNING, Mode.SAFE_HOLD, Mode.STOPPING) \
             and self.cw[0] == 0x0F else np.zeros(self.n)
         self.tau_history = (self.tau_history[1], applies.copy())
         return t_cmd, t_sent
 
     PHASES = ("drain", "sync", "overlapped", "collect", "estimate", "law", "send")
+    _PHASE_INDEX = {name: i for i, name in enumerate(PHASES)}
 
     def _phase_percentiles(self) -> dict:
         rows = self._phases if self.k >= PHASE_WINDOW else self._phases[1:self.k + 1]  # cycle k is row k % W
