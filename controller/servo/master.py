@@ -83,8 +83,9 @@ class Feedback:
 class Cia402Master:
     """``host_clock_timestamps``: the bus stamps received frames on this host's wall clock (see
     :attr:`bus.factory.BusConfig.host_clock_timestamps`). Then a frame stamped before this
-    cycle's SYNC went out is the previous cycle's, whenever it is read, and :meth:`collect`
-    sorts it so while it waits; otherwise :meth:`drain` must read the queue before the SYNC."""
+    cycle's SYNC went out is the previous cycle's, whenever it is read: :meth:`collect` and
+    :meth:`drain` sort frames by that time. Otherwise :meth:`drain` must read the queue before
+    the SYNC, and everything it finds there is the previous cycle's."""
 
     def __init__(self, bus: can.BusABC, fd: bool, n_drives: int = 6, host_clock_timestamps: bool = False) -> None:
         self.bus = bus
