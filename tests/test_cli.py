@@ -124,8 +124,9 @@ def test_realtime_options_defaults_validation_and_nice_in_a_real_process(tmp_pat
     from bus.errors import ConfigError
     from tools.rt import options_for
     assert options_for({}, "servo").sched_fifo_priority == 60
-    assert options_for({}, "params").nice == -5 and options_for({}, "params", realtime=False).nice == 0
-    assert options_for({"rt": {"params": {"nice": 0}}}, "params").nice == 0  # the table wins
+    assert options_for({}, "params").sched_fifo_priority == 10
+    assert options_for({}, "params", realtime=False).sched_fifo_priority == 0  # lockstep: no deadlines
+    assert options_for({"rt": {"params": {"sched_fifo_priority": 0, "nice": -5}}}, "params").nice == -5  # the table wins
     with pytest.raises(ConfigError, match="supervisor.rt.params.nice: 40; allowed -20 to 19"):
         options_for({"rt": {"params": {"nice": 40}}}, "params")
     code = ("import os; from tools.rt import RtOptions, apply; "

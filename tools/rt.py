@@ -88,13 +88,15 @@ def apply(opts: RtOptions, process: str) -> RtReport:
 
 
 # Real-time defaults: the two loops with deadlines run SCHED_FIFO (the servo, the bus's master
-# clock, above the emulator); everything else keeps normal scheduling, the parameter level with a
-# larger share of what the two loops leave (at 1 kHz they take 1.35 of 2 cores, and at nice 0 it
-# was starved beside the tools: coefficient age p99 82 ms). Measured on this 2-core VM
-# (docs/benchmarks.md): SYNC -> last feedback frame p99 2.2 ms -> 0.82 ms with FIFO.
+# clock, above the emulator), and the parameter level far below both (it blocks between
+# evaluations, 0.3 ms each alone): at 1 kHz the two loops take 1.35 of 2 cores, and at normal
+# scheduling (even nice -5) it was starved beside the tools - evaluation p99 39 ms, coefficient
+# age p99 82-280 ms, 1-5 % of the cycles in safe hold; at FIFO 10: 4.5 ms, 28 ms, none.
+# Everything else keeps normal scheduling. Measured on this 2-core VM (docs/benchmarks.md):
+# SYNC -> last feedback frame p99 2.2 ms -> 0.82 ms with FIFO.
 REALTIME_DEFAULTS: dict[str, dict] = {"servo": {"sched_fifo_priority": 60},
                                      "plant": {"sched_fifo_priority": 50},
-                                     "params": {"nice": -5}}
+                                     "params": {"sched_fifo_priority": 10}}
 
 
 def options_for(supervisor_table: dict, process: str, realtime: bool = True) -> RtOptions:
