@@ -357,6 +357,8 @@ class UdpLoopbackBus(BusABC):
             return msgs[0], False
 
     def fileno(self) -> int:
+        """The receive socket. Frames left over from a burst wait in the bus, not the socket: a
+        reader that selects on this must call :meth:`recv` with timeout 0 until it returns None."""
         return self._rx.fileno()
 
     def shutdown(self) -> None:

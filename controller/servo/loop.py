@@ -269,10 +269,9 @@ class ServoLoop:
         self._t_mark = 0.0
         self.pipelined = self.cfg.pipelined == "on" or (self.cfg.pipelined == "auto" and not run.lockstep)
         self._last_complete = True
-        self.drive_states_now: list[str] = [drive_state(0)] * self.n  # before the first TPDO
         self._statusword_key = b""
         self.loss_fault_cycles = max(1, math.ceil(self.cfg.feedback_loss_fault_s / run.period_s - 1e-9))
-        self._states: list[str] = []
+        self._states: list[str] = [drive_state(0)] * self.n  # the drives' states, from the last statuswords
         self.last_sync = math.nan
         self.dt = run.period_s
         self.wrench_frames: tuple = (None, None)
@@ -366,7 +365,7 @@ class ServoLoop:
             if self.counters["cycles"] and not self._last_complete and self._acting():
                 self.counters["stale_feedback_torque"] += 1
             self._mark("estimate")
-            t_cmd, t_sent = self._act_and_write(k, t_sync, self.drive_states_now)
+            t_cmd, t_sent = self._act_and_write(k, t_sync, self._states)
             self.background()
             self._mark("overlapped")
             complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
@@ -386,7 +385,7 @@ class ServoLoop:
             if not complete and self._acting():
                 self.counters["stale_feedback_torque"] += 1
             self._mark("estimate")
-            t_cmd, t_sent = self._act_and_write(k, t_sync, self.drive_states_now)
+            t_cmd, t_sent = self._act_and_write(k, t_sync, self._states)
             if k % run.params_every == 0 and not run.lockstep:
                 self._publish_joint_state(t_sync)
         self._last_complete = complete
@@ -397,10 +396,11 @@ class ServoLoop:
         # a miss: the commands were not on their way before the next SYNC
         missed = (not run.lockstep) and t_sent > t_sched + run.period_s
         self.counters["deadline_misses"] += int(missed)
-        self._pending_record = (k, t_sched, woke, t_sync, fb.last_frame_s, t_cmd, t_sent, missed, self.coefficient_age_s())
+        record = (k, t_sched, woke, t_sync, fb.last_frame_s, t_cmd, t_sent, missed, self.coefficient_age_s())
         if self.pipelined:  # this cycle's state is final now: record it (off the deadline path)
-            self._record(*self._pending_record)
-            self._pending_record = None
+            self._record(*record)
+        else:  # recorded next cycle, while the drives answer
+            self._pending_record = record
         return self.mode
 
     def _mark(self, phase: str) -> None:
@@ -460,7 +460,6 @@ class ServoLoop:
         states = self._states
         if "FAULT" in states and self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS, Mode.ENABLING):
             self._fault(f"drive {states.index('FAULT') + 1} reports FAULT")
-        self.drive_states_now = states
 
     def _act_and_write(self, k: int, t_sync: float, states: list[str]) -> tuple[float, float]:
         """Coefficients, tasks, the law per mode, and the RPDOs; returns (t_cmd, t_sent)."""
