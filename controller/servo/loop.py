@@ -76,6 +76,7 @@ SHUTDOWN_ACK_CYCLES = 20  # cycles for every drive to report the shutdown (it ne
 FAULT_QUICK_STOP_S = 0.3  # fault reaction: quick stop at most this long, then disable voltage
 FAULT_EXIT_S = 2.0  # the loop ends this long after a fault even if a drive never reports disabled
 START_COEFFICIENT_TOLERANCE_RAD = 0.01  # first coefficients must be evaluated this close to the arm's q
+PIPELINE_MAX_GAP_PERIODS = 1.5  # pipelined: a longer gap since the last SYNC computes on this SYNC's samples
 LATE_START_FRACTION = 0.5  # an overrun shorter than this of a period starts the next cycle late, not skipped
 PHASE_WINDOW = 8192  # cycles of phase times kept for the percentiles
 SWITCH_INTERVAL_S = 0.0002  # the GIL is taken back from a helper thread within this (default 5 ms)
@@ -240,7 +241,7 @@ class ServoLoop:
         self.counters = {"cycles": 0, "deadline_misses": 0, "feedback_incomplete": 0, "late_feedback_frames": 0,
                          "torque_saturated": 0,
                          "stale_feedback_torque": 0, "safe_hold_cycles": 0, "coefficients_used": 0,
-                         "skipped_cycles": 0}
+                         "skipped_cycles": 0, "same_cycle_after_gap": 0}
         self.current_coeffs: Coefficients | None = None
         self.coeff_cycle = -1
         self.coeff_t = math.nan
@@ -353,11 +354,19 @@ class ServoLoop:
         self.dt = run.period_s if run.lockstep or math.isnan(self.last_sync) else t_sync - self.last_sync
         self.last_sync = t_sync
         self._mark("sync")
-        if self.pipelined and host_ts:
-            master.drain(fb)  # the law needs the late frames now; sorted by their time against the SYNC's
-            self._mark("drain")
         deadline = None if run.lockstep else t_sched + cfg.feedback_timeout_fraction * run.period_s
-        if self.pipelined:
+        # after a gap (skipped deadlines, a stall) the prediction to this SYNC is an extrapolation
+        # over many periods: that cycle waits for its samples instead, in the same-cycle order
+        pipelined = self.pipelined and self.dt <= PIPELINE_MAX_GAP_PERIODS * run.period_s
+        if self.pipelined and not pipelined:
+            self.counters["same_cycle_after_gap"] += 1
+        if pipelined:
+            if self._pending_record is not None:  # from a same-cycle cycle before this one
+                self._record(*self._pending_record)
+                self._pending_record = None
+            if host_ts:
+                master.drain(fb)  # the law needs the late frames now; sorted by their time against the SYNC's
+                self._mark("drain")
             late_q = self._take_late()
             self.observer.correct_late(late_q, fb.got_late)
             x, v = self.observer.predict(self.next_accel, self.dt)
@@ -370,8 +379,7 @@ class ServoLoop:
             self._mark("overlapped")
             complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
             self._mark("collect")
-            self._sense(complete, None)
-            self.next_accel = self._model_acceleration()  # over the coming period (see _model_acceleration)
+            self._sense(complete, None, for_next_cycle=True)
             self._mark("estimate")
             if k % run.params_every == 0 and not run.lockstep:
                 self._publish_joint_state(t_sync)
@@ -381,7 +389,7 @@ class ServoLoop:
             complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
             self._mark("collect")
             late_q = self._take_late()
-            self._sense(complete, late_q)
+            self._sense(complete, late_q, for_next_cycle=False)
             if not complete and self._acting():
                 self.counters["stale_feedback_torque"] += 1
             self._mark("estimate")
@@ -389,6 +397,7 @@ class ServoLoop:
             if k % run.params_every == 0 and not run.lockstep:
                 self._publish_joint_state(t_sync)
         self._last_complete = complete
+        self.next_accel = self._model_acceleration()  # for the observer's next prediction
         self._note_slow(k)
         if k % max(1, round(cfg.heartbeat_period_ms * 1e-3 / run.period_s)) == 0:
             master.send_heartbeat()
@@ -397,7 +406,7 @@ class ServoLoop:
         missed = (not run.lockstep) and t_sent > t_sched + run.period_s
         self.counters["deadline_misses"] += int(missed)
         record = (k, t_sched, woke, t_sync, fb.last_frame_s, t_cmd, t_sent, missed, self.coefficient_age_s())
-        if self.pipelined:  # this cycle's state is final now: record it (off the deadline path)
+        if pipelined:  # this cycle's state is final now: record it (off the deadline path)
             self._record(*record)
         else:  # recorded next cycle, while the drives answer
             self._pending_record = record
@@ -429,9 +438,10 @@ class ServoLoop:
         self.pose = None  # estimated pose of this cycle, computed once when first needed
         self.ori_err = None
 
-    def _sense(self, complete: bool, late_q: np.ndarray | None) -> None:
+    def _sense(self, complete: bool, late_q: np.ndarray | None, for_next_cycle: bool) -> None:
         """What this SYNC's frames say: faults (EMCY, drive FAULT, silence), the drives' states,
-        and the joint state (same-cycle: for this cycle's law; pipelined: for the next's)."""
+        and the joint state (same-cycle: for this cycle's law; pipelined, ``for_next_cycle``: for
+        the records, and for the next law to predict on from the observer)."""
         run, cfg, fb = self.run, self.cfg, self.fb
         if run.lockstep and not complete:
             self._fault("lockstep: feedback did not arrive within the stall timeout")
@@ -445,7 +455,7 @@ class ServoLoop:
         q_meas = fb.position_inc / self.inc_per_rad
         q, qd_obs = self.observer.update(q_meas, fb.got_position, self.next_accel, self.dt, late_q, fb.got_late)
         qd = fb.velocity_inc_s / self.inc_per_rad if (cfg.use_drive_velocity and fb.got_velocity.all()) else qd_obs
-        if self.pipelined:
+        if for_next_cycle:
             self.q, self.qd = q, qd  # recorded and published; the next law predicts on from the observer
         else:
             self._set_state(q, qd)
@@ -530,8 +540,8 @@ class ServoLoop:
     def _model_acceleration(self) -> np.ndarray | None:
         """The joint acceleration over the coming period, for the observer's next prediction: from
         the model, this cycle's velocity and the torque acting over that period - the command
-        sent in the previous cycle (CST applies a command at the SYNC after it was sent). It only
-        needs what is known once this cycle's commands are out, so it runs in :meth:`background`."""
+        sent in the previous cycle (CST applies a command at the SYNC after it was sent). It needs
+        this cycle's samples and commands, so it runs at the end of the step, in either order."""
         c = self.current_coeffs
         if c is None or not self.cfg.observer_model_acceleration:
             return None
@@ -909,11 +919,8 @@ class ServoLoop:
             self._flush_pending.add("tasks")
 
     def background(self) -> None:
-        """Work that has no deadline: called after the cycle's commands went out (real time: in
-        the slack before the next SYNC). Decode new coefficients, prepare the observer's next
-        prediction, ship full record batches."""
-        if not self.pipelined:  # pipelined: computed right after the observer's update
-            self.next_accel = self._model_acceleration()
+        """Work that has no deadline: decode new coefficients, ship full record batches (same-cycle:
+        while the drives answer; pipelined: after the commands went out)."""
         self.coeffs.process(None if self.run.lockstep else CoefficientInbox.PER_CYCLE)
         if "timing" in self._flush_pending:
             self._flush_timing()
