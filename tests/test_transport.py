@@ -100,9 +100,25 @@ def test_own_echoes_are_dropped_in_the_kernel(can_config):
         b.shutdown()
 
 
+def kernel_timestamps_on(a: can.BusABC, b: can.BusABC, within_s: float = 2.0) -> None:
+    """Linux turns receive timestamping on a moment after the first socket asks for it (deferred
+    work); until then a datagram is stamped when read. Wait until a frame a -> b carries its
+    queue time."""
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        a.send(can.Message(arbitration_id=0x7F0, data=b"", is_extended_id=False))
+        sent = time.time()
+        time.sleep(0.02)
+        m = b.recv(0.5)
+        if m is not None and m.timestamp <= sent:
+            return
+    raise AssertionError("the kernel never stamped a datagram with its queue time")
+
+
 def test_receive_timestamp_is_the_kernels_queue_time(bus_pair):
     """As on a raw CAN socket: stamped when the datagram was queued (wall clock), not when read."""
     a, b = bus_pair
+    kernel_timestamps_on(a, b)
     before = time.time()
     a.send(can.Message(arbitration_id=0x181, data=b"x", is_extended_id=False))
     after = time.time()
@@ -254,6 +270,7 @@ def test_master_sorts_frames_stamped_before_its_sync_as_late(bus_pair, can_confi
         drive_bus.send(can.Message(arbitration_id=0x180 + node, data=codec.encode_drive_feedback(0x0237, pos),
                                    is_extended_id=False))
 
+    kernel_timestamps_on(drive_bus, master_bus)
     tpdo(1, 100)
     tpdo(2, 200)
     time.sleep(0.05)

@@ -34,6 +34,8 @@ be attached (``kernel_own_filter`` False), the same test runs in Python.
 raw CAN socket: when the datagram was queued, not when it was read, so a reader can tell which
 frames arrived before an instant of its own (the servo tells a previous cycle's late feedback
 from this cycle's that way).
+Linux turns the stamping on shortly after the first socket on the host asks for it (deferred
+work), so datagrams in the first moments after a bus opens may still be stamped when read.
 
 Limits (measure before you rely on it): no flow control and no arbitration, so a burst larger
 than the receive buffer drops frames; the kernel's drop count is read with ``SO_RXQ_OVFL`` and
