@@ -38,6 +38,7 @@ from bus import messages
 from bus.errors import DecodeError
 from bus.topics import Topics, ZenohConfig
 from controller.config import ParamsConfig
+from controller.latency import LatencyWindow
 from controller.params.quantities import ModelQuantities, to_message
 from robots.description import RobotDescription, with_mass_scale, with_payload
 
@@ -93,6 +94,8 @@ def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
     seq = 0
     records: list[tuple[float, ...]] = []
     stats = {"evaluations": 0, "skipped": 0}
+    # seconds: one evaluation; from the joint state's SYNC to the coefficients' publication (real time)
+    latency = {k: LatencyWindow() for k in ("evaluation", "published")}
     t0 = time.monotonic()
 
     def evaluate(js: dict, scheduled: float, woke: float, period: float) -> None:
@@ -104,6 +107,8 @@ def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
         pub.put(messages.COEFFICIENTS.encode(to_message(c, seq, int(js["cycle"]), js["t_s"], eval_time), n))
         stats["evaluations"] += 1
         age = time.monotonic() - js["t_s"] if not r.lockstep else math.nan
+        latency["evaluation"].append(eval_time)
+        latency["published"].append(age)
         records.append((js["cycle"], scheduled - t0, woke - t0, period, eval_time, math.nan, math.nan, age, 0.0))
         if len(records) >= r.cfg.timing_batch:
             flush()
@@ -151,7 +156,9 @@ def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
                 last_eval = last_woke = now
     finally:
         flush()
-        summary = {**stats, "rejected": rejected, "host": _where()}
+        summary = {**stats, "rejected": rejected, "host": _where(),
+                   "evaluation_ms": latency["evaluation"].summary_ms(),
+                   "published_after_sync_ms": None if r.lockstep else latency["published"].summary_ms()}
         if r.out_dir:
             (r.out_dir / "params-result.json").write_text(json.dumps(summary, indent=1))
         print("params stopped: " + json.dumps(summary), flush=True)

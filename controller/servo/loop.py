@@ -57,6 +57,7 @@ from bus.factory import BusConfig, open_bus
 from bus.topics import Topics, ZenohConfig
 from bus.zenoh_session import AsyncPublisher, congestion, helper_threads_below_the_loop, normal_scheduling
 from controller.config import ServoConfig
+from controller.latency import LatencyWindow
 from controller.params.quantities import Coefficients, ModelQuantities, from_message, qd_products
 from controller.servo.estimator import JointObserver, OperationalEstimator
 from controller.servo.law import (
@@ -126,12 +127,14 @@ class CoefficientInbox:
         self.rejected: dict[str, int] = {}
         self.received = 0
         self.dropped = 0
-        self._raw: list[bytes] = []
+        # real time: seconds from the joint state's SYNC to this payload's arrival and to its use
+        self.latency_s = {k: LatencyWindow() for k in ("arrived", "used")}
+        self._raw: list[tuple[float, bytes]] = []
         self._cv = threading.Condition()
 
     def on_sample(self, sample) -> None:
         with self._cv:
-            self._raw.append(sample.payload.to_bytes())
+            self._raw.append((time.monotonic(), sample.payload.to_bytes()))
             self._cv.notify_all()
 
     def process(self, limit: int | None = None) -> None:
@@ -144,7 +147,7 @@ class CoefficientInbox:
                 del self._raw[: len(self._raw) - self.BACKLOG]
             k = len(self._raw) if limit is None else min(limit, len(self._raw))
             raw, self._raw = self._raw[:k], self._raw[k:]
-        for payload in raw:
+        for arrived, payload in raw:
             try:
                 d = messages.COEFFICIENTS.decode(payload, expect_n=self.n)
                 c = from_message(d)
@@ -153,6 +156,7 @@ class CoefficientInbox:
                 print(f"servo: rejected coefficients: {exc}", file=sys.stderr, flush=True)
                 continue
             self.received += 1
+            self.latency_s["arrived"].append(arrived - d["t_eval_s"])
             self.latest = (d["t_eval_s"], c)
             self.by_cycle[int(d["cycle"])] = c
 
@@ -575,6 +579,7 @@ class ServoLoop:
         latest = self.coeffs.latest
         if latest is not None and latest[0] != self.coeff_t:
             self._use(latest[1], -1, latest[0])
+            self.coeffs.latency_s["used"].append(time.monotonic() - latest[0])
 
     def _use(self, c: Coefficients, cycle: int, t_eval: float) -> None:
         self.current_coeffs = c
@@ -951,7 +956,9 @@ class ServoLoop:
         out = dict(self.result)
         out.update(counters=dict(self.counters), master=dict(self.master.counters),
                    coefficients={"received": self.coeffs.received, "rejected": dict(self.coeffs.rejected),
-                                 "dropped": self.coeffs.dropped},
+                                 "dropped": self.coeffs.dropped,
+                                 "latency_ms": None if self.run.lockstep else
+                                 {k: v.summary_ms() for k, v in self.coeffs.latency_s.items()}},
                    slowest_cycles=[{"cycle": k, "total_us": round(t * 1e6), "phases_us": dict(zip(self.PHASES, ph))}
                                    for t, k, ph in self._slowest],
                    phase_us=self._phase_percentiles(),
