@@ -71,6 +71,15 @@ class ParamsConfig:
     model_mass_scale: float = 1.0
     singularity: SingularityPolicy = field(default_factory=SingularityPolicy)
     timing_batch: int = 20
+    # evaluate at q + qd * lookahead_s, not at the latest q: the servo uses the coefficients from
+    # (latency) to (latency + one update period) after their sample, so latency + half an update
+    # period centres that window on the evaluation point. 12 ms: lockstep's 8 cycles + 5 at 1 kHz,
+    # real time's ~7 ms SYNC -> used + 5 (docs/controller.md). 0: the paper's, at the latest q
+    lookahead_s: float = 0.012
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.lookahead_s <= 0.1):
+            raise ConfigError(f"params.lookahead_s: expected 0 to 0.1 s, got {self.lookahead_s!r}")
 
 
 def servo_config(table: dict) -> ServoConfig:

@@ -98,6 +98,12 @@ def test_broken_config_files_are_reported_with_where(capsys, tmp_path: Path):
                      "--out", str(tmp_path / "out"))
     assert code == 2 and "servo.pipelined: 'maybe' is not allowed; allowed: 'auto', 'on', 'off'" in text
     assert not (tmp_path / "out" / "servo.log").exists()
+    bad_params = tmp_path / "params.toml"
+    bad_params.write_text("[params]\nlookahead_s = 0.5\n")
+    code, text = run(capsys, "run", str(REPO / "examples" / "goto.toml"), "--config", str(bad_params),
+                     "--out", str(tmp_path / "out2"))
+    assert code == 2 and "params.lookahead_s: expected 0 to 0.1 s, got 0.5" in text
+    assert not (tmp_path / "out2" / "servo.log").exists()
 
 
 def test_bad_zenoh_and_timing_options(capsys):

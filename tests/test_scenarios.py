@@ -74,18 +74,21 @@ def test_goto_final_error(run_lockstep):
     assert g["final_pos_err_mm"] < 0.5
 
 
-EVERY_CYCLE = {"params_rate_hz": 1000.0, "coefficient_delay_cycles": 1}  # a separate processor, every cycle
+LATEST_Q = {"params": {"lookahead_s": 0.0}}  # the paper's parameter level: evaluated at the latest q
+EVERY_CYCLE_RATE = {"params_rate_hz": 1000.0, "coefficient_delay_cycles": 1}  # a separate processor, every cycle
+EVERY_CYCLE = {**EVERY_CYCLE_RATE, **LATEST_Q}
 SECOND_ORDER = {"servo": {"estimator": "second_order"}}
 
 
 @pytest.mark.xfail(strict=True, reason=(
     "not reproduced here: with the paper's first-order estimator and coefficients 8-17 cycles old, the circle's "
     "RMS is ~1.7x that with coefficients every cycle (which sits near the encoder-quantization floor, ~0.05 mm); "
-    "the stale Jacobian in the velocity estimate dominates. See docs/controller.md."))
+    "the stale Jacobian in the velocity estimate dominates. It holds with the coefficients evaluated ahead "
+    "(the default; test_paper_claim_holds_with_coefficients_evaluated_ahead). See docs/controller.md."))
 def test_paper_claim_coefficients_at_100hz_with_estimator(run_lockstep):
     """Sec. 3: coefficients at 100 Hz (+ the estimator) cost at most 1.2x the RMS error of
-    coefficients evaluated every servo cycle."""
-    slow = seg(run_lockstep(EXAMPLES / "circle.toml"), "circle")
+    coefficients evaluated every servo cycle - both evaluated at the latest q, as in the paper."""
+    slow = seg(run_lockstep(EXAMPLES / "circle.toml", **LATEST_Q), "circle")
     every = seg(run_lockstep(EXAMPLES / "circle.toml", **EVERY_CYCLE), "circle")
     ratio = slow["pos_err_mm"]["rms"] / every["pos_err_mm"]["rms"]
     print(f"circle RMS: 100 Hz coefficients {slow['pos_err_mm']['rms']} mm, every cycle {every['pos_err_mm']['rms']} mm, "
@@ -96,8 +99,8 @@ def test_paper_claim_coefficients_at_100hz_with_estimator(run_lockstep):
 def test_coefficient_rate_and_estimator_order(run_lockstep):
     """What holds instead: fresh coefficients beat 100 Hz ones, and the second-order estimator
     (dJ/dq, dg/dq from the parameter level) recovers most of the difference."""
-    first = seg(run_lockstep(EXAMPLES / "circle.toml"), "circle")["pos_err_mm"]["rms"]
-    second = seg(run_lockstep(EXAMPLES / "circle.toml", **SECOND_ORDER), "circle")["pos_err_mm"]["rms"]
+    first = seg(run_lockstep(EXAMPLES / "circle.toml", **LATEST_Q), "circle")["pos_err_mm"]["rms"]
+    second = seg(run_lockstep(EXAMPLES / "circle.toml", **SECOND_ORDER, **LATEST_Q), "circle")["pos_err_mm"]["rms"]
     every = seg(run_lockstep(EXAMPLES / "circle.toml", **EVERY_CYCLE), "circle")["pos_err_mm"]["rms"]
     print(f"circle RMS: every cycle {every} mm, 100 Hz first-order estimator {first} mm ({first / every:.2f}x), "
           f"100 Hz second-order {second} mm ({second / every:.2f}x)")
@@ -109,15 +112,40 @@ def test_coefficient_rate_alone_and_latency_alone(run_lockstep):
     rate alone, coefficients at 100 Hz used as soon as evaluated, costs at most 1.2x with the
     second-order estimator; the latency is the larger factor."""
     every = seg(run_lockstep(EXAMPLES / "circle.toml", **EVERY_CYCLE), "circle")["pos_err_mm"]["rms"]
-    fresh = {"params_rate_hz": 100.0, "coefficient_delay_cycles": 1}
+    fresh = {"params_rate_hz": 100.0, "coefficient_delay_cycles": 1, **LATEST_Q}
     rate_only_1 = seg(run_lockstep(EXAMPLES / "circle.toml", **fresh), "circle")["pos_err_mm"]["rms"]
     rate_only_2 = seg(run_lockstep(EXAMPLES / "circle.toml", **fresh, **SECOND_ORDER), "circle")["pos_err_mm"]["rms"]
-    late_only = seg(run_lockstep(EXAMPLES / "circle.toml", params_rate_hz=1000.0, coefficient_delay_cycles=8),
+    late_only = seg(run_lockstep(EXAMPLES / "circle.toml", params_rate_hz=1000.0, coefficient_delay_cycles=8, **LATEST_Q),
                     "circle")["pos_err_mm"]["rms"]
     print(f"circle RMS vs every cycle ({every} mm): rate alone {rate_only_1 / every:.2f}x (first order), "
           f"{rate_only_2 / every:.2f}x (second order); latency alone {late_only / every:.2f}x")
     assert rate_only_2 / every <= 1.2
     assert late_only > rate_only_1 > every
+
+
+def lookahead(params_rate_hz: float, delay_cycles: int, servo_rate_hz: float = 1000.0) -> dict:
+    """Coefficients evaluated ahead of their sample by the latency and half an update period,
+    the middle of the window in which the servo uses them (params.lookahead_s)."""
+    every = round(servo_rate_hz / params_rate_hz)
+    return {"params": {"lookahead_s": (delay_cycles + every / 2) / servo_rate_hz}}
+
+
+def test_paper_claim_holds_with_coefficients_evaluated_ahead(run_lockstep):
+    """With the parameter level evaluating at q + qd * (latency + half an update period), both
+    sides by the same rule, the paper's first-order estimator with 100 Hz coefficients 8-17
+    cycles old tracks the circle within 1.2x of coefficients evaluated every cycle - and better
+    than at the latest q. The default lookahead (12 ms) is within 1.2x too."""
+    plain = seg(run_lockstep(EXAMPLES / "circle.toml", **LATEST_Q), "circle")["pos_err_mm"]["rms"]
+    slow = seg(run_lockstep(EXAMPLES / "circle.toml", **lookahead(100.0, 8)), "circle")
+    default = seg(run_lockstep(EXAMPLES / "circle.toml"), "circle")["pos_err_mm"]["rms"]
+    every = seg(run_lockstep(EXAMPLES / "circle.toml", **EVERY_CYCLE_RATE, **lookahead(1000.0, 1)), "circle")
+    ratio = slow["pos_err_mm"]["rms"] / every["pos_err_mm"]["rms"]
+    print(f"circle RMS, evaluated ahead: 100 Hz {slow['pos_err_mm']['rms']} mm, every cycle {every['pos_err_mm']['rms']} mm, "
+          f"ratio {ratio:.3f}; 100 Hz at the latest q {plain} mm, default lookahead {default} mm")
+    assert ratio <= 1.2
+    assert default / every["pos_err_mm"]["rms"] <= 1.2
+    assert slow["pos_err_mm"]["rms"] < 0.8 * plain
+    assert slow["ori_err_deg"]["rms"] <= every["ori_err_deg"]["rms"] * 1.2 + 1e-3
 
 
 def test_redundant_self_motion_decays_only_with_null_space_damping(run_lockstep):

@@ -1,8 +1,9 @@
 """``opspace params``: the parameter evaluation level (low rate, over zenoh only).
 
 Subscribes to the servo's joint state; evaluates :class:`~controller.params.quantities.Coefficients`
-at the latest q with the controller's own model (which may be deliberately wrong: payload, mass
-scale); publishes one coefficient message per evaluation, stamped with the cycle and time of the
+at ``q + qd * lookahead_s`` (where the arm will be while the servo uses them; 0: the latest q, the
+paper's) with the controller's own model (which may be deliberately wrong: payload,
+mass scale); publishes one coefficient message per evaluation, stamped with the cycle and time of the
 q it was evaluated at (so the servo knows their age), a sequence number and the evaluation time.
 
 * Real time: event-driven - each joint state is evaluated as soon as it arrives (the servo
@@ -101,7 +102,10 @@ def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
     def evaluate(js: dict, scheduled: float, woke: float, period: float) -> None:
         nonlocal seq
         t_start = time.perf_counter()
-        c = mq.evaluate(np.asarray(js["q_rad"]))
+        q = np.asarray(js["q_rad"])
+        if r.cfg.lookahead_s:  # the message carries the q evaluated at: the servo's estimator expands about it
+            q = q + np.asarray(js["qd_rad_s"]) * r.cfg.lookahead_s
+        c = mq.evaluate(q)
         eval_time = time.perf_counter() - t_start
         seq += 1
         pub.put(messages.COEFFICIENTS.encode(to_message(c, seq, int(js["cycle"]), js["t_s"], eval_time), n))
