@@ -366,6 +366,11 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
     scenario = out_dir / f"stack-{config}.toml"
     text = (REPO / "benchmarks" / "stack.toml").read_text()
     scenario.write_text(text.replace("revolutions = 14.0", f"revolutions = {max(1.0, round(duration_s / 4.0))}"))
+    # the floor with none of the stack running: the same probe alone, before it starts
+    alone_file = out_dir / f"probe-alone-{config}.json"
+    alone_file.unlink(missing_ok=True)
+    subprocess.run([sys.executable, "-c", _PROBE_CODE, repr(1.0 / rate), str(min(15.0, max(4.0, duration_s / 4))),
+                    str(alone_file)], stdout=subprocess.DEVNULL, check=False, timeout=duration_s + 60)
     overrides = {"mode": "realtime", "servo_rate_hz": rate, "coefficient_delay_cycles": 8,
                  "bus": {"interface": "udp_loopback", "channel": channel, **bus}}
     sampler = CpuSampler()
@@ -420,12 +425,30 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         "sync_jitter_listener": {"opspace": ours, "canopen_sync_producer": theirs},
         # the same rate and priority with no work at all: the machine's floor during this run
         "machine_floor_probe": _probe_summary(probe_file, 1.0 / rate),
+        # ... and with nothing of ours running (measured just before the stack started)
+        "machine_floor_alone": _probe_summary(alone_file, 1.0 / rate),
+        "coefficient_latency_ms": _coefficient_chain(out_dir / config),
         **cpu,
     }
     if "abs_jitter_us" in ours and "abs_jitter_us" in theirs:
         out["canopen_vs_opspace_jitter_ratio"] = {k: round(theirs["abs_jitter_us"][k] / max(ours["abs_jitter_us"][k], 1e-9), 2)
                                                   for k in ("p50", "p99", "p999")}
     out["errors"] = {s["name"]: s["pos_err_mm"] for s in report["segments"] if not s.get("missing")}
+    return out
+
+
+def _coefficient_chain(run_dir: Path) -> dict:
+    """Where a coefficient set's age goes (real time, from the levels' result files): one
+    evaluation, the joint state's SYNC -> published, -> arrived at the servo, -> first used."""
+    out: dict = {}
+    for name, keys in (("params-result.json", ("evaluation_ms", "published_after_sync_ms")),
+                       ("servo-result.json", ("arrived", "used"))):
+        try:
+            d = json.loads((run_dir / name).read_text())
+        except (OSError, ValueError):
+            continue
+        src = d if name.startswith("params") else (d.get("coefficients") or {}).get("latency_ms") or {}
+        out.update({k: src.get(k) for k in keys})
     return out
 
 
@@ -493,6 +516,14 @@ def _print_stack(r: dict) -> None:
     if fl:
         print(f"  machine floor (an idle FIFO sleeper at the same rate): lateness {fl['lateness_us']} us, "
               f"late > half a period {fl['late_over_half_period_percent']} % of wake-ups, > 1 ms {fl['late_over_1ms_percent']} %")
+    alone = r.get("machine_floor_alone") or {}
+    if alone:
+        print(f"  machine floor with the stack not running: late > half a period {alone['late_over_half_period_percent']} %, "
+              f"> 1 ms {alone['late_over_1ms_percent']} %, max {alone['lateness_us']['max']} us")
+    chain = r.get("coefficient_latency_ms") or {}
+    if chain:
+        print("  coefficient latency p50 / p99 ms: " + ", ".join(
+            f"{k} {v.get('p50')} / {v.get('p99')}" for k, v in chain.items() if v))
     print(f"  SYNC jitter at a listener: opspace {r['sync_jitter_listener']['opspace'].get('abs_jitter_us')}, "
           f"canopen {r['sync_jitter_listener']['canopen_sync_producer'].get('abs_jitter_us')}; "
           f"canopen/opspace {r.get('canopen_vs_opspace_jitter_ratio')}")
