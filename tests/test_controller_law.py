@@ -277,3 +277,11 @@ def test_observer_applies_late_frames_as_the_sample_of_their_own_sync():
         ref.update(q[k], all_in)
     np.testing.assert_array_equal(obs.x, ref.x)
     np.testing.assert_array_equal(obs.v, ref.v)
+
+
+def test_pipelined_predicts_across_skipped_deadlines_but_not_across_a_stall():
+    from controller.servo.loop import predict_across
+    assert predict_across(0.001, 0.001) and predict_across(0.002, 0.001)  # one skipped deadline at 1 kHz
+    assert predict_across(0.010, 0.001) and not predict_across(0.0101, 0.001)
+    assert predict_across(0.006, 0.004) and not predict_across(0.080, 0.004)  # the 80 ms stall at 250 Hz
+    assert predict_across(0.030, 0.020) and not predict_across(0.031, 0.020)  # slow rates: 1.5 periods

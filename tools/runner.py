@@ -276,6 +276,9 @@ class Launch:
         trace = trace_arrays(collector, plant_robot)
         if trace:
             np.savez_compressed(self.out / "trace.npz", **trace)
+        timing = collector.timing_columns("servo")
+        if timing:  # every cycle's schedule, wake-up, latencies and miss flag (docs/controller.md)
+            np.savez_compressed(self.out / "timing.npz", **timing)
         report["wallclock"]["run_s"] = round(time.monotonic() - t_start, 3)
         if collector.rejected:
             report["wallclock"]["rejected_messages"] = dict(collector.rejected)

@@ -77,7 +77,9 @@ SHUTDOWN_ACK_CYCLES = 20  # cycles for every drive to report the shutdown (it ne
 FAULT_QUICK_STOP_S = 0.3  # fault reaction: quick stop at most this long, then disable voltage
 FAULT_EXIT_S = 2.0  # the loop ends this long after a fault even if a drive never reports disabled
 START_COEFFICIENT_TOLERANCE_RAD = 0.01  # first coefficients must be evaluated this close to the arm's q
-PIPELINE_MAX_GAP_PERIODS = 1.5  # pipelined: a longer gap since the last SYNC computes on this SYNC's samples
+# pipelined: a gap since the last SYNC longer than both computes on this SYNC's samples instead
+PIPELINE_MAX_GAP_PERIODS = 1.5
+PIPELINE_MAX_GAP_S = 0.010
 LATE_START_FRACTION = 0.5  # an overrun shorter than this of a period starts the next cycle late, not skipped
 PHASE_WINDOW = 8192  # cycles of phase times kept for the percentiles
 SWITCH_INTERVAL_S = 0.0002  # the GIL is taken back from a helper thread within this (default 5 ms)
@@ -108,6 +110,15 @@ class ServoRun:
     scenario: Scenario | None = None
     out_dir: Path | None = None
     duration_s: float | None = None  # live mode: stop after this long (None: until a stop request)
+
+
+def predict_across(gap_s: float, period_s: float) -> bool:
+    """Pipelined: may the torque of a SYNC ``gap_s`` after the last one come from the observer's
+    prediction across that gap? A skipped deadline or two is a short extrapolation with the known
+    applied torque; after a stall (an 80 ms one at 250 Hz ended in a 52 mm following error) the
+    cycle waits for its own samples instead. Not for a single skip: at 1 kHz that wait for the
+    feedback wire (~0.5 ms) made nearly every cycle after a skip miss its deadline."""
+    return gap_s <= max(PIPELINE_MAX_GAP_PERIODS * period_s, PIPELINE_MAX_GAP_S)
 
 
 class CoefficientInbox:
@@ -359,9 +370,7 @@ class ServoLoop:
         self.last_sync = t_sync
         self._mark("sync")
         deadline = None if run.lockstep else t_sched + cfg.feedback_timeout_fraction * run.period_s
-        # after a gap (skipped deadlines, a stall) the prediction to this SYNC is an extrapolation
-        # over many periods: that cycle waits for its samples instead, in the same-cycle order
-        pipelined = self.pipelined and self.dt <= PIPELINE_MAX_GAP_PERIODS * run.period_s
+        pipelined = self.pipelined and predict_across(self.dt, run.period_s)
         if self.pipelined and not pipelined:
             self.counters["same_cycle_after_gap"] += 1
         if pipelined:
