@@ -275,9 +275,17 @@ except OSError:
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
 s.bind((group, port))
 s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + socket.inet_aton("127.0.0.1"))
-s.settimeout(0.5)
 times = {}
 print("listener ready", flush=True)
+if not sys.stdin.readline():  # "go": the window starts (what queued before it is dropped); EOF: no run
+    sys.exit(0)
+s.setblocking(False)
+try:
+    while True:
+        s.recv(80)
+except BlockingIOError:
+    pass
+s.settimeout(0.5)
 end = time.monotonic() + seconds
 while time.monotonic() < end:
     try:
@@ -302,6 +310,9 @@ net = canopen.Network()
 net.connect(interface="udp_loopback", channel=channel, fd=True)
 net.sync.cob_id = {canopen_id}
 print("producer ready", flush=True)
+if not sys.stdin.readline():  # "go"; EOF: the stack never ran
+    net.disconnect()
+    sys.exit(0)
 net.sync.start(period)
 time.sleep(seconds)
 net.sync.stop()
@@ -321,6 +332,8 @@ try:
 except OSError:
     fifo = False
 print("probe ready", flush=True)
+if not sys.stdin.readline():  # "go"; EOF: the stack never ran
+    sys.exit(0)
 late = []
 t0 = time.monotonic() + 0.01
 for k in range(int(seconds / period)):
@@ -378,23 +391,27 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
     window = max(4.0, duration_s - 4.0)
     helpers: list[subprocess.Popen] = []
 
+    # listener, canopen's SYNC producer and the probe start (interpreters, imports, sockets) before
+    # the stack and wait for "go": three interpreters starting beside the two FIFO loops made runs
+    # fault ~2 s in (a loop stalled 40-55 ms: the kernel's RT bandwidth limit making room for them)
+    for code, args in ((_LISTENER_CODE.replace("{canopen_id}", str(CANOPEN_SYNC_ID)), [group, port, str(window), str(times_file)]),
+                       (_PRODUCER_CODE.replace("{canopen_id}", str(CANOPEN_SYNC_ID)), [channel, repr(1.0 / rate), str(window)]),
+                       (_PROBE_CODE, [repr(1.0 / rate), str(window), str(probe_file)])):
+        h = subprocess.Popen([sys.executable, "-c", code, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        h.stdout.readline()
+        helpers.append(h)
+    producer = helpers[1]
+
     def watch() -> None:
-        # once the servo runs: listener and canopen's SYNC producer for a window, CPU over it
+        # once the servo runs: the helpers measure for a window, CPU is sampled over it
         for _ in range(1200):
             if "servo" in find_stack_pids():
                 break
             time.sleep(0.1)
         time.sleep(2.0)
-        listener = subprocess.Popen([sys.executable, "-c", _LISTENER_CODE.replace("{canopen_id}", str(CANOPEN_SYNC_ID)),
-                                     group, port, str(window), str(times_file)], stdout=subprocess.PIPE, text=True)
-        listener.stdout.readline()
-        producer = subprocess.Popen([sys.executable, "-c", _PRODUCER_CODE.replace("{canopen_id}", str(CANOPEN_SYNC_ID)),
-                                     channel, repr(1.0 / rate), str(window)], stdout=subprocess.PIPE, text=True)
-        producer.stdout.readline()
-        probe = subprocess.Popen([sys.executable, "-c", _PROBE_CODE, repr(1.0 / rate), str(window), str(probe_file)],
-                                 stdout=subprocess.PIPE, text=True)
-        probe.stdout.readline()
-        helpers.extend([listener, producer, probe])
+        for h in helpers:
+            h.stdin.write("go\n")
+            h.stdin.flush()
         sampler.pids = {**find_stack_pids(), "canopen_sync": producer.pid}
         sampler.start()
         time.sleep(window)
@@ -405,6 +422,8 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
     report, _ = run_scenario(RunRequest(scenario, None, overrides, out_dir / config, echo=False,
                                         timeout_s=duration_s * 4 + 120))
     watcher.join(window + 30)
+    for h in helpers:  # EOF tells a helper still waiting for "go" (the stack never ran) to exit
+        h.stdin.close()
     for h in helpers:
         h.wait(30)
     times = json.loads(times_file.read_text()) if times_file.exists() else {}
@@ -417,6 +436,9 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         "config": config, "servo_rate_hz": rate, "bus": bus, "ok": report["ok"], "cycles": cycles,
         "deadline_misses": t.get("deadline_misses"), "skipped_cycles": t.get("skipped_cycles"),
         "miss_percent": round(100.0 * (t.get("deadline_misses", 0) or 0) / max(1, cycles), 3),
+        # every deadline without its commands on time: late cycles and the deadlines skipped
+        "missed_or_skipped_percent": round(100.0 * ((t.get("deadline_misses", 0) or 0) + (t.get("skipped_cycles", 0) or 0))
+                                           / max(1, cycles + (t.get("skipped_cycles", 0) or 0)), 3),
         "feedback_incomplete": t.get("feedback_incomplete"),
         "sync_period_us": t.get("servo_period_us"), "wakeup_lateness_us": t.get("wakeup_lateness_us"),
         "feedback_latency_us": wall.get("feedback_latency_us"), "command_latency_us": wall.get("command_latency_us"),
@@ -508,7 +530,8 @@ def _print_plant(r: dict) -> None:
 def _print_stack(r: dict) -> None:
     p, lat = r["sync_period_us"] or {}, r["wakeup_lateness_us"] or {}
     print(f"stack {r['config']} ({r['servo_rate_hz']:.0f} Hz, {r['cycles']} cycles): misses {r['deadline_misses']} "
-          f"({r['miss_percent']} %), skipped {r['skipped_cycles']}, period p50/p99/p99.9 "
+          f"({r['miss_percent']} %), skipped {r['skipped_cycles']} (together {r['missed_or_skipped_percent']} % of the "
+          f"deadlines), period p50/p99/p99.9 "
           f"{p.get('p50')}/{p.get('p99')}/{p.get('p999')} us, lateness p99 {lat.get('p99')} us")
     print(f"  feedback latency {r['feedback_latency_us']}, coefficient age {r['coefficient_age_ms']} ms")
     print(f"  CPU {r.get('cpu_percent_of_one_core')}, steal {r.get('steal_percent')} %")
