@@ -74,6 +74,7 @@ class PlantNode:
         self.cfg = cfg
         self.robot = robot
         self.bus = bus
+        self._send_burst = getattr(bus, "send_burst", None)
         self.lockstep = lockstep
         self.sync_period_s = sync_period_s
         self.sinks = sinks or Sinks()
@@ -507,8 +508,11 @@ class PlantNode:
             self.sinks.truth(truth)
 
     def release(self, now_s: float) -> int:
-        """Send every frame that has finished on the modelled wire by ``now_s``."""
-        sent = 0
+        """Send every frame that has finished on the modelled wire by ``now_s``: frames due
+        together go out as one burst where the bus offers ``send_burst`` (udp_loopback: one
+        datagram, one wake-up of each receiver), else one by one."""
+        out: list[can.Message] = []
+        fd = self.wire.timing.fd
         for cid, data, t_end in self.wire.release(now_s):
             kind = self._tx_kind(cid)
             if self.bus_off:
@@ -522,14 +526,21 @@ class PlantNode:
                 self.wire.submit(t_end + latency, cid, data)  # re-queued: it goes out later
                 self.counters.inc("tx_delayed_injected")
                 continue
-            try:
-                self.bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False,
-                                          is_fd=self.wire.timing.fd, bitrate_switch=self.wire.timing.fd))
-            except can.CanError:
-                self.counters.inc("tx_errors")
-                continue
-            self.counters.inc("tx_frames")
-            sent += 1
+            out.append(can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd))
+        if not out:
+            return 0
+        sent = 0
+        try:
+            if len(out) > 1 and self._send_burst is not None:
+                self._send_burst(out)
+                sent = len(out)
+            else:
+                for msg in out:
+                    self.bus.send(msg)
+                    sent += 1
+        except can.CanError:
+            self.counters.inc("tx_errors", len(out) - sent)  # a failed burst: all of it
+        self.counters.inc("tx_frames", sent)
         return sent
 
     @staticmethod

@@ -224,6 +224,51 @@ def run_scripted_lockstep(spawn, bus_cfg: BusConfig, conf: Path, cycles: int = 6
     return frames
 
 
+def test_frames_due_together_leave_as_one_datagram_on_udp_loopback(spawn, can_config, tmp_path):
+    """Lockstep releases a SYNC's answers at once: on udp_loopback they go out as one burst
+    datagram (one wake-up per receiver), and the master reads every frame of it, in order."""
+    import socket
+    from bus.transport.udp_loopback import parse_channel, unpack_datagram
+    if can_config.interface != "udp_loopback":
+        pytest.skip("bursts are a udp_loopback datagram format")
+    bus_cfg = fd(can_config)
+    plant = start_plant(spawn, bus_cfg, "--lockstep", "--servo-rate", "1000")
+    group, port = parse_channel(bus_cfg.channel)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    raw.bind((group, port))
+    raw.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + socket.inet_aton("127.0.0.1"))
+    raw.settimeout(0.5)
+    try:
+        with open_bus(bus_cfg) as bus:
+            m = ScriptedMaster(bus, fd=True)
+            m.nmt(ids.NmtCommand.START)
+            m.drain(0.3)
+            while True:  # what the raw socket saw so far (boot-up, NMT)
+                try:
+                    raw.recv(4096)
+                except socket.timeout:
+                    break
+            m.sync()
+            m.drain(0.3)
+            datagrams = []
+            while True:
+                try:
+                    datagrams.append(raw.recv(4096))
+                except socket.timeout:
+                    break
+            read_by_master = [f.arbitration_id for f in m.log if f.arbitration_id & 0x780 in (0x180, 0x280)]
+    finally:
+        raw.close()
+        plant.stop()
+    frames = [unpack_datagram(d, 0.0, None) for d in datagrams]
+    assert all(f is not None for f in frames)
+    answers = [[msg.arbitration_id for msg in f] for f in frames if any(msg.arbitration_id & 0x780 in (0x180, 0x280) for msg in f)]
+    tpdo1 = {ids.cob_id(ids.Function.TPDO1, n) for n in ids.DRIVE_NODES}
+    assert len(answers) == 1 and tpdo1 <= set(answers[0]) and len(answers[0]) >= 6  # one datagram, the six drives at least
+    assert read_by_master[-len(answers[0]):] == answers[0]  # the master read them all, in wire order
+
+
 def test_lockstep_frame_streams_are_identical(spawn, can_config, tmp_path):
     """Same inputs -> the same frames, bit for bit (noise, fault draws and physics included)."""
     conf = write_config(tmp_path / "plant.toml", """
