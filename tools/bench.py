@@ -383,7 +383,8 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
     alone_file = out_dir / f"probe-alone-{config}.json"
     alone_file.unlink(missing_ok=True)
     subprocess.run([sys.executable, "-c", _PROBE_CODE, repr(1.0 / rate), str(min(15.0, max(4.0, duration_s / 4))),
-                    str(alone_file)], stdout=subprocess.DEVNULL, check=False, timeout=duration_s + 60)
+                    str(alone_file)], input="go\n", text=True, stdout=subprocess.DEVNULL, check=False,
+                   timeout=duration_s + 60)
     overrides = {"mode": "realtime", "servo_rate_hz": rate, "coefficient_delay_cycles": 8,
                  "bus": {"interface": "udp_loopback", "channel": channel, **bus}}
     sampler = CpuSampler()
