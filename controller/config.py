@@ -76,6 +76,9 @@ class ParamsConfig:
     # period centres that window on the evaluation point. 12 ms: lockstep's 8 cycles + 5 at 1 kHz,
     # real time's ~7 ms SYNC -> used + 5 (docs/controller.md). 0: the paper's, at the latest q
     lookahead_s: float = 0.012
+    # dJ/dq and dg/dq (half the evaluation's cost) for the servo's second-order estimator:
+    # "auto" evaluates them when servo.estimator is "second_order" (params_derivatives)
+    derivatives: Literal["auto", "on", "off"] = "auto"
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.lookahead_s <= 0.1):
@@ -88,3 +91,12 @@ def servo_config(table: dict) -> ServoConfig:
 
 def params_config(table: dict) -> ParamsConfig:
     return from_mapping(ParamsConfig, table, "params")
+
+
+def params_derivatives(params: ParamsConfig, servo: ServoConfig) -> bool:
+    """Whether the parameter level evaluates dJ/dq and dg/dq; an error if the servo needs them
+    and they are switched off."""
+    need = servo.estimator == "second_order"
+    if params.derivatives == "off" and need:
+        raise ConfigError("params.derivatives = 'off', but servo.estimator = 'second_order' needs dJ/dq and dg/dq")
+    return need if params.derivatives == "auto" else params.derivatives == "on"

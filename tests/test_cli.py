@@ -104,6 +104,11 @@ def test_broken_config_files_are_reported_with_where(capsys, tmp_path: Path):
                      "--out", str(tmp_path / "out2"))
     assert code == 2 and "params.lookahead_s: expected 0 to 0.1 s, got 0.5" in text
     assert not (tmp_path / "out2" / "servo.log").exists()
+    crossed = tmp_path / "crossed.toml"
+    crossed.write_text('[params]\nderivatives = "off"\n[servo]\nestimator = "second_order"\n')
+    code, text = run(capsys, "run", str(REPO / "examples" / "goto.toml"), "--config", str(crossed),
+                     "--out", str(tmp_path / "out3"))
+    assert code == 2 and "params.derivatives = 'off', but servo.estimator = 'second_order' needs dJ/dq" in text
 
 
 def test_bad_zenoh_and_timing_options(capsys):

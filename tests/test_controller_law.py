@@ -226,6 +226,33 @@ def test_coefficients_message_round_trip_and_rejections():
         messages.JOINT_STATE.decode(payload)
 
 
+def test_derivatives_travel_only_when_evaluated_and_a_second_order_servo_rejects_their_absence():
+    from bus.errors import ConfigError
+    from controller.config import ParamsConfig, ServoConfig, params_derivatives
+    from controller.servo.loop import CoefficientInbox
+    q = REGULAR[1]
+    full = from_message(messages.COEFFICIENTS.decode(messages.COEFFICIENTS.encode(to_message(MQ.evaluate(q), 1, 1, 0, 0), 6)))
+    np.testing.assert_allclose(full.dJ, MQ.jacobian_derivatives(q))
+    assert full.dg is not None and full.dg.any()
+    lean_payload = messages.COEFFICIENTS.encode(to_message(MQ.evaluate(q, derivatives=False), 2, 2, 0, 0), 6)
+    lean = from_message(messages.COEFFICIENTS.decode(lean_payload))
+    assert lean.dJ is None and lean.dg is None
+    np.testing.assert_allclose(lean.Lambda6, full.Lambda6)
+    # the same bytes: taken by a first-order servo, rejected (counted, named) by a second-order one
+    for need, received, rejected in ((False, 1, {}), (True, 0, {"not evaluated (all zeros), but servo.estimator = "
+                                                                  "'second_order' needs dJ/dq and dg/dq (params.derivatives)": 1})):
+        inbox = CoefficientInbox(6, need_derivatives=need)
+        inbox._raw.append((0.0, lean_payload))
+        inbox.process()
+        assert (inbox.received, inbox.rejected) == (received, rejected)
+    # resolved once, from the two tables
+    first, second = ServoConfig(), ServoConfig(estimator="second_order")
+    assert not params_derivatives(ParamsConfig(), first) and params_derivatives(ParamsConfig(), second)
+    assert params_derivatives(ParamsConfig(derivatives="on"), first)
+    with pytest.raises(ConfigError, match="params.derivatives = 'off', but servo.estimator = 'second_order'"):
+        params_derivatives(ParamsConfig(derivatives="off"), second)
+
+
 @pytest.mark.parametrize("field, corrupt, reason", [
     ("R_WE", lambda m: m * 1.01, "not a rotation matrix"),
     ("R_WE", lambda m: -m, "not a rotation matrix"),

@@ -48,13 +48,15 @@ def _plant(args: argparse.Namespace) -> int:
 
 @command("params", "the parameter evaluation level: x, J, Lambda, B~, C~, g at the latest q (zenoh only)", _process_args)
 def _params(args: argparse.Namespace) -> int:
-    from controller.config import params_config
+    from controller.config import params_config, params_derivatives, servo_config
     from controller.params.loop import ParamsRun, run
     from tools import rt
     cfg = load_stack(args)
     rt.apply_from_config(cfg, "params")
-    return run(ParamsRun(cfg=params_config(cfg.params), robot=cfg.load_robot(), topics=cfg.topics, zenoh=cfg.zenoh,
-                         lockstep=cfg.mode == "lockstep", rate_hz=cfg.params_rate_hz, out_dir=_out(args)))
+    pcfg = params_config(cfg.params)
+    return run(ParamsRun(cfg=pcfg, robot=cfg.load_robot(), topics=cfg.topics, zenoh=cfg.zenoh,
+                         lockstep=cfg.mode == "lockstep", rate_hz=cfg.params_rate_hz, out_dir=_out(args),
+                         derivatives=params_derivatives(pcfg, servo_config(cfg.servo))))
 
 
 # --- servo ---------------------------------------------------------------------------------------

@@ -36,7 +36,7 @@ import numpy as np
 
 from bus.settings import from_mapping, merge
 from bus.zenoh_session import open_session
-from controller.config import params_config, servo_config
+from controller.config import params_config, params_derivatives, servo_config
 from controller.servo.tasks import Scenario, load_scenario
 from robots.description import with_payload
 from tools.collector import Collector
@@ -108,8 +108,7 @@ class Launch:
         self.sup = from_mapping(SupervisorConfig, self.stack.supervisor, "supervisor")
         # the controller's tables are resolved by its processes; check them here too, so a broken
         # one is an error before anything starts (not a child dying while the others wait)
-        servo_config(self.stack.servo)
-        params_config(self.stack.params)
+        params_derivatives(params_config(self.stack.params), servo_config(self.stack.servo))
         name = self.scenario.name if self.scenario else "live"
         self.out = req.out_dir or Path("out") / name
         self.out.mkdir(parents=True, exist_ok=True)

@@ -53,6 +53,7 @@ class ParamsRun:
     lockstep: bool
     rate_hz: float
     out_dir: Path | None = None
+    derivatives: bool = False  # dJ/dq, dg/dq for the servo's second-order estimator (params_derivatives)
 
 
 def controller_model(robot: RobotDescription, cfg: ParamsConfig) -> RobotDescription:
@@ -105,7 +106,7 @@ def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
         q = np.asarray(js["q_rad"])
         if r.cfg.lookahead_s:  # the message carries the q evaluated at: the servo's estimator expands about it
             q = q + np.asarray(js["qd_rad_s"]) * r.cfg.lookahead_s
-        c = mq.evaluate(q)
+        c = mq.evaluate(q, derivatives=r.derivatives)
         eval_time = time.perf_counter() - t_start
         seq += 1
         pub.put(messages.COEFFICIENTS.encode(to_message(c, seq, int(js["cycle"]), js["t_s"], eval_time), n))

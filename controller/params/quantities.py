@@ -247,4 +247,5 @@ def from_message(d: dict) -> Coefficients:
                         B6=d["B6"], C6=d["C6"], Lambda3=d["Lambda3"], P3=d["P3"], B3=d["B3"], C3=d["C3"], Bj=d["Bj"],
                         Cj=d["Cj"], g=d["g_Nm"],
                         A=d["A"], A_inv=d["A_inv"], sigma_min6=d["sigma_min6"], singular_dims6=int(d["singular_dims6"]),
-                        dJ=d["dJ"], dg=d["dg"])
+                        # all zeros: not evaluated (params.derivatives; no arm has a constant Jacobian)
+                        dJ=d["dJ"] if d["dJ"].any() else None, dg=d["dg"] if d["dg"].any() else None)

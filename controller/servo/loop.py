@@ -131,8 +131,9 @@ class CoefficientInbox:
     BACKLOG = 256  # payloads waiting at most (a flood beyond the rate the loop decodes)
     PER_CYCLE = 2  # real time: payloads decoded per cycle (the parameter level sends one per 2-10)
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, need_derivatives: bool = False) -> None:
         self.n = n
+        self.need_derivatives = need_derivatives  # the second-order estimator: dJ/dq and dg/dq
         self.latest: tuple[float, Coefficients] | None = None  # (t_eval_s, coefficients)
         self.by_cycle: dict[int, Coefficients] = {}
         self.rejected: dict[str, int] = {}
@@ -162,6 +163,9 @@ class CoefficientInbox:
             try:
                 d = messages.COEFFICIENTS.decode(payload, expect_n=self.n)
                 c = from_message(d)
+                if self.need_derivatives and (c.dJ is None or c.dg is None):
+                    raise DecodeError("CFS1.dJ", "not evaluated (all zeros), but servo.estimator = 'second_order' "
+                                      "needs dJ/dq and dg/dq (params.derivatives)")
             except DecodeError as exc:
                 self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
                 print(f"servo: rejected coefficients: {exc}", file=sys.stderr, flush=True)
@@ -226,7 +230,7 @@ class ServoLoop:
         self.bus = bus
         self.session = session
         self.master = Cia402Master(bus, run.bus.fd, self.n, run.bus.host_clock_timestamps)
-        self.coeffs = CoefficientInbox(self.n)
+        self.coeffs = CoefficientInbox(self.n, need_derivatives=self.cfg.estimator == "second_order")
         self.observer = JointObserver(self.n, run.period_s, self.cfg.velocity_filter_hz)
         self.op = OperationalEstimator(second_order=self.cfg.estimator == "second_order")
         self.fb = Feedback(self.n)
