@@ -7,6 +7,7 @@ value must stop the command before it opens a bus, a zenoh session or a process.
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -145,3 +146,19 @@ def test_realtime_options_defaults_validation_and_nice_in_a_real_process(tmp_pat
             "print(r.applied, os.getpriority(os.PRIO_PROCESS, 0))")
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True).stdout
     assert out.strip() == "['nice 3'] 3"
+
+
+def test_bench_counts_late_and_skipped_deadlines_inside_its_window(tmp_path: Path):
+    import numpy as np
+    from tools.bench import _window_misses
+    T = 1e-3
+    k = np.array([0, 1, 2, 3, 6, 7, 8, 9, 12, 13], dtype=float)  # 3-5 and 10-11 skipped
+    missed = np.array([0, 0, 1, 0, 1, 0, 0, 0, 1, 0], dtype=float)
+    np.savez(tmp_path / "timing.npz", scheduled_s=k * T, deadline_missed=missed)
+    (tmp_path / "servo-result.json").write_text(json.dumps({"t0_monotonic_s": 100.0}))
+    everything = _window_misses(tmp_path, {"start": 100.0, "end": 101.0}, T)
+    assert everything == {"cycles": 10, "deadline_misses": 3, "skipped": 4, "miss_percent": 30.0,
+                          "missed_or_skipped_percent": round(100 * 7 / 14, 3)}
+    tail = _window_misses(tmp_path, {"start": 100.0 + 6.5 * T, "end": 101.0}, T)  # cycles 7, 8, 9, 12, 13
+    assert (tail["cycles"], tail["deadline_misses"], tail["skipped"]) == (5, 1, 2)
+    assert _window_misses(tmp_path, {}, T) == {}  # the stack never ran: no window

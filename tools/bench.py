@@ -16,6 +16,7 @@ Machine noise is part of the result: each figure comes with the steal time of it
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import statistics
@@ -402,6 +403,7 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         h.stdout.readline()
         helpers.append(h)
     producer = helpers[1]
+    span: dict[str, float] = {}  # the measurement window, monotonic clock
 
     def watch() -> None:
         # once the servo runs: the helpers measure for a window, CPU is sampled over it
@@ -413,9 +415,11 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         for h in helpers:
             h.stdin.write("go\n")
             h.stdin.flush()
+        span["start"] = time.monotonic()
         sampler.pids = {**find_stack_pids(), "canopen_sync": producer.pid}
         sampler.start()
         time.sleep(window)
+        span["end"] = time.monotonic()
         cpu.update(sampler.stop())
 
     watcher = threading.Thread(target=watch, daemon=True)
@@ -451,6 +455,8 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         # ... and with nothing of ours running (measured just before the stack started)
         "machine_floor_alone": _probe_summary(alone_file, 1.0 / rate),
         "coefficient_latency_ms": _coefficient_chain(out_dir / config),
+        # the deadlines of the measurement window alone (the floors, jitter and CPU are over it too)
+        "in_window": _window_misses(out_dir / config, span, 1.0 / rate),
         **cpu,
     }
     if "abs_jitter_us" in ours and "abs_jitter_us" in theirs:
@@ -458,6 +464,29 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
                                                   for k in ("p50", "p99", "p999")}
     out["errors"] = {s["name"]: s["pos_err_mm"] for s in report["segments"] if not s.get("missing")}
     return out
+
+
+def _window_misses(run_dir: Path, span: dict, period_s: float) -> dict:
+    """Late and skipped deadlines between ``span["start"]`` and ``span["end"]``, from the servo's
+    per-cycle timing (``timing.npz``; skipped deadlines are the gaps between recorded cycles)."""
+    try:
+        t0 = json.loads((run_dir / "servo-result.json").read_text())["t0_monotonic_s"]
+        tim = np.load(run_dir / "timing.npz")
+    except (OSError, ValueError, KeyError):
+        return {}
+    if t0 is None or "start" not in span:
+        return {}
+    t = t0 + tim["scheduled_s"]
+    inside = (t >= span["start"]) & (t <= span.get("end", math.inf))
+    cycles = int(inside.sum())
+    if cycles == 0:
+        return {}
+    late = int((tim["deadline_missed"][inside] > 0).sum())
+    gaps = np.round(np.diff(tim["scheduled_s"][inside]) / period_s) - 1
+    skipped = int(np.clip(gaps, 0, None).sum())
+    return {"cycles": cycles, "deadline_misses": late, "skipped": skipped,
+            "miss_percent": round(100.0 * late / cycles, 3),
+            "missed_or_skipped_percent": round(100.0 * (late + skipped) / (cycles + skipped), 3)}
 
 
 def _coefficient_chain(run_dir: Path) -> dict:
@@ -540,6 +569,10 @@ def _print_stack(r: dict) -> None:
     if fl:
         print(f"  machine floor (an idle FIFO sleeper at the same rate): lateness {fl['lateness_us']} us, "
               f"late > half a period {fl['late_over_half_period_percent']} % of wake-ups, > 1 ms {fl['late_over_1ms_percent']} %")
+    w = r.get("in_window") or {}
+    if w:
+        print(f"  in the measurement window ({w['cycles']} cycles): misses {w['deadline_misses']} ({w['miss_percent']} %), "
+              f"skipped {w['skipped']} (together {w['missed_or_skipped_percent']} %)")
     alone = r.get("machine_floor_alone") or {}
     if alone:
         print(f"  machine floor with the stack not running: late > half a period {alone['late_over_half_period_percent']} %, "

@@ -967,7 +967,8 @@ class ServoLoop:
         self._flush_timing()
         self._flush_tasks()
         out = dict(self.result)
-        out.update(counters=dict(self.counters), master=dict(self.master.counters),
+        out.update(t0_monotonic_s=None if self.run.lockstep else self.t0,  # timing.npz times are from here
+                   counters=dict(self.counters), master=dict(self.master.counters),
                    coefficients={"received": self.coeffs.received, "rejected": dict(self.coeffs.rejected),
                                  "dropped": self.coeffs.dropped,
                                  "latency_ms": None if self.run.lockstep else
