@@ -14,8 +14,12 @@ from controller.servo.law import Gains
 @dataclass(frozen=True)
 class ServoConfig:
     gains: Gains = field(default_factory=Gains)
-    # feedback: how long after SYNC we wait for the TPDOs (real time), and when loss is a fault
+    # feedback: how long after SYNC we wait for the TPDOs (real time), and when loss is a fault.
+    # Same-cycle computes on them, so it waits long; pipelined only corrects its observer (a frame
+    # after the deadline corrects it next cycle, exactly), so it stops early and the cycle's tail
+    # does not run into the next period (at 1 kHz: half the late starts)
     feedback_timeout_fraction: float = 0.85
+    pipelined_feedback_timeout_fraction: float = 0.65
     # no frame at all from a drive for this long: FAULT (40 ms: 10 cycles at 250 Hz, 40 at 1 kHz;
     # under the drives' own 50 ms SYNC watchdog, above this VM's stalls of tens of ms)
     feedback_loss_fault_s: float = 0.04
@@ -59,8 +63,9 @@ class ServoConfig:
             raise ConfigError("servo.feedback_loss_fault_s must be > 0")
         if not self.max_joint_speed_rad_s > 0 or not self.max_following_error_m > 0:
             raise ConfigError("servo.max_joint_speed_rad_s and servo.max_following_error_m must be > 0")
-        if not 0.1 <= self.feedback_timeout_fraction <= 0.95:
-            raise ConfigError("servo.feedback_timeout_fraction: allowed 0.1 to 0.95 of the period")
+        for name in ("feedback_timeout_fraction", "pipelined_feedback_timeout_fraction"):
+            if not 0.1 <= getattr(self, name) <= 0.95:
+                raise ConfigError(f"servo.{name}: allowed 0.1 to 0.95 of the period")
 
 
 @dataclass(frozen=True)

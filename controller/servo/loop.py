@@ -288,7 +288,7 @@ class ServoLoop:
         self._ph = np.zeros(len(self.PHASES))  # this cycle's phase times (s)
         self._t_mark = 0.0
         self.pipelined = self.cfg.pipelined == "on" or (self.cfg.pipelined == "auto" and not run.lockstep)
-        self._last_complete = True
+        self._unsampled = np.zeros(self.n, dtype=bool)  # pipelined: drives whose last TPDO1 was not in by the deadline
         self._statusword_key = b""
         self.loss_fault_cycles = max(1, math.ceil(self.cfg.feedback_loss_fault_s / run.period_s - 1e-9))
         self._states: list[str] = [drive_state(0)] * self.n  # the drives' states, from the last statuswords
@@ -373,8 +373,9 @@ class ServoLoop:
         self.dt = run.period_s if run.lockstep or math.isnan(self.last_sync) else t_sync - self.last_sync
         self.last_sync = t_sync
         self._mark("sync")
-        deadline = None if run.lockstep else t_sched + cfg.feedback_timeout_fraction * run.period_s
         pipelined = self.pipelined and predict_across(self.dt, run.period_s)
+        fraction = cfg.pipelined_feedback_timeout_fraction if pipelined else cfg.feedback_timeout_fraction
+        deadline = None if run.lockstep else t_sched + fraction * run.period_s
         if self.pipelined and not pipelined:
             self.counters["same_cycle_after_gap"] += 1
         if pipelined:
@@ -388,7 +389,8 @@ class ServoLoop:
             self.observer.correct_late(late_q, fb.got_late)
             x, v = self.observer.predict(self.next_accel, self.dt)
             self._set_state(x, v)
-            if self.counters["cycles"] and not self._last_complete and self._acting():
+            # stale: a drive's sample of the last SYNC neither on time nor among the late frames
+            if self.counters["cycles"] and (self._unsampled & ~fb.got_late).any() and self._acting():
                 self.counters["stale_feedback_torque"] += 1
             self._mark("estimate")
             t_cmd, t_sent = self._act_and_write(k, t_sync, self._states)
@@ -396,6 +398,7 @@ class ServoLoop:
             self._mark("overlapped")
             complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
             self._mark("collect")
+            self._unsampled = ~fb.got_position
             self._sense(complete, None, for_next_cycle=True)
             self._mark("estimate")
             if k % run.params_every == 0 and not run.lockstep:
@@ -405,6 +408,7 @@ class ServoLoop:
             self._mark("overlapped")
             complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
             self._mark("collect")
+            self._unsampled = ~fb.got_position
             late_q = self._take_late()
             self._sense(complete, late_q, for_next_cycle=False)
             if not complete and self._acting():
@@ -413,7 +417,6 @@ class ServoLoop:
             t_cmd, t_sent = self._act_and_write(k, t_sync, self._states)
             if k % run.params_every == 0 and not run.lockstep:
                 self._publish_joint_state(t_sync)
-        self._last_complete = complete
         self.next_accel = self._model_acceleration()  # for the observer's next prediction
         self._note_slow(k)
         if k % max(1, round(cfg.heartbeat_period_ms * 1e-3 / run.period_s)) == 0:
