@@ -46,7 +46,7 @@ def _plant(args: argparse.Namespace) -> int:
 
 # --- params --------------------------------------------------------------------------------------
 
-@command("params", "the parameter evaluation level: x, J, Lambda, B~, C~, g at the latest q (zenoh only)", _process_args)
+@command("params", "the parameter evaluation level: x, J, Lambda, B~, C~, g at the latest q, evaluated ahead (zenoh only)", _process_args)
 def _params(args: argparse.Namespace) -> int:
     from controller.config import params_config, params_derivatives, servo_config
     from controller.params.loop import ParamsRun, run
