@@ -224,11 +224,11 @@ def run_scripted_lockstep(spawn, bus_cfg: BusConfig, conf: Path, cycles: int = 6
     return frames
 
 
-def test_frames_due_together_leave_as_one_datagram_on_udp_loopback(spawn, can_config, tmp_path):
-    """Lockstep releases a SYNC's answers at once: on udp_loopback they go out as one burst
-    datagram (one wake-up per receiver), and the master reads every frame of it, in order."""
+def test_frames_due_together_leave_in_bursts_on_udp_loopback(spawn, can_config, tmp_path):
+    """Lockstep releases a SYNC's answers at once: on udp_loopback they go out as burst datagrams
+    (one wake-up per receiver per burst), and the master reads every frame of them, in order."""
     import socket
-    from bus.transport.udp_loopback import parse_channel, unpack_datagram
+    from bus.transport.udp_loopback import MAX_BURST, parse_channel, unpack_datagram
     if can_config.interface != "udp_loopback":
         pytest.skip("bursts are a udp_loopback datagram format")
     bus_cfg = fd(can_config)
@@ -263,10 +263,15 @@ def test_frames_due_together_leave_as_one_datagram_on_udp_loopback(spawn, can_co
         plant.stop()
     frames = [unpack_datagram(d, 0.0, None) for d in datagrams]
     assert all(f is not None for f in frames)
-    answers = [[msg.arbitration_id for msg in f] for f in frames if any(msg.arbitration_id & 0x780 in (0x180, 0x280) for msg in f)]
+    is_pdo = lambda cid: cid & 0x780 in (0x180, 0x280)  # noqa: E731
+    answers = [[m.arbitration_id for m in f if is_pdo(m.arbitration_id)] for f in frames]
+    answers = [a for a in answers if a]
+    pdo_ids = [cid for a in answers for cid in a]
     tpdo1 = {ids.cob_id(ids.Function.TPDO1, n) for n in ids.DRIVE_NODES}
-    assert len(answers) == 1 and tpdo1 <= set(answers[0]) and len(answers[0]) >= 6  # one datagram, the six drives at least
-    assert read_by_master[-len(answers[0]):] == answers[0]  # the master read them all, in wire order
+    assert tpdo1 <= set(pdo_ids)
+    # bursts of at most MAX_BURST frames (a heartbeat due at the same SYNC may share one)
+    assert len(answers) <= math.ceil((len(pdo_ids) + 7) / MAX_BURST) < len(pdo_ids)
+    assert read_by_master[-len(pdo_ids):] == pdo_ids  # the master read them all, in wire order
 
 
 def test_lockstep_frame_streams_are_identical(spawn, can_config, tmp_path):
