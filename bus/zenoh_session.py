@@ -45,14 +45,6 @@ def open_session(cfg: ZenohConfig, retry_s: float = 10.0) -> zenoh.Session:
         time.sleep(0.2)
 
 
-def normal_scheduling() -> None:
-    """Put the calling thread back to SCHED_OTHER (threads inherit a loop's SCHED_FIFO)."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (OSError, AttributeError):
-        pass
-
-
 def just_below_the_loop() -> None:
     """A helper thread of a SCHED_FIFO loop that takes the GIL: one FIFO priority below the loop
     (inherited at creation), not SCHED_OTHER. At normal priority, any other process can preempt

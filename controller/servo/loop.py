@@ -55,7 +55,7 @@ from bus import codec, ids, messages
 from bus.errors import DecodeError, InitError, OpspaceError
 from bus.factory import BusConfig, open_bus
 from bus.topics import Topics, ZenohConfig
-from bus.zenoh_session import AsyncPublisher, congestion, helper_threads_below_the_loop, normal_scheduling
+from bus.zenoh_session import AsyncPublisher, congestion, helper_threads_below_the_loop, just_below_the_loop
 from controller.config import ServoConfig
 from controller.latency import LatencyWindow
 from controller.params.quantities import Coefficients, ModelQuantities, from_message, qd_products
@@ -624,8 +624,11 @@ class ServoLoop:
     # --- tasks ---------------------------------------------------------------------------------
 
     def _plan_scenario(self, p: np.ndarray, R: np.ndarray, q: np.ndarray) -> None:
-        """Runs in a worker thread (normal priority) while the loop keeps the drives disabled."""
-        normal_scheduling()
+        """Runs in a worker thread while the loop keeps the drives disabled, one FIFO priority below
+        the loop: it holds the GIL for tens of ms, and at normal priority any other process could
+        preempt it while it does, the loop waiting for the GIL meanwhile (at 1 kHz: 1-4 ms late
+        wake-ups, a dozen missed deadlines in the first 0.1 s of every run)."""
+        just_below_the_loop()
         self.hold_ref = Reference(p, np.zeros(3), np.zeros(3), R, np.zeros(3), np.zeros(3))
         self.final_ref = self.hold_ref
         sc = self.run.scenario
