@@ -92,24 +92,18 @@ def test_broken_config_files_are_reported_with_where(capsys, tmp_path: Path):
     assert code == 2 and "servo_rate_hz" in text
     code, text = run(capsys, "plant", "--config", str(tmp_path / "missing.toml"))
     assert code == 2 and "missing.toml" in text
-    # a controller table is checked by `opspace run` before any process starts
-    bad_servo = tmp_path / "servo.toml"
-    bad_servo.write_text('[servo]\npipelined = "maybe"\n')
-    code, text = run(capsys, "run", str(REPO / "examples" / "goto.toml"), "--config", str(bad_servo),
-                     "--out", str(tmp_path / "out"))
-    assert code == 2 and "servo.pipelined: 'maybe' is not allowed; allowed: 'auto', 'on', 'off'" in text
-    assert not (tmp_path / "out" / "servo.log").exists()
-    bad_params = tmp_path / "params.toml"
-    bad_params.write_text("[params]\nlookahead_s = 0.5\n")
-    code, text = run(capsys, "run", str(REPO / "examples" / "goto.toml"), "--config", str(bad_params),
-                     "--out", str(tmp_path / "out2"))
-    assert code == 2 and "params.lookahead_s: expected 0 to 0.1 s, got 0.5" in text
-    assert not (tmp_path / "out2" / "servo.log").exists()
-    crossed = tmp_path / "crossed.toml"
-    crossed.write_text('[params]\nderivatives = "off"\n[servo]\nestimator = "second_order"\n')
-    code, text = run(capsys, "run", str(REPO / "examples" / "goto.toml"), "--config", str(crossed),
-                     "--out", str(tmp_path / "out3"))
-    assert code == 2 and "params.derivatives = 'off', but servo.estimator = 'second_order' needs dJ/dq" in text
+    # the controller's tables (and what one needs of the other) are checked by `opspace run`
+    # before any process starts
+    for i, (table, message) in enumerate((
+            ('[servo]\npipelined = "maybe"\n', "servo.pipelined: 'maybe' is not allowed; allowed: 'auto', 'on', 'off'"),
+            ("[params]\nlookahead_s = 0.5\n", "params.lookahead_s: expected 0 to 0.1 s, got 0.5"),
+            ('[params]\nderivatives = "off"\n[servo]\nestimator = "second_order"\n',
+             "params.derivatives = 'off', but servo.estimator = 'second_order' needs dJ/dq"))):
+        bad, out = tmp_path / f"controller{i}.toml", tmp_path / f"out{i}"
+        bad.write_text(table)
+        code, text = run(capsys, "run", str(REPO / "examples" / "goto.toml"), "--config", str(bad), "--out", str(out))
+        assert code == 2 and message in text
+        assert not (out / "servo.log").exists()
 
 
 def test_bad_zenoh_and_timing_options(capsys):

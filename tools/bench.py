@@ -565,18 +565,14 @@ def _print_stack(r: dict) -> None:
           f"{p.get('p50')}/{p.get('p99')}/{p.get('p999')} us, lateness p99 {lat.get('p99')} us")
     print(f"  feedback latency {r['feedback_latency_us']}, coefficient age {r['coefficient_age_ms']} ms")
     print(f"  CPU {r.get('cpu_percent_of_one_core')}, steal {r.get('steal_percent')} %")
-    fl = r.get("machine_floor_probe") or {}
-    if fl:
-        print(f"  machine floor (an idle FIFO sleeper at the same rate): lateness {fl['lateness_us']} us, "
-              f"late > half a period {fl['late_over_half_period_percent']} % of wake-ups, > 1 ms {fl['late_over_1ms_percent']} %")
     w = r.get("in_window") or {}
     if w:
         print(f"  in the measurement window ({w['cycles']} cycles): misses {w['deadline_misses']} ({w['miss_percent']} %), "
               f"skipped {w['skipped']} (together {w['missed_or_skipped_percent']} %)")
-    alone = r.get("machine_floor_alone") or {}
-    if alone:
-        print(f"  machine floor with the stack not running: late > half a period {alone['late_over_half_period_percent']} %, "
-              f"> 1 ms {alone['late_over_1ms_percent']} %, max {alone['lateness_us']['max']} us")
+    for key, where in (("machine_floor_probe", "beside the stack"), ("machine_floor_alone", "with the stack not running")):
+        if fl := r.get(key):  # an idle FIFO sleeper at the servo's rate
+            print(f"  machine floor {where}: lateness {fl['lateness_us']} us, late > half a period "
+                  f"{fl['late_over_half_period_percent']} % of wake-ups, > 1 ms {fl['late_over_1ms_percent']} %")
     chain = r.get("coefficient_latency_ms") or {}
     if chain:
         print("  coefficient latency p50 / p99 ms: " + ", ".join(
