@@ -440,10 +440,7 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
     out = {
         "config": config, "servo_rate_hz": rate, "bus": bus, "ok": report["ok"], "cycles": cycles,
         "deadline_misses": t.get("deadline_misses"), "skipped_cycles": t.get("skipped_cycles"),
-        "miss_percent": round(100.0 * (t.get("deadline_misses", 0) or 0) / max(1, cycles), 3),
-        # every deadline without its commands on time: late cycles and the deadlines skipped
-        "missed_or_skipped_percent": round(100.0 * ((t.get("deadline_misses", 0) or 0) + (t.get("skipped_cycles", 0) or 0))
-                                           / max(1, cycles + (t.get("skipped_cycles", 0) or 0)), 3),
+        **_miss_percents(t.get("deadline_misses") or 0, t.get("skipped_cycles") or 0, cycles),
         "feedback_incomplete": t.get("feedback_incomplete"),
         "sync_period_us": t.get("servo_period_us"), "wakeup_lateness_us": t.get("wakeup_lateness_us"),
         "feedback_latency_us": wall.get("feedback_latency_us"), "command_latency_us": wall.get("command_latency_us"),
@@ -484,9 +481,14 @@ def _window_misses(run_dir: Path, span: dict, period_s: float) -> dict:
     late = int((tim["deadline_missed"][inside] > 0).sum())
     gaps = np.round(np.diff(tim["scheduled_s"][inside]) / period_s) - 1
     skipped = int(np.clip(gaps, 0, None).sum())
-    return {"cycles": cycles, "deadline_misses": late, "skipped": skipped,
-            "miss_percent": round(100.0 * late / cycles, 3),
-            "missed_or_skipped_percent": round(100.0 * (late + skipped) / (cycles + skipped), 3)}
+    return {"cycles": cycles, "deadline_misses": late, "skipped": skipped, **_miss_percents(late, skipped, cycles)}
+
+
+def _miss_percents(late: int, skipped: int, cycles: int) -> dict[str, float]:
+    """Late cycles of those run, and every deadline without its commands on time (late cycles
+    and the deadlines skipped) of all deadlines."""
+    return {"miss_percent": round(100.0 * late / max(1, cycles), 3),
+            "missed_or_skipped_percent": round(100.0 * (late + skipped) / max(1, cycles + skipped), 3)}
 
 
 def _coefficient_chain(run_dir: Path) -> dict:

@@ -398,25 +398,22 @@ class ServoLoop:
             self._mark("overlapped")
             complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
             self._mark("collect")
-            self._unsampled = ~fb.got_position
             self._sense(complete, None, for_next_cycle=True)
             self._mark("estimate")
-            if k % run.params_every == 0 and not run.lockstep:
-                self._publish_joint_state(t_sync)
         else:
             self._overlapped()  # the last cycle's records and background work, while the drives answer
             self._mark("overlapped")
             complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
             self._mark("collect")
-            self._unsampled = ~fb.got_position
             late_q = self._take_late()
             self._sense(complete, late_q, for_next_cycle=False)
             if not complete and self._acting():
                 self.counters["stale_feedback_torque"] += 1
             self._mark("estimate")
             t_cmd, t_sent = self._act_and_write(k, t_sync, self._states)
-            if k % run.params_every == 0 and not run.lockstep:
-                self._publish_joint_state(t_sync)
+        self._unsampled = ~fb.got_position  # for the next pipelined cycle's stale count
+        if k % run.params_every == 0 and not run.lockstep:
+            self._publish_joint_state(t_sync)
         self.next_accel = self._model_acceleration()  # for the observer's next prediction
         self._note_slow(k)
         if k % max(1, round(cfg.heartbeat_period_ms * 1e-3 / run.period_s)) == 0:
