@@ -16,10 +16,14 @@ class ServoConfig:
     gains: Gains = field(default_factory=Gains)
     # feedback: how long after SYNC we wait for the TPDOs (real time), and when loss is a fault.
     # Same-cycle computes on them, so it waits long; pipelined only corrects its observer (a frame
-    # after the deadline corrects it next cycle, exactly), so it stops early and the cycle's tail
-    # does not run into the next period (at 1 kHz: half the late starts)
+    # after the deadline is taken at the next wake-up, before the law, exactly as if on time), so
+    # it stops early: the cycle's tail ends before the next cycle's law starts
     feedback_timeout_fraction: float = 0.85
     pipelined_feedback_timeout_fraction: float = 0.65
+    # pipelined, real time: wake this fraction of a period before each SYNC deadline, compute the
+    # law on the prediction to the deadline, then send SYNC and RPDOs together at it (the law's
+    # ~0.25 ms off the path between the SYNC and its commands)
+    pipelined_lead_fraction: float = 0.25
     # no frame at all from a drive for this long: FAULT (40 ms: 10 cycles at 250 Hz, 40 at 1 kHz;
     # under the drives' own 50 ms SYNC watchdog, above this VM's stalls of tens of ms)
     feedback_loss_fault_s: float = 0.04
@@ -30,9 +34,9 @@ class ServoConfig:
     observer_model_acceleration: bool = True  # drive the observer with the model's acceleration
     estimator: Literal["first_order", "second_order"] = "first_order"  # operational position estimator
     use_drive_velocity: bool = False  # enable TPDO2 and use the drives' velocity actual value
-    # "on": compute each cycle's torque right after SYNC from the observer's prediction to it (the
-    # samples of that SYNC correct the observer once the RPDOs are out): one period more latency,
-    # the wait for the feedback wire off the deadline path. "auto": on in real time, off in
+    # "on": compute each cycle's torque from the observer's prediction to its SYNC, before the SYNC
+    # (the samples of that SYNC correct the observer once the RPDOs are out): one period more
+    # latency, the wait for the feedback wire and the law off the deadline path. "auto": on in real time, off in
     # lockstep (no deadlines there, so the freshest data wins). docs/controller.md
     pipelined: Literal["auto", "on", "off"] = "auto"
     friction_compensation: Literal["off", "desired", "measured"] = "desired"
@@ -66,6 +70,12 @@ class ServoConfig:
         for name in ("feedback_timeout_fraction", "pipelined_feedback_timeout_fraction"):
             if not 0.1 <= getattr(self, name) <= 0.95:
                 raise ConfigError(f"servo.{name}: allowed 0.1 to 0.95 of the period")
+        if not 0.0 <= self.pipelined_lead_fraction <= 0.5:
+            raise ConfigError("servo.pipelined_lead_fraction: allowed 0 to 0.5 of the period")
+        if self.pipelined_feedback_timeout_fraction + self.pipelined_lead_fraction > 0.95:
+            raise ConfigError(f"servo.pipelined_feedback_timeout_fraction ({self.pipelined_feedback_timeout_fraction}) + "
+                              f"servo.pipelined_lead_fraction ({self.pipelined_lead_fraction}) > 0.95: the wait for "
+                              "one SYNC's feedback would run into the next cycle's law")
 
 
 @dataclass(frozen=True)

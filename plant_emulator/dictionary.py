@@ -166,15 +166,19 @@ class SensorDictionary:
     """Object dictionary of the F/T sensor."""
 
     def __init__(self, node_id: int, adapter: WireAdapter, live: Callable[[], tuple[tuple[int, ...], int, int]],
-                 command: Callable[[int], bool]) -> None:
+                 command: Callable[[int], bool], every_sync: bool = True) -> None:
         self.node = _local_node(node_id, FTS_EDS, adapter)
         self.adapter = adapter
         self._live = live
         self._command = command
+        # TPDO1 transmission type (0x1800:02): 1 = a sample at every SYNC, 254 = on the 0x02 request
+        self._transmission_type = 1 if every_sync else 254
         self.node.add_read_callback(self._read)
         self.node.add_write_callback(self._write)
 
     def _read(self, index: int, subindex: int, od) -> int | None:
+        if index in (0x1800, 0x1801) and subindex == 2:
+            return self._transmission_type
         counts, status, sample = self._live()
         if index == 0x2100 and 1 <= subindex <= 6:
             return counts[subindex - 1]

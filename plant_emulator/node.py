@@ -117,7 +117,7 @@ class PlantNode:
         self.ft_nmt = ids.NmtState.PRE_OPERATIONAL
         self.ft_heartbeat_ms = cfg.drive.heartbeat_producer_ms
         self.ft_dict = SensorDictionary(ids.FT_NODE, adapter, lambda: (self.ft.last_counts, self.ft.status, self.ft.sample),
-                                        self._ft_command) if cfg.ft_sensor.enabled else None
+                                        self._ft_command, cfg.ft_sensor.trigger == "sync") if cfg.ft_sensor.enabled else None
         self.faults = FaultInjector(cfg.faults, cfg.seed, self._on_fault_event)
         self.fault_log: list[FaultEvent] = []
         self.emcy_log: list[EmcyRecord] = []

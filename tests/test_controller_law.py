@@ -304,6 +304,15 @@ def test_observer_applies_late_frames_as_the_sample_of_their_own_sync():
         ref.update(q[k], all_in)
     np.testing.assert_array_equal(obs.x, ref.x)
     np.testing.assert_array_equal(obs.v, ref.v)
+    # once applied, a late frame is spent: the same frame again (read twice) changes nothing
+    twice = JointObserver(n, dt, 40.0)
+    twice.update(q[0], all_in)
+    twice.update(q[1], ~late_mask)
+    twice.correct_late(q[1], late_mask)
+    x, v = twice.x.copy(), twice.v.copy()
+    twice.correct_late(q[1] + 0.5, late_mask)
+    np.testing.assert_array_equal(twice.x, x)
+    np.testing.assert_array_equal(twice.v, v)
 
 
 def test_pipelined_predicts_across_skipped_deadlines_but_not_across_a_stall():

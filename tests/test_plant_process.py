@@ -82,15 +82,21 @@ def start_plant(spawn, cfg: BusConfig, *extra: str, router: str | None = None, c
 
 # --- interoperability: python canopen's CiA 402 master --------------------------------------------
 
+def canopen_beside_plant(spawn, can_config: BusConfig, tmp_path: Path, plant_toml: str) -> canopen.Network:
+    """A plant at 100 Hz SYNC on classic CAN with ``plant_toml``, and python canopen's network on
+    its bus (the caller disconnects it)."""
+    bus_cfg = classic(can_config)
+    start_plant(spawn, bus_cfg, "--servo-rate", "100", config=write_config(tmp_path / "plant.toml", plant_toml))
+    network = canopen.Network()
+    network.connect(interface=bus_cfg.interface, channel=bus_cfg.channel)
+    return network
+
+
 def test_canopen_base_node_402_runs_the_emulated_drives(spawn, can_config, tmp_path):
     """A third-party master (canopen.BaseNode402 with our EDS) NMT-starts each drive, reads its
     configuration by SDO, takes it to OPERATION ENABLED, commands torque by RPDO and reads
     position by TPDO after SYNC."""
-    bus_cfg = classic(can_config)
-    conf = write_config(tmp_path / "plant.toml", "[plant.drive]\nsync_timeout_s = 0.5\nrpdo_watchdog_periods = 0\n")
-    start_plant(spawn, bus_cfg, "--servo-rate", "100", config=conf)
-    network = canopen.Network()
-    network.connect(interface=bus_cfg.interface, channel=bus_cfg.channel)
+    network = canopen_beside_plant(spawn, can_config, tmp_path, "[plant.drive]\nsync_timeout_s = 0.5\nrpdo_watchdog_periods = 0\n")
     try:
         nodes = []
         for nid in ids.DRIVE_NODES:
@@ -129,6 +135,21 @@ def test_canopen_base_node_402_runs_the_emulated_drives(spawn, can_config, tmp_p
             node.state = "SWITCH ON DISABLED"
     finally:
         network.sync.stop()
+        network.disconnect()
+
+
+def test_ft_sensor_reports_how_it_samples(spawn, can_config, tmp_path):
+    """The sensor's TPDO1 transmission type (0x1800:02) says whether a sample follows every SYNC
+    (1, the default: the master's lockstep then waits for it) or only the 0x02 request (254)."""
+    from plant_emulator.dictionary import FTS_EDS
+    network = canopen_beside_plant(spawn, can_config, tmp_path, '[plant.ft_sensor]\ntrigger = "request"\n')
+    try:
+        node = canopen.RemoteNode(ids.FT_NODE, str(FTS_EDS))
+        network.add_node(node)
+        node.nmt.wait_for_heartbeat(5.0)
+        assert node.sdo[0x1800][2].raw == 254
+        assert node.sdo[0x2110].raw == codec.FT_COUNTS_PER_N
+    finally:
         network.disconnect()
 
 

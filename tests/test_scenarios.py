@@ -9,6 +9,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tools.runner import RunRequest, run_scenario
@@ -182,15 +183,22 @@ def test_unhandled_lambda_saturates_at_the_singularity(run_lockstep):
 
 
 def test_lockstep_reports_are_reproducible(session_can_config, tmp_path):
+    """The report and the per-cycle trace, every column bit for bit (the F/T sensor's wrench too:
+    lockstep waits for each SYNC's sample, so which cycle records it never depends on the host)."""
     bus = {"interface": session_can_config.interface, "channel": session_can_config.channel}
-    reports = []
+    reports, traces = [], []
     for i in range(2):
         report, _ = run_scenario(RunRequest(EXAMPLES / "goto.toml", None, {"mode": "lockstep", "bus": bus},
                                             tmp_path / f"r{i}", echo=False))
         report.pop("wallclock")
         reports.append(report)
+        traces.append(dict(np.load(tmp_path / f"r{i}" / "trace.npz")))
     differing = _differences(reports[0], reports[1])
     assert not differing, differing[:10]
+    assert traces[0].keys() == traces[1].keys() and "wrench_S" in traces[0]
+    assert np.isfinite(traces[0]["wrench_S"][-100:]).all()  # the sensor's samples, recorded
+    differing = [k for k in traces[0] if not np.array_equal(traces[0][k], traces[1][k], equal_nan=True)]
+    assert not differing, differing
 
 
 def _differences(a, b, path: str = "") -> list[str]:

@@ -295,6 +295,40 @@ def test_master_sorts_frames_stamped_before_its_sync_as_late(bus_pair, can_confi
     assert not fb.got_position.any()
 
 
+def test_master_takes_an_ft_sample_only_whole(bus_pair, can_config):
+    """The sensor's 0x187 and 0x287 make one sample only in that order: a 0x187 waiting for its
+    0x287 leaves the last whole sample in place (never Fx..Ty of one sample with Fz, Tz of the one
+    before), and a 0x287 whose 0x187 was lost completes nothing."""
+    from bus import codec
+    from controller.servo.master import Cia402Master, Feedback
+
+    master_bus, sensor_bus = bus_pair
+    master = Cia402Master(master_bus, can_config.fd, 1, can_config.host_clock_timestamps)
+
+    def send(sample: int, which: str = "ab") -> None:
+        a, b = codec.encode_wrench((sample, 2, 3, 4, 5, 6), 0, sample)
+        for cid, data in ((0x187, a), (0x287, b)):
+            if ("a" if cid == 0x187 else "b") in which:
+                sensor_bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+        time.sleep(0.05)
+
+    fb = Feedback(1)
+    send(1)
+    master.drain(fb)
+    assert fb.got_wrench and fb.wrench == ((1, 4, 2, 5), (3, 6, 0, 1))
+    fb.reset()
+    send(2, "a")
+    master.drain(fb)
+    assert not fb.got_wrench and fb.wrench == ((1, 4, 2, 5), (3, 6, 0, 1))
+    send(2, "b")
+    master.drain(fb)
+    assert fb.got_wrench and fb.wrench == ((2, 4, 2, 5), (3, 6, 0, 2))
+    fb.reset()
+    send(3, "b")  # its 0x187 lost
+    master.drain(fb)
+    assert not fb.got_wrench and fb.wrench[1][3] == 2
+
+
 def test_burst_is_one_datagram_and_arrives_frame_by_frame_in_order(bus_pair, can_config):
     if can_config.interface != "udp_loopback":
         pytest.skip("udp_loopback specific")

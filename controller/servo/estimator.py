@@ -63,6 +63,7 @@ class JointObserver:
             e = np.where(use, late_q - self.x, 0.0)
             self.x = self.x + alpha * e
             self.v = self.v + (beta / self._last_dt) * e
+            self.predicted = self.predicted & ~use  # corrected once: as if the frame had been on time
 
     def predict(self, accel: np.ndarray | None = None, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The state ``dt`` after the last sample, without committing it (pipelined servo: the law

@@ -82,6 +82,7 @@ PIPELINE_MAX_GAP_PERIODS = 1.5
 PIPELINE_MAX_GAP_S = 0.010
 LATE_START_FRACTION = 0.5  # an overrun shorter than this of a period starts the next cycle late, not skipped
 PHASE_WINDOW = 8192  # cycles of phase times kept for the percentiles
+LOCKSTEP_FT_GRACE_S = 0.2  # lockstep: after the drives' frames, wait this long for the F/T sample of the SYNC
 SWITCH_INTERVAL_S = 0.0002  # the GIL is taken back from a helper thread within this (default 5 ms)
 
 
@@ -289,12 +290,17 @@ class ServoLoop:
         self._t_mark = 0.0
         self.pipelined = self.cfg.pipelined == "on" or (self.cfg.pipelined == "auto" and not run.lockstep)
         self._unsampled = np.zeros(self.n, dtype=bool)  # pipelined: drives whose last TPDO1 was not in by the deadline
+        self._late_taken = np.zeros(self.n, dtype=bool)  # late frames of this cycle already given to the observer
         self._statusword_key = b""
         self.loss_fault_cycles = max(1, math.ceil(self.cfg.feedback_loss_fault_s / run.period_s - 1e-9))
         self._states: list[str] = [drive_state(0)] * self.n  # the drives' states, from the last statuswords
         self.last_sync = math.nan
-        self.dt = run.period_s
-        self.wrench_frames: tuple = (None, None)
+        self.dt = run.period_s  # time between the last two samples (the observer's step)
+        self.last_law_t = math.nan  # the time of the state the last law ran on: its SYNC, or its deadline
+        self.law_dt = run.period_s  # since the law before (the task clock's step)
+        # pipelined real time: the cycle starts this long before its SYNC deadline (the law runs then)
+        self.lead_s = self.cfg.pipelined_lead_fraction * run.period_s if self.pipelined and not run.lockstep else 0.0
+        self.wrench_frames: tuple | None = None  # the F/T sensor's last whole sample (its two frames)
         self.products = (np.zeros(self.n * (self.n - 1) // 2), np.zeros(self.n))
         self.pose = None
         self.ori_err: np.ndarray | None = None
@@ -350,30 +356,30 @@ class ServoLoop:
     # --- one cycle -----------------------------------------------------------------------------
 
     def step(self, t_sched: float, woke: float) -> Mode:
-        """One servo cycle: SYNC, read, update, write. ``t_sched``/``woke`` on the monotonic clock
-        (real time); in lockstep both are the virtual time.
+        """One servo cycle: read, update, SYNC, write. ``t_sched`` is this cycle's SYNC deadline and
+        ``woke`` when the cycle started, on the monotonic clock (real time: the pipelined loop wakes
+        :attr:`lead_s` before the deadline); in lockstep both are the virtual time.
 
         Same-cycle (default): SYNC, wait for this SYNC's TPDOs, estimate, law, RPDOs - the torque
-        applied at SYNC k+1 comes from the samples of SYNC k. Pipelined (``servo.pipelined``):
-        SYNC, law on the observer's prediction to this SYNC (from the samples up to SYNC k-1),
-        RPDOs at once; then this SYNC's TPDOs correct the observer. One period more latency, and
-        the wait for the wire off the deadline path (see docs/controller.md)."""
+        applied at SYNC k+1 comes from the samples of SYNC k. Pipelined (``servo.pipelined``): the
+        law on the observer's prediction to this SYNC (from the samples up to SYNC k-1, late ones
+        included), computed before the deadline; at it SYNC and RPDOs together; then this SYNC's
+        TPDOs correct the observer. One period more latency, and both the wait for the wire and
+        the law off the path from the SYNC to its commands (see docs/controller.md)."""
         run, cfg, master, fb = self.run, self.cfg, self.master, self.fb
         self.k += 1
         k = self.k
         self._ph[:] = 0.0
         self._t_mark = time.perf_counter()
         fb.reset()
-        host_ts = master.host_clock_timestamps
-        if not host_ts:
-            master.drain(fb)  # the last cycle's late frames, before the SYNC (else they are sorted by time)
+        self._late_taken[:] = False
+        master.drain(fb)  # what came after the last cycle's deadline: its late frames, EMCY, heartbeats
         self._mark("drain")
-        t_sync = master.send_sync()
-        # time since the last sample: the period in lockstep; in real time what really elapsed
-        self.dt = run.period_s if run.lockstep or math.isnan(self.last_sync) else t_sync - self.last_sync
-        self.last_sync = t_sync
-        self._mark("sync")
-        pipelined = self.pipelined and predict_across(self.dt, run.period_s)
+        # when this SYNC goes out (lockstep: one period after the last; real time: at its deadline,
+        # or now if that has passed), and so how far the pipelined law predicts
+        t_due = t_sched if run.lockstep else max(t_sched, time.monotonic())
+        gap = run.period_s if run.lockstep or math.isnan(self.last_sync) else t_due - self.last_sync
+        pipelined = self.pipelined and predict_across(gap, run.period_s)
         fraction = cfg.pipelined_feedback_timeout_fraction if pipelined else cfg.feedback_timeout_fraction
         deadline = None if run.lockstep else t_sched + fraction * run.period_s
         if self.pipelined and not pipelined:
@@ -382,35 +388,40 @@ class ServoLoop:
             if self._pending_record is not None:  # from a same-cycle cycle before this one
                 self._record(*self._pending_record)
                 self._pending_record = None
-            if host_ts:
-                master.drain(fb)  # the law needs the late frames now; sorted by their time against the SYNC's
-                self._mark("drain")
-            late_q = self._take_late()
-            self.observer.correct_late(late_q, fb.got_late)
-            x, v = self.observer.predict(self.next_accel, self.dt)
+            late_q, late = self._take_late()
+            self.observer.correct_late(late_q, late)
+            x, v = self.observer.predict(self.next_accel, gap)
             self._set_state(x, v)
+            self.law_dt = run.period_s if run.lockstep or math.isnan(self.last_law_t) else t_due - self.last_law_t
+            self.last_law_t = t_due
             # stale: a drive's sample of the last SYNC neither on time nor among the late frames
-            if self.counters["cycles"] and (self._unsampled & ~fb.got_late).any() and self._acting():
+            if self.counters["cycles"] and (self._unsampled & ~late).any() and self._acting():
                 self.counters["stale_feedback_torque"] += 1
             self._mark("estimate")
-            t_cmd, t_sent = self._act_and_write(k, t_sync, self._states)
+            self._act(k)
+            self._sleep_until(t_sched)
+            master.drain(fb)  # frames of the last SYNC that came during the law: for the observer below
+            t_sync = self._sync()
+            t_cmd, t_sent = self._write()
             self.background()
             self._mark("overlapped")
-            complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
-            self._mark("collect")
-            self._sense(complete, None, for_next_cycle=True)
+            complete = self._collect(deadline)
+            self._sense(complete, *self._take_late(), for_next_cycle=True)
             self._mark("estimate")
         else:
+            self._sleep_until(t_sched)
+            t_sync = self._sync()
             self._overlapped()  # the last cycle's records and background work, while the drives answer
             self._mark("overlapped")
-            complete = master.collect(fb, deadline, cfg.lockstep_stall_timeout_s, wait_for_ft=run.lockstep)
-            self._mark("collect")
-            late_q = self._take_late()
-            self._sense(complete, late_q, for_next_cycle=False)
+            complete = self._collect(deadline)
+            self._sense(complete, *self._take_late(), for_next_cycle=False)
             if not complete and self._acting():
                 self.counters["stale_feedback_torque"] += 1
             self._mark("estimate")
-            t_cmd, t_sent = self._act_and_write(k, t_sync, self._states)
+            self.law_dt = self.dt
+            self.last_law_t = t_sync
+            self._act(k)
+            t_cmd, t_sent = self._write()
         self._unsampled = ~fb.got_position  # for the next pipelined cycle's stale count
         if k % run.params_every == 0 and not run.lockstep:
             self._publish_joint_state(t_sync)
@@ -422,12 +433,40 @@ class ServoLoop:
         # a miss: the commands were not on their way before the next SYNC
         missed = (not run.lockstep) and t_sent > t_sched + run.period_s
         self.counters["deadline_misses"] += int(missed)
-        record = (k, t_sched, woke, t_sync, fb.last_frame_s, t_cmd, t_sent, missed, self.coefficient_age_s())
+        # the cycle's own work up to its commands, without the wait for the SYNC deadline
+        compute = t_sent - t_sync if run.lockstep else t_sent - woke - self._ph[self._PHASE_INDEX["ahead"]]
+        record = (k, t_sched - self.lead_s, woke, t_sync, fb.last_frame_s, t_cmd, compute, missed, self.coefficient_age_s())
         if pipelined:  # this cycle's state is final now: record it (off the deadline path)
             self._record(*record)
         else:  # recorded next cycle, while the drives answer
             self._pending_record = record
         return self.mode
+
+    def _collect(self, deadline: float | None) -> bool:
+        """This SYNC's feedback, until ``deadline`` (lockstep: until it is all in, the F/T sensor's
+        sample too if it samples at every SYNC - the trace is then the same every run)."""
+        grace = LOCKSTEP_FT_GRACE_S if self.run.lockstep else None
+        complete = self.master.collect(self.fb, deadline, self.cfg.lockstep_stall_timeout_s, grace)
+        self._mark("collect")
+        return complete
+
+    def _sleep_until(self, t_sync_due: float) -> None:
+        """Real time: wait for the SYNC deadline if the cycle's work before it ended early."""
+        if not self.run.lockstep:
+            wait = t_sync_due - time.monotonic()
+            if wait > 0.0:
+                time.sleep(wait)
+            self._mark("ahead")
+
+    def _sync(self) -> float:
+        """Send this cycle's SYNC; ``self.dt`` becomes the time since the last one (the observer's
+        step: the period in lockstep; in real time what really elapsed)."""
+        t_sync = self.master.send_sync()
+        run = self.run
+        self.dt = run.period_s if run.lockstep or math.isnan(self.last_sync) else t_sync - self.last_sync
+        self.last_sync = t_sync
+        self._mark("sync")
+        return t_sync
 
     def _mark(self, phase: str) -> None:
         """The time since the last mark goes to ``phase`` (one of :attr:`PHASES`)."""
@@ -438,16 +477,18 @@ class ServoLoop:
     def _acting(self) -> bool:
         return self.mode in (Mode.RUNNING, Mode.SETTLING, Mode.SAFE_HOLD, Mode.ENABLING)
 
-    def _take_late(self) -> np.ndarray | None:
-        """The previous SYNC's TPDO1s that came after its deadline: counted, their statuswords
-        taken, and their angles returned for the observer (None when there were none)."""
+    def _take_late(self) -> tuple[np.ndarray | None, np.ndarray]:
+        """The previous SYNC's TPDO1s that came after its deadline and were not taken yet this
+        cycle: counted, their statuswords taken, and returned for the observer as (angles, or
+        None when there were none; which drives)."""
         fb = self.fb
-        heard = fb.got_late
+        heard = fb.got_late & ~self._late_taken
         if not heard.any():
-            return None
+            return None, heard
+        self._late_taken |= heard
         self.counters["late_feedback_frames"] += int(heard.sum())
         fb.statusword[:] = np.where(fb.got_position | ~heard, fb.statusword, fb.late_statusword)
-        return fb.late_position_inc / self.inc_per_rad
+        return fb.late_position_inc / self.inc_per_rad, heard
 
     def _set_state(self, q: np.ndarray, qd: np.ndarray) -> None:
         self.q, self.qd = q, qd
@@ -455,10 +496,11 @@ class ServoLoop:
         self.pose = None  # estimated pose of this cycle, computed once when first needed
         self.ori_err = None
 
-    def _sense(self, complete: bool, late_q: np.ndarray | None, for_next_cycle: bool) -> None:
+    def _sense(self, complete: bool, late_q: np.ndarray | None, late: np.ndarray, for_next_cycle: bool) -> None:
         """What this SYNC's frames say: faults (EMCY, drive FAULT, silence), the drives' states,
         and the joint state (same-cycle: for this cycle's law; pipelined, ``for_next_cycle``: for
-        the records, and for the next law to predict on from the observer)."""
+        the records, and for the next law to predict on from the observer). ``late_q``/``late``:
+        the last SYNC's late frames not given to the observer yet, applied before this sample."""
         run, cfg, fb = self.run, self.cfg, self.fb
         if run.lockstep and not complete:
             self._fault("lockstep: feedback did not arrive within the stall timeout")
@@ -470,13 +512,13 @@ class ServoLoop:
             self._fault(f"feedback lost from drive {int(np.argmax(self.feedback_missing)) + 1} for "
                         f"{int(self.feedback_missing.max())} cycles")
         q_meas = fb.position_inc / self.inc_per_rad
-        q, qd_obs = self.observer.update(q_meas, fb.got_position, self.next_accel, self.dt, late_q, fb.got_late)
+        q, qd_obs = self.observer.update(q_meas, fb.got_position, self.next_accel, self.dt, late_q, late)
         qd = fb.velocity_inc_s / self.inc_per_rad if (cfg.use_drive_velocity and fb.got_velocity.all()) else qd_obs
         if for_next_cycle:
             self.q, self.qd = q, qd  # recorded and published; the next law predicts on from the observer
         else:
             self._set_state(q, qd)
-        self.wrench_frames = (fb.wrench_a, fb.wrench_b)
+        self.wrench_frames = fb.wrench
         for node, code, register, _ in fb.emcy:
             if node <= self.n and code != 0 and self.mode not in (Mode.FAULT, Mode.DONE):
                 self._fault(f"EMCY from drive {node}: error code 0x{code:04X}, register 0x{register:02X}")
@@ -488,13 +530,14 @@ class ServoLoop:
         if "FAULT" in states and self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS, Mode.ENABLING):
             self._fault(f"drive {states.index('FAULT') + 1} reports FAULT")
 
-    def _act_and_write(self, k: int, t_sync: float, states: list[str]) -> tuple[float, float]:
-        """Coefficients, tasks, the law per mode, and the RPDOs; returns (t_cmd, t_sent)."""
-        run, master = self.run, self.master
+    def _act(self, k: int) -> None:
+        """Coefficients, tasks and the law per mode: this cycle's torques and controlwords."""
+        run = self.run
+        states = self._states
         # coefficients (lockstep: the parameter level must see this cycle's q before we wait)
         if k % run.params_every == 0 and run.lockstep:
-            self._publish_joint_state(t_sync)
-        self._select_coefficients(t_sync)
+            self._publish_joint_state(k * run.period_s)
+        self._select_coefficients()
         self._handle_tasks()
         was_fault = self.mode == Mode.FAULT
         try:
@@ -506,9 +549,12 @@ class ServoLoop:
         if self.mode == Mode.FAULT and not was_fault:
             self._fault_outputs(states)  # the cycle that detects a fault already sends the quick stop
         self._mark("law")
+
+    def _write(self) -> tuple[float, float]:
+        """The RPDOs of :meth:`_act`'s commands; returns (t_cmd: handed to the bus, t_sent)."""
         t_cmd = time.monotonic()
         torque_permille = np.where(self.nm_per_permille != 0, self.tau / self.nm_per_permille, 0.0)
-        master.send_commands(self.cw, torque_permille)
+        self.master.send_commands(self.cw, torque_permille)
         t_sent = time.monotonic()
         self._mark("send")
         applies = self.tau if self.mode in (Mode.ENABLING, Mode.SETTLING, Mode.RUNNING, Mode.SAFE_HOLD, Mode.STOPPING) \
@@ -516,7 +562,7 @@ class ServoLoop:
         self.tau_history = (self.tau_history[1], applies.copy())
         return t_cmd, t_sent
 
-    PHASES = ("drain", "sync", "overlapped", "collect", "estimate", "law", "send")
+    PHASES = ("drain", "estimate", "law", "ahead", "sync", "send", "overlapped", "collect")
     _PHASE_INDEX = {name: i for i, name in enumerate(PHASES)}
 
     def _phase_percentiles(self) -> dict:
@@ -538,11 +584,12 @@ class ServoLoop:
             slow.sort(key=lambda x: -x[0])
             del slow[10:]
 
-    def _publish_joint_state(self, t_sync: float) -> None:
+    def _publish_joint_state(self, t_s: float) -> None:
+        """``t_s``: the sample's time (real time: its SYNC, monotonic; lockstep: virtual)."""
         if "joint_state" in self._pubs and self.observer.initialised:  # never a partial first sample
             k, run = self.k, self.run
             self._pubs["joint_state"].put(messages.JOINT_STATE.encode(
-                {"seq": k // run.params_every, "cycle": k, "t_s": t_sync if not run.lockstep else k * run.period_s,
+                {"seq": k // run.params_every, "cycle": k, "t_s": t_s,
                  "q_rad": self.q, "qd_rad_s": self.qd, "tau_cmd_Nm": self.tau, "evaluate": 1.0}, self.n))
 
     def _overlapped(self) -> None:
@@ -567,16 +614,15 @@ class ServoLoop:
         return c.A_inv @ (tau_acting - c.Bj @ qq - c.Cj @ q2 - c.g - self.friction.torque(self.qd))
 
     def _wrench(self) -> None:
-        a, b = self.wrench_frames
-        if a is not None and b is not None:
-            fx, tx, fy, ty = a
+        if self.wrench_frames is not None:
+            (fx, tx, fy, ty), b = self.wrench_frames
             fz, tz, _, _ = b
             kf, kt = 1.0 / codec.FT_COUNTS_PER_N, 1.0 / codec.FT_COUNTS_PER_NM
             self.wrench_S = np.array([fx * kf, fy * kf, fz * kf, tx * kt, ty * kt, tz * kt])
 
     # --- coefficients --------------------------------------------------------------------------
 
-    def _select_coefficients(self, t_sync: float) -> None:
+    def _select_coefficients(self) -> None:
         run = self.run
         if run.lockstep:
             need = run.params_every * ((self.k - run.coefficient_delay) // run.params_every)
@@ -798,7 +844,7 @@ class ServoLoop:
             return self._opspace(self.final_ref, self.final_ref, 6, cfg.gains, None)
         seg = self.segments[self.seg_i]
         t = self.t_task
-        self.t_task += self.dt  # the task clock follows the SYNCs actually sent
+        self.t_task += self.law_dt  # the task clock follows the states the law runs on (their SYNCs)
         gains = cfg.gains if seg.spec.kvq is None else Gains(**{**cfg.gains.__dict__, "kvq": seg.spec.kvq})
         kick = None
         if seg.spec.perturb_qd_rad_s is not None and t < 0.1:
@@ -894,7 +940,7 @@ class ServoLoop:
 
     # --- records -------------------------------------------------------------------------------
 
-    def _record(self, k, t_sched, woke, t_sync, t_fb, t_cmd, t_end, missed, age) -> None:
+    def _record(self, k, t_sched, woke, t_sync, t_fb, t_cmd, compute, missed, age) -> None:
         """Cycle ``k``'s timing and task record (written during the next cycle's feedback wait,
         from state that the next cycle has not touched yet)."""
         run = self.run
@@ -905,7 +951,7 @@ class ServoLoop:
         tm.cols["scheduled_s"][i] = t_sched - self.t0
         tm.cols["woke_s"][i] = woke - self.t0
         tm.cols["period_s"][i] = (woke - self.last_woke) if not math.isnan(self.last_woke) else run.period_s
-        tm.cols["compute_s"][i] = t_end - woke if not lock else t_end - t_sync
+        tm.cols["compute_s"][i] = compute
         tm.cols["feedback_latency_s"][i] = (t_fb - t_sync) if not math.isnan(t_fb) else math.nan
         tm.cols["command_latency_s"][i] = t_cmd - t_sync
         tm.cols["coeff_age_s"][i] = age
@@ -1053,15 +1099,16 @@ def _lockstep(loop: ServoLoop, r: ServoRun, stop: threading.Event) -> None:
 
 def _realtime(loop: ServoLoop, r: ServoRun, stop: threading.Event) -> None:
     T = r.period_s
+    lead = loop.lead_s
     loop.t0 = t0 = time.monotonic() + 0.01
     k = 0
     while loop.mode != Mode.DONE:
         if stop.is_set():
             loop.stop_requested.set()
-        t_sched = t0 + k * T
+        t_sched = t0 + k * T  # the SYNC deadline; the cycle starts lead_s before it
         now = time.monotonic()
-        if now < t_sched:
-            time.sleep(t_sched - now)
+        if now < t_sched - lead:
+            time.sleep(t_sched - lead - now)
         woke = time.monotonic()
         loop.step(t_sched, woke)
         if loop.mode == Mode.FAULT and (loop.drives_safe or loop.fault_cycles * T >= FAULT_EXIT_S):

@@ -52,8 +52,11 @@ class Feedback:
     statusword: np.ndarray = field(init=False)
     got_position: np.ndarray = field(init=False)
     got_velocity: np.ndarray = field(init=False)
-    wrench_a: tuple[int, ...] | None = None
-    wrench_b: tuple[int, ...] | None = None
+    # the F/T sensor's last whole sample (its 0x187 frame, then the 0x287 that completes it; it
+    # persists until a newer one), and whether one completed since the cycle began
+    wrench: tuple[tuple[int, ...], tuple[int, ...]] | None = None
+    wrench_a_pending: tuple[int, ...] | None = None
+    got_wrench: bool = False
     emcy: list[tuple[int, int, int, bytes]] = field(default_factory=list)
     last_frame_s: float = math.nan
     # TPDO1s that answered the previous SYNC but arrived after its deadline
@@ -76,6 +79,7 @@ class Feedback:
         self.got_position[:] = False
         self.got_velocity[:] = False
         self.got_late[:] = False
+        self.got_wrench = False
         self.emcy.clear()
         self.last_frame_s = math.nan
 
@@ -83,9 +87,9 @@ class Feedback:
 class Cia402Master:
     """``host_clock_timestamps``: the bus stamps received frames on this host's wall clock (see
     :attr:`bus.factory.BusConfig.host_clock_timestamps`). Then a frame stamped before this
-    cycle's SYNC went out is the previous cycle's, whenever it is read: :meth:`collect` and
-    :meth:`drain` sort frames by that time. Otherwise :meth:`drain` must read the queue before
-    the SYNC, and everything it finds there is the previous cycle's."""
+    cycle's SYNC went out is the previous cycle's, whenever it is read: :meth:`collect` sorts
+    frames by that time. :meth:`drain` reads the queue before the SYNC, and everything it finds
+    there is the previous cycle's (on any bus)."""
 
     def __init__(self, bus: can.BusABC, fd: bool, n_drives: int = 6, host_clock_timestamps: bool = False) -> None:
         self.bus = bus
@@ -97,6 +101,7 @@ class Cia402Master:
         self.n = n_drives
         self.drives: list[DriveInfo] = []
         self.ft_present = False
+        self.ft_every_sync = False  # the sensor sends a sample at every SYNC (its TPDO1 transmission type is 1)
         self.use_drive_velocity = False
         self.counters: dict[str, int] = {}
         self.heartbeat_seen: dict[int, int] = {}
@@ -180,6 +185,10 @@ class Cia402Master:
             per_n, per_nm = node.sdo[0x2110].raw, node.sdo[0x2111].raw
         except (canopen.SdoCommunicationError, canopen.SdoAbortedError):
             return False
+        try:  # TPDO1 transmission type 1: a sample at every SYNC
+            self.ft_every_sync = node.sdo[0x1800][2].raw == 1
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError):
+            self.ft_every_sync = False
         if (per_n, per_nm) != (codec.FT_COUNTS_PER_N, codec.FT_COUNTS_PER_NM):
             raise InitError(f"F/T sensor calibration {per_n} counts/N, {per_nm} counts/Nm differs from the DBC "
                             f"({codec.FT_COUNTS_PER_N}, {codec.FT_COUNTS_PER_NM})")
@@ -221,43 +230,42 @@ class Cia402Master:
                 self.bus.send(msg)
         return sat
 
-    def collect(self, fb: Feedback, deadline_s: float | None, stall_s: float = 10.0, wait_for_ft: bool = False) -> bool:
+    def collect(self, fb: Feedback, deadline_s: float | None, stall_s: float = 10.0,
+                ft_grace_s: float | None = None) -> bool:
         """Receive until every drive's feedback of this cycle arrived, or ``deadline_s`` (monotonic;
         None = lockstep: wait, up to ``stall_s``). Returns True when complete.
 
-        The F/T sensor's two frames come last in arbitration order; unless ``wait_for_ft``, the
-        cycle does not wait for them: a sample is used once both frames are in (this cycle or,
-        arriving late, the next), which keeps ~90 us of wire time off the control path.
+        The F/T sensor's two frames come last in arbitration order; the cycle does not wait for
+        them: a sample is used once both frames are in (this cycle or, arriving late, the next),
+        which keeps ~90 us of wire time off the control path. With ``ft_grace_s`` (lockstep) and a
+        sensor that samples at every SYNC, once the drives' frames are in it waits up to that much
+        longer for the sensor's sample, so that which cycle records it does not depend on the host.
         With host-clock timestamps, frames stamped before the SYNC are sorted as late."""
-        need_ft = self.ft_present and wait_for_ft
         need_vel = self.use_drive_velocity
         stall_end = time.monotonic() + stall_s
         while True:
-            complete = fb.got_position.all() and (not need_vel or fb.got_velocity.all()) and \
-                (not need_ft or (fb.wrench_a is not None and fb.wrench_b is not None))
-            if complete:
-                return True
+            if fb.got_position.all() and (not need_vel or fb.got_velocity.all()):
+                break
             now = time.monotonic()
-            if deadline_s is not None:
-                timeout = deadline_s - now
-                if timeout <= 0:
-                    return False
-            else:
-                timeout = stall_end - now
-                if timeout <= 0:
-                    return False
+            timeout = (deadline_s if deadline_s is not None else stall_end) - now
+            if timeout <= 0:
+                return False
             msg = self.bus.recv(timeout)
-            if msg is None:
-                continue
-            self._on_frame(msg, fb, self.host_clock_timestamps and msg.timestamp < self.t_sync_wall)
+            if msg is not None:
+                self._on_frame(msg, fb, self.host_clock_timestamps and msg.timestamp < self.t_sync_wall)
+        if ft_grace_s is not None and self.ft_present and self.ft_every_sync:
+            ft_end = time.monotonic() + ft_grace_s
+            while not fb.got_wrench and (timeout := ft_end - time.monotonic()) > 0:
+                msg = self.bus.recv(timeout)
+                if msg is not None:
+                    self._on_frame(msg, fb)
+        return True
 
     def drain(self, fb: Feedback) -> None:
         """Take whatever is already queued (late feedback, EMCY, heartbeats) without waiting.
-        Before this cycle's SYNC, the drives' frames among it are the previous cycle's; after it,
-        with host-clock timestamps, those stamped before the SYNC are."""
-        host = self.host_clock_timestamps
+        Called before this cycle's SYNC: the drives' frames among it are the previous cycle's."""
         while (msg := self.bus.recv(0.0)) is not None:
-            self._on_frame(msg, fb, not host or msg.timestamp < self.t_sync_wall)
+            self._on_frame(msg, fb, True)
 
     def _on_frame(self, msg: can.Message, fb: Feedback, late: bool = False) -> None:
         cid = msg.arbitration_id
@@ -286,9 +294,11 @@ class Cia402Master:
                 fb.got_velocity[node - 1] = True
                 fb.last_frame_s = time.monotonic()
             elif cid == 0x180 + ids.FT_NODE:
-                fb.wrench_a = codec.decode_wrench_a(data, cid)
+                fb.wrench_a_pending = codec.decode_wrench_a(data, cid)
             elif cid == 0x280 + ids.FT_NODE:
-                fb.wrench_b = codec.decode_wrench_b(data, cid)
+                b = codec.decode_wrench_b(data, cid)
+                if fb.wrench_a_pending is not None:  # a 0x287 without its 0x187 (lost) completes nothing
+                    fb.wrench, fb.wrench_a_pending, fb.got_wrench = (fb.wrench_a_pending, b), None, True
             elif base == 0x080 and node:
                 fb.emcy.append((node, *codec.decode_emergency(data, cid)))
                 self._count("emcy")
