@@ -378,7 +378,7 @@ class ServoLoop:
         # when this SYNC goes out (lockstep: one period after the last; real time: at its deadline,
         # or now if that has passed), and so how far the pipelined law predicts
         t_due = t_sched if run.lockstep else max(t_sched, time.monotonic())
-        gap = run.period_s if run.lockstep or math.isnan(self.last_sync) else t_due - self.last_sync
+        gap = self._since(self.last_sync, t_due)
         pipelined = self.pipelined and predict_across(gap, run.period_s)
         fraction = cfg.pipelined_feedback_timeout_fraction if pipelined else cfg.feedback_timeout_fraction
         deadline = None if run.lockstep else t_sched + fraction * run.period_s
@@ -392,7 +392,7 @@ class ServoLoop:
             self.observer.correct_late(late_q, late)
             x, v = self.observer.predict(self.next_accel, gap)
             self._set_state(x, v)
-            self.law_dt = run.period_s if run.lockstep or math.isnan(self.last_law_t) else t_due - self.last_law_t
+            self.law_dt = self._since(self.last_law_t, t_due)
             self.last_law_t = t_due
             # stale: a drive's sample of the last SYNC neither on time nor among the late frames
             if self.counters["cycles"] and (self._unsampled & ~late).any() and self._acting():
@@ -458,12 +458,15 @@ class ServoLoop:
                 time.sleep(wait)
             self._mark("ahead")
 
+    def _since(self, t_last: float, t: float) -> float:
+        """Time from ``t_last`` to ``t``: the period in lockstep (virtual time) and at the first."""
+        return self.run.period_s if self.run.lockstep or math.isnan(t_last) else t - t_last
+
     def _sync(self) -> float:
         """Send this cycle's SYNC; ``self.dt`` becomes the time since the last one (the observer's
         step: the period in lockstep; in real time what really elapsed)."""
         t_sync = self.master.send_sync()
-        run = self.run
-        self.dt = run.period_s if run.lockstep or math.isnan(self.last_sync) else t_sync - self.last_sync
+        self.dt = self._since(self.last_sync, t_sync)
         self.last_sync = t_sync
         self._mark("sync")
         return t_sync

@@ -101,7 +101,7 @@ class Cia402Master:
         self.n = n_drives
         self.drives: list[DriveInfo] = []
         self.ft_present = False
-        self.ft_every_sync = False  # the sensor sends a sample at every SYNC (its TPDO1 transmission type is 1)
+        self.ft_every_sync = False  # a sensor is present and sends a sample at every SYNC (TPDO1 transmission type 1)
         self.use_drive_velocity = False
         self.counters: dict[str, int] = {}
         self.heartbeat_seen: dict[int, int] = {}
@@ -253,7 +253,7 @@ class Cia402Master:
             msg = self.bus.recv(timeout)
             if msg is not None:
                 self._on_frame(msg, fb, self.host_clock_timestamps and msg.timestamp < self.t_sync_wall)
-        if ft_grace_s is not None and self.ft_present and self.ft_every_sync:
+        if ft_grace_s is not None and self.ft_every_sync:
             ft_end = time.monotonic() + ft_grace_s
             while not fb.got_wrench and (timeout := ft_end - time.monotonic()) > 0:
                 msg = self.bus.recv(timeout)
