@@ -145,12 +145,15 @@ COEFFICIENTS = Schema(b"CFS1", 1, (
     Field("dJ", lambda n, r: (n, 6, n)), Field("dg", mat(lambda n: n, lambda n: n)),
 ), "params -> servo: the dynamic coefficients of eq. 9-13, 22-26 at q (see controller/params/quantities.py)")
 
-TASK_STATE = Schema(b"TSK1", 1, (
+TASK_STATE = Schema(b"TSK1", 2, (
     Field("cycle", per_record), Field("t_s", per_record), Field("segment", per_record), Field("mode", per_record),
     Field("p_des_m", lambda n, r: (r, 3)), Field("r_des", lambda n, r: (r, 3)), Field("p_m", lambda n, r: (r, 3)),
     Field("ori_err_rad", lambda n, r: (r, 3)), Field("q_rad", lambda n, r: (r, n)),
     Field("tau_Nm", lambda n, r: (r, n)), Field("saturated", per_record), Field("coeff_age_cycles", per_record),
     Field("wrench_S", lambda n, r: (r, 6), nan_ok=True),
+    # force tasks: the force reference (applied by the tool, world axes; 0 in motion tasks) and
+    # the phase of the force-controlled direction (controller/servo/force.py ForcePhase)
+    Field("f_des_W", lambda n, r: (r, 3)), Field("force_phase", per_record),
 ), "servo -> tools: a batch of per-cycle task records")
 
 TIMING = Schema(b"TIM1", 1, (

@@ -51,6 +51,11 @@ class ServoConfig:
     settle_cycles: int = 20  # after all drives report OPERATION ENABLED, before the first task
     enable_timeout_s: float = 2.0  # ENABLING longer than this (a drive that will not enable): FAULT
     ft_bias_on_start: bool = True
+    # force tasks (controller/servo/force.py): the integral term's clamp, when a contact counts as
+    # lost, and how long the sensor may be silent before a force task faults
+    force_integral_limit_N: float = 10.0
+    contact_loss_s: float = 0.05
+    ft_silence_fault_s: float = 0.02
     joint_pd_kp_Nm_rad: tuple[float, ...] = (2500.0, 4000.0, 1500.0, 200.0, 150.0, 100.0)
     joint_pd_kd_Nms_rad: tuple[float, ...] = (120.0, 200.0, 60.0, 6.0, 5.0, 3.0)
     task_record_batch: int = 50
@@ -59,6 +64,8 @@ class ServoConfig:
     max_speed_m_s: float = 1.5
     max_angular_speed_rad_s: float = 3.0
     max_acceleration_m_s2: float = 15.0
+    max_force_N: float = 100.0  # force tasks
+    max_approach_speed_m_s: float = 0.1  # force tasks: the speed the tool may meet a surface at
     workspace_radius_m: float = 0.95  # from the shoulder (joint 2 axis)
     workspace_min_z_m: float = 0.15
 
@@ -70,6 +77,9 @@ class ServoConfig:
         for name in ("feedback_timeout_fraction", "pipelined_feedback_timeout_fraction"):
             if not 0.1 <= getattr(self, name) <= 0.95:
                 raise ConfigError(f"servo.{name}: allowed 0.1 to 0.95 of the period")
+        if not (self.force_integral_limit_N >= 0 and self.contact_loss_s > 0 and self.ft_silence_fault_s > 0):
+            raise ConfigError("servo.force_integral_limit_N must be >= 0, servo.contact_loss_s and "
+                              "servo.ft_silence_fault_s > 0")
         if not 0.0 <= self.pipelined_lead_fraction <= 0.5:
             raise ConfigError("servo.pipelined_lead_fraction: allowed 0 to 0.5 of the period")
         if self.pipelined_feedback_timeout_fraction + self.pipelined_lead_fraction > 0.95:

@@ -9,7 +9,10 @@ of the DBC (50 counts/N, 1000 counts/N m), with
 * saturation at the 16-bit range, flagged in the status word (bit 0), "biased" in bit 1;
 * a sample counter that wraps at 16 bits.
 
-Before the first sample the sensor reports nothing; after boot it is unbiased.
+Before the first sample the sensor reports nothing; after boot it is unbiased. A bias command
+that arrives before the first sample (a master tares the sensor at start-up, before the first
+SYNC) takes the first sample as the bias: a real transducer samples continuously and tares its
+current reading, which the emulator only computes at a SYNC.
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ class FtSensor:
         self.noise = np.array([cfg.noise_N] * 3 + [cfg.noise_Nm] * 3)
         self.bias = np.zeros(6)
         self.biased = False
+        self.bias_pending = False  # a bias command before the first sample: tare that sample
+        self.sampled = False
         self.filtered: np.ndarray | None = None
         self.sample = 0
         self.last_raw = np.zeros(6)
@@ -44,6 +49,9 @@ class FtSensor:
             self.filtered = raw if self.filtered is None else self.filtered + a * (raw - self.filtered)
             raw = self.filtered
         self.last_raw = raw
+        self.sampled = True
+        if self.bias_pending:
+            self.bias, self.biased, self.bias_pending = raw.copy(), True, False
         counts, saturated = codec.wrench_counts(raw - self.bias)
         self.status = (codec.FT_STATUS_SATURATED if saturated else 0) | (codec.FT_STATUS_BIASED if self.biased else 0)
         self.sample = (self.sample + 1) & 0xFFFF
@@ -53,11 +61,14 @@ class FtSensor:
     def command(self, cmd: int) -> bool:
         """Handle an F/T command byte; False for an unknown command."""
         if cmd == codec.FT_CMD_BIAS:
-            self.bias = self.last_raw.copy()
-            self.biased = True
+            if not self.sampled:
+                self.bias_pending = True  # nothing sampled yet: tare the first sample
+            else:
+                self.bias = self.last_raw.copy()
+                self.biased = True
         elif cmd == codec.FT_CMD_CLEAR_BIAS:
             self.bias = np.zeros(6)
-            self.biased = False
+            self.biased = self.bias_pending = False
         elif cmd != codec.FT_CMD_REQUEST_SAMPLE:
             return False
         return True

@@ -238,6 +238,17 @@ def test_ft_sensor_bias_saturation_and_counter():
     assert not s.command(0x77)
 
 
+def test_ft_sensor_bias_before_the_first_sample_tares_that_sample():
+    """The servo tares the sensor at start-up, before the first SYNC: the first sample is the
+    bias (a real transducer tares its current reading), not the zeros of an unsampled sensor."""
+    s = FtSensor(FtSensorConfig(noise_N=0.0, noise_Nm=0.0), seed=1)
+    assert s.command(codec.FT_CMD_BIAS)
+    counts, status, _ = s.measure(np.array([0.0, 0, 5.0, 0, 0, 0]), 0.001)  # e.g. a payload's weight
+    assert counts == (0,) * 6 and status == codec.FT_STATUS_BIASED
+    counts, _, _ = s.measure(np.array([0.0, 0, 7.0, 0, 0, 0]), 0.001)
+    assert counts == (0, 0, 100, 0, 0, 0)  # 2 N more than at the tare, at 50 counts/N
+
+
 def test_plane_contact_pushes_and_rubs():
     plane = PlaneContact(point_m=(0, 0, 0.5), normal=(0, 0, 1), stiffness_N_m=1e4, damping_Ns_m=0.0, friction=0.5)
     w = contact_wrench_W((plane,), np.array([0.1, 0, 0.499]), np.array([0.2, 0, 0]))

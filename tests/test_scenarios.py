@@ -15,6 +15,7 @@ import pytest
 from tools.runner import RunRequest, run_scenario
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+CONTACT = EXAMPLES / "contact.toml"  # force tasks (active force control, sec. 4)
 _CACHE: dict[tuple, dict] = {}
 
 
@@ -184,11 +185,12 @@ def test_unhandled_lambda_saturates_at_the_singularity(run_lockstep):
 
 def test_lockstep_reports_are_reproducible(session_can_config, tmp_path):
     """The report and the per-cycle trace, every column bit for bit (the F/T sensor's wrench too:
-    lockstep waits for each SYNC's sample, so which cycle records it never depends on the host)."""
+    lockstep waits for each SYNC's sample, so which cycle records it never depends on the host).
+    The contact scenario: its force tasks close a loop through that sensor."""
     bus = {"interface": session_can_config.interface, "channel": session_can_config.channel}
     reports, traces = [], []
     for i in range(2):
-        report, _ = run_scenario(RunRequest(EXAMPLES / "goto.toml", None, {"mode": "lockstep", "bus": bus},
+        report, _ = run_scenario(RunRequest(CONTACT, None, {"mode": "lockstep", "bus": bus},
                                             tmp_path / f"r{i}", echo=False))
         report.pop("wallclock")
         reports.append(report)
@@ -216,4 +218,52 @@ def test_following_error_faults_cleanly(run_lockstep):
     assert not r["ok"]
     reasons = [f.get("reason", "") for f in r["faults"]]
     assert any(x.startswith("following error") for x in reasons), r["faults"]
+    assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, r["drives_at_end"]
+
+
+
+def test_active_force_control_presses_slides_and_lets_go(run_lockstep):
+    """examples/contact.toml against the emulator's true contact force (not the sensor's reading).
+    The tool meets the table at the approach speed (contact after gap / speed), without an impact
+    beyond the force asked, keeps the contact throughout, and after letting go lifts from where
+    the table left it. The slide's lag is what the decoupled end effector yields to the table's
+    friction: Lambda^-1 F / kp along x, from pinocchio at the slide's configuration."""
+    from controller.params.quantities import ModelQuantities
+    from controller.servo.law import Gains
+    from controller.servo.tasks import load_scenario
+    from robots.description import load_robot
+
+    r = run_lockstep(CONTACT)
+    sc = load_scenario(CONTACT)
+    table = sc.stack["plant"]["contacts"][0]
+    press, slide, unload, lift = (seg(r, n) for n in ("press", "slide", "unload", "lift"))
+    robot = load_robot()
+    q0 = np.array(sc.initial_q)
+    mq = ModelQuantities(robot)
+    z_start = mq.kinematics(q0)[0][2]
+    gap = z_start - 0.01 - table["point_m"][2]  # after the 10 mm goto down
+    assert press["force"]["contact_s"] == pytest.approx(gap / 0.02, rel=0.1)
+    for s in (press, slide, unload):
+        assert s["force"]["contacts_lost"] == 0 and s["force"]["regulated_cycles"] > 100
+        assert s["force"]["peak_normal_force_N"] <= 1.1 * 20.0
+        print(s["name"], s["force"], s["pos_err_mm"])
+    c = mq.evaluate(q0)  # the slide's configuration, to within 0.1 m of travel
+    mobility_xx = np.linalg.inv(c.Lambda6)[0, 0]
+    predicted_mm = 1e3 * mobility_xx * table["friction"] * 20.0 / Gains().kp_pos
+    print(f"slide lag: {slide['pos_err_mm']} mm, predicted {predicted_mm:.2f} mm")
+    assert 0.7 * predicted_mm <= slide["pos_err_mm"]["max"] <= 1.1 * predicted_mm
+    assert lift["final_pos_err_mm"] < 0.5
+    assert r["counters"]["servo"]["contacts_made"] == 1 and r["counters"]["servo"]["ft_stale_cycles"] == 0
+
+
+def test_a_silent_force_sensor_faults_a_force_task(run_lockstep):
+    """The wrist sensor's frames lost while pressing: the last sample is held and counted, then
+    past servo.ft_silence_fault_s the servo faults (no force from a stale measurement) and stops
+    the drives."""
+    faults = [{"kind": "drop", "frame": "FT", "at_s": 3.0, "probability": 1.0}]
+    r = run_lockstep(CONTACT, plant={"faults": faults})
+    assert not r["ok"]
+    reasons = [f.get("reason", "") for f in r["faults"]]
+    assert any(x.startswith("force task: no F/T sample for 21 cycles") for x in reasons), r["faults"]
+    assert r["counters"]["servo"]["ft_stale_cycles"] == 21
     assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, r["drives_at_end"]

@@ -27,6 +27,7 @@ class Collector:
         self.truth_sync: list[int] = []
         self.truth_q: list[np.ndarray] = []
         self.truth_qd: list[np.ndarray] = []
+        self.truth_f_ext: list[np.ndarray] = []  # the environment's wrench on the tool, world axes
         self.truth_tau: list[np.ndarray] = []
         self.truth_t: list[float] = []
         self.truth_state: list[np.ndarray] = []
@@ -66,6 +67,7 @@ class Collector:
                 self.truth_sync.extend(int(s) for s in d["sync_count"])
                 self.truth_q.extend(d["q_rad"])
                 self.truth_qd.extend(d["qd_rad_s"])
+                self.truth_f_ext.extend(d["f_ext_W"])
                 self.truth_tau.extend(d["tau_applied_Nm"])
                 self.truth_t.extend(float(t) for t in d["t_s"])
                 self.truth_state.extend(d["drive_state"])

@@ -183,6 +183,11 @@ class Recorder:
         w = d["wrench_S"]
         for k, name in enumerate(("Fx_N", "Fy_N", "Fz_N", "Tx_Nm", "Ty_Nm", "Tz_Nm")):
             self._scalars(f"wrench/{name}", t, w[:, k])
+        forced = d["force_phase"] > 0.0  # force tasks: the force reference (applied by the tool, world)
+        if forced.any():
+            for k, axis in enumerate("xyz"):
+                self._scalars(f"force/reference_{axis}_N", t[forced], d["f_des_W"][forced, k])
+            self._scalars("force/phase", t[forced], d["force_phase"][forced])
 
     def on_timing(self, process: str, sample) -> None:
         self._take(messages.TIMING, process, sample)

@@ -56,7 +56,8 @@ def _task_batch(k0: int, rate_hz: float, rng: np.random.Generator) -> bytes:
     values = {"cycle": cycle, "t_s": t, "segment": np.zeros(r), "mode": np.ones(r), "p_des_m": p,
               "r_des": np.zeros((r, 3)), "p_m": p + rng.normal(scale=1e-4, size=p.shape), "ori_err_rad": np.zeros((r, 3)),
               "q_rad": q, "tau_Nm": rng.normal(scale=5.0, size=(r, N)), "saturated": np.zeros(r),
-              "coeff_age_cycles": np.full(r, 3.0), "wrench_S": rng.normal(size=(r, 6))}
+              "coeff_age_cycles": np.full(r, 3.0), "wrench_S": rng.normal(size=(r, 6)),
+              "f_des_W": np.zeros((r, 3)), "force_phase": np.zeros(r)}
     return messages.TASK_STATE.encode(values, N, r)
 
 

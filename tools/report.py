@@ -10,6 +10,11 @@
                     "nonsingular_pos_err_mm": {"rms", "max"}, "singular_cycles"  (6-D segments),
                     "self_motion": {"peak_rad_s", "final_rad_s"}  (position-only segments: joint
                                    speed, peak in the first 0.3 s and at the end),
+                    "force": {"force_N", "contact_s", "regulated_cycles", "force_err_N": {"rms", "max"},
+                              "peak_normal_force_N", "contacts_lost"}  (force segments: pos_err_mm is then
+                              the error across the force direction only; the force error is the true
+                              applied force along it minus the reference, once the reference is
+                              force_N; contact_s from the segment's start, null if none),
                     "acceptance": {...}, "violations": [...]}],
       "timing": {"servo_period_us": {p50, p99, p999, max}, "wakeup_lateness_us": {...},
                  "deadline_misses": int, "skipped_cycles": int, "feedback_incomplete": int,
@@ -22,7 +27,7 @@
 
 Errors are measured against ground truth: the emulator's true joint angles (debug topic) at each
 SYNC, through the true model's forward kinematics, against the servo's desired pose of the same
-cycle. In lockstep every number outside ``wallclock`` is a pure function of the scenario.
+cycle; forces against the emulator's true contact wrench of that SYNC (not the sensor's reading). In lockstep every number outside ``wallclock`` is a pure function of the scenario.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from dataclasses import asdict
 import numpy as np
 import pinocchio as pin
 
+from controller.servo.force import ForcePhase
 from controller.servo.law import exp_so3, log_so3
 from controller.servo.tasks import Acceptance, Scenario
 from robots.description import TOOL_FRAME, RobotDescription
@@ -84,13 +90,37 @@ def _violations(seg: dict, acc: Acceptance) -> list[str]:
                 out.append(f"{name}: {v} > {bound}")
     if math.isfinite(acc.max_final_pos_err_mm) and not (seg.get("final_pos_err_mm", math.nan) <= acc.max_final_pos_err_mm):
         out.append(f"max_final_pos_err_mm: {seg.get('final_pos_err_mm')} > {acc.max_final_pos_err_mm}")
+    force = seg.get("force")
+    for stat, bound, name in (("rms", acc.max_force_err_rms_N, "max_force_err_rms_N"),
+                              ("max", acc.max_force_err_max_N, "max_force_err_max_N")):
+        if math.isfinite(bound) and force is not None:
+            v = force["force_err_N"][stat]
+            if not (v <= bound):  # NaN too: the force never reached its reference
+                out.append(f"{name}: {v} > {bound}" if math.isfinite(v) else f"{name}: the force never reached force_N")
     if seg["torque_saturated_cycles"] > acc.max_torque_saturated_cycles:
         out.append(f"max_torque_saturated_cycles: {seg['torque_saturated_cycles']} > {acc.max_torque_saturated_cycles}")
     return out
 
 
+def force_metrics(cols: dict, rows: list[int], f_true_applied_W: np.ndarray, spec) -> dict:
+    """A force segment's figures (see the schema above); ``f_true_applied_W`` per row of ``rows``."""
+    t = cols["t_s"][rows]
+    n = np.asarray(spec.force_N, float) / np.linalg.norm(spec.force_N)
+    phase = cols["force_phase"][rows]
+    f_n = f_true_applied_W @ n
+    regulated = phase == float(ForcePhase.REGULATE)
+    err = f_n[regulated] - cols["f_des_W"][rows][regulated] @ n
+    contact = np.where(phase >= float(ForcePhase.RAMP))[0]
+    return {"force_N": round(float(np.linalg.norm(spec.force_N)), 4),
+            "contact_s": round(float(t[contact[0]] - t[0]), 6) if contact.size else None,
+            "regulated_cycles": int(regulated.sum()), "force_err_N": rms_max(err),
+            "peak_normal_force_N": round(float(f_n.max()), 4),
+            "contacts_lost": int(np.sum((phase[1:] == float(ForcePhase.APPROACH)) & (phase[:-1] >= float(ForcePhase.RAMP))))}
+
+
 def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_qd: list, kin: TruthKinematics,
-                    segments: list[dict], scenario: Scenario, period_s: float) -> list[dict]:
+                    segments: list[dict], scenario: Scenario, period_s: float,
+                    truth_f_ext: list | None = None) -> list[dict]:
     out = []
     if not cols:
         return out
@@ -114,10 +144,14 @@ def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_
         p_start, p_end = cols["p_des_m"][rows[0]], cols["p_des_m"][rows[-1]]
         axis = p_end - p_start
         axis_n = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-9 else None
+        forced = s["kind"] == "force" and spec is not None and spec.force_N is not None
+        n_f = np.asarray(spec.force_N, float) / np.linalg.norm(spec.force_N) if forced else None
         for r in rows:
             q = truth_q[truth_idx[int(cycles[r])]]
             p, R, J = kin.pose_and_jacobian(q)
             e = p - cols["p_des_m"][r]
+            if n_f is not None:  # along the force direction the force decides the position
+                e = e - (e @ n_f) * n_f
             pos_err.append(np.linalg.norm(e))
             ori_err.append(np.linalg.norm(log_so3(R @ exp_so3(cols["r_des"][r]).T)))
             if s["kind"] == "line" and axis_n is not None:
@@ -146,6 +180,9 @@ def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_
             speed = np.linalg.norm(np.array([truth_qd[truth_idx[int(cycles[r])]] for r in rows]), axis=1)
             early = speed[: max(1, int(round(0.3 / period_s)))]
             entry["self_motion"] = {"peak_rad_s": round(float(early.max()), 5), "final_rad_s": round(float(speed[-1]), 5)}
+        if forced and truth_f_ext:
+            f_app = -np.array([truth_f_ext[truth_idx[int(cycles[r])]][:3] for r in rows])
+            entry["force"] = force_metrics(cols, rows, f_app, spec)
         acc = spec.acceptance if spec and spec.acceptance else scenario.acceptance
         entry["acceptance"] = {k: v for k, v in asdict(acc).items() if isinstance(v, (int, float)) and math.isfinite(v)
                                and v < 1e9}
@@ -165,13 +202,16 @@ def trace_arrays(collector, robot: RobotDescription) -> dict[str, np.ndarray]:
     p_true = np.zeros((len(keep), 3))
     ori = np.zeros(len(keep))
     q_true = np.zeros((len(keep), robot.nq))
+    f_true = np.zeros((len(keep), 3))
     for i, r in enumerate(keep):
+        if collector.truth_f_ext:
+            f_true[i] = -collector.truth_f_ext[idx[int(cols["cycle"][r])]][:3]
         q = collector.truth_q[idx[int(cols["cycle"][r])]]
         p, R, _ = kin.pose_and_jacobian(q)
         p_true[i], q_true[i] = p, q
         ori[i] = np.linalg.norm(log_so3(R @ exp_so3(cols["r_des"][r]).T))
     out = {k: v[keep] for k, v in cols.items()}
-    out.update(p_true_m=p_true, q_true_rad=q_true, ori_err_true_rad=ori)
+    out.update(p_true_m=p_true, q_true_rad=q_true, ori_err_true_rad=ori, f_applied_true_W=f_true)
     return out
 
 
@@ -184,7 +224,7 @@ def build_report(*, scenario: Scenario, mode: str, servo_rate_hz: float, params_
     truth_idx = collector.truth_by_sync()
     segments = (servo_result or {}).get("segments", [])
     seg = segment_metrics(cols, truth_idx, collector.truth_q, collector.truth_qd, TruthKinematics(robot), segments,
-                          scenario, period)
+                          scenario, period, collector.truth_f_ext)
     tim = collector.timing_columns("servo")
     counters = (servo_result or {}).get("counters", {})
     timing: dict = {"deadline_misses": int(counters.get("deadline_misses", 0)),

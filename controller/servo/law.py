@@ -9,10 +9,11 @@ Operational space motion and force, unified (eq. 16-20, redundant form eq. 25 an
   explicit ``kvq xdot`` inside the bracket, applied in every direction so that, together with
   ``-kvq A qd``, the extra damping is exactly ``-kvq A (I - Jbar J) qd`` of eq. 31: it acts only
   in the null space of J and leaves the end-effector decoupled);
-* ``F_s* = -kvf xdot``: velocity damping in the force-controlled directions (eq. 17);
+* ``F_s* = -kvf (xdot - xdot_f)``: velocity damping in the force-controlled directions (eq. 17;
+  ``xdot_f`` is zero in contact and the approach velocity of a guarded move before it);
 * ``F_a*``: the active force command, in the directions selected by ``Omega~ = I - Omega``
-  (eq. 18-19). With ``Omega = I`` (pure motion, the default until active force control lands)
-  both force terms vanish, as they should;
+  (eq. 18-19; controller/servo/force.py forms it from the wrist sensor). With ``Omega = I``
+  (a motion task) both force terms vanish, as they should;
 * ``b~ = B~[qd qd] + C~[qd^2]`` (eq. 12) with the servo's current qd and the coefficients of the
   parameter level (eq. 26's B~_r, C~_r for the redundant 3-D task);
 * near a singularity ``Lambda`` is the parameter level's singularity-consistent inverse (sec. 6),
@@ -42,7 +43,13 @@ class Gains:
     kp_ori: float = 900.0
     kv_ori: float = 60.0
     kvq: float = 20.0  # null-space damping, eq. 31-34
-    kvf: float = 20.0  # velocity damping in force-controlled directions, eq. 17
+    # force tasks (controller/servo/force.py, docs/controller.md): F_s* = -kvf xdot (eq. 17) and
+    # F_a* = f_ref + kpf (f_ref - f) + kif * integral. On examples/contact.toml (13 kg of the arm's
+    # inertia along the force, a 2e4 N/m table) the contact mode is at 12 Hz, damping ratio 0.43
+    # from kvf alone (the table's and the joints' friction add to it)
+    kvf: float = 60.0
+    kpf: float = 3.0
+    kif: float = 20.0  # 1/s
     kp_posture: float = 0.0  # optional null-space posture stiffness (1/s^2)
     kp_joint: float = 400.0  # joint-space segments (1/s^2)
     kv_joint: float = 40.0
@@ -151,15 +158,18 @@ class TaskMatrices:
 def unified_torque(J: np.ndarray, Lam: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray, g: np.ndarray,
                    qd: np.ndarray, xdot: np.ndarray, f_m: np.ndarray, gains: Gains, tm: TaskMatrices,
                    f_a: np.ndarray | None = None, posture: np.ndarray | None = None,
-                   A_inv: np.ndarray | None = None, products: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                   A_inv: np.ndarray | None = None, products: tuple[np.ndarray, np.ndarray] | None = None,
+                   xdot_f: np.ndarray | None = None) -> np.ndarray:
     """eq. 32 (eq. 20 when J is square). ``posture`` is a joint-space acceleration for N^T A (.);
-    ``products`` = ``qd_products(qd)`` when the caller already has them."""
+    ``products`` = ``qd_products(qd)`` when the caller already has them; ``xdot_f`` the velocity
+    that ``F_s*`` damps towards in the force-controlled directions (default zero)."""
     qq, q2 = products if products is not None else qd_products(qd)
     b_tilde = B @ qq + C @ q2
     if tm.motion_only:
         inner = f_m + gains.kvq * xdot
     else:
-        inner = tm.omega @ f_m - gains.kvf * (tm.omega_tilde @ xdot) + gains.kvq * xdot
+        v_f = xdot if xdot_f is None else xdot - xdot_f
+        inner = tm.omega @ f_m - gains.kvf * (tm.omega_tilde @ v_f) + gains.kvq * xdot
     F = Lam @ inner
     if f_a is not None and not tm.motion_only:
         F = F + tm.omega_tilde @ f_a

@@ -60,6 +60,7 @@ from controller.config import ServoConfig
 from controller.latency import LatencyWindow
 from controller.params.quantities import Coefficients, ModelQuantities, from_message, qd_products
 from controller.servo.estimator import JointObserver, OperationalEstimator
+from controller.servo.force import ForceCommand, ForceControl, ForceGains, ForcePhase, applied_force_W
 from controller.servo.law import (
     FrictionModel, Gains, MotionLaw, Reference, TaskMatrices, joint_computed_torque, joint_pd_gravity, log_so3,
     motion_command,
@@ -68,7 +69,7 @@ from controller.servo.law import (
 from controller.servo.master import NEXT_CONTROLWORD, Cia402Master, Feedback, drive_state
 from controller.servo.planning import Planner
 from controller.servo.tasks import Limits, Scenario, Segment, TaskRejected, parse_task, plan, plan_all
-from robots.description import RobotDescription
+from robots.description import FT_SENSOR_FRAME, TOOL_FRAME, RobotDescription
 
 # A fault reset (controlword 0x80) takes effect at the drive's next SYNC and shows in the feedback
 # one SYNC later; a drive still in FAULT this many cycles after its reset will not recover.
@@ -120,6 +121,18 @@ def predict_across(gap_s: float, period_s: float) -> bool:
     cycle waits for its own samples instead. Not for a single skip: at 1 kHz that wait for the
     feedback wire (~0.5 ms) made nearly every cycle after a skip miss its deadline."""
     return gap_s <= max(PIPELINE_MAX_GAP_PERIODS * period_s, PIPELINE_MAX_GAP_S)
+
+
+def sensor_rotation(robot: RobotDescription) -> np.ndarray | None:
+    """``R_TS``, the wrist F/T sensor's axes in the tool frame, from the controller's model (both
+    frames are fixed to the last link); None when the model has no such frames (no force tasks)."""
+    model = robot.model
+    if not (model.existFrame(FT_SENSOR_FRAME) and model.existFrame(TOOL_FRAME)):
+        return None
+    S, T = model.frames[model.getFrameId(FT_SENSOR_FRAME)], model.frames[model.getFrameId(TOOL_FRAME)]
+    if S.parentJoint != T.parentJoint:
+        return None
+    return T.placement.rotation.T @ S.placement.rotation
 
 
 class CoefficientInbox:
@@ -261,7 +274,8 @@ class ServoLoop:
         self.counters = {"cycles": 0, "deadline_misses": 0, "feedback_incomplete": 0, "late_feedback_frames": 0,
                          "torque_saturated": 0,
                          "stale_feedback_torque": 0, "safe_hold_cycles": 0, "coefficients_used": 0,
-                         "skipped_cycles": 0, "same_cycle_after_gap": 0}
+                         "skipped_cycles": 0, "same_cycle_after_gap": 0, "contacts_made": 0, "contacts_lost": 0,
+                         "ft_stale_cycles": 0}
         self.current_coeffs: Coefficients | None = None
         self.coeff_cycle = -1
         self.coeff_t = math.nan
@@ -271,9 +285,10 @@ class ServoLoop:
         self.task_queue: queue.Queue = queue.Queue()
         self.timing = Ring(("cycle", "scheduled_s", "woke_s", "period_s", "compute_s", "feedback_latency_s",
                             "command_latency_s", "coeff_age_s", "deadline_missed"), self.cfg.timing_batch)
-        self.tasks = Ring(("cycle", "t_s", "segment", "mode", "saturated", "coeff_age_cycles"), self.cfg.task_record_batch,
+        self.tasks = Ring(("cycle", "t_s", "segment", "mode", "saturated", "coeff_age_cycles", "force_phase"),
+                          self.cfg.task_record_batch,
                           vector_columns={"p_des_m": 3, "r_des": 3, "p_m": 3, "ori_err_rad": 3, "q_rad": self.n, "tau_Nm": self.n,
-                                          "wrench_S": 6})
+                                          "wrench_S": 6, "f_des_W": 3})
         self.t0 = 0.0
         self.last_woke = math.nan
         self._pubs: dict = {}
@@ -304,6 +319,15 @@ class ServoLoop:
         self.products = (np.zeros(self.n * (self.n - 1) // 2), np.zeros(self.n))
         self.pose = None
         self.ori_err: np.ndarray | None = None
+        # force tasks (controller/servo/force.py)
+        self.force: ForceControl | None = None  # while force segments run
+        self.force_gains = ForceGains(self.cfg.gains.kpf, self.cfg.gains.kif, self.cfg.force_integral_limit_N,
+                                      self.cfg.contact_loss_s)
+        self.force_cmd: ForceCommand | None = None  # this cycle's, for the records
+        self.R_TS = sensor_rotation(run.robot)
+        self.p_shift = np.zeros(3)  # added to every reference after a force task (where the contact left the tool)
+        self.ft_status = 0
+        self.ft_silent_cycles = 0  # cycles since the last whole F/T sample
 
     # --- setup ---------------------------------------------------------------------------------
 
@@ -316,7 +340,9 @@ class ServoLoop:
         r = self.run.robot
         shoulder = self.planner.mq.model.jointPlacements[2].translation.copy() if r.nq >= 2 else np.zeros(3)
         self.limits = Limits(cfg.max_speed_m_s, cfg.max_angular_speed_rad_s, cfg.max_acceleration_m_s2,
-                             cfg.workspace_radius_m, cfg.workspace_min_z_m, shoulder, r.q_min_rad, r.q_max_rad)
+                             cfg.max_force_N, cfg.max_approach_speed_m_s,
+                             cfg.workspace_radius_m, cfg.workspace_min_z_m, shoulder, r.q_min_rad, r.q_max_rad,
+                             self.master.ft_every_sync and self.R_TS is not None)
         if self.session is not None:
             t = self.run.topics
             # lockstep: never lose a record (reports are complete and reproducible); real time:
@@ -445,7 +471,9 @@ class ServoLoop:
     def _collect(self, deadline: float | None) -> bool:
         """This SYNC's feedback, until ``deadline`` (lockstep: until it is all in, the F/T sensor's
         sample too if it samples at every SYNC - the trace is then the same every run)."""
-        grace = LOCKSTEP_FT_GRACE_S if self.run.lockstep else None
+        # (not after a cycle whose sample never came: a silent sensor - lost frames, a fault
+        # injected - must not cost every cycle the grace; the servo's silence rule handles it)
+        grace = LOCKSTEP_FT_GRACE_S if self.run.lockstep and self.ft_silent_cycles == 0 else None
         complete = self.master.collect(self.fb, deadline, self.cfg.lockstep_stall_timeout_s, grace)
         self._mark("collect")
         return complete
@@ -522,6 +550,7 @@ class ServoLoop:
         else:
             self._set_state(q, qd)
         self.wrench_frames = fb.wrench
+        self.ft_silent_cycles = 0 if fb.got_wrench else self.ft_silent_cycles + 1
         for node, code, register, _ in fb.emcy:
             if node <= self.n and code != 0 and self.mode not in (Mode.FAULT, Mode.DONE):
                 self._fault(f"EMCY from drive {node}: error code 0x{code:04X}, register 0x{register:02X}")
@@ -619,7 +648,7 @@ class ServoLoop:
     def _wrench(self) -> None:
         if self.wrench_frames is not None:
             (fx, tx, fy, ty), b = self.wrench_frames
-            fz, tz, _, _ = b
+            fz, tz, self.ft_status, _ = b
             kf, kt = 1.0 / codec.FT_COUNTS_PER_N, 1.0 / codec.FT_COUNTS_PER_NM
             self.wrench_S = np.array([fx * kf, fy * kf, fz * kf, tx * kt, ty * kt, tz * kt])
 
@@ -700,8 +729,9 @@ class ServoLoop:
                     raise TaskRejected(f"the servo is {self.mode.name}, not accepting tasks")
                 spec = parse_task(msg.get("task", {}), "task")
                 start = self.segments[-1] if self.segments[self.seg_i:] else None
-                p0, R0 = (start.p1, start.R1) if start else (self.final_ref.p_m, self.final_ref.R)
-                seg = plan(spec, len(self.segments), p0, R0, self.q, self.limits, self.planner, self.run.period_s)
+                # planned in the scenario's frame: references get p_shift (after force tasks) when used
+                p0, R0 = (start.p1, start.R1) if start else (self.final_ref.p_m - self.p_shift, self.final_ref.R)
+                seg = plan(spec, len(self.segments), p0, R0, self.q, self.limits, self.planner, self.run.period_s, start)
                 if msg.get("mode") == "replace":
                     del self.segments[self.seg_i + 1:]
                 self.segments.append(seg)
@@ -784,7 +814,7 @@ class ServoLoop:
                 self._fault(f"drives not OPERATION_ENABLED within {cfg.enable_timeout_s} s: {states}")
                 return
             self.cw[:] = [NEXT_CONTROLWORD[s] for s in states]
-            self.tau = self._opspace(self.hold_ref, self.hold_ref, 6, cfg.gains, None)
+            self.tau = self._opspace(self.hold_ref, 6, cfg.gains, None)
             if all(s == "OPERATION_ENABLED" for s in states):
                 self.mode = Mode.SETTLING
                 self.settle = 0
@@ -796,7 +826,7 @@ class ServoLoop:
             e = self.hold_q - self.q
             self.tau = c.A @ (cfg.safe_hold_kp * e - cfg.safe_hold_kv * self.qd) + c.g
         elif mode == Mode.SETTLING:
-            self.tau = self._opspace(self.hold_ref, self.hold_ref, 6, cfg.gains, None)
+            self.tau = self._opspace(self.hold_ref, 6, cfg.gains, None)
             self.settle += 1
             if self.settle >= cfg.settle_cycles:
                 self.mode = Mode.RUNNING
@@ -807,7 +837,7 @@ class ServoLoop:
         elif mode == Mode.STOPPING:
             self.stop_cycles += 1
             if self.shutdown_cycles == 0:
-                self.tau = self._opspace(self.hold_ref, self.hold_ref, 6, cfg.gains, None)
+                self.tau = self._opspace(self.hold_ref, 6, cfg.gains, None)
                 still = np.abs(self.qd).max() < 0.02
                 if (still and self.stop_cycles > 5) or self.stop_cycles * self.run.period_s > cfg.stop_timeout_s:
                     self.shutdown_cycles = 1
@@ -837,14 +867,17 @@ class ServoLoop:
         while self.seg_i < len(self.segments) and self.t_task >= self.segments[self.seg_i].duration:
             seg = self.segments[self.seg_i]
             self.event("segment_end", segment=self.seg_i, name=seg.name)
-            self.final_ref = seg.reference(seg.duration)
+            nxt = self.segments[self.seg_i + 1] if self.seg_i + 1 < len(self.segments) else None
+            if seg.force is not None and (nxt is None or nxt.force is None):
+                self._leave_force(seg)
+            self.final_ref = self._shifted(seg.reference(seg.duration))
             self.seg_i += 1
             self.t_task -= seg.duration
             self._segment_started()
         if self.seg_i >= len(self.segments):
             if self.run.scenario is not None and not self.stop_requested.is_set():
                 self.stop_requested.set()  # scenario done
-            return self._opspace(self.final_ref, self.final_ref, 6, cfg.gains, None)
+            return self._opspace(self.final_ref, 6, cfg.gains, None)
         seg = self.segments[self.seg_i]
         t = self.t_task
         self.t_task += self.law_dt  # the task clock follows the states the law runs on (their SYNCs)
@@ -862,8 +895,10 @@ class ServoLoop:
             else:
                 tau = joint_computed_torque(c.A, c.Bj, c.Cj, c.g, self.q, self.qd, q_d, qd_d, qdd_d, gains)
             return tau + self._friction(qd_d)
-        ref = seg.reference(t)
-        return self._opspace(ref, ref, seg.m, gains, kick)
+        ref = self._shifted(seg.reference(t))
+        if seg.force is not None:
+            return self._force(seg, ref, gains)
+        return self._opspace(ref, seg.m, gains, kick)
 
     def _friction(self, qd_desired: np.ndarray) -> np.ndarray:
         mode = self.cfg.friction_compensation
@@ -871,11 +906,61 @@ class ServoLoop:
             return np.zeros(self.n)
         return self.friction.torque(qd_desired if mode == "desired" else self.qd)
 
-    def _opspace(self, ref: Reference, _ref_record: Reference, m: int, gains: Gains, posture_kick) -> np.ndarray:
+    def _shifted(self, ref: Reference) -> Reference:
+        if not self.p_shift.any():
+            return ref
+        return Reference(ref.p_m + self.p_shift, ref.v_m_s, ref.a_m_s2, ref.R, ref.w_rad_s, ref.dw_rad_s2)
+
+    def _force(self, seg: Segment, ref: Reference, gains: Gains) -> np.ndarray:
+        """A force segment: the force-controlled direction from the wrist sensor's last sample
+        (controller/servo/force.py), motion across it and the orientation from the reference."""
+        cfg = self.cfg
+        if self.force is None:
+            self.force = ForceControl(seg.force, self.force_gains)
+        elif self.force.spec is not seg.force:
+            self.force.retarget(seg.force)  # planning made sure it is along the same direction
+        if self.ft_silent_cycles:
+            self.counters["ft_stale_cycles"] += 1  # the last sample held (and counted)
+        self._wrench()
+        if self.ft_silent_cycles * self.run.period_s > cfg.ft_silence_fault_s or not np.isfinite(self.wrench_S).all():
+            self._fault(f"force task: no F/T sample for {self.ft_silent_cycles} cycles "
+                        f"(more than servo.ft_silence_fault_s = {cfg.ft_silence_fault_s} s)")
+            return np.zeros(self.n)
+        if self.ft_status & (codec.FT_STATUS_SATURATED | codec.FT_STATUS_FAULT):
+            self._fault(f"force task: the F/T sensor reports status 0x{self.ft_status:04X} (saturated or faulty)")
+            return np.zeros(self.n)
+        _, R = self.estimated_pose()
+        made, lost = self.force.contacts_made, self.force.contacts_lost
+        cmd = self.force.step(applied_force_W(self.wrench_S, R @ self.R_TS), self.law_dt)
+        if self.force.contacts_made != made:
+            self.counters["contacts_made"] += 1
+            self.event("contact", segment=self.seg_i, force_N=round(self.force.f_contact, 3))
+        if self.force.contacts_lost != lost:
+            self.counters["contacts_lost"] += 1
+            self.event("contact_lost", segment=self.seg_i)
+        self.force_cmd = cmd
+        return self._opspace(ref, 6, gains, None, cmd)
+
+    def _leave_force(self, seg: Segment) -> None:
+        """After the last of consecutive force segments: where the contact left the tool along the
+        force direction becomes the reference there for everything after (the plan assumed the
+        start height; a reference jump of millimetres into a stiff surface would be a force step)."""
+        p, _ = self.estimated_pose()
+        n = seg.force.n
+        self.p_shift = self.p_shift + float((p - (seg.p1 + self.p_shift)) @ n) * n
+        self.force = None
+        self.force_cmd = None
+
+    def _opspace(self, ref: Reference, m: int, gains: Gains, posture_kick, force: ForceCommand | None = None) -> np.ndarray:
+        """eq. 32 for a motion task (``force`` None: Omega = I) or a force task (Omega of its
+        force direction; ``force`` this cycle's terms)."""
         c = self.current_coeffs
         self.ref_now = ref
         p, R = self.estimated_pose()
         d = p - ref.p_m
+        if force is not None:  # the position along the force direction is the force's to decide
+            n = self.force.spec.n
+            d = d - float(d @ n) * n
         err = math.sqrt(float(d @ d))
         if self.mode == Mode.RUNNING and err > self.cfg.max_following_error_m:
             self._fault(f"following error {1e3 * err:.1f} mm beyond {1e3 * self.cfg.max_following_error_m:.1f} mm")
@@ -891,13 +976,17 @@ class ServoLoop:
             J, Lam, B, C = J6[:3], c.Lambda3, c.B3, c.C3
             xdot = v
             xd_des = ref.v_m_s
-        if posture_kick is None and not self.op.second_order:
+        if posture_kick is None and force is None and not self.op.second_order:
             tau = self.laws[m].torque(self.qd, xdot, f_m, gains.kvq, self.products)
         else:
             g = c.g + c.dg @ (self.q - c.q) if self.op.second_order and c.dg is not None else c.g
-            tau = unified_torque(J, Lam, c.A, B, C, g, self.qd, xdot, f_m, gains, self._motion[m],
-                                 posture=posture_kick, A_inv=c.A_inv, products=self.products)
+            tm = self._motion[m] if force is None else self.force.tm
+            tau = unified_torque(J, Lam, c.A, B, C, g, self.qd, xdot, f_m, gains, tm,
+                                 f_a=None if force is None else force.f_a, posture=posture_kick, A_inv=c.A_inv,
+                                 products=self.products, xdot_f=None if force is None else force.xdot_f_des)
         # friction feedforward at the joint velocity the reference asks for
+        if force is not None:  # and at the approach velocity of a guarded move
+            xd_des = xd_des + force.xdot_f_des
         qd_des = (self.ff6 if m == 6 else self.ff3) @ xd_des
         return tau + self._friction(qd_des)
 
@@ -984,6 +1073,9 @@ class ServoLoop:
         ts.cols["tau_Nm"][j] = self.tau
         self._wrench()
         ts.cols["wrench_S"][j] = self.wrench_S
+        fc = self.force_cmd if self.mode == Mode.RUNNING else None
+        ts.cols["f_des_W"][j] = fc.f_ref_W if fc is not None else 0.0
+        ts.cols["force_phase"][j] = float(fc.phase if fc is not None else ForcePhase.NONE)
         ts.i += 1
         if ts.full():
             self._flush_pending.add("tasks")

@@ -1,12 +1,15 @@
 """Tasks and trajectories of the servo level, from a scenario file or sent live over zenoh.
 
-A task is a :class:`TaskSpec` (``kind`` = hold | goto | line | circle | joint_goto); a scenario
+A task is a :class:`TaskSpec` (``kind`` = hold | goto | line | circle | joint_goto | force); a scenario
 is a sequence of them. Each spec is planned into a :class:`Segment` starting where the previous
 one ends (its *desired* end pose), and validated before anything moves:
 
 * positions inside the workspace (a ball around the shoulder, above a floor height),
 * Cartesian speed, angular speed and acceleration under the configured bounds,
 * joint targets inside the joint limits (with a margin),
+* force tasks: the force under ``max_force_N``, the approach speed under ``max_approach_speed_m_s``,
+  motion only across the force direction, and a force task that moves along the surface only
+  after one along the same direction that made the contact (a press, then a slide),
 
 A spec that fails is rejected with :class:`TaskRejected`, whose message says which field of
 which task is wrong and what is allowed.
@@ -14,7 +17,10 @@ which task is wrong and what is allowed.
 Profiles: ``goto`` and ``joint_goto`` follow a minimum-jerk (quintic) profile; ``line`` and
 ``circle`` a smooth trapezoid (C2: the speed ramps with a smoothstep, cruises, ramps down), so a
 line can cross a region (e.g. the wrist singularity) at constant speed. Orientation moves by
-constant-axis interpolation on SO(3) with the same profile.
+constant-axis interpolation on SO(3) with the same profile. A ``force`` task (active force
+control, sec. 4; controller/servo/force.py) applies ``force_N`` (world axes) along its direction
+and holds, or moves along a line across it (``offset_m``/``position_m`` as a line), with the
+orientation held.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import numpy as np
 
 from bus.errors import ConfigError, OpspaceError
 from bus.settings import from_mapping
+from controller.servo.force import ForceSpec
 from controller.servo.law import Reference, exp_so3, log_so3
 
 
@@ -47,11 +54,13 @@ class Acceptance:
     max_final_pos_err_mm: float = math.inf
     max_torque_saturated_cycles: int = 1_000_000_000
     max_nonsingular_pos_max_mm: float = math.inf
+    max_force_err_rms_N: float = math.inf  # force tasks, once the force has reached its reference
+    max_force_err_max_N: float = math.inf
 
 
 @dataclass(frozen=True)
 class TaskSpec:
-    kind: Literal["hold", "goto", "line", "circle", "joint_goto"]
+    kind: Literal["hold", "goto", "line", "circle", "joint_goto", "force"]
     name: str = ""
     duration_s: float = 0.0
     position_m: tuple[float, float, float] | None = None  # goto/line target (world)
@@ -72,6 +81,10 @@ class TaskSpec:
     kvq: float | None = None  # null-space damping for this segment (None: the servo's gains)
     settle_s: float = 0.0  # hold the final reference this long within the segment
     perturb_qd_rad_s: tuple[float, ...] | None = None  # redundancy demo: a null-space velocity kick at the start
+    force_N: tuple[float, float, float] | None = None  # force: applied by the tool, world axes
+    approach_speed_m_s: float = 0.02  # force: the guarded move's speed until contact
+    force_ramp_s: float = 0.5  # force: from the force at contact to force_N
+    contact_N: float = 2.0  # force: a normal force above this is a contact
     acceptance: Acceptance | None = None
 
     def __post_init__(self) -> None:
@@ -173,6 +186,7 @@ class Segment:
     q0: np.ndarray | None = None
     q1: np.ndarray | None = None
     joint_plan: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # t, q, qd for the baseline
+    force: ForceSpec | None = None  # force segments
     _circle: dict | None = None
     _profile: SmoothTrapezoid | None = None
 
@@ -196,12 +210,14 @@ class Segment:
             return Reference(self.p1, zero, zero, self.R1, zero, zero)
         if k == "circle":
             return self._circle_reference(t)
-        if k == "line":
+        if k == "line" or (k == "force" and self._profile is not None):
             s, ds, dds = self._profile(t)
             d = self.p1 - self.p0
             L = float(np.linalg.norm(d))
             u = d / L if L > 0 else zero
             return Reference(self.p0 + s * u, ds * u, dds * u, self.R0, zero, zero)
+        if k == "force":  # no motion: hold across the force direction
+            return Reference(self.p1, zero, zero, self.R1, zero, zero)
         # goto: min-jerk on position and orientation
         s, ds, dds = min_jerk(t / motion_T)
         ds, dds = ds / motion_T, dds / motion_T ** 2
@@ -240,11 +256,14 @@ class Limits:
     max_speed: float
     max_angular_speed: float
     max_acceleration: float
+    max_force_N: float
+    max_approach_speed_m_s: float
     workspace_radius: float
     min_z: float
     shoulder: np.ndarray
     q_min: np.ndarray
     q_max: np.ndarray
+    force_sensing: bool = False  # a wrist F/T sensor sampling at every SYNC, in the controller's model
 
 
 def rpy_matrix(rpy_deg) -> np.ndarray:
@@ -261,8 +280,9 @@ def _unit(v, what: str) -> np.ndarray:
 
 
 def plan(spec: TaskSpec, index: int, p0: np.ndarray, R0: np.ndarray, q0: np.ndarray, limits: Limits,
-         ik=None, servo_period_s: float = 0.001) -> Segment:
-    """Plan ``spec`` from the pose (p0, R0) / configuration q0; validate it; raise TaskRejected."""
+         ik=None, servo_period_s: float = 0.001, previous: Segment | None = None) -> Segment:
+    """Plan ``spec`` from the pose (p0, R0) / configuration q0 (the end of ``previous``, if any);
+    validate it; raise TaskRejected."""
     name = spec.name or f"{spec.kind}{index}"
     where = f"task {index} ({name})"
     k = spec.kind
@@ -309,6 +329,8 @@ def plan(spec: TaskSpec, index: int, p0: np.ndarray, R0: np.ndarray, q0: np.ndar
         ramp = spec.ramp_s or spec.period_s / 4
         seg._profile = SmoothTrapezoid(total, omega, ramp)
         seg.duration = seg._profile.duration + spec.settle_s
+    elif k == "force":
+        _plan_force(seg, where, limits, previous)
     elif k == "joint_goto":
         if spec.q_rad is None and spec.q_deg is None:
             raise TaskRejected(f"{where}: joint_goto needs q_rad or q_deg")
@@ -335,6 +357,55 @@ def plan(spec: TaskSpec, index: int, p0: np.ndarray, R0: np.ndarray, q0: np.ndar
             raise TaskRejected(f"{where}: the joint_pd baseline needs a kinematic model to plan joint references")
         seg.joint_plan = ik.plan(seg, q0)
     return seg
+
+
+def _plan_force(seg: Segment, where: str, limits: Limits, previous: Segment | None) -> None:
+    spec = seg.spec
+    if spec.force_N is None:
+        raise TaskRejected(f"{where}: a force task needs force_N (the force the tool applies, world axes, N)")
+    if not limits.force_sensing:
+        raise TaskRejected(f"{where}: a force task needs the wrist F/T sensor sampling at every SYNC (TPDO1 "
+                           "transmission type 1) and its frame in the controller's model; this servo has not")
+    f = np.asarray(spec.force_N, float)
+    mag = float(np.linalg.norm(f))
+    if not 0.0 < mag <= limits.max_force_N:
+        raise TaskRejected(f"{where}: force_N magnitude {mag:.1f} N; allowed above 0 and up to {limits.max_force_N} N")
+    if not 0.0 < spec.approach_speed_m_s <= limits.max_approach_speed_m_s:
+        raise TaskRejected(f"{where}: approach_speed_m_s {spec.approach_speed_m_s}; allowed above 0 and up to "
+                           f"{limits.max_approach_speed_m_s} m/s")
+    if not 0.0 < spec.contact_N < mag:
+        raise TaskRejected(f"{where}: contact_N {spec.contact_N}; allowed above 0 and below the force ({mag:.1f} N)")
+    if spec.force_ramp_s < 0:
+        raise TaskRejected(f"{where}: force_ramp_s must be >= 0")
+    if spec.space != "pose" or spec.controller != "opspace":
+        raise TaskRejected(f"{where}: a force task is a 6-D operational space task (space = 'pose', "
+                           "controller = 'opspace')")
+    if spec.rpy_deg is not None or spec.rotate_deg is not None:
+        raise TaskRejected(f"{where}: a force task keeps its orientation; use goto to rotate")
+    seg.force = ForceSpec(f, spec.approach_speed_m_s, spec.force_ramp_s, spec.contact_N)
+    n = seg.force.n
+    if spec.position_m is None and spec.offset_m is None:
+        if spec.duration_s <= 0:
+            raise TaskRejected(f"{where}: a force task without motion needs duration_s > 0")
+        seg.duration = spec.duration_s
+        return
+    if spec.position_m is not None and spec.offset_m is not None:
+        raise TaskRejected(f"{where}: give position_m or offset_m, not both")
+    d = np.asarray(spec.position_m, float) - seg.p0 if spec.position_m is not None else np.asarray(spec.offset_m, float)
+    along = float(d @ n)
+    if abs(along) > 1e-3:
+        raise TaskRejected(f"{where}: the motion has {1e3 * along:.1f} mm along the force direction; a force task "
+                           "moves only across it (the force decides where the tool is along it)")
+    d = d - along * n
+    if previous is None or previous.force is None or not np.allclose(previous.force.n, n, atol=1e-6):
+        raise TaskRejected(f"{where}: a force task that moves must follow a force task along the same direction "
+                           "(one without motion, that makes the contact first)")
+    L = float(np.linalg.norm(d))
+    if L <= 0:
+        raise TaskRejected(f"{where}: a moving force task needs a target different from its start")
+    seg.p1 = seg.p0 + d
+    seg._profile = trapezoid_for(L, spec.duration_s, spec.speed_m_s, spec.ramp_s)
+    seg.duration = seg._profile.duration + spec.settle_s
 
 
 def _validate_joint_speed(seg: Segment, where: str, limits: Limits) -> None:
@@ -375,7 +446,7 @@ def plan_all(specs: tuple[TaskSpec, ...], p0: np.ndarray, R0: np.ndarray, q0: np
     out = []
     p, R, q = p0, R0, q0
     for i, spec in enumerate(specs):
-        seg = plan(spec, i, p, R, q, limits, ik, servo_period_s)
+        seg = plan(spec, i, p, R, q, limits, ik, servo_period_s, out[-1] if out else None)
         out.append(seg)
         p, R = seg.p1, seg.R1
         if seg.q1 is not None:

@@ -1,0 +1,176 @@
+"""Active force control (sec. 4 of the seed): the force-controlled direction of a task (no I/O).
+
+A force task names ``f_d``, the force the tool applies to its environment (world axes, at the
+tool point). Its direction ``n = f_d / |f_d|`` is ``z_f`` of the paper's frame ``R_f``. The
+position stays under motion control in the plane orthogonal to ``n`` (``Sigma_f = diag(1, 1, 0)``)
+and the orientation about all three axes (``Sigma_r = I``), so (eq. 15, 18)::
+
+    Omega  = blockdiag(I - n n^T, I)        Omega~ = blockdiag(n n^T, 0)
+
+(the rotation ``S_f`` drops out: ``S_f^T Sigma_f S_f`` depends only on ``n``). Per cycle, from the
+wrist sensor's last whole sample (the applied force ``f = -R_WS F_S``, :func:`applied_force_W`),
+a :class:`ForceControl` is in one of three phases:
+
+* ``APPROACH`` - no contact yet (``f . n < contact_N``): ``F_a* = 0`` and the velocity term of
+  eq. 17 becomes a guarded move, ``F_s* = -kvf (xdot - v_a n)``: the tool moves along ``n`` at
+  ``approach_speed`` and meets the surface at that speed, whatever the distance to it;
+* ``RAMP`` - in contact: the force reference goes from the force felt at contact to ``f_d``
+  (a smoothstep over ``ramp_s``);
+* ``REGULATE`` - the reference is ``f_d``.
+
+In contact ``F_s* = -kvf xdot`` and, along ``n``,
+
+    F_a* = f_ref + kpf (f_ref - f) + kif * integral(f_ref - f) dt
+
+(the paper's force servo of Figure 1 with proportional feedback of the sensed force, and an
+integral for what the model leaves out). The integral runs only while regulating - during a
+ramp the error is the loop's lag, and integrating it overshoots the force at the ramp's end - is
+clamped to ``integral_limit_N``, kept across force segments along the same direction (what the
+model misses does not change with the force asked) and starts from zero at each contact. The contact is lost when ``f . n`` stays below half of
+``contact_N`` for ``loss_s``: back to ``APPROACH``, counted in :attr:`ForceControl.contacts_lost`.
+
+Before its first sample (a sensor that has not answered) the caller must not call :meth:`step`:
+the servo faults instead (a force computed from no measurement).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.servo.law import TaskMatrices
+
+
+class ForcePhase(enum.IntEnum):
+    NONE = 0  # a motion task: no force control
+    APPROACH = 1
+    RAMP = 2
+    REGULATE = 3
+
+
+@dataclass(frozen=True)
+class ForceSpec:
+    """What a force task asks (from :class:`controller.servo.tasks.TaskSpec`)."""
+
+    f_d_W: np.ndarray  # N, applied by the tool, world axes
+    approach_speed_m_s: float = 0.02
+    ramp_s: float = 0.5
+    contact_N: float = 2.0
+
+    @property
+    def n(self) -> np.ndarray:
+        return self.f_d_W / float(np.linalg.norm(self.f_d_W))
+
+
+@dataclass(frozen=True)
+class ForceGains:
+    """From the servo's configuration (``servo.gains.kpf``/``kif``, ``servo.force_integral_limit_N``,
+    ``servo.contact_loss_s``; :meth:`ServoLoop` builds it)."""
+
+    kpf: float  # proportional force feedback (dimensionless)
+    kif: float  # integral of the force error (1/s)
+    integral_limit_N: float  # |kif * integral| at most this
+    loss_s: float  # below contact_N / 2 this long: the contact is lost
+
+
+def force_task_matrices(n: np.ndarray) -> TaskMatrices:
+    """Omega and Omega~ (eq. 15, 18) for force control along the unit vector ``n``, motion in
+    the plane orthogonal to it, and orientation control about all axes."""
+    nn = np.outer(n, n)
+    omega = np.eye(6)
+    omega[:3, :3] -= nn
+    omega_t = np.zeros((6, 6))
+    omega_t[:3, :3] = nn
+    return TaskMatrices(omega, omega_t)
+
+
+def applied_force_W(wrench_S: np.ndarray, R_WS: np.ndarray) -> np.ndarray:
+    """The force the tool applies to its environment, world axes: the sensor measures what the
+    environment exerts on the tool (through the rigid tool), ``F_S``; the tool applies ``-F``."""
+    return -(R_WS @ wrench_S[:3])
+
+
+def smoothstep(u: float) -> float:
+    u = min(1.0, max(0.0, u))
+    return u * u * (3.0 - 2.0 * u)
+
+
+@dataclass(frozen=True)
+class ForceCommand:
+    """One cycle's force-control terms for :func:`controller.servo.law.unified_torque`."""
+
+    f_a: np.ndarray  # F_a*, 6-vector (forces only; Omega~ selects the direction)
+    xdot_f_des: np.ndarray  # the velocity F_s* damps towards, 6-vector (the approach velocity)
+    f_ref_W: np.ndarray  # the force reference of this cycle, world axes (3)
+    phase: ForcePhase
+
+
+class ForceControl:
+    """The state of the force-controlled direction across cycles (and across consecutive force
+    segments along the same direction: a press, then a slide, stay in contact)."""
+
+    def __init__(self, spec: ForceSpec, gains: ForceGains) -> None:
+        self.spec = spec
+        self.gains = gains
+        self.tm = force_task_matrices(spec.n)
+        self.phase = ForcePhase.APPROACH
+        self.t_phase = 0.0  # time in the current phase
+        self.f_contact = 0.0  # the normal force felt when the contact was made
+        self.integral = 0.0  # of the normal force error, N s
+        self.below_s = 0.0  # time the normal force has been below contact_N / 2 (in contact)
+        self.contacts_lost = 0
+        self.contacts_made = 0
+
+    def retarget(self, spec: ForceSpec) -> None:
+        """The next force segment along the same direction: keep the contact, and ramp from the
+        present reference to its force (no ramp if it asks the same force)."""
+        if self.phase != ForcePhase.APPROACH and float(np.linalg.norm(spec.f_d_W - self.spec.f_d_W)) > 1e-9:
+            self.f_contact = self.reference()
+            self.phase, self.t_phase = ForcePhase.RAMP, 0.0
+        self.spec = spec
+
+    def reference(self) -> float:
+        """The normal force reference (N) of the current phase."""
+        f_d = float(np.linalg.norm(self.spec.f_d_W))
+        if self.phase == ForcePhase.APPROACH:
+            return 0.0
+        if self.phase == ForcePhase.RAMP:
+            ramp = self.spec.ramp_s
+            s = smoothstep(self.t_phase / ramp) if ramp > 0 else 1.0
+            return self.f_contact + s * (f_d - self.f_contact)
+        return f_d
+
+    def step(self, f_applied_W: np.ndarray, dt: float) -> ForceCommand:
+        """One cycle: ``f_applied_W`` from the sensor's last sample, ``dt`` since the last step."""
+        spec, g = self.spec, self.gains
+        n = spec.n
+        f_n = float(f_applied_W @ n)
+        self.t_phase += dt
+        if self.phase == ForcePhase.APPROACH:
+            if f_n >= spec.contact_N:
+                self.phase, self.t_phase = ForcePhase.RAMP, 0.0
+                self.f_contact, self.integral, self.below_s = f_n, 0.0, 0.0
+                self.contacts_made += 1
+        else:
+            self.below_s = self.below_s + dt if f_n < 0.5 * spec.contact_N else 0.0
+            if self.below_s >= g.loss_s:
+                self.phase, self.t_phase, self.integral = ForcePhase.APPROACH, 0.0, 0.0
+                self.contacts_lost += 1
+            elif self.phase == ForcePhase.RAMP and self.t_phase >= spec.ramp_s:
+                self.phase, self.t_phase = ForcePhase.REGULATE, 0.0
+        zero6 = np.zeros(6)
+        if self.phase == ForcePhase.APPROACH:
+            v = np.zeros(6)
+            v[:3] = spec.approach_speed_m_s * n
+            return ForceCommand(zero6, v, np.zeros(3), self.phase)
+        f_ref = self.reference()
+        err = f_ref - f_n
+        if g.kif > 0.0 and self.phase == ForcePhase.REGULATE:
+            lim = g.integral_limit_N / g.kif
+            self.integral = min(lim, max(-lim, self.integral + err * dt))
+        f_star = f_ref + g.kpf * err + g.kif * self.integral
+        f_a = np.zeros(6)
+        f_a[:3] = f_star * n
+        return ForceCommand(f_a, zero6, f_ref * n, self.phase)

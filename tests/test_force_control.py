@@ -1,0 +1,174 @@
+"""Active force control (sec. 4): the selection matrices, the law against forward dynamics, the
+force direction's phases, and the validation of force tasks. Pure functions and the planner;
+the closed loop against the emulator's contact runs in tests/test_scenarios.py."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from controller.params.quantities import ModelQuantities
+from controller.servo.force import (
+    ForceControl, ForceGains, ForcePhase, ForceSpec, applied_force_W, force_task_matrices,
+)
+from controller.servo.law import Gains, exp_so3, unified_torque
+from controller.servo.tasks import Limits, TaskRejected, TaskSpec, plan, plan_all
+from robots.description import load_robot
+
+ROBOT = load_robot()
+MQ = ModelQuantities(ROBOT)
+Q_DOWN = np.array([0.0, 0.785398, -3.141593, 0.0, -0.785398, 0.0])  # examples/contact.toml: the tool points down
+GAINS = ForceGains(kpf=3.0, kif=20.0, integral_limit_N=10.0, loss_s=0.05)
+DOWN_20N = ForceSpec(np.array([0.0, 0.0, -20.0]), approach_speed_m_s=0.02, ramp_s=0.5, contact_N=2.0)
+
+
+def test_force_task_matrices_are_eq15_and_eq18():
+    n = np.array([0.3, -0.4, 0.5])
+    n /= np.linalg.norm(n)
+    tm = force_task_matrices(n)
+    np.testing.assert_allclose(tm.omega + tm.omega_tilde, np.eye(6), atol=1e-15)
+    np.testing.assert_allclose(tm.omega @ tm.omega_tilde, np.zeros((6, 6)), atol=1e-15)  # complementary
+    np.testing.assert_allclose(tm.omega_tilde[:3, :3] @ n, n)  # force along n
+    np.testing.assert_allclose(tm.omega[:3, :3] @ n, np.zeros(3), atol=1e-15)  # no motion control along n
+    np.testing.assert_allclose(tm.omega[3:, 3:], np.eye(3))  # orientation fully under motion control
+    assert not tm.motion_only
+
+
+def test_applied_force_is_the_opposite_of_what_the_sensor_feels():
+    """The sensor measures what the environment exerts on the tool, in its own axes: a table
+    pushing up (+z world) on a tool whose sensor axes are turned; the tool applies -z."""
+    R_WS = exp_so3(np.array([np.pi, 0.0, 0.0]))  # sensor z pointing down
+    F_S = np.array([0.0, 0.0, -15.0, 0.0, 0.0, 0.0])  # +15 N along world z, seen in S
+    np.testing.assert_allclose(applied_force_W(F_S, R_WS), [0.0, 0.0, -15.0], atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_unified_law_with_force_against_forward_dynamics(seed):
+    """eq. 20 with Omega != I and an environment wrench F_env on the tool: forward dynamics
+    (pinocchio ABA, no code shared with the law) gives the decoupled end effector of sec. 4,
+
+        xdd = Omega F_m* + Omega~ F_s* + Lambda^-1 (Omega~ F_a* + F_env),
+
+    so in steady state (xdd = 0, F_s* = 0) the applied force equals F_a* along n."""
+    rng = np.random.default_rng(seed)
+    q = Q_DOWN + rng.uniform(-0.1, 0.1, 6)
+    c = MQ.evaluate(q)
+    qd = rng.uniform(-0.5, 0.5, 6)
+    n = rng.normal(size=3)
+    n /= np.linalg.norm(n)
+    tm = force_task_matrices(n)
+    f_m, f_a, F_env = rng.uniform(-5, 5, 6), np.concatenate([rng.uniform(-20, 20) * n, np.zeros(3)]), rng.uniform(-10, 10, 6)
+    xdot = c.J6 @ qd
+    xdot_f = np.concatenate([0.02 * n, np.zeros(3)])
+    gains = Gains(kvq=0.0, kvf=40.0)
+    tau = unified_torque(c.J6, c.Lambda6, c.A, c.B6, c.C6, c.g, qd, xdot, f_m, gains, tm, f_a=f_a, xdot_f=xdot_f)
+    qdd = pin.aba(ROBOT.model, ROBOT.model.createData(), q, qd, tau + c.J6.T @ F_env)
+    eps = 1e-6
+    Jdot_qd = (MQ.kinematics(q + eps * qd)[2] - MQ.kinematics(q - eps * qd)[2]) / (2 * eps) @ qd
+    xdd = c.J6 @ qdd + Jdot_qd
+    f_s = -gains.kvf * (xdot - xdot_f)
+    expected = tm.omega @ f_m + tm.omega_tilde @ f_s + np.linalg.solve(c.Lambda6, tm.omega_tilde @ f_a + F_env)
+    np.testing.assert_allclose(xdd, expected, rtol=1e-5, atol=1e-5)
+
+
+def step_n(fc: ForceControl, f_n: float, cycles: int, dt: float = 0.001):
+    cmd = None
+    for _ in range(cycles):
+        cmd = fc.step(np.array([0.0, 0.0, -f_n]), dt)
+    return cmd
+
+
+def test_approach_is_a_guarded_move_until_contact():
+    fc = ForceControl(DOWN_20N, GAINS)
+    cmd = step_n(fc, 0.0, 100)
+    assert cmd.phase == ForcePhase.APPROACH
+    np.testing.assert_allclose(cmd.f_a, np.zeros(6))  # no force command in the air
+    np.testing.assert_allclose(cmd.xdot_f_des, [0, 0, -0.02, 0, 0, 0])  # towards the surface at approach speed
+    cmd = step_n(fc, 1.9, 5)
+    assert cmd.phase == ForcePhase.APPROACH  # below contact_N
+    cmd = fc.step(np.array([0.0, 0.0, -2.5]), 0.001)
+    assert cmd.phase == ForcePhase.RAMP and fc.contacts_made == 1 and fc.f_contact == pytest.approx(2.5)
+    np.testing.assert_allclose(cmd.xdot_f_des, np.zeros(6))
+
+
+def test_ramp_then_regulate_with_proportional_and_integral_feedback():
+    fc = ForceControl(DOWN_20N, GAINS)
+    fc.step(np.array([0.0, 0.0, -2.0]), 0.001)  # contact at 2 N
+    cmd = step_n(fc, 2.0, 250)  # half-way through the 0.5 s ramp, the force not following
+    assert cmd.phase == ForcePhase.RAMP
+    f_ref = 2.0 + 0.5 * 18.0  # smoothstep(0.5) = 0.5
+    assert -cmd.f_ref_W[2] == pytest.approx(f_ref, abs=0.05)
+    assert -cmd.f_a[2] == pytest.approx(f_ref + 3.0 * (f_ref - 2.0), abs=0.2)  # no integral during a ramp
+    assert fc.integral == 0.0
+    cmd = step_n(fc, 19.0, 300)
+    assert cmd.phase == ForcePhase.REGULATE and -cmd.f_ref_W[2] == pytest.approx(20.0)
+    # 1 N short: proportional 3 N plus kif times the integral of 1 N over the regulated cycles
+    # (the cycle that entered REGULATE integrates too; t_phase starts from 0 after it)
+    t_reg = fc.t_phase + 0.001
+    assert -cmd.f_a[2] == pytest.approx(20.0 + 3.0 + 20.0 * 1.0 * t_reg, rel=1e-9)
+    cmd = step_n(fc, 10.0, 2000)  # a large error for long: the integral term is clamped
+    assert -cmd.f_a[2] == pytest.approx(20.0 + 3.0 * 10.0 + GAINS.integral_limit_N)
+
+
+def test_contact_lost_returns_to_the_approach_and_is_counted():
+    fc = ForceControl(DOWN_20N, GAINS)
+    step_n(fc, 20.0, 700)
+    assert fc.phase == ForcePhase.REGULATE
+    step_n(fc, 0.5, 49)  # below half of contact_N, not yet long enough
+    assert fc.phase == ForcePhase.REGULATE
+    cmd = step_n(fc, 0.5, 2)
+    assert cmd.phase == ForcePhase.APPROACH and fc.contacts_lost == 1 and fc.integral == 0.0
+
+
+def test_retarget_keeps_the_contact_and_ramps_only_to_a_new_force():
+    fc = ForceControl(DOWN_20N, GAINS)
+    step_n(fc, 20.0, 700)
+    integral = fc.integral
+    fc.retarget(ForceSpec(np.array([0.0, 0.0, -20.0])))  # the same force: a slide after the press
+    assert fc.phase == ForcePhase.REGULATE and fc.integral == integral
+    fc.retarget(ForceSpec(np.array([0.0, 0.0, -3.0]), ramp_s=0.3))
+    assert fc.phase == ForcePhase.RAMP and fc.f_contact == pytest.approx(20.0)
+    cmd = step_n(fc, 3.0, 400)
+    assert cmd.phase == ForcePhase.REGULATE and -cmd.f_ref_W[2] == pytest.approx(3.0)
+
+
+LIMITS = Limits(1.5, 3.0, 15.0, 100.0, 0.1, 0.95, 0.15, np.array([0.0, 0.0, 0.67]), ROBOT.q_min_rad, ROBOT.q_max_rad,
+                force_sensing=True)
+P0, R0 = np.array([0.6, -0.15, 0.46]), exp_so3(np.array([np.pi, 0.0, 0.0]))
+
+
+def force(**kw) -> TaskSpec:
+    return TaskSpec(kind="force", force_N=kw.pop("force_N", (0.0, 0.0, -20.0)), **kw)
+
+
+@pytest.mark.parametrize("spec, limits, message", [
+    (force(duration_s=1.0), Limits(**{**LIMITS.__dict__, "force_sensing": False}), "needs the wrist F/T sensor"),
+    (force(force_N=(0.0, 0.0, -150.0), duration_s=1.0), LIMITS, "allowed above 0 and up to 100.0 N"),
+    (force(approach_speed_m_s=0.5, duration_s=1.0), LIMITS, "approach_speed_m_s 0.5"),
+    (force(contact_N=25.0, duration_s=1.0), LIMITS, "below the force"),
+    (force(), LIMITS, "needs duration_s > 0"),
+    (force(duration_s=1.0, space="position"), LIMITS, "6-D operational space task"),
+    (force(duration_s=1.0, rotate_deg=(0.0, 0.0, 10.0)), LIMITS, "keeps its orientation"),
+    (TaskSpec(kind="force", duration_s=1.0), LIMITS, "needs force_N"),
+])
+def test_force_tasks_are_validated(spec, limits, message):
+    with pytest.raises(TaskRejected, match=message):
+        plan(spec, 0, P0, R0, Q_DOWN, limits)
+
+
+def test_a_moving_force_task_follows_a_press_and_moves_only_across_the_force():
+    press = force(duration_s=1.0)
+    slide = force(offset_m=(0.1, 0.0, 0.0), speed_m_s=0.05)
+    with pytest.raises(TaskRejected, match="must follow a force task along the same direction"):
+        plan_all((slide,), P0, R0, Q_DOWN, LIMITS)
+    with pytest.raises(TaskRejected, match="must follow a force task along the same direction"):
+        plan_all((force(force_N=(20.0, 0.0, 0.0), duration_s=1.0), slide), P0, R0, Q_DOWN, LIMITS)
+    with pytest.raises(TaskRejected, match="mm along the force direction"):
+        plan_all((press, force(offset_m=(0.1, 0.0, -0.01), speed_m_s=0.05)), P0, R0, Q_DOWN, LIMITS)
+    segs = plan_all((press, slide), P0, R0, Q_DOWN, LIMITS)
+    assert segs[0].duration == 1.0 and segs[0].force is not None
+    np.testing.assert_allclose(segs[1].p1, P0 + [0.1, 0.0, 0.0])
+    mid = segs[1].reference(segs[1].duration / 2)
+    assert mid.p_m[2] == pytest.approx(P0[2]) and mid.v_m_s[0] == pytest.approx(0.05)
+    np.testing.assert_allclose(mid.R, R0)
