@@ -158,3 +158,12 @@ def test_bench_counts_late_and_skipped_deadlines_inside_its_window(tmp_path: Pat
     tail = _window_misses(tmp_path, {"start": 100.0 + 6.5 * T, "end": 101.0}, T)  # cycles 7, 8, 9, 12, 13
     assert (tail["cycles"], tail["deadline_misses"], tail["skipped"]) == (5, 1, 2)
     assert _window_misses(tmp_path, {}, T) == {}  # the stack never ran: no window
+
+
+def test_opspace_task_offers_every_task_kind():
+    """`opspace task KIND` lists its kinds without importing the planner; they are TaskSpec's."""
+    import typing
+
+    from controller.servo.tasks import TaskSpec
+    from tools.commands import TASK_KINDS
+    assert set(TASK_KINDS) == set(typing.get_args(typing.get_type_hints(TaskSpec)["kind"]))

@@ -211,9 +211,14 @@ def _stats(args: argparse.Namespace) -> int:
 
 # --- task ----------------------------------------------------------------------------------------
 
+# TaskSpec.kind's values (controller/servo/tasks.py; a test keeps the two equal - importing the
+# planner here would cost every command numpy's import)
+TASK_KINDS = ("hold", "goto", "line", "circle", "joint_goto", "force")
+
+
 def _task_args(p: argparse.ArgumentParser) -> None:
     add_stack_arguments(p, timing_mode=False)
-    p.add_argument("kind", choices=("hold", "goto", "line", "circle", "joint_goto"))
+    p.add_argument("kind", choices=TASK_KINDS)
     p.add_argument("--json", metavar="FIELDS", default="{}", help='task fields as JSON, e.g. \'{"offset_m": [0, 0.1, 0]}\'')
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--replace", action="store_true", help="replace the queued tasks instead of appending")
