@@ -212,7 +212,7 @@ def test_live_tasks_are_accepted_or_rejected_with_a_reason(can_config, tmp_path)
     assert "workspace" in far.stdout or "reach" in far.stdout, far.stdout
     typo = opspace("task", "goto", "--json", '{"ofset_m": [0.0, 0.03, 0.0]}', *common)
     assert typo.returncode == 2 and "ofset_m" in typo.stdout, typo.stdout
-    # a force task that slides without a press before it (the demo stack has no table either)
+    # a force task that slides without a press before it (the live stack has no surface to press on either)
     slide = opspace("task", "force", "--json", '{"force_N": [0.0, 0.0, -10.0], "offset_m": [0.05, 0.0, 0.0]}',
                     "--duration", "1.0", *common)
     assert slide.returncode == 2 and "must follow a force task" in slide.stdout, slide.stdout + slide.stderr

@@ -10,6 +10,7 @@ viewer (``--connect URL``) or a gRPC server a viewer connects to (``--serve``) -
 * ``timing/servo/*``: period, wake-up lateness, compute, SYNC -> feedback, SYNC -> command,
   coefficient age; ``timing/params/eval_us``; ``timing/bus/load``; ``timing/histogram``;
 * ``torque/joint<i>`` with ``torque/limit<i>``; ``wrench/*`` (F/T sensor, sensor frame);
+  ``force/reference_*_N`` and ``force/phase`` while force tasks run (applied by the tool, world);
 * ``events``: text log of the processes' events (faults, EMCY, segments, safe hold).
 
 Every series arrives in batches and is logged column-wise (``rr.send_columns``); batches are
@@ -72,6 +73,7 @@ def blueprint(n: int) -> rrb.Blueprint:
             rrb.Vertical(
                 rrb.TimeSeriesView(name="joint torques vs limits (N m)", origin="/torque"),
                 rrb.TimeSeriesView(name="wrench (sensor frame)", origin="/wrench"),
+                rrb.TimeSeriesView(name="force tasks: reference (N, world), phase", origin="/force"),
                 rrb.TimeSeriesView(name="position error (mm)", origin="/error"),
             ),
             column_shares=[2, 2, 2],
