@@ -72,10 +72,13 @@ def test_unified_law_with_force_against_forward_dynamics(seed):
     np.testing.assert_allclose(xdd, expected, rtol=1e-5, atol=1e-5)
 
 
-def step_n(fc: ForceControl, f_n: float, cycles: int, dt: float = 0.001):
+P_TOOL = np.array([0.6, -0.15, 0.46])
+
+
+def step_n(fc: ForceControl, f_n: float, cycles: int, dt: float = 0.001, p: np.ndarray = P_TOOL):
     cmd = None
     for _ in range(cycles):
-        cmd = fc.step(np.array([0.0, 0.0, -f_n]), dt)
+        cmd = fc.step(np.array([0.0, 0.0, -f_n]), p, dt)
     return cmd
 
 
@@ -87,14 +90,14 @@ def test_approach_is_a_guarded_move_until_contact():
     np.testing.assert_allclose(cmd.xdot_f_des, [0, 0, -0.02, 0, 0, 0])  # towards the surface at approach speed
     cmd = step_n(fc, 1.9, 5)
     assert cmd.phase == ForcePhase.APPROACH  # below contact_N
-    cmd = fc.step(np.array([0.0, 0.0, -2.5]), 0.001)
+    cmd = fc.step(np.array([0.0, 0.0, -2.5]), P_TOOL, 0.001)
     assert cmd.phase == ForcePhase.RAMP and fc.contacts_made == 1 and fc.f_contact == pytest.approx(2.5)
     np.testing.assert_allclose(cmd.xdot_f_des, np.zeros(6))
 
 
 def test_ramp_then_regulate_with_proportional_and_integral_feedback():
     fc = ForceControl(DOWN_20N, GAINS)
-    fc.step(np.array([0.0, 0.0, -2.0]), 0.001)  # contact at 2 N
+    fc.step(np.array([0.0, 0.0, -2.0]), P_TOOL, 0.001)  # contact at 2 N
     cmd = step_n(fc, 2.0, 250)  # half-way through the 0.5 s ramp, the force not following
     assert cmd.phase == ForcePhase.RAMP
     f_ref = 2.0 + 0.5 * 18.0  # smoothstep(0.5) = 0.5
@@ -109,6 +112,15 @@ def test_ramp_then_regulate_with_proportional_and_integral_feedback():
     assert -cmd.f_a[2] == pytest.approx(20.0 + 3.0 + 20.0 * 1.0 * t_reg, rel=1e-9)
     cmd = step_n(fc, 10.0, 2000)  # a large error for long: the integral term is clamped
     assert -cmd.f_a[2] == pytest.approx(20.0 + 3.0 * 10.0 + GAINS.integral_limit_N)
+
+
+def test_an_approach_that_finds_no_surface_says_so():
+    fc = ForceControl(DOWN_20N, GAINS)  # approach_limit_m 0.05
+    step_n(fc, 0.0, 10, p=P_TOOL)
+    step_n(fc, 0.0, 10, p=P_TOOL - [0.0, 0.0, 0.049])
+    assert not fc.no_contact
+    step_n(fc, 0.0, 1, p=P_TOOL - [0.0, 0.0, 0.051])
+    assert fc.no_contact and fc.phase == ForcePhase.APPROACH
 
 
 def test_contact_lost_returns_to_the_approach_and_is_counted():
@@ -151,6 +163,9 @@ def force(**kw) -> TaskSpec:
     (force(duration_s=1.0, space="position"), LIMITS, "6-D operational space task"),
     (force(duration_s=1.0, rotate_deg=(0.0, 0.0, 10.0)), LIMITS, "keeps its orientation"),
     (TaskSpec(kind="force", duration_s=1.0), LIMITS, "needs force_N"),
+    (force(duration_s=1.0, approach_limit_m=0.5), LIMITS, "approach_limit_m 0.5"),
+    (force(duration_s=1.0, approach_limit_m=0.2), Limits(**{**LIMITS.__dict__, "min_z": 0.3}),
+     "the farthest the approach may go, .* below the floor limit 0.3 m"),
 ])
 def test_force_tasks_are_validated(spec, limits, message):
     with pytest.raises(TaskRejected, match=message):

@@ -267,3 +267,32 @@ def test_a_silent_force_sensor_faults_a_force_task(run_lockstep):
     assert any(x.startswith("force task: no F/T sample for 21 cycles") for x in reasons), r["faults"]
     assert r["counters"]["servo"]["ft_stale_cycles"] == 21
     assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, r["drives_at_end"]
+
+
+def test_a_press_that_finds_no_surface_faults(run_lockstep):
+    """The table left out of the emulator: the press's guarded approach finds nothing, and the
+    servo faults when the press ends rather than slide along a surface it has not found (an
+    approach longer than approach_limit_m faults too: tests/test_force_control.py)."""
+    r = run_lockstep(CONTACT, plant={"contacts": []})
+    assert not r["ok"]
+    reasons = [f.get("reason", "") for f in r["faults"]]
+    assert any(x.startswith("force task press ended without contact") for x in reasons), r["faults"]
+    press = seg(r, "press")
+    assert press["force"]["contact_s"] is None and press["force"]["peak_normal_force_N"] == 0.0
+    assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, r["drives_at_end"]
+
+
+def test_overrides_win_over_the_scenarios_stack_table_in_every_process(session_can_config, tmp_path):
+    """defaults <- --config <- the scenario's [stack] <- overrides, in the processes too: the
+    runner hands them the resolved configuration and the servo only the scenario's tasks (it was
+    given the scenario itself, re-applied its [stack] over the overrides, and `opspace run S
+    --servo-rate 1000` ran at S's 500 Hz while the report said 1000)."""
+    scenario = tmp_path / "rate.toml"
+    scenario.write_text('name = "rate"\ninitial_q = "qn"\n[stack]\nservo_rate_hz = 500.0\n'
+                        '[[task]]\nkind = "hold"\nname = "hold"\nduration_s = 0.3\n')
+    bus = {"interface": session_can_config.interface, "channel": session_can_config.channel}
+    report, _ = run_scenario(RunRequest(scenario, None, {"mode": "lockstep", "servo_rate_hz": 1000.0, "bus": bus},
+                                        tmp_path / "out", echo=False))
+    assert report["ok"] and report["servo_rate_hz"] == 1000.0
+    assert abs(seg(report, "hold")["cycles"] - 300) <= 1  # 0.3 s at 1 kHz (150 at the scenario's 500 Hz)
+    assert "lockstep, 1000 Hz" in (tmp_path / "out" / "servo.log").read_text()

@@ -63,18 +63,24 @@ def _params(args: argparse.Namespace) -> int:
 
 def _servo_args(p: argparse.ArgumentParser) -> None:
     _process_args(p)
+    p.add_argument("--tasks", type=Path, metavar="SCENARIO.toml",
+                   help="run a scenario's tasks without applying its [stack] (for a --config that already has it)")
     p.add_argument("--duration", type=float, metavar="S", help="live mode: stop after S seconds")
 
 
 @command("servo", "the servo control level: CiA 402 master, estimator, operational space law", _servo_args)
 def _servo(args: argparse.Namespace) -> int:
+    from bus.errors import ConfigError
     from controller.config import servo_config
     from controller.servo.loop import ServoRun, run
     from controller.servo.tasks import load_scenario
     from tools import rt
     cfg = load_stack(args)
     rt.apply_from_config(cfg, "servo")
-    scenario = load_scenario(args.scenario) if args.scenario else None
+    if args.scenario and args.tasks:
+        raise ConfigError("servo: give --scenario (its tasks and its [stack]) or --tasks (its tasks only), not both")
+    tasks = args.scenario or args.tasks
+    scenario = load_scenario(tasks) if tasks else None
     every = max(1, round(cfg.servo_rate_hz / cfg.params_rate_hz))
     return run(ServoRun(cfg=servo_config(cfg.servo), bus=cfg.bus, topics=cfg.topics, zenoh=cfg.zenoh,
                         robot=cfg.load_robot(), lockstep=cfg.mode == "lockstep", period_s=cfg.servo_period_s,

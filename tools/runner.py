@@ -7,7 +7,8 @@ line. The launcher hosts the stack's zenoh router itself (``opspace run``: a fre
 ``tcp/127.0.0.1:7447``, so ``opspace task`` finds it; ``host_router = false``: it joins the network
 at ``zenoh.connect`` instead, so several arms share one router) and records what the report needs. The
 processes start in order - emulator, parameter level, recorder, servo - each ready (liveliness
-token) before the next, and every one reads the same resolved ``DIR/stack.json``.
+token) before the next, and every one reads the same resolved ``DIR/stack.json`` (nothing else
+of the scenario: the servo gets its tasks with ``--tasks``, which does not apply ``[stack]``).
 
 Supervision (``[supervisor.policy]``, per process ``stop`` | ``restart`` | ``ignore``; defaults:
 plant and servo ``stop``, params and record ``restart``): a process is *dead* when it exits before
@@ -132,8 +133,11 @@ class Launch:
         opts = from_mapping(ProcessOptions, self.sup.processes.get(name, {}), f"supervisor.processes.{name}")
         args = [name, "--config", str(self.config_path.resolve()), "--zenoh-connect",
                 *(opts.zenoh_connect[:1] or (self.router,))]
-        if self.req.scenario_path and name in ("plant", "params", "servo"):
-            args += ["--scenario", str(self.req.scenario_path.resolve())]
+        # stack.json is already resolved, the scenario's [stack] and the overrides after it merged
+        # in: the servo takes only the scenario's tasks (--scenario would apply its [stack] again,
+        # over the overrides: `opspace run S --servo-rate 1000` ran the servo at S's rate)
+        if self.req.scenario_path and name == "servo":
+            args += ["--tasks", str(self.req.scenario_path.resolve())]
         policy = self.sup.policy.get(name, DEFAULT_POLICY.get(name, "stop"))
         return ProcessSpec(name, (*args, *extra), ready_timeout_s=ready_timeout, policy=policy, wrapper=opts.wrapper)
 

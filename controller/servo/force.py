@@ -13,7 +13,9 @@ a :class:`ForceControl` is in one of three phases:
 
 * ``APPROACH`` - no contact yet (``f . n < contact_N``): ``F_a* = 0`` and the velocity term of
   eq. 17 becomes a guarded move, ``F_s* = -kvf (xdot - v_a n)``: the tool moves along ``n`` at
-  ``approach_speed`` and meets the surface at that speed, whatever the distance to it;
+  ``approach_speed`` and meets the surface at that speed, whatever the distance to it - up to
+  ``approach_limit_m``; beyond it :attr:`ForceControl.no_contact` is set (the servo faults: the
+  surface is not where the task said);
 * ``RAMP`` - in contact: the force reference goes from the force felt at contact to ``f_d``
   (a smoothstep over ``ramp_s``);
 * ``REGULATE`` - the reference is ``f_d``.
@@ -58,6 +60,7 @@ class ForceSpec:
     approach_speed_m_s: float = 0.02
     ramp_s: float = 0.5
     contact_N: float = 2.0
+    approach_limit_m: float = 0.05
 
     @property
     def n(self) -> np.ndarray:
@@ -122,6 +125,8 @@ class ForceControl:
         self.below_s = 0.0  # time the normal force has been below contact_N / 2 (in contact)
         self.contacts_lost = 0
         self.contacts_made = 0
+        self.approach_from: float | None = None  # p . n where the current approach began
+        self.no_contact = False  # an approach went beyond approach_limit_m
 
     def retarget(self, spec: ForceSpec) -> None:
         """The next force segment along the same direction: keep the contact, and ramp from the
@@ -142,17 +147,24 @@ class ForceControl:
             return self.f_contact + s * (f_d - self.f_contact)
         return f_d
 
-    def step(self, f_applied_W: np.ndarray, dt: float) -> ForceCommand:
-        """One cycle: ``f_applied_W`` from the sensor's last sample, ``dt`` since the last step."""
+    def step(self, f_applied_W: np.ndarray, p_W: np.ndarray, dt: float) -> ForceCommand:
+        """One cycle: ``f_applied_W`` from the sensor's last sample, ``p_W`` the tool's position,
+        ``dt`` since the last step."""
         spec, g = self.spec, self.gains
         n = spec.n
         f_n = float(f_applied_W @ n)
         self.t_phase += dt
         if self.phase == ForcePhase.APPROACH:
+            along = float(p_W @ n)
+            if self.approach_from is None:
+                self.approach_from = along
             if f_n >= spec.contact_N:
                 self.phase, self.t_phase = ForcePhase.RAMP, 0.0
                 self.f_contact, self.integral, self.below_s = f_n, 0.0, 0.0
                 self.contacts_made += 1
+                self.approach_from = None
+            elif along - self.approach_from > spec.approach_limit_m:
+                self.no_contact = True
         else:
             self.below_s = self.below_s + dt if f_n < 0.5 * spec.contact_N else 0.0
             if self.below_s >= g.loss_s:

@@ -868,6 +868,10 @@ class ServoLoop:
             seg = self.segments[self.seg_i]
             self.event("segment_end", segment=self.seg_i, name=seg.name)
             nxt = self.segments[self.seg_i + 1] if self.seg_i + 1 < len(self.segments) else None
+            if nxt is not None and nxt.slides and self.force is not None and self.force.phase == ForcePhase.APPROACH:
+                self._fault(f"force task {seg.name} ended without contact; {nxt.name} slides along a surface it "
+                            "has not found")
+                return np.zeros(self.n)
             if seg.force is not None and (nxt is None or nxt.force is None):
                 self._leave_force(seg)
             self.final_ref = self._shifted(seg.reference(seg.duration))
@@ -929,9 +933,12 @@ class ServoLoop:
         if self.ft_status & (codec.FT_STATUS_SATURATED | codec.FT_STATUS_FAULT):
             self._fault(f"force task: the F/T sensor reports status 0x{self.ft_status:04X} (saturated or faulty)")
             return np.zeros(self.n)
-        _, R = self.estimated_pose()
+        p, R = self.estimated_pose()
         made, lost = self.force.contacts_made, self.force.contacts_lost
-        cmd = self.force.step(applied_force_W(self.wrench_S, R @ self.R_TS), self.law_dt)
+        cmd = self.force.step(applied_force_W(self.wrench_S, R @ self.R_TS), p, self.law_dt)
+        if self.force.no_contact:
+            self._fault(f"force task {seg.name}: no contact within approach_limit_m = {seg.force.approach_limit_m} m")
+            return np.zeros(self.n)
         if self.force.contacts_made != made:
             self.counters["contacts_made"] += 1
             self.event("contact", segment=self.seg_i, force_N=round(self.force.f_contact, 3))

@@ -85,6 +85,7 @@ class TaskSpec:
     approach_speed_m_s: float = 0.02  # force: the guarded move's speed until contact
     force_ramp_s: float = 0.5  # force: from the force at contact to force_N
     contact_N: float = 2.0  # force: a normal force above this is a contact
+    approach_limit_m: float = 0.05  # force: no contact within this much approach is a fault
     acceptance: Acceptance | None = None
 
     def __post_init__(self) -> None:
@@ -197,6 +198,11 @@ class Segment:
     @property
     def m(self) -> int:
         return 3 if self.spec.space == "position" else 6
+
+    @property
+    def slides(self) -> bool:
+        """A force task that moves across its force (it needs the contact a press made)."""
+        return self.force is not None and self._profile is not None
 
     @property
     def joint_space(self) -> bool:
@@ -377,13 +383,16 @@ def _plan_force(seg: Segment, where: str, limits: Limits, previous: Segment | No
         raise TaskRejected(f"{where}: contact_N {spec.contact_N}; allowed above 0 and below the force ({mag:.1f} N)")
     if spec.force_ramp_s < 0:
         raise TaskRejected(f"{where}: force_ramp_s must be >= 0")
+    if not 0.0 < spec.approach_limit_m <= 0.2:
+        raise TaskRejected(f"{where}: approach_limit_m {spec.approach_limit_m}; allowed above 0 and up to 0.2 m")
     if spec.space != "pose" or spec.controller != "opspace":
         raise TaskRejected(f"{where}: a force task is a 6-D operational space task (space = 'pose', "
                            "controller = 'opspace')")
     if spec.rpy_deg is not None or spec.rotate_deg is not None:
         raise TaskRejected(f"{where}: a force task keeps its orientation; use goto to rotate")
-    seg.force = ForceSpec(f, spec.approach_speed_m_s, spec.force_ramp_s, spec.contact_N)
+    seg.force = ForceSpec(f, spec.approach_speed_m_s, spec.force_ramp_s, spec.contact_N, spec.approach_limit_m)
     n = seg.force.n
+    _validate_point(seg.p0 + spec.approach_limit_m * n, f"{where}: the farthest the approach may go,", limits)
     if spec.position_m is None and spec.offset_m is None:
         if spec.duration_s <= 0:
             raise TaskRejected(f"{where}: a force task without motion needs duration_s > 0")
@@ -408,6 +417,15 @@ def _plan_force(seg: Segment, where: str, limits: Limits, previous: Segment | No
     seg.duration = seg._profile.duration + spec.settle_s
 
 
+def _validate_point(p: np.ndarray, what: str, limits: Limits) -> None:
+    rel = p - limits.shoulder
+    if np.linalg.norm(rel) > limits.workspace_radius:
+        raise TaskRejected(f"{what} {np.round(p, 3).tolist()} is {np.linalg.norm(rel):.3f} m from the shoulder; "
+                           f"the workspace radius is {limits.workspace_radius} m")
+    if p[2] < limits.min_z:
+        raise TaskRejected(f"{what} z = {p[2]:.3f} m is below the floor limit {limits.min_z} m")
+
+
 def _validate_joint_speed(seg: Segment, where: str, limits: Limits) -> None:
     T = seg.duration - seg.spec.settle_s
     peak = np.abs(seg.q1 - seg.q0).max() * 1.875 / T  # min-jerk peak speed factor
@@ -421,14 +439,7 @@ def _validate_cartesian(seg: Segment, where: str, limits: Limits, dt: float) -> 
     vmax = wmax = amax = 0.0
     for t in times:
         r = seg.reference(t)
-        rel = r.p_m - limits.shoulder
-        if np.linalg.norm(rel) > limits.workspace_radius:
-            raise TaskRejected(f"{where}: point {np.round(r.p_m, 3).tolist()} at t = {t:.2f} s is "
-                               f"{np.linalg.norm(rel):.3f} m from the shoulder; the workspace radius is "
-                               f"{limits.workspace_radius} m")
-        if r.p_m[2] < limits.min_z:
-            raise TaskRejected(f"{where}: point z = {r.p_m[2]:.3f} m at t = {t:.2f} s is below the floor "
-                               f"limit {limits.min_z} m")
+        _validate_point(r.p_m, f"{where}: point at t = {t:.2f} s", limits)
         vmax = max(vmax, float(np.linalg.norm(r.v_m_s)))
         wmax = max(wmax, float(np.linalg.norm(r.w_rad_s)))
         amax = max(amax, float(np.linalg.norm(r.a_m_s2)))
