@@ -187,3 +187,20 @@ def test_a_moving_force_task_follows_a_press_and_moves_only_across_the_force():
     mid = segs[1].reference(segs[1].duration / 2)
     assert mid.p_m[2] == pytest.approx(P0[2]) and mid.v_m_s[0] == pytest.approx(0.05)
     np.testing.assert_allclose(mid.R, R0)
+
+
+def test_after_a_safe_hold_the_force_ramps_again_from_what_is_measured():
+    """The servo's safe hold (stale coefficients, real time) holds the joints and lets the force
+    drift; on resume the reference ramps from the force then measured, not a step back to f_d."""
+    fc = ForceControl(DOWN_20N, GAINS)
+    step_n(fc, 20.0, 700)
+    assert fc.phase == ForcePhase.REGULATE
+    fc.ramp_from_measured()
+    cmd = step_n(fc, 6.0, 1)
+    assert cmd.phase == ForcePhase.RAMP and fc.f_contact == pytest.approx(6.0)
+    assert -cmd.f_ref_W[2] == pytest.approx(6.0, abs=0.01)
+    cmd = step_n(fc, 20.0, 600)
+    assert cmd.phase == ForcePhase.REGULATE and -cmd.f_ref_W[2] == pytest.approx(20.0)
+    approaching = ForceControl(DOWN_20N, GAINS)
+    approaching.ramp_from_measured()  # nothing to ramp from before contact
+    assert step_n(approaching, 0.0, 1).phase == ForcePhase.APPROACH

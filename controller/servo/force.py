@@ -28,7 +28,9 @@ In contact ``F_s* = -kvf xdot`` and, along ``n``,
 integral for what the model leaves out). The integral runs only while regulating - during a
 ramp the error is the loop's lag, and integrating it overshoots the force at the ramp's end - is
 clamped to ``integral_limit_N``, kept across force segments along the same direction (what the
-model misses does not change with the force asked) and starts from zero at each contact. The contact is lost when ``f . n`` stays below half of
+model misses does not change with the force asked) and starts from zero at each contact. After
+the servo's safe hold (a joint-space hold that lets the force drift) the reference ramps again
+from the force measured then. The contact is lost when ``f . n`` stays below half of
 ``contact_N`` for ``loss_s``: back to ``APPROACH``, counted in :attr:`ForceControl.contacts_lost`.
 
 Before its first sample (a sensor that has not answered) the caller must not call :meth:`step`:
@@ -127,6 +129,7 @@ class ForceControl:
         self.contacts_made = 0
         self.approach_from: float | None = None  # p . n where the current approach began
         self.no_contact = False  # an approach went beyond approach_limit_m
+        self._ramp_from_next = False  # ramp_from_measured: take f_contact from the next sample
 
     def retarget(self, spec: ForceSpec) -> None:
         """The next force segment along the same direction: keep the contact, and ramp from the
@@ -135,6 +138,12 @@ class ForceControl:
             self.f_contact = self.reference()
             self.phase, self.t_phase = ForcePhase.RAMP, 0.0
         self.spec = spec
+
+    def ramp_from_measured(self) -> None:
+        """After the servo's safe hold (a joint-space hold, no force control): in contact, ramp
+        again from the force the next sample shows, not from where the reference was."""
+        if self.phase != ForcePhase.APPROACH:
+            self.phase, self.t_phase, self._ramp_from_next = ForcePhase.RAMP, 0.0, True
 
     def reference(self) -> float:
         """The normal force reference (N) of the current phase."""
@@ -166,6 +175,8 @@ class ForceControl:
             elif along - self.approach_from > spec.approach_limit_m:
                 self.no_contact = True
         else:
+            if self._ramp_from_next:
+                self.f_contact, self._ramp_from_next = f_n, False
             self.below_s = self.below_s + dt if f_n < 0.5 * spec.contact_N else 0.0
             if self.below_s >= g.loss_s:
                 self.phase, self.t_phase, self.integral = ForcePhase.APPROACH, 0.0, 0.0

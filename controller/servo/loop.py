@@ -801,6 +801,8 @@ class ServoLoop:
         elif mode == Mode.SAFE_HOLD:
             self.mode = mode = self.safe_from
             self.event("resume", coefficient_age_s=self.coefficient_age_s())
+            if self.force is not None:  # the joint hold let the force drift: ramp back from it
+                self.force.ramp_from_measured()
         if mode == Mode.ENABLING:
             self.enable_cycles += 1
             for j, s in enumerate(states):
