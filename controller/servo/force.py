@@ -72,7 +72,7 @@ class ForceSpec:
 @dataclass(frozen=True)
 class ForceGains:
     """From the servo's configuration (``servo.gains.kpf``/``kif``, ``servo.force_integral_limit_N``,
-    ``servo.contact_loss_s``; :meth:`ServoLoop` builds it)."""
+    ``servo.contact_loss_s``; the servo loop builds it)."""
 
     kpf: float  # proportional force feedback (dimensionless)
     kif: float  # integral of the force error (1/s)
