@@ -76,6 +76,17 @@ def test_goto_final_error(run_lockstep):
     assert g["final_pos_err_mm"] < 0.5
 
 
+def test_joint_goto_after_a_cartesian_goto_starts_where_the_arm_is(run_lockstep):
+    """The joint reference of a joint_goto starts from the arm's configuration (the plan followed
+    the Cartesian segments before it; the servo rebases on the measured q when it starts). It
+    used to start from the scenario's initial q: a step in q after any Cartesian motion (hold,
+    goto 0.11 m, joint_goto home: 104 saturated cycles, 92 mm error). Its recorded pose is the
+    pose of the joint reference."""
+    home = seg(run_lockstep(EXAMPLES / "goto.toml"), "home")
+    assert home["kind"] == "joint_goto" and home["torque_saturated_cycles"] == 0
+    assert home["pos_err_mm"]["max"] < 0.5 and home["final_pos_err_mm"] < 0.5
+
+
 LATEST_Q = {"params": {"lookahead_s": 0.0}}  # the paper's parameter level: evaluated at the latest q
 EVERY_CYCLE_RATE = {"params_rate_hz": 1000.0, "coefficient_delay_cycles": 1}  # a separate processor, every cycle
 EVERY_CYCLE = {**EVERY_CYCLE_RATE, **LATEST_Q}

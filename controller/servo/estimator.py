@@ -114,16 +114,26 @@ class OperationalEstimator:
         self.J = c.J6
 
     def pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pose at the arm's q; :attr:`J` becomes the Jacobian there."""
+        p, R, self.J = self._expand(q)
+        return p, R
+
+    def pose_of(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pose at another configuration (a joint reference), :attr:`J` left as it is."""
+        p, R, _ = self._expand(q)
+        return p, R
+
+    def _expand(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         c = self.c
         dq = q - c.q
         if self.second_order and c.dJ is not None:
             dJ = np.tensordot(dq, c.dJ, axes=(0, 0))  # sum_i dJ_i dq_i
-            self.J = c.J6 + dJ
+            J = c.J6 + dJ
             dx = c.J6 @ dq + 0.5 * dJ @ dq
         else:
-            self.J = c.J6
+            J = c.J6
             dx = c.J6 @ dq
-        return c.p_WE + dx[:3], exp_so3(dx[3:]) @ c.R_WE
+        return c.p_WE + dx[:3], exp_so3(dx[3:]) @ c.R_WE, J
 
     def twist(self, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """End-effector velocity with the Jacobian of the last :meth:`pose` call."""

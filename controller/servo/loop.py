@@ -68,7 +68,9 @@ from controller.servo.law import (
 )
 from controller.servo.master import NEXT_CONTROLWORD, Cia402Master, Feedback, drive_state
 from controller.servo.planning import Planner
-from controller.servo.tasks import Limits, Scenario, Segment, TaskRejected, parse_task, plan, plan_all
+from controller.servo.tasks import (
+    Limits, Scenario, Segment, TaskRejected, parse_task, plan, plan_all, rebase_joint_goto,
+)
 from robots.description import FT_SENSOR_FRAME, TOOL_FRAME, RobotDescription
 
 # A fault reset (controlword 0x80) takes effect at the drive's next SYNC and shows in the feedback
@@ -863,6 +865,14 @@ class ServoLoop:
         if self.seg_i < len(self.segments):
             seg = self.segments[self.seg_i]
             self.event("segment_start", segment=self.seg_i, name=seg.name, kind=seg.spec.kind, duration_s=seg.duration)
+            if seg.joint_space or seg.spec.controller == "joint_pd":
+                self.p_shift = np.zeros(3)  # joint references are absolute: no shift after them
+            if seg.spec.kind == "joint_goto":
+                # from where the arm is (the plan's q0 is its estimate of that): never a step in q
+                try:
+                    rebase_joint_goto(seg, self.q, self.limits)
+                except TaskRejected as exc:
+                    self._fault(str(exc))
 
     def _running(self) -> np.ndarray:
         cfg = self.cfg
@@ -893,7 +903,11 @@ class ServoLoop:
             kick = np.asarray(seg.spec.perturb_qd_rad_s, float) / 0.1  # joint acceleration for 0.1 s
         if seg.joint_space or seg.spec.controller == "joint_pd":
             q_d, qd_d, qdd_d = seg.joint_reference(t)
-            self.ref_now = seg.reference(t)
+            if seg.joint_space:  # the pose of the joint reference (the estimator's, at q_d)
+                p_d, R_d = self.op.pose_of(q_d)
+                self.ref_now = Reference(p_d, np.zeros(3), np.zeros(3), R_d, np.zeros(3), np.zeros(3))
+            else:  # the baseline tracks the Cartesian task's reference
+                self.ref_now = seg.reference(t)
             c = self.current_coeffs
             if seg.spec.controller == "joint_pd":
                 tau = joint_pd_gravity(c.g, self.q, self.qd, q_d, qd_d, np.array(cfg.joint_pd_kp_Nm_rad),

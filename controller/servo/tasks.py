@@ -426,6 +426,13 @@ def _validate_point(p: np.ndarray, what: str, limits: Limits) -> None:
         raise TaskRejected(f"{what} z = {p[2]:.3f} m is below the floor limit {limits.min_z} m")
 
 
+def rebase_joint_goto(seg: Segment, q_now: np.ndarray, limits: Limits) -> None:
+    """A joint_goto about to start: from the arm's configuration, not the plan's estimate of it
+    (re-validated; TaskRejected if the motion from there is too fast)."""
+    seg.q0 = np.asarray(q_now, float).copy()
+    _validate_joint_speed(seg, f"task {seg.index} ({seg.name}) from the arm's configuration", limits)
+
+
 def _validate_joint_speed(seg: Segment, where: str, limits: Limits) -> None:
     T = seg.duration - seg.spec.settle_s
     peak = np.abs(seg.q1 - seg.q0).max() * 1.875 / T  # min-jerk peak speed factor
@@ -454,18 +461,22 @@ def _validate_cartesian(seg: Segment, where: str, limits: Limits, dt: float) -> 
 def plan_all(specs: tuple[TaskSpec, ...], p0: np.ndarray, R0: np.ndarray, q0: np.ndarray, limits: Limits,
              ik=None, servo_period_s: float = 0.001) -> list[Segment]:
     """Plan a whole sequence; each segment starts at the previous one's desired end."""
-    out = []
+    out: list[Segment] = []
     p, R, q = p0, R0, q0
+    since_q = 0  # out[since_q:] are Cartesian segments after the configuration q
     for i, spec in enumerate(specs):
+        if spec.kind == "joint_goto" and ik is not None:
+            for s in out[since_q:]:  # where the Cartesian segments before it leave the arm
+                q = ik.plan(s, q)[1][-1]
         seg = plan(spec, i, p, R, q, limits, ik, servo_period_s, out[-1] if out else None)
         out.append(seg)
         p, R = seg.p1, seg.R1
         if seg.q1 is not None:
-            q = seg.q1
+            q, since_q = seg.q1, i + 1
         elif seg.joint_plan is not None:
-            q = seg.joint_plan[1][-1]
+            q, since_q = seg.joint_plan[1][-1], i + 1
     return out
 
 
 __all__ = ["Acceptance", "Limits", "Scenario", "Segment", "TaskRejected", "TaskSpec", "load_scenario", "parse_task",
-           "plan", "plan_all", "replace"]
+           "plan", "plan_all", "rebase_joint_goto", "replace"]
