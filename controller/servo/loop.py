@@ -880,9 +880,12 @@ class ServoLoop:
             seg = self.segments[self.seg_i]
             self.event("segment_end", segment=self.seg_i, name=seg.name)
             nxt = self.segments[self.seg_i + 1] if self.seg_i + 1 < len(self.segments) else None
-            if nxt is not None and nxt.slides and self.force is not None and self.force.phase == ForcePhase.APPROACH:
-                self._fault(f"force task {seg.name} ended without contact; {nxt.name} slides along a surface it "
-                            "has not found")
+            if seg.force is not None and self.force is not None and self.force.phase == ForcePhase.APPROACH \
+                    and (nxt is None or nxt.force is None or nxt.slides):
+                # only another press may go on approaching: a slide needs the surface, and after
+                # the force tasks the references would follow the tool into the void
+                self._fault(f"force task {seg.name} ended without contact"
+                            + (f"; {nxt.name} slides along a surface it has not found" if nxt is not None and nxt.slides else ""))
                 return np.zeros(self.n)
             if seg.force is not None and (nxt is None or nxt.force is None):
                 self._leave_force(seg)
