@@ -328,6 +328,7 @@ class ServoLoop:
         self.force_cmd: ForceCommand | None = None  # this cycle's, for the records
         self.R_TS = sensor_rotation(run.robot)
         self.p_shift = np.zeros(3)  # added to every reference after a force task (where the contact left the tool)
+        self._shifting = False  # p_shift is not zero (a flag: the check runs every cycle)
         self.ft_status = 0
         self.ft_silent_cycles = 0  # cycles since the last whole F/T sample
 
@@ -866,7 +867,7 @@ class ServoLoop:
             seg = self.segments[self.seg_i]
             self.event("segment_start", segment=self.seg_i, name=seg.name, kind=seg.spec.kind, duration_s=seg.duration)
             if seg.joint_space or seg.spec.controller == "joint_pd":
-                self.p_shift = np.zeros(3)  # joint references are absolute: no shift after them
+                self.p_shift, self._shifting = np.zeros(3), False  # joint references are absolute: no shift after them
             if seg.spec.kind == "joint_goto":
                 # from where the arm is (the plan's q0 is its estimate of that): never a step in q
                 try:
@@ -930,7 +931,7 @@ class ServoLoop:
         return self.friction.torque(qd_desired if mode == "desired" else self.qd)
 
     def _shifted(self, ref: Reference) -> Reference:
-        if not self.p_shift.any():
+        if not self._shifting:
             return ref
         return Reference(ref.p_m + self.p_shift, ref.v_m_s, ref.a_m_s2, ref.R, ref.w_rad_s, ref.dw_rad_s2)
 
@@ -974,6 +975,7 @@ class ServoLoop:
         p, _ = self.estimated_pose()
         n = seg.force.n
         self.p_shift = self.p_shift + float((p - (seg.p1 + self.p_shift)) @ n) * n
+        self._shifting = True
         self.force = None
         self.force_cmd = None
 
