@@ -40,6 +40,7 @@ the servo faults instead (a force computed from no measurement).
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,8 +65,9 @@ class ForceSpec:
     contact_N: float = 2.0
     approach_limit_m: float = 0.05
 
-    @property
+    @functools.cached_property
     def n(self) -> np.ndarray:
+        """The force direction (unit vector, world axes); asked several times every cycle."""
         return self.f_d_W / float(np.linalg.norm(self.f_d_W))
 
 

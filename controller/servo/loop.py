@@ -318,6 +318,7 @@ class ServoLoop:
         # pipelined real time: the cycle starts this long before its SYNC deadline (the law runs then)
         self.lead_s = self.cfg.pipelined_lead_fraction * run.period_s if self.pipelined and not run.lockstep else 0.0
         self.wrench_frames: tuple | None = None  # the F/T sensor's last whole sample (its two frames)
+        self._wrench_decoded: tuple | None = None  # the frames wrench_S was decoded from
         self.products = (np.zeros(self.n * (self.n - 1) // 2), np.zeros(self.n))
         self.pose = None
         self.ori_err: np.ndarray | None = None
@@ -649,7 +650,10 @@ class ServoLoop:
         return c.A_inv @ (tau_acting - c.Bj @ qq - c.Cj @ q2 - c.g - self.friction.torque(self.qd))
 
     def _wrench(self) -> None:
-        if self.wrench_frames is not None:
+        """The sensor's last whole sample in N and N m (decoded once per sample: a force task's law
+        and the cycle's record both ask for it)."""
+        if self.wrench_frames is not None and self.wrench_frames is not self._wrench_decoded:
+            self._wrench_decoded = self.wrench_frames
             (fx, tx, fy, ty), b = self.wrench_frames
             fz, tz, self.ft_status, _ = b
             kf, kt = 1.0 / codec.FT_COUNTS_PER_N, 1.0 / codec.FT_COUNTS_PER_NM
