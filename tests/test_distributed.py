@@ -119,7 +119,15 @@ def run_across_the_link(hosts: Hosts, tmp_path: Path, scheme: str, tls: dict | N
     local = f"tcp/127.0.0.1:{free_tcp_port()}"
     conf = write_stack(tmp_path / "stack.toml", hosts, link, local, tls)
     out = tmp_path / "out"
-    cmd = [*hosts.exec_prefix(hosts.a), sys.executable, "-m", "tools.cli", "run", str(EXAMPLES / "goto.toml"),
+    # a short real-time scenario (hold, goto 0.2 m): the run is about where the coefficients come
+    # from; the longer it runs, the likelier one of this VM's 50 ms stalls trips the drives'
+    # SYNC watchdog (goto.toml grew a joint_goto home, and this test tripped on it once)
+    scenario = tmp_path / "goto.toml"
+    scenario.write_text('name = "goto"\ninitial_q = "qn"\n'
+                        '[[task]]\nkind = "hold"\nname = "start"\nduration_s = 0.3\n'
+                        '[[task]]\nkind = "goto"\nname = "goto"\noffset_m = [-0.1, 0.15, 0.0866]\n'
+                        'rotate_deg = [0.0, 0.0, 20.0]\nduration_s = 2.0\nsettle_s = 0.3\n')
+    cmd = [*hosts.exec_prefix(hosts.a), sys.executable, "-m", "tools.cli", "run", str(scenario),
            "--config", str(conf), "--out", str(out), "--quiet", "--timeout", "120"]
     r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
     report_path = out / "report.json"
