@@ -163,8 +163,10 @@ def test_plant_killed_policy_stops_the_stack(can_config, tmp_path):
 
 # Restarting params is a CPU burst (interpreter, pinocchio, zenoh) on a 2-vCPU machine that also
 # runs the plant, the servo and pytest; it can stall the servo past the drives' SYNC
-# watchdog, which then rightly faults the drives. These tests are about the supervisor, so
-# their drives allow a longer SYNC gap; the watchdog itself is tested in the plant's tests.
+# watchdog, which then rightly faults the drives (and so can one of the VM's own 50 ms stalls:
+# the live-task test faulted so 0.5 s after enabling on a fresh clone). These tests are about the
+# supervisor and the stack's inputs, so their drives allow a longer SYNC gap; the watchdog itself
+# is tested in the plant's tests and by the servo-killed test above.
 PATIENT_DRIVES = {"drive": {"sync_timeout_s": 0.25}}
 
 
@@ -202,7 +204,7 @@ def zenoh_endpoint(stack: LiveStack) -> str:
 
 
 def test_live_tasks_are_accepted_or_rejected_with_a_reason(can_config, tmp_path):
-    stack = LiveStack(can_config, tmp_path, duration_s=20)
+    stack = LiveStack(can_config, tmp_path, duration_s=20, plant=PATIENT_DRIVES)
     stack.wait_for("servo", "servo: enabled")
     common = ["--zenoh-connect", zenoh_endpoint(stack), "--timeout", "10"]
     ok = opspace("task", "goto", "--json", '{"offset_m": [0.0, 0.03, 0.0]}', "--duration", "1.0", *common)
@@ -232,7 +234,7 @@ def test_malformed_coefficients_are_rejected_counted_and_never_used(can_config, 
     from controller.params.quantities import ModelQuantities, to_message
     from robots.description import load_robot
 
-    stack = LiveStack(can_config, tmp_path, duration_s=6)
+    stack = LiveStack(can_config, tmp_path, duration_s=6, plant=PATIENT_DRIVES)
     stack.wait_for("servo", "servo: enabled")
     mq = ModelQuantities(load_robot())
     c = mq.evaluate(np.zeros(6))
