@@ -134,8 +134,13 @@ class PlantConfig:
     hard_stops: HardStopConfig = field(default_factory=HardStopConfig)
     ft_sensor: FtSensorConfig = field(default_factory=FtSensorConfig)
     contacts: tuple[PlaneContact, ...] = ()
+    # the tool touches the planes with its point (0) or a flat round face of this radius in its
+    # x-y plane (four contact points; plant_emulator/environment.py)
+    tool_face_radius_m: float = 0.0
     faults: tuple[FaultSpec, ...] = ()
 
     def __post_init__(self) -> None:
         if not 1e-5 <= self.physics_dt_s <= 0.002:
             raise ConfigError(f"plant.physics_dt_s: {self.physics_dt_s}; allowed 1e-5 to 0.002 s")
+        if not 0.0 <= self.tool_face_radius_m <= 0.2:
+            raise ConfigError(f"plant.tool_face_radius_m: {self.tool_face_radius_m}; allowed 0 (the tool point) to 0.2 m")

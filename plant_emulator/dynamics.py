@@ -163,10 +163,10 @@ class ArmDynamics:
         springs = 0.5 * self.k_stop * float(pen @ pen)
         return 0.5 * float(qd @ M @ qd) + float(pin.computePotentialEnergy(self.model, self.data, q)) + springs
 
-    def tool_pose_and_velocity(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(p_W tool, R_WT, v_W tool linear velocity)."""
+    def tool_pose_and_velocity(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(p_W tool, R_WT, v_W tool linear velocity, w_W angular velocity)."""
         pin.forwardKinematics(self.model, self.data, q, qd)
         pin.updateFramePlacement(self.model, self.data, self.tool_frame)
         v = pin.getFrameVelocity(self.model, self.data, self.tool_frame, pin.LOCAL_WORLD_ALIGNED)
         X = self.data.oMf[self.tool_frame]
-        return X.translation.copy(), X.rotation.copy(), v.linear.copy()
+        return X.translation.copy(), X.rotation.copy(), v.linear.copy(), v.angular.copy()

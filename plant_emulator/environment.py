@@ -1,18 +1,27 @@
-"""The contact environment: compliant planes the tool point touches (pure functions).
+"""The contact environment: compliant planes the tool touches (pure functions).
 
-Input: the tool point's position and linear velocity in the world frame. Output: the wrench the
-environment exerts on the tool, at the tool point, in world axes ``(f [N], tau [N m])``.
+Input: the tool's pose and twist in the world frame. Output: the wrench the environment exerts
+on the tool, about the tool point, in world axes ``(f [N], tau [N m])``.
 
-A plane with point ``p0`` and unit normal ``n`` (pointing into free space) pushes back when the
-tool penetrates by ``d = (p0 - p) . n > 0``:
+A plane with point ``p0`` and unit normal ``n`` (pointing into free space) pushes back on a
+contact point ``p`` (velocity ``v``) that penetrates it by ``d = (p0 - p) . n > 0``:
 
     f_n = max(0, k d - c v.n) n                          (Hunt-Crossley style: it never pulls)
     f_t = -mu |f_n| v_t / max(|v_t|, 1 mm/s)              (regularised Coulomb friction)
+
+The tool touches with its point alone (``face_radius_m = 0``: no moment about the tool point),
+or with a flat round face in its x-y plane (``face_radius_m = r > 0``), modelled by four contact
+points at ``r`` on the tool's +-x and +-y axes, each with a quarter of the plane's stiffness and
+damping: pressed flush, the face is as stiff as the point; tilted by a small angle ``theta``
+about a face axis with all four points in contact, it turns back with ``k r^2 theta / 2`` N m
+(the moment a torque-controlled task aligns by, sec. 4 of the paper).
 
 With no planes configured the arm moves in free space.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -21,21 +30,64 @@ from plant_emulator.config import PlaneContact
 _V_EPS = 1e-3
 
 
-def contact_wrench_W(planes: tuple[PlaneContact, ...], p_W: np.ndarray, v_W: np.ndarray) -> np.ndarray:
-    wrench = np.zeros(6)
-    for plane in planes:
-        n = np.asarray(plane.normal, dtype=float)
-        n = n / np.linalg.norm(n)
-        depth = float((np.asarray(plane.point_m) - p_W) @ n)
-        if depth <= 0.0:
-            continue
-        vn = float(v_W @ n)
-        fn = max(0.0, plane.stiffness_N_m * depth - plane.damping_Ns_m * vn)
-        vt = v_W - vn * n
-        speed = float(np.linalg.norm(vt))
-        ft = -plane.friction * fn * vt / max(speed, _V_EPS)
-        wrench[:3] += fn * n + ft
-    return wrench
+class ContactModel:
+    """The planes and the tool's contact points, prepared once; :meth:`wrench_W` runs at every
+    physics step (4 kHz), so it is plain float arithmetic: numpy's per-call overhead on 3-vectors
+    made the face's four points cost 58 us a step (a quarter of a core in real time); this is ~4x
+    less."""
+
+    def __init__(self, planes: tuple[PlaneContact, ...], face_radius_m: float = 0.0) -> None:
+        self.planes = []
+        for plane in planes:
+            n = np.asarray(plane.normal, dtype=float)
+            n = n / np.linalg.norm(n)
+            p0 = np.asarray(plane.point_m, dtype=float)
+            self.planes.append((float(p0 @ n), tuple(n.tolist()), plane.stiffness_N_m, plane.damping_Ns_m, plane.friction))
+        r = face_radius_m
+        # the face's points in the tool frame (+x, -x, +y, -y), or the tool point alone
+        self.points_T = ((r, 0.0, 0.0), (-r, 0.0, 0.0), (0.0, r, 0.0), (0.0, -r, 0.0)) if r > 0.0 else ()
+        self.share = 0.25 if r > 0.0 else 1.0
+
+    def wrench_W(self, p_W: np.ndarray, v_W: np.ndarray, R_WT: np.ndarray | None = None,
+                 w_W: np.ndarray | None = None) -> np.ndarray:
+        """The environment's wrench on the tool about the tool point ``p_W`` (velocity ``v_W``),
+        world axes; a face needs the tool's orientation ``R_WT`` and angular velocity ``w_W``."""
+        px, py, pz = p_W.tolist()
+        vx, vy, vz = v_W.tolist()
+        if self.points_T:
+            R = R_WT.tolist()
+            wx, wy, wz = w_W.tolist()
+            arms = [(R[0][0] * a + R[0][1] * b, R[1][0] * a + R[1][1] * b, R[2][0] * a + R[2][1] * b)
+                    for a, b, _ in self.points_T]  # tool point -> contact point, world axes (z_T = 0)
+        else:
+            wx = wy = wz = 0.0
+            arms = [(0.0, 0.0, 0.0)]
+        fx = fy = fz = mx = my = mz = 0.0
+        share = self.share
+        for offset, (nx, ny, nz), k, c, mu in self.planes:
+            for ax, ay, az in arms:
+                depth = offset - ((px + ax) * nx + (py + ay) * ny + (pz + az) * nz)
+                if depth <= 0.0:
+                    continue
+                # the point's velocity: v + w x arm
+                ux, uy, uz = vx + wy * az - wz * ay, vy + wz * ax - wx * az, vz + wx * ay - wy * ax
+                vn = ux * nx + uy * ny + uz * nz
+                fn = share * (k * depth - c * vn)
+                if fn <= 0.0:  # it never pulls
+                    continue
+                tx, ty, tz = ux - vn * nx, uy - vn * ny, uz - vn * nz
+                scale = mu * fn / max(math.sqrt(tx * tx + ty * ty + tz * tz), _V_EPS)
+                gx, gy, gz = fn * nx - scale * tx, fn * ny - scale * ty, fn * nz - scale * tz
+                fx, fy, fz = fx + gx, fy + gy, fz + gz
+                mx, my, mz = mx + ay * gz - az * gy, my + az * gx - ax * gz, mz + ax * gy - ay * gx
+        return np.array([fx, fy, fz, mx, my, mz])
+
+
+def contact_wrench_W(planes: tuple[PlaneContact, ...], p_W: np.ndarray, v_W: np.ndarray,
+                     R_WT: np.ndarray | None = None, w_W: np.ndarray | None = None,
+                     face_radius_m: float = 0.0) -> np.ndarray:
+    """:meth:`ContactModel.wrench_W` of these planes and this face, at once."""
+    return ContactModel(planes, face_radius_m).wrench_W(p_W, v_W, R_WT, w_W)
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -42,7 +42,7 @@ from plant_emulator.drive import (
     FAULT_SOURCE, Drive, DriveParams, EmcyRecord, State,
 )
 from plant_emulator.dynamics import ArmDynamics, ArmState
-from plant_emulator.environment import contact_wrench_W, sensor_wrench_S
+from plant_emulator.environment import ContactModel, sensor_wrench_S
 from plant_emulator.faults import FaultEvent, FaultInjector
 from plant_emulator.ft_sensor import FtSensor
 from plant_emulator.wire import PeriodLoad, Wire
@@ -125,6 +125,7 @@ class PlantNode:
         self.last_sync_s: float | None = None
         self.next_heartbeat_s: dict[int, float] = {}
         self.f_ext_W = np.zeros(6)
+        self.contact = ContactModel(cfg.contacts, cfg.tool_face_radius_m)
         self.wrench_S = np.zeros(6)
         self.tau_motor = np.zeros(n)
         self.ft_payload = cfg.payload_kg
@@ -184,8 +185,8 @@ class PlantNode:
                 if out.any():
                     self._watchdog(t)
             if self.cfg.contacts:
-                p, _, v = self.arm.tool_pose_and_velocity(st.q_rad, st.qd_rad_s)
-                self.f_ext_W = contact_wrench_W(self.cfg.contacts, p, v)
+                p, R, v, w = self.arm.tool_pose_and_velocity(st.q_rad, st.qd_rad_s)
+                self.f_ext_W = self.contact.wrench_W(p, v, R, w)
                 self.arm.set_external_wrench(st.q_rad, self.f_ext_W)
             self.arm.step(st, tau, dt)
         self._heartbeats(st.t_s)

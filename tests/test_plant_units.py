@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from bus import codec, ids
+from bus.errors import ConfigError
 from bus.timing import BusTiming
-from plant_emulator.config import BrakeConfig, FrictionConfig, FtSensorConfig, HardStopConfig, PlaneContact
+from plant_emulator.config import BrakeConfig, FrictionConfig, FtSensorConfig, HardStopConfig, PlaneContact, PlantConfig
 from plant_emulator.drive import (
     EMCY_COMMUNICATION, EMCY_RPDO_TIMEOUT, Drive, DriveParams, State, decode_command,
 )
@@ -254,6 +255,39 @@ def test_plane_contact_pushes_and_rubs():
     w = contact_wrench_W((plane,), np.array([0.1, 0, 0.499]), np.array([0.2, 0, 0]))
     assert w[2] == pytest.approx(10.0) and w[0] == pytest.approx(-5.0)
     assert not contact_wrench_W((plane,), np.array([0, 0, 0.6]), np.zeros(3)).any()
+
+
+def _rot_x(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def test_tool_face_flush_is_the_point_and_tilted_turns_back_by_k_r2_theta_over_2():
+    plane = PlaneContact(point_m=(0, 0, 0.5), normal=(0, 0, 1), stiffness_N_m=2e4, damping_Ns_m=0.0, friction=0.0)
+    p, zero = np.array([0.1, 0.0, 0.499]), np.zeros(3)
+    flush = contact_wrench_W((plane,), p, zero, np.eye(3), zero, 0.03)
+    assert flush == pytest.approx(contact_wrench_W((plane,), p, zero))  # 20 N, no moment
+    theta = 0.01  # about the tool's x axis: the +y point goes down by r sin(theta)
+    w = contact_wrench_W((plane,), p, zero, _rot_x(theta), zero, 0.03)
+    assert w[2] == pytest.approx(20.0, rel=1e-3)
+    # the environment turns the face back (about -x), with the face's rotational stiffness
+    assert w[3] == pytest.approx(-2e4 * 0.03 ** 2 * math.sin(theta) * math.cos(theta) / 2, rel=1e-9)
+    assert w[4] == pytest.approx(0.0, abs=1e-12) and w[5] == pytest.approx(0.0, abs=1e-12)
+    # tilted past the depth, one edge carries the load: the moment is that edge's force times r
+    edge = contact_wrench_W((plane,), np.array([0.1, 0.0, 0.5]), zero, _rot_x(0.1), zero, 0.03)
+    assert edge[2] > 0 and edge[3] == pytest.approx(-edge[2] * 0.03 * math.cos(0.1), rel=1e-9)
+
+
+def test_tool_face_damping_follows_each_point_velocity():
+    plane = PlaneContact(point_m=(0, 0, 0.5), normal=(0, 0, 1), stiffness_N_m=0.0, damping_Ns_m=400.0, friction=0.0)
+    # turning about x at 1 rad/s: the +y point goes up (no pull), the -y point down (pushed, -c r w / 4)
+    w = contact_wrench_W((plane,), np.array([0, 0, 0.499]), np.zeros(3), np.eye(3), np.array([1.0, 0, 0]), 0.03)
+    assert w[2] == pytest.approx(100.0 * 0.03) and w[3] == pytest.approx(-100.0 * 0.03 * 0.03)
+
+
+def test_tool_face_radius_is_validated():
+    with pytest.raises(ConfigError, match="tool_face_radius_m"):
+        PlantConfig(tool_face_radius_m=-0.01)
 
 
 def test_wire_releases_in_arbitration_order_at_modelled_times():
