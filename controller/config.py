@@ -54,6 +54,8 @@ class ServoConfig:
     # force tasks (controller/servo/force.py): the integral term's clamp, when a contact counts as
     # lost, and how long the sensor may be silent before a force task faults
     force_integral_limit_N: float = 10.0
+    moment_integral_limit_Nm: float = 0.5  # aligning force tasks, per axis
+    max_align_speed_rad_s: float = 0.5  # aligning force tasks: the face turns at most this fast
     contact_loss_s: float = 0.05
     ft_silence_fault_s: float = 0.02
     joint_pd_kp_Nm_rad: tuple[float, ...] = (2500.0, 4000.0, 1500.0, 200.0, 150.0, 100.0)
@@ -77,9 +79,10 @@ class ServoConfig:
         for name in ("feedback_timeout_fraction", "pipelined_feedback_timeout_fraction"):
             if not 0.1 <= getattr(self, name) <= 0.95:
                 raise ConfigError(f"servo.{name}: allowed 0.1 to 0.95 of the period")
-        if not (self.force_integral_limit_N >= 0 and self.contact_loss_s > 0 and self.ft_silence_fault_s > 0):
-            raise ConfigError("servo.force_integral_limit_N must be >= 0, servo.contact_loss_s and "
-                              "servo.ft_silence_fault_s > 0")
+        if not (self.force_integral_limit_N >= 0 and self.moment_integral_limit_Nm >= 0 and self.contact_loss_s > 0
+                and self.ft_silence_fault_s > 0):
+            raise ConfigError("servo.force_integral_limit_N and servo.moment_integral_limit_Nm must be >= 0, "
+                              "servo.contact_loss_s and servo.ft_silence_fault_s > 0")
         if not 0.0 <= self.pipelined_lead_fraction <= 0.5:
             raise ConfigError("servo.pipelined_lead_fraction: allowed 0 to 0.5 of the period")
         if self.pipelined_feedback_timeout_fraction + self.pipelined_lead_fraction > 0.95:

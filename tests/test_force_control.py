@@ -10,10 +10,11 @@ import pytest
 
 from controller.params.quantities import ModelQuantities
 from controller.servo.force import (
-    ForceControl, ForceGains, ForcePhase, ForceSpec, applied_force_W, force_task_matrices,
+    ForceControl, ForceGains, ForcePhase, ForceSpec, applied_force_W, applied_moment_W, force_task_matrices,
 )
 from controller.servo.law import Gains, exp_so3, unified_torque
 from controller.servo.tasks import Limits, TaskRejected, TaskSpec, plan, plan_all
+from plant_emulator.environment import sensor_wrench_S
 from robots.description import load_robot
 
 ROBOT = load_robot()
@@ -43,8 +44,37 @@ def test_applied_force_is_the_opposite_of_what_the_sensor_feels():
     np.testing.assert_allclose(applied_force_W(F_S, R_WS), [0.0, 0.0, -15.0], atol=1e-12)
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3])
-def test_unified_law_with_force_against_forward_dynamics(seed):
+def test_aligning_task_matrices_control_the_moments_across_the_force():
+    """Sigma_r of an aligning task keeps the rotation about n under motion control; the moments
+    about the two axes across n are force-controlled (eq. 15, 18 with Sigma_r = diag(0, 0, 1) in
+    a frame whose z is n)."""
+    n = np.array([0.3, -0.4, 0.5])
+    n /= np.linalg.norm(n)
+    tm = force_task_matrices(n, align=True)
+    np.testing.assert_allclose(tm.omega + tm.omega_tilde, np.eye(6), atol=1e-15)
+    np.testing.assert_allclose(tm.omega @ tm.omega_tilde, np.zeros((6, 6)), atol=1e-15)
+    np.testing.assert_allclose(tm.omega[:3, :3], force_task_matrices(n).omega[:3, :3])  # forces as before
+    np.testing.assert_allclose(tm.omega[3:, 3:] @ n, n)  # rotation about n: motion
+    t = np.cross(n, [1.0, 0.0, 0.0])
+    np.testing.assert_allclose(tm.omega_tilde[3:, 3:] @ t, t, atol=1e-15)  # across n: moment
+
+
+def test_applied_moment_inverts_the_emulators_sensor_model():
+    """The emulator carries the environment's wrench on the tool point to the sensor
+    (plant_emulator/environment.py); the servo's applied_moment_W/applied_force_W recover the
+    wrench the tool applies (its opposite) from the sensor's reading: independent code, one
+    physics."""
+    rng = np.random.default_rng(4)
+    R_WS = exp_so3(rng.normal(size=3))
+    p_WS, p_WT = rng.normal(size=3), rng.normal(size=3)
+    w_env = rng.normal(size=6) * [10, 10, 10, 1, 1, 1]
+    F_S = sensor_wrench_S(w_env, R_WS, p_WS, p_WT)
+    np.testing.assert_allclose(applied_force_W(F_S, R_WS), -w_env[:3], atol=1e-12)
+    np.testing.assert_allclose(applied_moment_W(F_S, R_WS, p_WS - p_WT), -w_env[3:], atol=1e-12)
+
+
+@pytest.mark.parametrize("seed, align", [(1, False), (2, False), (3, False), (1, True), (5, True)])
+def test_unified_law_with_force_against_forward_dynamics(seed, align):
     """eq. 20 with Omega != I and an environment wrench F_env on the tool: forward dynamics
     (pinocchio ABA, no code shared with the law) gives the decoupled end effector of sec. 4,
 
@@ -57,10 +87,11 @@ def test_unified_law_with_force_against_forward_dynamics(seed):
     qd = rng.uniform(-0.5, 0.5, 6)
     n = rng.normal(size=3)
     n /= np.linalg.norm(n)
-    tm = force_task_matrices(n)
-    f_m, f_a, F_env = rng.uniform(-5, 5, 6), np.concatenate([rng.uniform(-20, 20) * n, np.zeros(3)]), rng.uniform(-10, 10, 6)
+    tm = force_task_matrices(n, align)
+    f_a = np.concatenate([rng.uniform(-20, 20) * n, rng.uniform(-1, 1, 3) if align else np.zeros(3)])
+    f_m, F_env = rng.uniform(-5, 5, 6), rng.uniform(-10, 10, 6)
     xdot = c.J6 @ qd
-    xdot_f = np.concatenate([0.02 * n, np.zeros(3)])
+    xdot_f = np.concatenate([0.02 * n, rng.uniform(-0.2, 0.2, 3) if align else np.zeros(3)])
     gains = Gains(kvq=0.0, kvf=40.0)
     tau = unified_torque(c.J6, c.Lambda6, c.A, c.B6, c.C6, c.g, qd, xdot, f_m, gains, tm, f_a=f_a, xdot_f=xdot_f)
     qdd = pin.aba(ROBOT.model, ROBOT.model.createData(), q, qd, tau + c.J6.T @ F_env)
@@ -80,6 +111,38 @@ def step_n(fc: ForceControl, f_n: float, cycles: int, dt: float = 0.001, p: np.n
     for _ in range(cycles):
         cmd = fc.step(np.array([0.0, 0.0, -f_n]), p, dt)
     return cmd
+
+
+ALIGN_GAINS = ForceGains(kpf=3.0, kif=20.0, integral_limit_N=10.0, loss_s=0.05, kpm=3.0, kim=20.0,
+                         integral_limit_Nm=0.5, kam=0.5, max_align_speed_rad_s=0.5)
+DOWN_ALIGNED = ForceSpec(np.array([0.0, 0.0, -20.0]), ramp_s=0.5, align=True)
+
+
+def test_an_aligning_task_turns_against_the_moment_across_the_force_once_in_contact():
+    fc = ForceControl(DOWN_ALIGNED, ALIGN_GAINS)
+    m = np.array([0.4, -0.1, 0.3])  # about x and y: across the force; about z: along it (not controlled)
+    cmd = fc.step(np.zeros(3), P_TOOL, 0.001, m)
+    assert cmd.phase == ForcePhase.APPROACH and not cmd.f_a[3:].any() and not cmd.xdot_f_des[3:].any()
+    np.testing.assert_allclose(fc.tm.omega[3:, 3:], np.eye(3))  # nothing to align with in the air
+    cmd = fc.step(np.array([0.0, 0.0, -5.0]), P_TOOL, 0.001, m)  # contact
+    assert cmd.phase == ForcePhase.RAMP
+    np.testing.assert_allclose(fc.tm.omega_tilde[3:, 3:], np.diag([1.0, 1.0, 0.0]))
+    np.testing.assert_allclose(cmd.f_a[3:], [-1.2, 0.3, 0.0])  # -kpm m_t, no integral while ramping
+    np.testing.assert_allclose(cmd.xdot_f_des[3:], [-0.2, 0.05, 0.0])  # -kam m_t
+    cmd = fc.step(np.array([0.0, 0.0, -5.0]), P_TOOL, 0.001, np.array([4.0, 0.0, 0.0]))
+    np.testing.assert_allclose(cmd.xdot_f_des[3:], [-0.5, 0.0, 0.0])  # at most max_align_speed_rad_s
+    for _ in range(600):
+        cmd = fc.step(np.array([0.0, 0.0, -20.0]), P_TOOL, 0.001, np.array([0.01, 0.0, 0.0]))
+    assert cmd.phase == ForcePhase.REGULATE and fc.integral_m[0] > 0.0
+    assert cmd.f_a[3] == pytest.approx(-3.0 * 0.01 - 20.0 * fc.integral_m[0])
+    for _ in range(5000):  # a moment that stays: the integral term is clamped
+        cmd = fc.step(np.array([0.0, 0.0, -20.0]), P_TOOL, 0.001, np.array([1.0, 0.0, 0.0]))
+    assert cmd.f_a[3] == pytest.approx(-3.0 - 0.5)
+    fc.retarget(DOWN_20N)  # the same force, no longer aligning: the orientation back under motion control
+    assert fc.phase == ForcePhase.REGULATE and not fc.integral_m.any()
+    np.testing.assert_allclose(fc.tm.omega[3:, 3:], np.eye(3))
+    with pytest.raises(ValueError, match="needs the applied moment"):
+        ForceControl(DOWN_ALIGNED, ALIGN_GAINS).step(np.zeros(3), P_TOOL, 0.001)
 
 
 def test_approach_is_a_guarded_move_until_contact():
@@ -166,6 +229,7 @@ def force(**kw) -> TaskSpec:
     (force(duration_s=1.0, approach_limit_m=0.5), LIMITS, "approach_limit_m 0.5"),
     (force(duration_s=1.0, approach_limit_m=0.2), Limits(**{**LIMITS.__dict__, "min_z": 0.3}),
      "the farthest the approach may go, .* below the floor limit 0.3 m"),
+    (TaskSpec(kind="hold", duration_s=1.0, align=True), LIMITS, "align is for force tasks"),
 ])
 def test_force_tasks_are_validated(spec, limits, message):
     with pytest.raises(TaskRejected, match=message):

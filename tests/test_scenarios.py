@@ -17,20 +17,31 @@ from tools.runner import RunRequest, run_scenario
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 CONTACT = EXAMPLES / "contact.toml"  # force tasks (active force control, sec. 4)
 _CACHE: dict[tuple, dict] = {}
+_OUT: dict[tuple, Path] = {}  # the run's directory (trace.npz), by the same key
+
+
+def _key(path: Path, stack: dict) -> tuple:
+    return str(path), json.dumps(stack, sort_keys=True)
 
 
 @pytest.fixture(scope="session")
 def run_lockstep(session_can_config, tmp_path_factory):
     def run(path: Path, **stack) -> dict:
-        key = (str(path), json.dumps(stack, sort_keys=True))
+        key = _key(path, stack)
         if key not in _CACHE:
             bus = {"interface": session_can_config.interface, "channel": session_can_config.channel}
             overrides = {"mode": "lockstep", **stack, "bus": {**bus, **stack.get("bus", {})}}
             out = tmp_path_factory.mktemp(path.stem)
             report, _ = run_scenario(RunRequest(path, None, overrides, out, echo=False))
-            _CACHE[key] = report
+            _CACHE[key], _OUT[key] = report, out
         return _CACHE[key]
     return run
+
+
+def trace_of(path: Path, **stack) -> dict[str, np.ndarray]:
+    """The trace of a run that ``run_lockstep`` made (same arguments)."""
+    with np.load(_OUT[_key(path, stack)] / "trace.npz") as t:
+        return dict(t)
 
 
 def seg(report: dict, name: str) -> dict:
@@ -265,6 +276,51 @@ def test_active_force_control_presses_slides_and_lets_go(run_lockstep):
     assert 0.7 * predicted_mm <= slide["pos_err_mm"]["max"] <= 1.1 * predicted_mm
     assert lift["final_pos_err_mm"] < 0.5
     assert r["counters"]["servo"]["contacts_made"] == 1 and r["counters"]["servo"]["ft_stale_cycles"] == 0
+
+
+def test_an_aligning_press_turns_a_tilted_face_flush(run_lockstep):
+    """examples/align.toml: a 30 mm tool face meets the table tilted by 4 deg. Held at the tilt,
+    the face stands on its edge: the moment it pushes into the table is the static one of the
+    emulator's four-point face (checked against that computation, independent of the run).
+    Aligning (moments across the force controlled to zero), the moment goes and the true tilt
+    with it; the unload and the lift keep the orientation the face found."""
+    import pinocchio as pin
+
+    from controller.servo.tasks import load_scenario
+    from robots.description import TOOL_FRAME, load_robot
+
+    path = EXAMPLES / "align.toml"
+    r = run_lockstep(path)
+    sc = load_scenario(path)
+    held, aligned, unload, lift = (seg(r, n) for n in ("press_held", "press_aligned", "unload", "lift"))
+    k, radius = sc.stack["plant"]["contacts"][0]["stiffness_N_m"], sc.stack["plant"]["tool_face_radius_m"]
+    # statics of the tilted face pressing 20 N: the high point off the table, the low one deeper
+    # by r sin(tilt) than the two on the axis; f = k/4 (3 d + r sin) = 20 N, moment r cos f_low
+    tilt = math.radians(4.0)
+    d = (4 * 20.0 / k - radius * math.sin(tilt)) / 3
+    predicted = radius * math.cos(tilt) * k / 4 * (d + radius * math.sin(tilt))
+    print(f"held moment {held['force']['final_moment_Nm']} N m, static prediction {predicted:.4f}")
+    assert held["force"]["final_moment_Nm"] == pytest.approx(predicted, rel=0.05)
+    assert aligned["force"]["final_moment_Nm"] < 0.05 * held["force"]["final_moment_Nm"]
+    assert unload["force"]["moment_Nm"]["max"] < 0.05
+    for s in (held, aligned, unload):
+        assert s["force"]["contacts_lost"] == 0 and s["force"]["force_err_N"]["rms"] < 1.0
+
+    robot = load_robot()
+    data = robot.model.createData()
+    frame = robot.frame_id(TOOL_FRAME)
+    t = trace_of(path)
+
+    def tilt_deg(segment_name: str) -> float:  # the true tool axis against the table's normal, at its end
+        index = [s["name"] for s in r["segments"]].index(segment_name)  # no live tasks: the scenario's order
+        i = int(np.flatnonzero(t["segment"] == index)[-1])
+        pin.framesForwardKinematics(robot.model, data, t["q_true_rad"][i])
+        return math.degrees(math.acos(min(1.0, -data.oMf[frame].rotation[2, 2])))
+
+    assert tilt_deg("press_held") == pytest.approx(4.0, abs=0.2)
+    assert tilt_deg("press_aligned") < 0.1
+    assert tilt_deg("lift") < 0.2  # the aligned orientation kept: no turn back to the planned tilt
+    assert lift["ori_err_deg"]["max"] < 0.5 and lift["final_pos_err_mm"] < 0.5
 
 
 def test_a_silent_force_sensor_faults_a_force_task(run_lockstep):

@@ -11,10 +11,16 @@
                     "self_motion": {"peak_rad_s", "final_rad_s"}  (position-only segments: joint
                                    speed, peak in the first 0.3 s and at the end),
                     "force": {"force_N", "contact_s", "regulated_cycles", "force_err_N": {"rms", "max"},
-                              "peak_normal_force_N", "contacts_lost"}  (force segments: pos_err_mm is then
-                              the error across the force direction only; the force error is the true
-                              applied force along it minus the reference, once the reference is
-                              force_N; contact_s from the segment's start, null if none),
+                              "peak_normal_force_N", "contacts_lost", "align",
+                              "moment_Nm": {"rms", "max"}, "peak_moment_Nm", "final_moment_Nm"}
+                             (force segments: pos_err_mm is then the error across the force direction
+                              only; the force error is the true applied force along it minus the
+                              reference, once the reference is force_N; contact_s from the segment's
+                              start, null if none; moment_Nm the true applied moment about the tool
+                              point across the force, once regulated - an aligning task's target is
+                              zero - peak_moment_Nm its largest in the segment, final_moment_Nm its
+                              mean over the segment's last 0.1 s; aligning segments' ori_err_deg is
+                              about the force direction only),
                     "acceptance": {...}, "violations": [...]}],
       "timing": {"servo_period_us": {p50, p99, p999, max}, "wakeup_lateness_us": {...},
                  "deadline_misses": int, "skipped_cycles": int, "feedback_incomplete": int,
@@ -45,6 +51,7 @@ from robots.description import TOOL_FRAME, RobotDescription
 
 SCHEMA = "opspace.report/1"
 ENABLED_STATES = ("OPERATION_ENABLED", "QUICK_STOP_ACTIVE", "SWITCHED_ON")
+FINAL_WINDOW_S = 0.1  # a force segment's final moment: its mean over this end of the segment
 
 
 def pct(values: np.ndarray, scale: float = 1.0, digits: int = 3) -> dict[str, float]:
@@ -91,10 +98,13 @@ def _violations(seg: dict, acc: Acceptance) -> list[str]:
     if math.isfinite(acc.max_final_pos_err_mm) and not (seg.get("final_pos_err_mm", math.nan) <= acc.max_final_pos_err_mm):
         out.append(f"max_final_pos_err_mm: {seg.get('final_pos_err_mm')} > {acc.max_final_pos_err_mm}")
     force = seg.get("force")
-    for stat, bound, name in (("rms", acc.max_force_err_rms_N, "max_force_err_rms_N"),
-                              ("max", acc.max_force_err_max_N, "max_force_err_max_N")):
+    for key, stat, bound, name in (("force_err_N", "rms", acc.max_force_err_rms_N, "max_force_err_rms_N"),
+                                   ("force_err_N", "max", acc.max_force_err_max_N, "max_force_err_max_N"),
+                                   ("moment_Nm", "rms", acc.max_moment_rms_Nm, "max_moment_rms_Nm"),
+                                   ("moment_Nm", "max", acc.max_moment_max_Nm, "max_moment_max_Nm"),
+                                   ("final_moment_Nm", None, acc.max_final_moment_Nm, "max_final_moment_Nm")):
         if math.isfinite(bound) and force is not None:
-            v = force["force_err_N"][stat]
+            v = force[key] if stat is None else force[key][stat]
             if not (v <= bound):  # NaN too: the force never reached its reference
                 out.append(f"{name}: {v} > {bound}" if math.isfinite(v) else f"{name}: the force never reached force_N")
     if seg["torque_saturated_cycles"] > acc.max_torque_saturated_cycles:
@@ -102,12 +112,15 @@ def _violations(seg: dict, acc: Acceptance) -> list[str]:
     return out
 
 
-def force_metrics(cols: dict, rows: list[int], f_true_applied_W: np.ndarray, spec) -> dict:
-    """A force segment's figures (see the schema above); ``f_true_applied_W`` per row of ``rows``."""
+def force_metrics(cols: dict, rows: list[int], w_true_applied_W: np.ndarray, spec) -> dict:
+    """A force segment's figures (see the schema above); ``w_true_applied_W`` (force, moment about
+    the tool point) per row of ``rows``."""
     t = cols["t_s"][rows]
     n = np.asarray(spec.force_N, float) / np.linalg.norm(spec.force_N)
     phase = cols["force_phase"][rows]
-    f_n = f_true_applied_W @ n
+    f_n = w_true_applied_W[:, :3] @ n
+    m = w_true_applied_W[:, 3:]
+    m_t = np.linalg.norm(m - np.outer(m @ n, n), axis=1)
     regulated = phase == float(ForcePhase.REGULATE)
     err = f_n[regulated] - cols["f_des_W"][rows][regulated] @ n
     contact = np.where(phase >= float(ForcePhase.RAMP))[0]
@@ -115,7 +128,10 @@ def force_metrics(cols: dict, rows: list[int], f_true_applied_W: np.ndarray, spe
             "contact_s": round(float(t[contact[0]] - t[0]), 6) if contact.size else None,
             "regulated_cycles": int(regulated.sum()), "force_err_N": rms_max(err),
             "peak_normal_force_N": round(float(f_n.max()), 4),
-            "contacts_lost": int(np.sum((phase[1:] == float(ForcePhase.APPROACH)) & (phase[:-1] >= float(ForcePhase.RAMP))))}
+            "contacts_lost": int(np.sum((phase[1:] == float(ForcePhase.APPROACH)) & (phase[:-1] >= float(ForcePhase.RAMP)))),
+            "align": bool(spec.align), "moment_Nm": rms_max(m_t[regulated]),
+            "peak_moment_Nm": round(float(m_t.max()), 4),
+            "final_moment_Nm": round(float(np.mean(m_t[t >= t[-1] - FINAL_WINDOW_S])), 4)}
 
 
 def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_qd: list, kin: TruthKinematics,
@@ -146,6 +162,7 @@ def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_
         axis_n = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-9 else None
         forced = s["kind"] == "force" and spec is not None and spec.force_N is not None
         n_f = np.asarray(spec.force_N, float) / np.linalg.norm(spec.force_N) if forced else None
+        aligning = forced and spec.align  # the rotations across the force are the moments' to decide
         for r in rows:
             q = truth_q[truth_idx[int(cycles[r])]]
             p, R, J = kin.pose_and_jacobian(q)
@@ -153,7 +170,8 @@ def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_
             if n_f is not None:  # along the force direction the force decides the position
                 e = e - (e @ n_f) * n_f
             pos_err.append(np.linalg.norm(e))
-            ori_err.append(np.linalg.norm(log_so3(R @ exp_so3(cols["r_des"][r]).T)))
+            e_rot = log_so3(R @ exp_so3(cols["r_des"][r]).T)
+            ori_err.append(abs(float(e_rot @ n_f)) if aligning else np.linalg.norm(e_rot))
             if s["kind"] == "line" and axis_n is not None:
                 d = p - p_start
                 line_dev.append(np.linalg.norm(d - (d @ axis_n) * axis_n))
@@ -181,8 +199,8 @@ def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_
             early = speed[: max(1, int(round(0.3 / period_s)))]
             entry["self_motion"] = {"peak_rad_s": round(float(early.max()), 5), "final_rad_s": round(float(speed[-1]), 5)}
         if forced and truth_f_ext:
-            f_app = -np.array([truth_f_ext[truth_idx[int(cycles[r])]][:3] for r in rows])
-            entry["force"] = force_metrics(cols, rows, f_app, spec)
+            w_app = -np.array([truth_f_ext[truth_idx[int(cycles[r])]] for r in rows])
+            entry["force"] = force_metrics(cols, rows, w_app, spec)
         acc = spec.acceptance if spec and spec.acceptance else scenario.acceptance
         entry["acceptance"] = {k: v for k, v in asdict(acc).items() if isinstance(v, (int, float)) and math.isfinite(v)
                                and v < 1e9}

@@ -7,9 +7,18 @@ and the orientation about all three axes (``Sigma_r = I``), so (eq. 15, 18)::
 
     Omega  = blockdiag(I - n n^T, I)        Omega~ = blockdiag(n n^T, 0)
 
-(the rotation ``S_f`` drops out: ``S_f^T Sigma_f S_f`` depends only on ``n``). Per cycle, from the
-wrist sensor's last whole sample (the applied force ``f = -R_WS F_S``, :func:`applied_force_W`),
-a :class:`ForceControl` is in one of three phases:
+(the rotation ``S_f`` drops out: ``S_f^T Sigma_f S_f`` depends only on ``n``). An *aligning* task
+(``align``: a flat tool face pressed on a surface) also controls the moments about the two axes
+orthogonal to ``n``, to zero - the paper's free rotations with zero controlled torque, ``Sigma_r``
+keeping only the rotation about ``n`` under motion control - once in contact::
+
+    Omega  = blockdiag(I - n n^T, n n^T)    Omega~ = blockdiag(n n^T, I - n n^T)
+
+so the face turns until it lies flush, whatever the orientation it met the surface with (before
+the contact the orientation is fully under motion control: there is nothing to align with).
+
+Per cycle, from the wrist sensor's last whole sample (the applied wrench about the tool point,
+:func:`applied_wrench_W`), a :class:`ForceControl` is in one of three phases:
 
 * ``APPROACH`` - no contact yet (``f . n < contact_N``): ``F_a* = 0`` and the velocity term of
   eq. 17 becomes a guarded move, ``F_s* = -kvf (xdot - v_a n)``: the tool moves along ``n`` at
@@ -25,13 +34,26 @@ In contact ``F_s* = -kvf xdot`` and, along ``n``,
     F_a* = f_ref + kpf (f_ref - f) + kif * integral(f_ref - f) dt
 
 (the paper's force servo of Figure 1 with proportional feedback of the sensed force, and an
-integral for what the model leaves out). The integral runs only while regulating - during a
-ramp the error is the loop's lag, and integrating it overshoots the force at the ramp's end - is
-clamped to ``integral_limit_N``, kept across force segments along the same direction (what the
-model misses does not change with the force asked) and starts from zero at each contact. After
-the servo's safe hold (a joint-space hold that lets the force drift) the reference ramps again
-from the force measured then. The contact is lost when ``f . n`` stays below half of
-``contact_N`` for ``loss_s``: back to ``APPROACH``, counted in :attr:`ForceControl.contacts_lost`.
+integral for what the model leaves out); aligning, about the axes orthogonal to ``n``, with
+``m_t = (I - n n^T) m`` the applied moment there,
+
+    M_a* = -kpm m_t - kim * integral(m_t) dt,
+
+and the velocity term damps the tangential rotation towards ``w_a = -kam m_t`` (at most
+``max_align_speed``) instead of zero - the aligning counterpart of the approach's guarded move:
+turning the tool about its tip moves the whole arm, and the joints' Coulomb friction (7-27 N m
+on the PUMA's first three) holds it against a moment of a few tenths of a N m unless the
+servo's friction feedforward knows which way the joints are meant to go (without it the face
+crept 0.4 deg/s on examples/align.toml). With the face's rotational stiffness ``K`` the tilt
+decays with the time constant ``1 / (kam K)``.
+
+The integrals run only while regulating - during a ramp the error is the loop's lag, and
+integrating it overshoots the force at the ramp's end - are clamped (``integral_limit_N``,
+``integral_limit_Nm``), kept across force segments along the same direction (what the model
+misses does not change with the force asked) and start from zero at each contact. After the
+servo's safe hold (a joint-space hold that lets the force drift) the reference ramps again from
+the force measured then. The contact is lost when ``f . n`` stays below half of ``contact_N``
+for ``loss_s``: back to ``APPROACH``, counted in :attr:`ForceControl.contacts_lost`.
 
 Before its first sample (a sensor that has not answered) the caller must not call :meth:`step`:
 the servo faults instead (a force computed from no measurement).
@@ -64,6 +86,7 @@ class ForceSpec:
     ramp_s: float = 0.5
     contact_N: float = 2.0
     approach_limit_m: float = 0.05
+    align: bool = False  # in contact, the moments about the axes orthogonal to n are controlled to zero
 
     @functools.cached_property
     def n(self) -> np.ndarray:
@@ -80,16 +103,25 @@ class ForceGains:
     kif: float  # integral of the force error (1/s)
     integral_limit_N: float  # |kif * integral| at most this
     loss_s: float  # below contact_N / 2 this long: the contact is lost
+    kpm: float = 0.0  # aligning tasks: proportional moment feedback (dimensionless)
+    kim: float = 0.0  # aligning tasks: integral of the moment (1/s)
+    integral_limit_Nm: float = 0.0  # |kim * integral| at most this, per axis
+    kam: float = 0.0  # aligning tasks: rotation velocity reference per N m of moment (rad/s / N m)
+    max_align_speed_rad_s: float = 0.0
 
 
-def force_task_matrices(n: np.ndarray) -> TaskMatrices:
+def force_task_matrices(n: np.ndarray, align: bool = False) -> TaskMatrices:
     """Omega and Omega~ (eq. 15, 18) for force control along the unit vector ``n``, motion in
-    the plane orthogonal to it, and orientation control about all axes."""
+    the plane orthogonal to it, and orientation control about all axes - or, ``align``, only
+    about ``n``, the moments about the other two being controlled."""
     nn = np.outer(n, n)
     omega = np.eye(6)
     omega[:3, :3] -= nn
     omega_t = np.zeros((6, 6))
     omega_t[:3, :3] = nn
+    if align:
+        omega[3:, 3:] = nn
+        omega_t[3:, 3:] = np.eye(3) - nn
     return TaskMatrices(omega, omega_t)
 
 
@@ -97,6 +129,16 @@ def applied_force_W(wrench_S: np.ndarray, R_WS: np.ndarray) -> np.ndarray:
     """The force the tool applies to its environment, world axes: the sensor measures what the
     environment exerts on the tool (through the rigid tool), ``F_S``; the tool applies ``-F``."""
     return -(R_WS @ wrench_S[:3])
+
+
+def applied_moment_W(wrench_S: np.ndarray, R_WS: np.ndarray, r_TS_W: np.ndarray) -> np.ndarray:
+    """The moment the tool applies to its environment about the tool point, world axes.
+    ``r_TS_W``: from the tool point to the sensor's origin. The sensor's moment about its own
+    origin is the environment's moment about the tool point plus ``(p_T - p_S) x f``."""
+    f = R_WS @ wrench_S[:3]
+    r = r_TS_W
+    r_x_f = np.array([r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2], r[0] * f[1] - r[1] * f[0]])  # np.cross: ~20 us
+    return -(R_WS @ wrench_S[3:] + r_x_f)
 
 
 def smoothstep(u: float) -> float:
@@ -108,8 +150,8 @@ def smoothstep(u: float) -> float:
 class ForceCommand:
     """One cycle's force-control terms for :func:`controller.servo.law.unified_torque`."""
 
-    f_a: np.ndarray  # F_a*, 6-vector (forces only; Omega~ selects the direction)
-    xdot_f_des: np.ndarray  # the velocity F_s* damps towards, 6-vector (the approach velocity)
+    f_a: np.ndarray  # F_a*, 6-vector (Omega~ selects the force direction, and aligning the moment axes)
+    xdot_f_des: np.ndarray  # the velocity F_s* damps towards, 6-vector (the approach's, or an alignment's)
     f_ref_W: np.ndarray  # the force reference of this cycle, world axes (3)
     phase: ForcePhase
 
@@ -121,11 +163,13 @@ class ForceControl:
     def __init__(self, spec: ForceSpec, gains: ForceGains) -> None:
         self.spec = spec
         self.gains = gains
-        self.tm = force_task_matrices(spec.n)
+        self._free = force_task_matrices(spec.n)  # the approach, and tasks that do not align
+        self._aligning = force_task_matrices(spec.n, align=True) if spec.align else self._free
         self.phase = ForcePhase.APPROACH
         self.t_phase = 0.0  # time in the current phase
         self.f_contact = 0.0  # the normal force felt when the contact was made
         self.integral = 0.0  # of the normal force error, N s
+        self.integral_m = np.zeros(3)  # aligning: of the moment about the axes orthogonal to n, N m s
         self.below_s = 0.0  # time the normal force has been below contact_N / 2 (in contact)
         self.contacts_lost = 0
         self.contacts_made = 0
@@ -133,12 +177,21 @@ class ForceControl:
         self.no_contact = False  # an approach went beyond approach_limit_m
         self._ramp_from_next = False  # ramp_from_measured: take f_contact from the next sample
 
+    @property
+    def tm(self) -> TaskMatrices:
+        """Omega and Omega~ of this cycle: an aligning task's once in contact."""
+        return self._free if self.phase == ForcePhase.APPROACH else self._aligning
+
     def retarget(self, spec: ForceSpec) -> None:
         """The next force segment along the same direction: keep the contact, and ramp from the
-        present reference to its force (no ramp if it asks the same force)."""
+        present reference to its force (no ramp if it asks the same force). A segment that stops
+        aligning forgets the moment integral."""
         if self.phase != ForcePhase.APPROACH and float(np.linalg.norm(spec.f_d_W - self.spec.f_d_W)) > 1e-9:
             self.f_contact = self.reference()
             self.phase, self.t_phase = ForcePhase.RAMP, 0.0
+        if spec.align != self.spec.align:
+            self._aligning = force_task_matrices(spec.n, align=True) if spec.align else self._free
+            self.integral_m = np.zeros(3)
         self.spec = spec
 
     def ramp_from_measured(self) -> None:
@@ -158,10 +211,13 @@ class ForceControl:
             return self.f_contact + s * (f_d - self.f_contact)
         return f_d
 
-    def step(self, f_applied_W: np.ndarray, p_W: np.ndarray, dt: float) -> ForceCommand:
-        """One cycle: ``f_applied_W`` from the sensor's last sample, ``p_W`` the tool's position,
-        ``dt`` since the last step."""
+    def step(self, f_applied_W: np.ndarray, p_W: np.ndarray, dt: float,
+             m_applied_W: np.ndarray | None = None) -> ForceCommand:
+        """One cycle: ``f_applied_W`` (and, aligning, ``m_applied_W`` about the tool point) from
+        the sensor's last sample, ``p_W`` the tool's position, ``dt`` since the last step."""
         spec, g = self.spec, self.gains
+        if spec.align and m_applied_W is None:
+            raise ValueError("an aligning force task needs the applied moment")
         n = spec.n
         f_n = float(f_applied_W @ n)
         self.t_phase += dt
@@ -172,6 +228,7 @@ class ForceControl:
             if f_n >= spec.contact_N:
                 self.phase, self.t_phase = ForcePhase.RAMP, 0.0
                 self.f_contact, self.integral, self.below_s = f_n, 0.0, 0.0
+                self.integral_m = np.zeros(3)
                 self.contacts_made += 1
                 self.approach_from = None
             elif along - self.approach_from > spec.approach_limit_m:
@@ -198,4 +255,17 @@ class ForceControl:
         f_star = f_ref + g.kpf * err + g.kif * self.integral
         f_a = np.zeros(6)
         f_a[:3] = f_star * n
+        if spec.align:
+            m_t = m_applied_W - float(m_applied_W @ n) * n
+            if g.kim > 0.0 and self.phase == ForcePhase.REGULATE:
+                lim = g.integral_limit_Nm / g.kim
+                self.integral_m = np.clip(self.integral_m + m_t * dt, -lim, lim)
+            f_a[3:] = -g.kpm * m_t - g.kim * self.integral_m
+            w_a = -g.kam * m_t
+            speed = float(np.linalg.norm(w_a))
+            if speed > g.max_align_speed_rad_s:
+                w_a *= g.max_align_speed_rad_s / speed
+            xdot_a = np.zeros(6)
+            xdot_a[3:] = w_a
+            return ForceCommand(f_a, xdot_a, f_ref * n, self.phase)
         return ForceCommand(f_a, zero6, f_ref * n, self.phase)

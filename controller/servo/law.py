@@ -50,6 +50,11 @@ class Gains:
     kvf: float = 60.0
     kpf: float = 3.0
     kif: float = 20.0  # 1/s
+    # aligning force tasks: M_a* = -kpm m_t - kim * integral(m_t) about the axes orthogonal to the
+    # force (the tangential rotations are damped by kvf, as the force direction is)
+    kpm: float = 3.0
+    kim: float = 20.0  # 1/s
+    kam: float = 0.5  # rad/s per N m: the tangential rotation's velocity reference (force.py)
     kp_posture: float = 0.0  # optional null-space posture stiffness (1/s^2)
     kp_joint: float = 400.0  # joint-space segments (1/s^2)
     kv_joint: float = 40.0

@@ -60,7 +60,9 @@ from controller.config import ServoConfig
 from controller.latency import LatencyWindow
 from controller.params.quantities import Coefficients, ModelQuantities, from_message, qd_products
 from controller.servo.estimator import JointObserver, OperationalEstimator
-from controller.servo.force import ForceCommand, ForceControl, ForceGains, ForcePhase, applied_force_W
+from controller.servo.force import (
+    ForceCommand, ForceControl, ForceGains, ForcePhase, applied_force_W, applied_moment_W,
+)
 from controller.servo.law import (
     FrictionModel, Gains, MotionLaw, Reference, TaskMatrices, joint_computed_torque, joint_pd_gravity, log_so3,
     motion_command,
@@ -125,16 +127,18 @@ def predict_across(gap_s: float, period_s: float) -> bool:
     return gap_s <= max(PIPELINE_MAX_GAP_PERIODS * period_s, PIPELINE_MAX_GAP_S)
 
 
-def sensor_rotation(robot: RobotDescription) -> np.ndarray | None:
-    """``R_TS``, the wrist F/T sensor's axes in the tool frame, from the controller's model (both
-    frames are fixed to the last link); None when the model has no such frames (no force tasks)."""
+def sensor_placement(robot: RobotDescription) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(R_TS, p_TS)``, the wrist F/T sensor's axes and origin in the tool frame, from the
+    controller's model (both frames are fixed to the last link); None when the model has no such
+    frames (no force tasks)."""
     model = robot.model
     if not (model.existFrame(FT_SENSOR_FRAME) and model.existFrame(TOOL_FRAME)):
         return None
     S, T = model.frames[model.getFrameId(FT_SENSOR_FRAME)], model.frames[model.getFrameId(TOOL_FRAME)]
     if S.parentJoint != T.parentJoint:
         return None
-    return T.placement.rotation.T @ S.placement.rotation
+    X_TS = T.placement.inverse() * S.placement
+    return X_TS.rotation.copy(), X_TS.translation.copy()
 
 
 class CoefficientInbox:
@@ -324,12 +328,17 @@ class ServoLoop:
         self.ori_err: np.ndarray | None = None
         # force tasks (controller/servo/force.py)
         self.force: ForceControl | None = None  # while force segments run
-        self.force_gains = ForceGains(self.cfg.gains.kpf, self.cfg.gains.kif, self.cfg.force_integral_limit_N,
-                                      self.cfg.contact_loss_s)
+        g = self.cfg.gains
+        self.force_gains = ForceGains(g.kpf, g.kif, self.cfg.force_integral_limit_N, self.cfg.contact_loss_s,
+                                      g.kpm, g.kim, self.cfg.moment_integral_limit_Nm, g.kam,
+                                      self.cfg.max_align_speed_rad_s)
         self.force_cmd: ForceCommand | None = None  # this cycle's, for the records
-        self.R_TS = sensor_rotation(run.robot)
-        self.p_shift = np.zeros(3)  # added to every reference after a force task (where the contact left the tool)
-        self._shifting = False  # p_shift is not zero (a flag: the check runs every cycle)
+        self.X_TS = sensor_placement(run.robot)
+        # after force tasks, every reference is shifted by where the contact left the tool: by
+        # p_shift along the force, and by R_shift (R -> R_shift R) after an aligning task
+        self.p_shift = np.zeros(3)
+        self.R_shift = np.eye(3)
+        self._shifting = False  # a shift is not the identity (a flag: the check runs every cycle)
         self.ft_status = 0
         self.ft_silent_cycles = 0  # cycles since the last whole F/T sample
 
@@ -346,7 +355,7 @@ class ServoLoop:
         self.limits = Limits(cfg.max_speed_m_s, cfg.max_angular_speed_rad_s, cfg.max_acceleration_m_s2,
                              cfg.max_force_N, cfg.max_approach_speed_m_s,
                              cfg.workspace_radius_m, cfg.workspace_min_z_m, shoulder, r.q_min_rad, r.q_max_rad,
-                             self.master.ft_every_sync and self.R_TS is not None)
+                             self.master.ft_every_sync and self.X_TS is not None)
         if self.session is not None:
             t = self.run.topics
             # lockstep: never lose a record (reports are complete and reproducible); real time:
@@ -736,8 +745,9 @@ class ServoLoop:
                     raise TaskRejected(f"the servo is {self.mode.name}, not accepting tasks")
                 spec = parse_task(msg.get("task", {}), "task")
                 start = self.segments[-1] if self.segments[self.seg_i:] else None
-                # planned in the scenario's frame: references get p_shift (after force tasks) when used
-                p0, R0 = (start.p1, start.R1) if start else (self.final_ref.p_m - self.p_shift, self.final_ref.R)
+                # planned in the scenario's frame: references get p_shift and R_shift (after force tasks) when used
+                p0, R0 = (start.p1, start.R1) if start else (self.final_ref.p_m - self.p_shift,
+                                                             self.R_shift.T @ self.final_ref.R)
                 seg = plan(spec, len(self.segments), p0, R0, self.q, self.limits, self.planner, self.run.period_s, start)
                 if msg.get("mode") == "replace":
                     del self.segments[self.seg_i + 1:]
@@ -871,7 +881,8 @@ class ServoLoop:
             seg = self.segments[self.seg_i]
             self.event("segment_start", segment=self.seg_i, name=seg.name, kind=seg.spec.kind, duration_s=seg.duration)
             if seg.joint_space or seg.spec.controller == "joint_pd":
-                self.p_shift, self._shifting = np.zeros(3), False  # joint references are absolute: no shift after them
+                # joint references are absolute: no shift after them
+                self.p_shift, self.R_shift, self._shifting = np.zeros(3), np.eye(3), False
             if seg.spec.kind == "joint_goto":
                 # from where the arm is (the plan's q0 is its estimate of that): never a step in q
                 try:
@@ -892,6 +903,8 @@ class ServoLoop:
                 self._fault(f"force task {seg.name} ended without contact"
                             + (f"; {nxt.name} slides along a surface it has not found" if nxt is not None and nxt.slides else ""))
                 return np.zeros(self.n)
+            if seg.force is not None and seg.force.align and (nxt is None or nxt.force is None or not nxt.force.align):
+                self._keep_alignment(seg)
             if seg.force is not None and (nxt is None or nxt.force is None):
                 self._leave_force(seg)
             self.final_ref = self._shifted(seg.reference(seg.duration))
@@ -937,7 +950,8 @@ class ServoLoop:
     def _shifted(self, ref: Reference) -> Reference:
         if not self._shifting:
             return ref
-        return Reference(ref.p_m + self.p_shift, ref.v_m_s, ref.a_m_s2, ref.R, ref.w_rad_s, ref.dw_rad_s2)
+        Rs = self.R_shift
+        return Reference(ref.p_m + self.p_shift, ref.v_m_s, ref.a_m_s2, Rs @ ref.R, Rs @ ref.w_rad_s, Rs @ ref.dw_rad_s2)
 
     def _force(self, seg: Segment, ref: Reference, gains: Gains) -> np.ndarray:
         """A force segment: the force-controlled direction from the wrist sensor's last sample
@@ -959,7 +973,10 @@ class ServoLoop:
             return np.zeros(self.n)
         p, R = self.estimated_pose()
         made, lost = self.force.contacts_made, self.force.contacts_lost
-        cmd = self.force.step(applied_force_W(self.wrench_S, R @ self.R_TS), p, self.law_dt)
+        R_TS, p_TS = self.X_TS
+        R_WS = R @ R_TS
+        moment = applied_moment_W(self.wrench_S, R_WS, R @ p_TS) if seg.force.align else None
+        cmd = self.force.step(applied_force_W(self.wrench_S, R_WS), p, self.law_dt, moment)
         if self.force.no_contact:
             self._fault(f"force task {seg.name}: no contact within approach_limit_m = {seg.force.approach_limit_m} m")
             return np.zeros(self.n)
@@ -982,6 +999,15 @@ class ServoLoop:
         self._shifting = True
         self.force = None
         self.force_cmd = None
+
+    def _keep_alignment(self, seg: Segment) -> None:
+        """After the last of consecutive aligning segments: the orientation the face found becomes
+        the reference for everything after (a step back to the planned orientation would press an
+        edge into the surface, or turn the tool as it leaves); the rotation about the force stayed
+        under motion control, so this is the tilt the moments removed."""
+        _, R = self.estimated_pose()
+        self.R_shift = R @ seg.R1.T
+        self._shifting = True
 
     def _opspace(self, ref: Reference, m: int, gains: Gains, posture_kick, force: ForceCommand | None = None) -> np.ndarray:
         """eq. 32 for a motion task (``force`` None: Omega = I) or a force task (Omega of its

@@ -20,7 +20,8 @@ line can cross a region (e.g. the wrist singularity) at constant speed. Orientat
 constant-axis interpolation on SO(3) with the same profile. A ``force`` task (active force
 control, sec. 4; controller/servo/force.py) applies ``force_N`` (world axes) along its direction
 and holds, or moves along a line across it (``offset_m``/``position_m`` as a line), with the
-orientation held.
+orientation held - or, ``align = true``, with the tool's face turning flush with the surface
+(the moments across the force controlled to zero, the rotation about it held).
 """
 
 from __future__ import annotations
@@ -56,6 +57,9 @@ class Acceptance:
     max_nonsingular_pos_max_mm: float = math.inf
     max_force_err_rms_N: float = math.inf  # force tasks, once the force has reached its reference
     max_force_err_max_N: float = math.inf
+    max_moment_rms_Nm: float = math.inf  # force tasks: the applied moment across the force, once regulated
+    max_moment_max_Nm: float = math.inf
+    max_final_moment_Nm: float = math.inf  # force tasks: its mean over the segment's last 0.1 s
 
 
 @dataclass(frozen=True)
@@ -86,6 +90,7 @@ class TaskSpec:
     force_ramp_s: float = 0.5  # force: from the force at contact to force_N
     contact_N: float = 2.0  # force: a normal force above this is a contact
     approach_limit_m: float = 0.05  # force: no contact within this much approach is a fault
+    align: bool = False  # force: in contact, control the moments about the axes across the force to zero
     acceptance: Acceptance | None = None
 
     def __post_init__(self) -> None:
@@ -294,6 +299,8 @@ def plan(spec: TaskSpec, index: int, p0: np.ndarray, R0: np.ndarray, q0: np.ndar
     k = spec.kind
     p0 = np.asarray(p0, float)
     seg = Segment(spec, index, 0.0, p0, R0, p0, R0, q0=np.asarray(q0, float))
+    if spec.align and k != "force":
+        raise TaskRejected(f"{where}: align is for force tasks (a flat tool face pressed on a surface)")
     if k == "hold":
         if spec.duration_s <= 0:
             raise TaskRejected(f"{where}: hold needs duration_s > 0")
@@ -390,7 +397,8 @@ def _plan_force(seg: Segment, where: str, limits: Limits, previous: Segment | No
                            "controller = 'opspace')")
     if spec.rpy_deg is not None or spec.rotate_deg is not None:
         raise TaskRejected(f"{where}: a force task keeps its orientation; use goto to rotate")
-    seg.force = ForceSpec(f, spec.approach_speed_m_s, spec.force_ramp_s, spec.contact_N, spec.approach_limit_m)
+    seg.force = ForceSpec(f, spec.approach_speed_m_s, spec.force_ramp_s, spec.contact_N, spec.approach_limit_m,
+                          spec.align)
     n = seg.force.n
     _validate_point(seg.p0 + spec.approach_limit_m * n, f"{where}: the farthest the approach may go,", limits)
     if spec.position_m is None and spec.offset_m is None:
