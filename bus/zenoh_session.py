@@ -87,6 +87,16 @@ def helper_threads_below_the_loop() -> int:
         return 0
 
 
+class AsyncKey:
+    """One key of an :class:`AsyncPublisher`: ``put`` queues for its worker thread."""
+
+    def __init__(self, pub: "AsyncPublisher", key: str) -> None:
+        self.pub, self.key = pub, key
+
+    def put(self, payload: bytes) -> None:
+        self.pub.put(self.key, payload)
+
+
 class AsyncPublisher:
     """Puts for a real-time loop, done by a worker thread just below the loop's priority.
 
@@ -106,9 +116,10 @@ class AsyncPublisher:
         self._thread = threading.Thread(target=self._run, daemon=True, name="zenoh-publisher")
         self._thread.start()
 
-    def declare(self, key: str, congestion_control: zenoh.CongestionControl) -> str:
+    def declare(self, key: str, congestion_control: zenoh.CongestionControl) -> "AsyncKey":
+        """A publisher-like handle for ``key`` (the same ``put(payload)`` as a zenoh publisher's)."""
         self._pubs[key] = self._session.declare_publisher(key, congestion_control=congestion_control)
-        return key
+        return AsyncKey(self, key)
 
     def put(self, key: str, payload: bytes) -> None:
         with self._cv:

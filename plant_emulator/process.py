@@ -55,14 +55,6 @@ class PlantRun:
     gc_freeze: bool = True
 
 
-class _AsyncKey:
-    def __init__(self, pub, key: str) -> None:
-        self.pub, self.key = pub, key
-
-    def put(self, payload: bytes) -> None:
-        self.pub.put(self.key, payload)
-
-
 class _ZenohSinks:
     def __init__(self, run: PlantRun, session) -> None:
         from bus.zenoh_session import AsyncPublisher, congestion
@@ -77,7 +69,7 @@ class _ZenohSinks:
             self.event_pub = session.declare_publisher(t.plant_events, congestion_control=cc)
         else:
             a = self.async_pub
-            self.truth_pub, self.load_pub, self.event_pub = (_AsyncKey(a, a.declare(k, cc)) for k in
+            self.truth_pub, self.load_pub, self.event_pub = (a.declare(k, cc) for k in
                                                              (t.plant_truth, t.bus_load, t.plant_events))
         self.loads: list[tuple[int, PeriodLoad]] = []
         self.period = run.sync_period_s

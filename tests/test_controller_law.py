@@ -229,7 +229,7 @@ def test_coefficients_message_round_trip_and_rejections():
 def test_derivatives_travel_only_when_evaluated_and_a_second_order_servo_rejects_their_absence():
     from bus.errors import ConfigError
     from controller.config import ParamsConfig, ServoConfig, params_derivatives
-    from controller.servo.loop import CoefficientInbox
+    from controller.servo.inbox import CoefficientInbox
     q = REGULAR[1]
     full = from_message(messages.COEFFICIENTS.decode(messages.COEFFICIENTS.encode(to_message(MQ.evaluate(q), 1, 1, 0, 0), 6)))
     np.testing.assert_allclose(full.dJ, MQ.jacobian_derivatives(q))

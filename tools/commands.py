@@ -72,7 +72,8 @@ def _servo_args(p: argparse.ArgumentParser) -> None:
 def _servo(args: argparse.Namespace) -> int:
     from bus.errors import ConfigError
     from controller.config import servo_config
-    from controller.servo.loop import ServoRun, run
+    from controller.servo.loop import ServoRun
+    from controller.servo.process import run
     from controller.servo.tasks import load_scenario
     from tools import rt
     cfg = load_stack(args)

@@ -1,4 +1,5 @@
-"""``opspace servo``: the servo control level (real time on absolute deadlines, or lockstep).
+"""The servo control level: one cycle of it (``controller/servo/process.py`` runs the cycles on
+their schedule, real time on absolute deadlines or lockstep).
 
 Each cycle ``k`` is one call of :meth:`ServoLoop.step` (read -> update -> write)::
 
@@ -37,11 +38,9 @@ Declared behaviour (modes):
 
 from __future__ import annotations
 
-import gc
 import json
 import math
 import queue
-import signal
 import sys
 import threading
 import time
@@ -51,25 +50,25 @@ from pathlib import Path
 
 import numpy as np
 
-from bus import codec, ids, messages
-from bus.errors import DecodeError, InitError, OpspaceError
-from bus.factory import BusConfig, open_bus
+from bus import codec, messages
+from bus.errors import OpspaceError
+from bus.factory import BusConfig
 from bus.topics import Topics, ZenohConfig
-from bus.zenoh_session import AsyncPublisher, congestion, helper_threads_below_the_loop, just_below_the_loop
+from bus.zenoh_session import AsyncPublisher, congestion, just_below_the_loop
 from controller.config import ServoConfig
-from controller.latency import LatencyWindow
-from controller.params.quantities import Coefficients, ModelQuantities, from_message, qd_products
+from controller.params.quantities import Coefficients, ModelQuantities, qd_products
 from controller.servo.estimator import JointObserver, OperationalEstimator
 from controller.servo.force import (
     ForceCommand, ForceControl, ForceGains, ForcePhase, applied_force_W, applied_moment_W,
 )
+from controller.servo.inbox import CoefficientInbox
 from controller.servo.law import (
     FrictionModel, Gains, MotionLaw, Reference, TaskMatrices, joint_computed_torque, joint_pd_gravity, log_so3,
-    motion_command,
-    orientation_error, saturate, unified_torque,
+    motion_command, orientation_error, saturate, unified_torque,
 )
 from controller.servo.master import NEXT_CONTROLWORD, Cia402Master, Feedback, drive_state
 from controller.servo.planning import Planner
+from controller.servo.records import Ring
 from controller.servo.tasks import (
     Limits, Scenario, Segment, TaskRejected, parse_task, plan, plan_all, rebase_joint_goto,
 )
@@ -80,15 +79,12 @@ from robots.description import FT_SENSOR_FRAME, TOOL_FRAME, RobotDescription
 FAULT_RESET_CYCLES = 10
 SHUTDOWN_ACK_CYCLES = 20  # cycles for every drive to report the shutdown (it needs 2: latched at SYNC)
 FAULT_QUICK_STOP_S = 0.3  # fault reaction: quick stop at most this long, then disable voltage
-FAULT_EXIT_S = 2.0  # the loop ends this long after a fault even if a drive never reports disabled
 START_COEFFICIENT_TOLERANCE_RAD = 0.01  # first coefficients must be evaluated this close to the arm's q
 # pipelined: a gap since the last SYNC longer than both computes on this SYNC's samples instead
 PIPELINE_MAX_GAP_PERIODS = 1.5
 PIPELINE_MAX_GAP_S = 0.010
-LATE_START_FRACTION = 0.5  # an overrun shorter than this of a period starts the next cycle late, not skipped
 PHASE_WINDOW = 8192  # cycles of phase times kept for the percentiles
 LOCKSTEP_FT_GRACE_S = 0.2  # lockstep: after the drives' frames, wait this long for the F/T sample of the SYNC
-SWITCH_INTERVAL_S = 0.0002  # the GIL is taken back from a helper thread within this (default 5 ms)
 
 
 class Mode(Enum):
@@ -139,107 +135,6 @@ def sensor_placement(robot: RobotDescription) -> tuple[np.ndarray, np.ndarray] |
         return None
     X_TS = T.placement.inverse() * S.placement
     return X_TS.rotation.copy(), X_TS.translation.copy()
-
-
-class CoefficientInbox:
-    """Coefficients arriving from zenoh (another thread), waiting for the loop.
-
-    The zenoh callback only stores the raw payload (decoding ~5 kB of float64 holds the GIL for
-    a noticeable time); the loop validates and decodes it in :meth:`process`, which the real-time
-    loop calls after the cycle's commands are sent, in the slack before the next deadline."""
-
-    BACKLOG = 256  # payloads waiting at most (a flood beyond the rate the loop decodes)
-    PER_CYCLE = 2  # real time: payloads decoded per cycle (the parameter level sends one per 2-10)
-
-    def __init__(self, n: int, need_derivatives: bool = False) -> None:
-        self.n = n
-        self.need_derivatives = need_derivatives  # the second-order estimator: dJ/dq and dg/dq
-        self.latest: tuple[float, Coefficients] | None = None  # (t_eval_s, coefficients)
-        self.by_cycle: dict[int, Coefficients] = {}
-        self.rejected: dict[str, int] = {}
-        self.received = 0
-        self.dropped = 0
-        # real time: seconds from the joint state's SYNC to this payload's arrival and to its use
-        self.latency_s = {k: LatencyWindow() for k in ("arrived", "used")}
-        self._raw: list[tuple[float, bytes]] = []
-        self._cv = threading.Condition()
-
-    def on_sample(self, sample) -> None:
-        with self._cv:
-            self._raw.append((time.monotonic(), sample.payload.to_bytes()))
-            self._cv.notify_all()
-
-    def process(self, limit: int | None = None) -> None:
-        """Decode and validate what arrived, oldest first; at most ``limit`` payloads per call
-        (real time: a burst, ~0.3 ms each, must not stall a cycle; the rest wait for the next).
-        A backlog beyond ``BACKLOG`` payloads drops its oldest, counted in ``dropped``."""
-        with self._cv:
-            if len(self._raw) > self.BACKLOG:
-                self.dropped += len(self._raw) - self.BACKLOG
-                del self._raw[: len(self._raw) - self.BACKLOG]
-            k = len(self._raw) if limit is None else min(limit, len(self._raw))
-            raw, self._raw = self._raw[:k], self._raw[k:]
-        for arrived, payload in raw:
-            try:
-                d = messages.COEFFICIENTS.decode(payload, expect_n=self.n)
-                c = from_message(d)
-                if self.need_derivatives and (c.dJ is None or c.dg is None):
-                    raise DecodeError("CFS1.dJ", "not evaluated (all zeros), but servo.estimator = 'second_order' "
-                                      "needs dJ/dq and dg/dq (params.derivatives)")
-            except DecodeError as exc:
-                self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
-                print(f"servo: rejected coefficients: {exc}", file=sys.stderr, flush=True)
-                continue
-            self.received += 1
-            self.latency_s["arrived"].append(arrived - d["t_eval_s"])
-            self.latest = (d["t_eval_s"], c)
-            self.by_cycle[int(d["cycle"])] = c
-
-    def wait_for(self, cycle: int, timeout: float) -> Coefficients | None:
-        deadline = time.monotonic() + timeout
-        while True:
-            self.process()
-            if cycle in self.by_cycle:
-                break
-            left = deadline - time.monotonic()
-            if left <= 0:
-                break
-            with self._cv:
-                if not self._raw:
-                    self._cv.wait(min(left, 0.5))
-        c = self.by_cycle.get(cycle)
-        for old in [k for k in self.by_cycle if k < cycle]:
-            del self.by_cycle[old]
-        return c
-
-
-class _Async:
-    """A publisher-like handle onto an :class:`AsyncPublisher` (same ``put`` as zenoh's)."""
-
-    def __init__(self, pub: AsyncPublisher, key: str) -> None:
-        self.pub, self.key = pub, key
-
-    def put(self, payload: bytes) -> None:
-        self.pub.put(self.key, payload)
-
-
-class Ring:
-    """Fixed-size per-cycle records (no allocation per cycle), flushed in batches."""
-
-    def __init__(self, columns: tuple[str, ...], size: int, n: int = 0, vector_columns: dict[str, int] | None = None):
-        self.size = size
-        self.cols = {c: np.zeros(size) for c in columns}
-        for c, width in (vector_columns or {}).items():
-            self.cols[c] = np.zeros((size, width))
-        self.i = 0
-
-    def full(self) -> bool:
-        return self.i >= self.size
-
-    def take(self) -> dict[str, np.ndarray]:
-        out = {c: v[: self.i].copy() for c, v in self.cols.items()}
-        self.i = 0
-        return out
 
 
 class ServoLoop:
@@ -367,7 +262,7 @@ class ServoLoop:
                 self._pubs = {name: self.session.declare_publisher(key, congestion_control=cc) for name, key in keys.items()}
             else:  # real time: puts by a worker thread, never in the loop
                 self.async_pub = AsyncPublisher(self.session)
-                self._pubs = {name: _Async(self.async_pub, self.async_pub.declare(key, cc)) for name, key in keys.items()}
+                self._pubs = {name: self.async_pub.declare(key, cc) for name, key in keys.items()}
             self._subs = [self.session.declare_subscriber(t.coefficients, self.coeffs.on_sample),
                           self.session.declare_subscriber(t.task_command, self._on_task_command),
                           self.session.declare_subscriber(t.control, self._on_control)]
@@ -1184,97 +1079,3 @@ class ServoLoop:
             out["ok"] = False
             out.setdefault("faults", []).append({"cycle": self.k, "reason": "stopped before the scenario ended"})
         return out
-
-
-# --- process -------------------------------------------------------------------------------------
-
-def run(r: ServoRun, stop: threading.Event | None = None) -> int:
-    stop = stop or threading.Event()
-    bus = open_bus(r.bus)
-    session = token = None
-    if r.zenoh is not None:
-        from bus.zenoh_session import open_session
-        session = open_session(r.zenoh)
-    loop = ServoLoop(r, bus, session)
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: loop.stop_requested.set())
-    rc = 0
-    try:
-        try:
-            loop.setup()
-        except OpspaceError as exc:
-            raise InitError(f"servo set-up failed: {exc}") from exc
-        if session is not None:
-            token = session.liveliness().declare_token(r.topics.alive("servo"))
-        print(f"servo ready: {'lockstep' if r.lockstep else 'realtime'}, {1 / r.period_s:.0f} Hz, "
-              f"{r.bus.describe()}, F/T sensor {'present' if loop.master.ft_present else 'absent'}", flush=True)
-        gc.collect()
-        gc.freeze()
-        sys.setswitchinterval(SWITCH_INTERVAL_S)  # another thread holding the GIL delays the loop by at most this
-        helper_threads_below_the_loop()
-        (_lockstep if r.lockstep else _realtime)(loop, r, stop)
-    finally:
-        result = loop.finish()
-        if not result["ok"]:
-            rc = 3
-        if r.out_dir:
-            (r.out_dir / "servo-result.json").write_text(json.dumps(result, indent=1, default=str))
-        print("servo stopped: " + json.dumps({k: result[k] for k in ("ok", "mode", "counters", "faults")}, default=str),
-              flush=True)
-        if loop.async_pub is not None:
-            loop.async_pub.close()
-            result["counters"]["telemetry_dropped"] = loop.async_pub.dropped
-        if token is not None:
-            token.undeclare()
-        if session is not None:
-            session.close()
-        bus.shutdown()
-    return rc
-
-
-def _lockstep(loop: ServoLoop, r: ServoRun, stop: threading.Event) -> None:
-    loop.t0 = time.monotonic()
-    while loop.mode != Mode.DONE:
-        if stop.is_set():
-            loop.stop_requested.set()
-        now = time.monotonic()
-        loop.step(now, now)
-        if loop.mode == Mode.FAULT and loop.k > 0:
-            # the fault reaction (quick stop, disable voltage) until the drives report it
-            while not loop.drives_safe and loop.fault_cycles * r.period_s < FAULT_EXIT_S:
-                now = time.monotonic()
-                loop.step(now, now)
-            break
-        if r.duration_s is not None and loop.k * r.period_s >= r.duration_s:
-            loop.stop_requested.set()
-
-
-def _realtime(loop: ServoLoop, r: ServoRun, stop: threading.Event) -> None:
-    T = r.period_s
-    lead = loop.lead_s
-    loop.t0 = t0 = time.monotonic() + 0.01
-    k = 0
-    while loop.mode != Mode.DONE:
-        if stop.is_set():
-            loop.stop_requested.set()
-        t_sched = t0 + k * T  # the SYNC deadline; the cycle starts lead_s before it
-        now = time.monotonic()
-        if now < t_sched - lead:
-            time.sleep(t_sched - lead - now)
-        woke = time.monotonic()
-        loop.step(t_sched, woke)
-        if loop.mode == Mode.FAULT and (loop.drives_safe or loop.fault_cycles * T >= FAULT_EXIT_S):
-            break
-        if r.duration_s is not None and woke - t0 >= r.duration_s:
-            loop.stop_requested.set()
-        # next absolute deadline. An overrun into less than LATE_START_FRACTION of the next period
-        # starts that cycle at once (its SYNC late: better for the drives than a SYNC missing for a
-        # whole period); a longer one skips deadlines, never bursting SYNCs to catch up
-        k_next = k + 1
-        late = time.monotonic() - (t0 + k_next * T)
-        if late > LATE_START_FRACTION * T:
-            skip = int(late // T) + (1 if late % T > LATE_START_FRACTION * T else 0)
-            loop.counters["skipped_cycles"] += skip
-            k_next += skip
-        k = k_next

@@ -1,0 +1,84 @@
+"""The servo's inbox of coefficient messages from the parameter level (zenoh thread -> loop)."""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+from bus import messages
+from bus.errors import DecodeError
+from controller.latency import LatencyWindow
+from controller.params.quantities import Coefficients, from_message
+
+
+class CoefficientInbox:
+    """Coefficients arriving from zenoh (another thread), waiting for the loop.
+
+    The zenoh callback only stores the raw payload (decoding ~5 kB of float64 holds the GIL for
+    a noticeable time); the loop validates and decodes it in :meth:`process`, which the real-time
+    loop calls after the cycle's commands are sent, in the slack before the next deadline."""
+
+    BACKLOG = 256  # payloads waiting at most (a flood beyond the rate the loop decodes)
+    PER_CYCLE = 2  # real time: payloads decoded per cycle (the parameter level sends one per 2-10)
+
+    def __init__(self, n: int, need_derivatives: bool = False) -> None:
+        self.n = n
+        self.need_derivatives = need_derivatives  # the second-order estimator: dJ/dq and dg/dq
+        self.latest: tuple[float, Coefficients] | None = None  # (t_eval_s, coefficients)
+        self.by_cycle: dict[int, Coefficients] = {}
+        self.rejected: dict[str, int] = {}
+        self.received = 0
+        self.dropped = 0
+        # real time: seconds from the joint state's SYNC to this payload's arrival and to its use
+        self.latency_s = {k: LatencyWindow() for k in ("arrived", "used")}
+        self._raw: list[tuple[float, bytes]] = []
+        self._cv = threading.Condition()
+
+    def on_sample(self, sample) -> None:
+        with self._cv:
+            self._raw.append((time.monotonic(), sample.payload.to_bytes()))
+            self._cv.notify_all()
+
+    def process(self, limit: int | None = None) -> None:
+        """Decode and validate what arrived, oldest first; at most ``limit`` payloads per call
+        (real time: a burst, ~0.3 ms each, must not stall a cycle; the rest wait for the next).
+        A backlog beyond ``BACKLOG`` payloads drops its oldest, counted in ``dropped``."""
+        with self._cv:
+            if len(self._raw) > self.BACKLOG:
+                self.dropped += len(self._raw) - self.BACKLOG
+                del self._raw[: len(self._raw) - self.BACKLOG]
+            k = len(self._raw) if limit is None else min(limit, len(self._raw))
+            raw, self._raw = self._raw[:k], self._raw[k:]
+        for arrived, payload in raw:
+            try:
+                d = messages.COEFFICIENTS.decode(payload, expect_n=self.n)
+                c = from_message(d)
+                if self.need_derivatives and (c.dJ is None or c.dg is None):
+                    raise DecodeError("CFS1.dJ", "not evaluated (all zeros), but servo.estimator = 'second_order' "
+                                      "needs dJ/dq and dg/dq (params.derivatives)")
+            except DecodeError as exc:
+                self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
+                print(f"servo: rejected coefficients: {exc}", file=sys.stderr, flush=True)
+                continue
+            self.received += 1
+            self.latency_s["arrived"].append(arrived - d["t_eval_s"])
+            self.latest = (d["t_eval_s"], c)
+            self.by_cycle[int(d["cycle"])] = c
+
+    def wait_for(self, cycle: int, timeout: float) -> Coefficients | None:
+        deadline = time.monotonic() + timeout
+        while True:
+            self.process()
+            if cycle in self.by_cycle:
+                break
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            with self._cv:
+                if not self._raw:
+                    self._cv.wait(min(left, 0.5))
+        c = self.by_cycle.get(cycle)
+        for old in [k for k in self.by_cycle if k < cycle]:
+            del self.by_cycle[old]
+        return c
