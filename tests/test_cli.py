@@ -160,6 +160,18 @@ def test_bench_counts_late_and_skipped_deadlines_inside_its_window(tmp_path: Pat
     assert _window_misses(tmp_path, {}, T) == {}  # the stack never ran: no window
 
 
+def test_bench_says_whether_the_target_was_met_and_whether_the_machine_allowed_it():
+    from tools.bench import _target_verdict
+    quiet = {"late_over_half_period_percent": 0.02}
+    noisy = {"late_over_half_period_percent": 0.23}
+    v = _target_verdict({"ok": True, "miss_percent": 0.098, "machine_floor_probe": quiet, "machine_floor_alone": quiet})
+    assert v["met"] and v["ran_to_the_end"] and not any(v["floor_over_target"].values())
+    v = _target_verdict({"ok": True, "miss_percent": 0.25, "machine_floor_probe": quiet, "machine_floor_alone": noisy})
+    assert not v["met"] and v["floor_over_target"] == {"machine_floor_probe": False, "machine_floor_alone": True}
+    v = _target_verdict({"ok": False, "miss_percent": 0.05, "machine_floor_probe": {}})  # a fault ended it early
+    assert not v["met"] and not v["ran_to_the_end"] and not any(v["floor_over_target"].values())
+
+
 def test_opspace_task_offers_every_task_kind():
     """`opspace task KIND` lists its kinds without importing the planner; they are TaskSpec's."""
     import typing

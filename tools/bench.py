@@ -459,7 +459,21 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         out["canopen_vs_opspace_jitter_ratio"] = {k: round(theirs["abs_jitter_us"][k] / max(ours["abs_jitter_us"][k], 1e-9), 2)
                                                   for k in ("p50", "p99", "p999")}
     out["errors"] = {s["name"]: s["pos_err_mm"] for s in report["segments"] if not s.get("missing")}
+    out["target"] = _target_verdict(out)
     return out
+
+
+TARGET_MISS_PERCENT = 0.1  # issue 4: at most this many deadline misses, in both configurations
+
+
+def _target_verdict(r: dict) -> dict:
+    """The issue's target for this run, and whether the machine itself allowed it: an idle FIFO
+    sleeper at the same rate late by more than half a period more often than the target (the
+    floor, beside the stack and alone) says the VM's stalls alone exceed it, whatever runs."""
+    floors = {k: (r.get(k) or {}).get("late_over_half_period_percent") for k in ("machine_floor_probe", "machine_floor_alone")}
+    return {"miss_percent_max": TARGET_MISS_PERCENT, "met": bool(r["ok"]) and r["miss_percent"] <= TARGET_MISS_PERCENT,
+            "ran_to_the_end": bool(r["ok"]),
+            "floor_over_target": {k: v is not None and v > TARGET_MISS_PERCENT for k, v in floors.items()}}
 
 
 def _window_misses(run_dir: Path, span: dict, period_s: float) -> dict:
@@ -578,6 +592,12 @@ def _print_stack(r: dict) -> None:
     if chain:
         print("  coefficient latency p50 / p99 ms: " + ", ".join(
             f"{k} {v.get('p50')} / {v.get('p99')}" for k, v in chain.items() if v))
+    v = r["target"]
+    floor = [where for key, where in (("machine_floor_probe", "beside the stack"), ("machine_floor_alone", "alone"))
+             if v["floor_over_target"][key]]
+    print(f"  target <= {v['miss_percent_max']} % misses: {'met' if v['met'] else 'NOT met'}"
+          + ("" if v["ran_to_the_end"] else " (the run ended in a fault)")
+          + (f"; the machine floor {' and '.join(floor)} is over the target itself" if floor else ""))
     print(f"  SYNC jitter at a listener: opspace {r['sync_jitter_listener']['opspace'].get('abs_jitter_us')}, "
           f"canopen {r['sync_jitter_listener']['canopen_sync_producer'].get('abs_jitter_us')}; "
           f"canopen/opspace {r.get('canopen_vs_opspace_jitter_ratio')}")
