@@ -56,6 +56,9 @@ class ServoConfig:
     force_integral_limit_N: float = 10.0
     moment_integral_limit_Nm: float = 0.5  # aligning force tasks, per axis
     max_align_speed_rad_s: float = 0.5  # aligning force tasks: the face turns at most this fast
+    # aligning force tasks: turned farther than this from the planned orientation is a FAULT (the
+    # surface is not what the task said, or nothing holds the rotations it set free)
+    max_align_angle_deg: float = 10.0
     contact_loss_s: float = 0.05
     ft_silence_fault_s: float = 0.02
     joint_pd_kp_Nm_rad: tuple[float, ...] = (2500.0, 4000.0, 1500.0, 200.0, 150.0, 100.0)
@@ -83,6 +86,9 @@ class ServoConfig:
                 and self.ft_silence_fault_s > 0):
             raise ConfigError("servo.force_integral_limit_N and servo.moment_integral_limit_Nm must be >= 0, "
                               "servo.contact_loss_s and servo.ft_silence_fault_s > 0")
+        if not 0.0 < self.max_align_angle_deg <= 45.0 or not self.max_align_speed_rad_s > 0:
+            raise ConfigError("servo.max_align_angle_deg: allowed above 0 and up to 45; servo.max_align_speed_rad_s "
+                              "must be > 0")
         if not 0.0 <= self.pipelined_lead_fraction <= 0.5:
             raise ConfigError("servo.pipelined_lead_fraction: allowed 0 to 0.5 of the period")
         if self.pipelined_feedback_timeout_fraction + self.pipelined_lead_fraction > 0.95:

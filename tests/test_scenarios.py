@@ -323,6 +323,17 @@ def test_an_aligning_press_turns_a_tilted_face_flush(run_lockstep):
     assert lift["ori_err_deg"]["max"] < 0.5 and lift["final_pos_err_mm"] < 0.5
 
 
+def test_an_alignment_beyond_its_bound_faults(run_lockstep):
+    """The 4 deg alignment of examples/align.toml against a 2 deg servo.max_align_angle_deg: the
+    servo faults naming the task (a surface not as the task said, or a point contact that holds
+    nothing about the rotations the task set free) and stops the drives."""
+    r = run_lockstep(EXAMPLES / "align.toml", servo={"max_align_angle_deg": 2.0})
+    assert not r["ok"]
+    reasons = [f.get("reason", "") for f in r["faults"]]
+    assert any(x.startswith("force task press_aligned: aligning turned the tool 2.0 deg") for x in reasons), r["faults"]
+    assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, r["drives_at_end"]
+
+
 def test_a_silent_force_sensor_faults_a_force_task(run_lockstep):
     """The wrist sensor's frames lost while pressing: the last sample is held and counted, then
     past servo.ft_silence_fault_s the servo faults (no force from a stale measurement) and stops

@@ -881,6 +881,12 @@ class ServoLoop:
         if self.force.contacts_lost != lost:
             self.counters["contacts_lost"] += 1
             self.event("contact_lost", segment=self.seg_i)
+        if seg.force.align:
+            turned = math.degrees(float(np.linalg.norm(log_so3(R @ ref.R.T))))
+            if turned > cfg.max_align_angle_deg:
+                self._fault(f"force task {seg.name}: aligning turned the tool {turned:.1f} deg from its reference "
+                            f"orientation (more than servo.max_align_angle_deg = {cfg.max_align_angle_deg})")
+                return np.zeros(self.n)
         self.force_cmd = cmd
         return self._opspace(ref, 6, gains, None, cmd)
 
