@@ -59,6 +59,10 @@ class ServoConfig:
     # aligning force tasks: turned farther than this from the planned orientation is a FAULT (the
     # surface is not what the task said, or nothing holds the rotations it set free)
     max_align_angle_deg: float = 10.0
+    # complying force tasks: the tool moves across the force at most this fast, and this far from
+    # its reference (farther is a FAULT: nothing guides it where the task said)
+    max_comply_speed_m_s: float = 0.02
+    max_comply_m: float = 0.01
     contact_loss_s: float = 0.05
     ft_silence_fault_s: float = 0.02
     joint_pd_kp_Nm_rad: tuple[float, ...] = (2500.0, 4000.0, 1500.0, 200.0, 150.0, 100.0)
@@ -89,6 +93,8 @@ class ServoConfig:
         if not 0.0 < self.max_align_angle_deg <= 45.0 or not self.max_align_speed_rad_s > 0:
             raise ConfigError("servo.max_align_angle_deg: allowed above 0 and up to 45; servo.max_align_speed_rad_s "
                               "must be > 0")
+        if not (self.max_comply_speed_m_s > 0 and 0 < self.max_comply_m <= 0.05):
+            raise ConfigError("servo.max_comply_speed_m_s must be > 0, servo.max_comply_m above 0 and up to 0.05 m")
         if not 0.0 <= self.pipelined_lead_fraction <= 0.5:
             raise ConfigError("servo.pipelined_lead_fraction: allowed 0 to 0.5 of the period")
         if self.pipelined_feedback_timeout_fraction + self.pipelined_lead_fraction > 0.95:

@@ -80,13 +80,27 @@ class FtSensorConfig:
 
 @dataclass(frozen=True)
 class PlaneContact:
-    """A compliant plane the tool point cannot pass: ``(p - point) . normal >= 0`` is free space."""
+    """A compliant plane the tool point cannot pass: ``(p - point) . normal >= 0`` is free space -
+    optionally with a round hole at ``point_m`` (``hole_radius_m > 0``): a 45 deg chamfer
+    ``hole_chamfer_m`` wide around it, walls, and a bottom ``hole_depth_m`` below the chamfer
+    (plant_emulator/environment.py). The hole is in the tool point's terms: for a peg of radius
+    ``r`` in a bore of radius ``R``, ``hole_radius_m = R - r``, the clearance."""
 
     point_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     normal: tuple[float, float, float] = (0.0, 0.0, 1.0)
     stiffness_N_m: float = 2.0e4
     damping_Ns_m: float = 100.0
     friction: float = 0.2
+    hole_radius_m: float = 0.0
+    hole_chamfer_m: float = 0.0
+    hole_depth_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        if not (self.hole_radius_m >= 0 and self.hole_chamfer_m >= 0 and self.hole_depth_m > 0):
+            raise ConfigError(f"plant.contacts: hole_radius_m {self.hole_radius_m} and hole_chamfer_m "
+                              f"{self.hole_chamfer_m} must be >= 0, hole_depth_m {self.hole_depth_m} > 0")
+        if self.hole_chamfer_m > 0 and self.hole_radius_m == 0:
+            raise ConfigError("plant.contacts: a hole_chamfer_m needs a hole (hole_radius_m > 0)")
 
 
 @dataclass(frozen=True)

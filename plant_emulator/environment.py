@@ -16,6 +16,10 @@ damping: pressed flush, the face is as stiff as the point; tilted by a small ang
 about a face axis with all four points in contact, it turns back with ``k r^2 theta / 2`` N m
 (the moment a torque-controlled task aligns by, sec. 4 of the paper).
 
+A plane may have a round hole at its point (a 45 deg chamfer around it, walls, a bottom): a
+peg's tip meeting the chamfer is pushed up and towards the hole's axis, in the bore only the
+walls and the bottom push (:func:`_hole_contacts`).
+
 With no planes configured the arm moves in free space.
 """
 
@@ -42,7 +46,10 @@ class ContactModel:
             n = np.asarray(plane.normal, dtype=float)
             n = n / np.linalg.norm(n)
             p0 = np.asarray(plane.point_m, dtype=float)
-            self.planes.append((float(p0 @ n), tuple(n.tolist()), plane.stiffness_N_m, plane.damping_Ns_m, plane.friction))
+            hole = (tuple(p0.tolist()), plane.hole_radius_m, plane.hole_chamfer_m, plane.hole_depth_m) \
+                if plane.hole_radius_m > 0 else None
+            self.planes.append((float(p0 @ n), tuple(n.tolist()), plane.stiffness_N_m, plane.damping_Ns_m,
+                                plane.friction, hole))
         r = face_radius_m
         # the face's points in the tool frame (+x, -x, +y, -y), or the tool point alone
         self.points_T = ((r, 0.0, 0.0), (-r, 0.0, 0.0), (0.0, r, 0.0), (0.0, -r, 0.0)) if r > 0.0 else ()
@@ -64,23 +71,73 @@ class ContactModel:
             arms = [(0.0, 0.0, 0.0)]
         fx = fy = fz = mx = my = mz = 0.0
         share = self.share
-        for offset, (nx, ny, nz), k, c, mu in self.planes:
+        for offset, normal, k, c, mu, hole in self.planes:
             for ax, ay, az in arms:
-                depth = offset - ((px + ax) * nx + (py + ay) * ny + (pz + az) * nz)
-                if depth <= 0.0:
-                    continue
-                # the point's velocity: v + w x arm
-                ux, uy, uz = vx + wy * az - wz * ay, vy + wz * ax - wx * az, vz + wx * ay - wy * ax
-                vn = ux * nx + uy * ny + uz * nz
-                fn = share * (k * depth - c * vn)
-                if fn <= 0.0:  # it never pulls
-                    continue
-                tx, ty, tz = ux - vn * nx, uy - vn * ny, uz - vn * nz
-                scale = mu * fn / max(math.sqrt(tx * tx + ty * ty + tz * tz), _V_EPS)
-                gx, gy, gz = fn * nx - scale * tx, fn * ny - scale * ty, fn * nz - scale * tz
-                fx, fy, fz = fx + gx, fy + gy, fz + gz
-                mx, my, mz = mx + ay * gz - az * gy, my + az * gx - ax * gz, mz + ax * gy - ay * gx
+                qx, qy, qz = px + ax, py + ay, pz + az
+                if hole is None:
+                    nx, ny, nz = normal
+                    touches = ((offset - (qx * nx + qy * ny + qz * nz), nx, ny, nz),)
+                else:
+                    touches = _hole_contacts(hole, normal, qx, qy, qz)
+                for depth, nx, ny, nz in touches:
+                    if depth <= 0.0:
+                        continue
+                    # the point's velocity: v + w x arm
+                    ux, uy, uz = vx + wy * az - wz * ay, vy + wz * ax - wx * az, vz + wx * ay - wy * ax
+                    vn = ux * nx + uy * ny + uz * nz
+                    fn = share * (k * depth - c * vn)
+                    if fn <= 0.0:  # it never pulls
+                        continue
+                    tx, ty, tz = ux - vn * nx, uy - vn * ny, uz - vn * nz
+                    scale = mu * fn / max(math.sqrt(tx * tx + ty * ty + tz * tz), _V_EPS)
+                    gx, gy, gz = fn * nx - scale * tx, fn * ny - scale * ty, fn * nz - scale * tz
+                    fx, fy, fz = fx + gx, fy + gy, fz + gz
+                    mx, my, mz = mx + ay * gz - az * gy, my + az * gx - ax * gz, mz + ax * gy - ay * gx
         return np.array([fx, fy, fz, mx, my, mz])
+
+
+_SQRT_HALF = math.sqrt(0.5)
+
+
+def _hole_contacts(hole: tuple, normal: tuple, qx: float, qy: float, qz: float) -> tuple:
+    """The (depth, contact normal) pairs of a point against a plane with a chamfered round hole
+    (none when it is in free space).
+
+    In the hole's axisymmetric terms - ``h`` the height above the plane along its normal, ``rho``
+    the distance from the hole's axis, ``c`` the hole's radius, ``w`` the chamfer's width - the
+    solid is ``h < 0`` beyond the chamfer (``rho >= c + w``), below the chamfer's 45 deg cone
+    ``h < rho - c - w`` over it, ``rho > c`` along the walls below it, and ``h < -(w + depth)`` at
+    the bottom. A point inside is pushed out through the nearest of the top, the chamfer and the
+    wall, and by the bottom as well when below it (the corner where a peg stands against the
+    wall: penalty contact, the depths stay a fraction of a millimetre)."""
+    (cx, cy, cz), c, w, depth = hole
+    nx, ny, nz = normal
+    rx, ry, rz = qx - cx, qy - cy, qz - cz
+    h = rx * nx + ry * ny + rz * nz
+    if h >= 0.0:
+        return ()
+    below = -(w + depth) - h  # under the bottom's level by this much
+    floor = ((below, nx, ny, nz),) if below > 0.0 else ()
+    sx, sy, sz = rx - h * nx, ry - h * ny, rz - h * nz  # radial, in the plane
+    rho = math.sqrt(sx * sx + sy * sy + sz * sz)
+    if rho < c:  # over the bore: only its bottom
+        return floor
+    inside = h < 0.0 if rho >= c + w else h < rho - c - w
+    if not inside:  # over the chamfer, above its cone
+        return ()
+    ux, uy, uz = sx / rho, sy / rho, sz / rho  # away from the axis (rho >= c > 0)
+    best, out = math.inf, (nx, ny, nz)
+    if rho >= c + w:  # the plane's top
+        best = -h
+    if w > 0.0 and 0.0 <= (rho - c) + (h + w) <= 2.0 * w:  # the chamfer faces up and towards the axis
+        d = (rho - c - w - h) * _SQRT_HALF
+        if d < best:
+            best, out = d, ((nx - ux) * _SQRT_HALF, (ny - uy) * _SQRT_HALF, (nz - uz) * _SQRT_HALF)
+    if h <= -w and rho - c < best:  # the wall faces the axis
+        best, out = rho - c, (-ux, -uy, -uz)
+    if best == math.inf:  # inside, but nearest to an edge of the chamfer
+        return floor
+    return ((best, out[0], out[1], out[2]),) + floor
 
 
 def contact_wrench_W(planes: tuple[PlaneContact, ...], p_W: np.ndarray, v_W: np.ndarray,

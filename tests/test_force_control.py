@@ -73,8 +73,9 @@ def test_applied_moment_inverts_the_emulators_sensor_model():
     np.testing.assert_allclose(applied_moment_W(F_S, R_WS, p_WS - p_WT), -w_env[3:], atol=1e-12)
 
 
-@pytest.mark.parametrize("seed, align", [(1, False), (2, False), (3, False), (1, True), (5, True)])
-def test_unified_law_with_force_against_forward_dynamics(seed, align):
+@pytest.mark.parametrize("seed, align, comply", [(1, False, False), (2, False, False), (3, False, False),
+                                                 (1, True, False), (5, True, False), (6, False, True), (7, True, True)])
+def test_unified_law_with_force_against_forward_dynamics(seed, align, comply):
     """eq. 20 with Omega != I and an environment wrench F_env on the tool: forward dynamics
     (pinocchio ABA, no code shared with the law) gives the decoupled end effector of sec. 4,
 
@@ -87,11 +88,13 @@ def test_unified_law_with_force_against_forward_dynamics(seed, align):
     qd = rng.uniform(-0.5, 0.5, 6)
     n = rng.normal(size=3)
     n /= np.linalg.norm(n)
-    tm = force_task_matrices(n, align)
-    f_a = np.concatenate([rng.uniform(-20, 20) * n, rng.uniform(-1, 1, 3) if align else np.zeros(3)])
+    tm = force_task_matrices(n, align, comply)
+    f_lin = rng.uniform(-20, 20, 3) if comply else rng.uniform(-20, 20) * n
+    f_a = np.concatenate([f_lin, rng.uniform(-1, 1, 3) if align else np.zeros(3)])
     f_m, F_env = rng.uniform(-5, 5, 6), rng.uniform(-10, 10, 6)
     xdot = c.J6 @ qd
-    xdot_f = np.concatenate([0.02 * n, rng.uniform(-0.2, 0.2, 3) if align else np.zeros(3)])
+    v_lin = rng.uniform(-0.02, 0.02, 3) if comply else 0.02 * n
+    xdot_f = np.concatenate([v_lin, rng.uniform(-0.2, 0.2, 3) if align else np.zeros(3)])
     gains = Gains(kvq=0.0, kvf=40.0)
     tau = unified_torque(c.J6, c.Lambda6, c.A, c.B6, c.C6, c.g, qd, xdot, f_m, gains, tm, f_a=f_a, xdot_f=xdot_f)
     qdd = pin.aba(ROBOT.model, ROBOT.model.createData(), q, qd, tau + c.J6.T @ F_env)
@@ -143,6 +146,52 @@ def test_an_aligning_task_turns_against_the_moment_across_the_force_once_in_cont
     np.testing.assert_allclose(fc.tm.omega[3:, 3:], np.eye(3))
     with pytest.raises(ValueError, match="needs the applied moment"):
         ForceControl(DOWN_ALIGNED, ALIGN_GAINS).step(np.zeros(3), P_TOOL, 0.001)
+
+
+COMPLY_GAINS = ForceGains(kpf=3.0, kif=20.0, integral_limit_N=10.0, loss_s=0.05, kac=0.005, max_comply_speed_m_s=0.02)
+DOWN_COMPLYING = ForceSpec(np.array([0.0, 0.0, -10.0]), ramp_s=0.5, comply=True)
+
+
+def test_a_complying_task_frees_the_translations_across_the_force_after_its_first_contact():
+    """Sigma_f = 0 (the paper's free motions with zero controlled force): once touched, the
+    force across n is servoed to zero and the tool moves away from it (-kac f_t, at most
+    max_comply_speed); after losing the contact (a peg dropping into its hole) it stays free
+    across n while the guarded approach goes on along n."""
+    fc = ForceControl(DOWN_COMPLYING, COMPLY_GAINS)
+    side = np.array([1.0, 0.0, 0.0])  # the tool pushes +x on the chamfer (the chamfer pushes it -x)
+    cmd = fc.step(side, P_TOOL, 0.001)
+    assert cmd.phase == ForcePhase.APPROACH and not cmd.f_a.any()
+    np.testing.assert_allclose(fc.tm.omega[:3, :3], np.diag([1.0, 1.0, 0.0]))  # not touched yet: held across
+    cmd = fc.step(np.array([1.0, 0.0, -3.0]), P_TOOL, 0.001)
+    assert cmd.phase == ForcePhase.RAMP and fc.engaged
+    np.testing.assert_allclose(fc.tm.omega[:3, :3], np.zeros((3, 3)))
+    np.testing.assert_allclose(fc.tm.omega_tilde[:3, :3], np.eye(3))
+    np.testing.assert_allclose(cmd.f_a[:2], [-3.0, 0.0])  # -kpf f_t
+    np.testing.assert_allclose(cmd.xdot_f_des[:3], [-0.005, 0.0, 0.0])  # -kac f_t, nothing along n in contact
+    cmd = fc.step(np.array([8.0, 0.0, -3.0]), P_TOOL, 0.001)
+    np.testing.assert_allclose(cmd.xdot_f_des[:3], [-0.02, 0.0, 0.0])  # at most max_comply_speed_m_s
+    for _ in range(60):  # the force gone for longer than loss_s: back to the approach, still free across
+        cmd = fc.step(np.zeros(3), P_TOOL, 0.001)
+    assert cmd.phase == ForcePhase.APPROACH and fc.contacts_lost == 1
+    np.testing.assert_allclose(fc.tm.omega[:3, :3], np.zeros((3, 3)))
+    cmd = fc.step(np.array([0.4, 0.0, 0.0]), P_TOOL, 0.001)  # a wall of the bore
+    np.testing.assert_allclose(cmd.xdot_f_des[:3], [-0.002, 0.0, -0.02])
+    np.testing.assert_allclose(cmd.f_a[:3], [-1.2, 0.0, 0.0])
+
+
+def test_a_force_that_vanishes_gets_the_guarded_move_at_once():
+    """In contact, a normal force under half of contact_N: the approach's guarded move from that
+    very cycle (the force law would push into nothing for loss_s - at a hole, 163 N at its
+    bottom); the force law resumes if the force returns before the contact counts as lost."""
+    fc = ForceControl(DOWN_20N, GAINS)
+    step_n(fc, 20.0, 700)
+    assert fc.phase == ForcePhase.REGULATE
+    cmd = step_n(fc, 0.5, 10)
+    assert cmd.phase == ForcePhase.REGULATE and fc.contacts_lost == 0
+    np.testing.assert_allclose(cmd.f_a, np.zeros(6))
+    np.testing.assert_allclose(cmd.xdot_f_des, [0, 0, -0.02, 0, 0, 0])
+    cmd = step_n(fc, 19.0, 1)
+    assert cmd.phase == ForcePhase.REGULATE and -cmd.f_a[2] > 20.0 and not cmd.xdot_f_des.any()
 
 
 def test_approach_is_a_guarded_move_until_contact():
@@ -229,7 +278,8 @@ def force(**kw) -> TaskSpec:
     (force(duration_s=1.0, approach_limit_m=0.5), LIMITS, "approach_limit_m 0.5"),
     (force(duration_s=1.0, approach_limit_m=0.2), Limits(**{**LIMITS.__dict__, "min_z": 0.3}),
      "the farthest the approach may go, .* below the floor limit 0.3 m"),
-    (TaskSpec(kind="hold", duration_s=1.0, align=True), LIMITS, "align is for force tasks"),
+    (TaskSpec(kind="hold", duration_s=1.0, align=True), LIMITS, "align and comply are for force tasks"),
+    (TaskSpec(kind="goto", duration_s=1.0, comply=True), LIMITS, "align and comply are for force tasks"),
 ])
 def test_force_tasks_are_validated(spec, limits, message):
     with pytest.raises(TaskRejected, match=message):
@@ -245,6 +295,10 @@ def test_a_moving_force_task_follows_a_press_and_moves_only_across_the_force():
         plan_all((force(force_N=(20.0, 0.0, 0.0), duration_s=1.0), slide), P0, R0, Q_DOWN, LIMITS)
     with pytest.raises(TaskRejected, match="mm along the force direction"):
         plan_all((press, force(offset_m=(0.1, 0.0, -0.01), speed_m_s=0.05)), P0, R0, Q_DOWN, LIMITS)
+    with pytest.raises(TaskRejected, match="does not move"):
+        plan_all((press, force(offset_m=(0.1, 0.0, 0.0), speed_m_s=0.05, comply=True)), P0, R0, Q_DOWN, LIMITS)
+    with pytest.raises(TaskRejected, match="cannot follow a complying one"):
+        plan_all((force(duration_s=1.0, comply=True), slide), P0, R0, Q_DOWN, LIMITS)
     segs = plan_all((press, slide), P0, R0, Q_DOWN, LIMITS)
     assert segs[0].duration == 1.0 and segs[0].force is not None
     np.testing.assert_allclose(segs[1].p1, P0 + [0.1, 0.0, 0.0])

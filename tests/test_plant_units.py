@@ -285,6 +285,33 @@ def test_tool_face_damping_follows_each_point_velocity():
     assert w[2] == pytest.approx(100.0 * 0.03) and w[3] == pytest.approx(-100.0 * 0.03 * 0.03)
 
 
+HOLE = PlaneContact(point_m=(0.0, 0.0, 0.45), normal=(0, 0, 1), stiffness_N_m=2e4, damping_Ns_m=0.0, friction=0.0,
+                    hole_radius_m=0.0005, hole_chamfer_m=0.002, hole_depth_m=0.02)
+
+
+@pytest.mark.parametrize("where, p, expected", [
+    ("the plane, away from the hole", (0.01, 0.0, 0.4495), (0.0, 0.0, 10.0)),
+    ("above the chamfer's cone", (0.0015, 0.0, 0.4495), (0.0, 0.0, 0.0)),
+    # 0.2 mm below the cone at rho = 1.5 mm: 0.2 / sqrt 2 deep, pushed up and towards the axis
+    ("in the chamfer", (0.0015, 0.0, 0.4488), (-2.0, 0.0, 2.0)),
+    ("in the chamfer, along y", (0.0, -0.0015, 0.4488), (0.0, 2.0, 2.0)),
+    ("over the bore", (0.0002, 0.0, 0.44), (0.0, 0.0, 0.0)),
+    ("in the wall, 0.1 mm", (0.0006, 0.0, 0.44), (-2.0, 0.0, 0.0)),
+    ("at the bottom, 0.5 mm in", (0.0002, 0.0, 0.4275), (0.0, 0.0, 10.0)),
+])
+def test_a_chamfered_hole_guides_the_tool_point_to_its_axis(where, p, expected):
+    w = contact_wrench_W((HOLE,), np.array(p), np.zeros(3))
+    np.testing.assert_allclose(w[:3], expected, atol=1e-9, err_msg=where)
+    np.testing.assert_allclose(w[3:], 0.0, atol=1e-12)  # at the tool point itself
+
+
+def test_a_hole_is_validated():
+    with pytest.raises(ConfigError, match="needs a hole"):
+        PlaneContact(hole_chamfer_m=0.001)
+    with pytest.raises(ConfigError, match="hole_depth_m"):
+        PlaneContact(hole_radius_m=0.001, hole_depth_m=0.0)
+
+
 def test_tool_face_radius_is_validated():
     with pytest.raises(ConfigError, match="tool_face_radius_m"):
         PlantConfig(tool_face_radius_m=-0.01)

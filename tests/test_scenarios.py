@@ -334,6 +334,49 @@ def test_an_alignment_beyond_its_bound_faults(run_lockstep):
     assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, r["drives_at_end"]
 
 
+def test_a_complying_press_inserts_a_peg_off_its_hole(run_lockstep):
+    """examples/insert.toml: the peg touches the chamfer 1.5 mm off the hole's axis; complying
+    (free across the force), the chamfer guides it over the bore, it drops (the one lost contact),
+    the guarded approach takes it down the bore, and the force is regulated on the bottom (true
+    position from the emulator: at the bottom's depth plus 10 N of penetration, within the
+    clearance of the axis; no impact). The lift out follows the axis the peg found."""
+    from controller.servo.tasks import load_scenario
+
+    path = EXAMPLES / "insert.toml"
+    r = run_lockstep(path)
+    table = load_scenario(path).stack["plant"]["contacts"][0]
+    insert, unload, out = (seg(r, n) for n in ("insert", "unload", "out"))
+    f = insert["force"]
+    assert f["comply"] and f["contacts_lost"] == 1 and r["counters"]["servo"]["contacts_made"] == 2
+    assert f["peak_normal_force_N"] <= 1.1 * 10.0 and f["force_err_N"]["rms"] < 0.5
+    assert f["regulated_cycles"] > 500 and f["across_force_N"]["rms"] < 1.5  # the bottom's friction, 0.1 x 10 N
+    t = trace_of(path)
+    names = [s["name"] for s in r["segments"]]
+    hole = np.array(table["point_m"])
+    bottom = table["hole_chamfer_m"] + table["hole_depth_m"]
+
+    def tip_at_end(name: str) -> np.ndarray:
+        return t["p_true_m"][np.flatnonzero(t["segment"] == names.index(name))[-1]] - hole
+
+    tip = tip_at_end("insert")
+    print(f"inserted: tip {np.round(1e3 * tip, 3)} mm from the hole's centre")
+    assert tip[2] == pytest.approx(-(bottom + 10.0 / table["stiffness_N_m"]), abs=2e-4)
+    assert np.linalg.norm(tip[:2]) <= table["hole_radius_m"] + 5e-5
+    lifted = tip_at_end("out")
+    assert lifted[2] > 0.01 and np.linalg.norm(lifted[:2]) <= table["hole_radius_m"] + 5e-5  # out along the axis
+    assert out["final_pos_err_mm"] < 0.5 and unload["force"]["contacts_lost"] == 0
+
+
+def test_a_compliance_beyond_its_bound_faults(run_lockstep):
+    """The insertion's 1.3 mm of guided motion against a 1 mm servo.max_comply_m: FAULT, naming
+    the task, drives stopped."""
+    r = run_lockstep(EXAMPLES / "insert.toml", servo={"max_comply_m": 0.001})
+    assert not r["ok"]
+    reasons = [f.get("reason", "") for f in r["faults"]]
+    assert any(x.startswith("force task insert: complying moved the tool 1.0 mm") for x in reasons), r["faults"]
+    assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, r["drives_at_end"]
+
+
 def test_a_silent_force_sensor_faults_a_force_task(run_lockstep):
     """The wrist sensor's frames lost while pressing: the last sample is held and counted, then
     past servo.ft_silence_fault_s the servo faults (no force from a stale measurement) and stops

@@ -11,7 +11,8 @@
                     "self_motion": {"peak_rad_s", "final_rad_s"}  (position-only segments: joint
                                    speed, peak in the first 0.3 s and at the end),
                     "force": {"force_N", "contact_s", "regulated_cycles", "force_err_N": {"rms", "max"},
-                              "peak_normal_force_N", "contacts_lost", "align",
+                              "peak_normal_force_N", "contacts_lost", "across_force_N": {"rms", "max"},
+                              "align", "comply",
                               "moment_Nm": {"rms", "max"}, "peak_moment_Nm", "final_moment_Nm"}
                              (force segments: pos_err_mm is then the error across the force direction
                               only; the force error is the true applied force along it minus the
@@ -20,7 +21,10 @@
                               point across the force, once regulated - an aligning task's target is
                               zero - peak_moment_Nm its largest in the segment, final_moment_Nm its
                               mean over the segment's last 0.1 s; aligning segments' ori_err_deg is
-                              about the force direction only),
+                              about the force direction only; across_force_N the true applied force
+                              across the force direction once regulated - a complying task's target
+                              is zero - and a complying segment's pos_err_mm the displacement across
+                              the force its compliance allowed),
                     "acceptance": {...}, "violations": [...]}],
       "timing": {"servo_period_us": {p50, p99, p999, max}, "wakeup_lateness_us": {...},
                  "deadline_misses": int, "skipped_cycles": int, "feedback_incomplete": int,
@@ -121,6 +125,7 @@ def force_metrics(cols: dict, rows: list[int], w_true_applied_W: np.ndarray, spe
     f_n = w_true_applied_W[:, :3] @ n
     m = w_true_applied_W[:, 3:]
     m_t = np.linalg.norm(m - np.outer(m @ n, n), axis=1)
+    f_t = np.linalg.norm(w_true_applied_W[:, :3] - np.outer(f_n, n), axis=1)
     regulated = phase == float(ForcePhase.REGULATE)
     err = f_n[regulated] - cols["f_des_W"][rows][regulated] @ n
     contact = np.where(phase >= float(ForcePhase.RAMP))[0]
@@ -129,7 +134,8 @@ def force_metrics(cols: dict, rows: list[int], w_true_applied_W: np.ndarray, spe
             "regulated_cycles": int(regulated.sum()), "force_err_N": rms_max(err),
             "peak_normal_force_N": round(float(f_n.max()), 4),
             "contacts_lost": int(np.sum((phase[1:] == float(ForcePhase.APPROACH)) & (phase[:-1] >= float(ForcePhase.RAMP)))),
-            "align": bool(spec.align), "moment_Nm": rms_max(m_t[regulated]),
+            "across_force_N": rms_max(f_t[regulated]),
+            "align": bool(spec.align), "comply": bool(spec.comply), "moment_Nm": rms_max(m_t[regulated]),
             "peak_moment_Nm": round(float(m_t.max()), 4),
             "final_moment_Nm": round(float(np.mean(m_t[t >= t[-1] - FINAL_WINDOW_S])), 4)}
 

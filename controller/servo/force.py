@@ -17,6 +17,12 @@ keeping only the rotation about ``n`` under motion control - once in contact::
 so the face turns until it lies flush, whatever the orientation it met the surface with (before
 the contact the orientation is fully under motion control: there is nothing to align with).
 
+A *complying* task (``comply``: an insertion) sets the translations across ``n`` free as well,
+with zero controlled force - the paper's ``Sigma_f`` with the diagonal elements of free motions
+zero, here ``Sigma_f = 0``: ``Omega`` loses its translation block, ``Omega~`` has ``I`` there -
+once a contact was made, and from then on also while approaching again (a peg that a chamfer
+guided over its hole drops in, and its walls guide it further down).
+
 Per cycle, from the wrist sensor's last whole sample (the applied wrench about the tool point,
 :func:`applied_wrench_W`), a :class:`ForceControl` is in one of three phases:
 
@@ -29,6 +35,10 @@ Per cycle, from the wrist sensor's last whole sample (the applied wrench about t
   (a smoothstep over ``ramp_s``);
 * ``REGULATE`` - the reference is ``f_d``.
 
+In contact, a normal force that drops below half of ``contact_N`` switches to the approach's
+guarded move at once (the force law would push into nothing: an edge, a hole); it counts as a
+lost contact only if the force stays away ``loss_s``, and the force law resumes if it returns.
+
 In contact ``F_s* = -kvf xdot`` and, along ``n``,
 
     F_a* = f_ref + kpf (f_ref - f) + kif * integral(f_ref - f) dt
@@ -40,7 +50,9 @@ integral for what the model leaves out); aligning, about the axes orthogonal to 
     M_a* = -kpm m_t - kim * integral(m_t) dt,
 
 and the velocity term damps the tangential rotation towards ``w_a = -kam m_t`` (at most
-``max_align_speed``) instead of zero - the aligning counterpart of the approach's guarded move:
+``max_align_speed``) instead of zero; complying, across ``n``, ``F_a* = -kpf f_t`` and the velocity
+reference ``v_c = -kac f_t`` (at most ``max_comply_speed``), ``f_t`` the applied force across
+``n`` - the aligning counterpart of the approach's guarded move:
 turning the tool about its tip moves the whole arm, and the joints' Coulomb friction (7-27 N m
 on the PUMA's first three) holds it against a moment of a few tenths of a N m unless the
 servo's friction feedforward knows which way the joints are meant to go (without it the face
@@ -87,6 +99,7 @@ class ForceSpec:
     contact_N: float = 2.0
     approach_limit_m: float = 0.05
     align: bool = False  # in contact, the moments about the axes orthogonal to n are controlled to zero
+    comply: bool = False  # after a contact, the forces across n are controlled to zero (free motion)
 
     @functools.cached_property
     def n(self) -> np.ndarray:
@@ -108,17 +121,23 @@ class ForceGains:
     integral_limit_Nm: float = 0.0  # |kim * integral| at most this, per axis
     kam: float = 0.0  # aligning tasks: rotation velocity reference per N m of moment (rad/s / N m)
     max_align_speed_rad_s: float = 0.0
+    kac: float = 0.0  # complying tasks: velocity reference per N of force across n (m/s / N)
+    max_comply_speed_m_s: float = 0.0
 
 
-def force_task_matrices(n: np.ndarray, align: bool = False) -> TaskMatrices:
+def force_task_matrices(n: np.ndarray, align: bool = False, comply: bool = False) -> TaskMatrices:
     """Omega and Omega~ (eq. 15, 18) for force control along the unit vector ``n``, motion in
-    the plane orthogonal to it, and orientation control about all axes - or, ``align``, only
-    about ``n``, the moments about the other two being controlled."""
+    the plane orthogonal to it (``comply``: free, zero controlled force), and orientation control
+    about all axes - or, ``align``, only about ``n``, the moments about the other two being
+    controlled."""
     nn = np.outer(n, n)
     omega = np.eye(6)
     omega[:3, :3] -= nn
     omega_t = np.zeros((6, 6))
     omega_t[:3, :3] = nn
+    if comply:
+        omega[:3, :3] = 0.0
+        omega_t[:3, :3] = np.eye(3)
     if align:
         omega[3:, 3:] = nn
         omega_t[3:, 3:] = np.eye(3) - nn
@@ -163,8 +182,8 @@ class ForceControl:
     def __init__(self, spec: ForceSpec, gains: ForceGains) -> None:
         self.spec = spec
         self.gains = gains
-        self._free = force_task_matrices(spec.n)  # the approach, and tasks that do not align
-        self._aligning = force_task_matrices(spec.n, align=True) if spec.align else self._free
+        self._set_matrices(spec)
+        self.engaged = False  # a contact was made (complying: the translations stay free after)
         self.phase = ForcePhase.APPROACH
         self.t_phase = 0.0  # time in the current phase
         self.f_contact = 0.0  # the normal force felt when the contact was made
@@ -177,10 +196,19 @@ class ForceControl:
         self.no_contact = False  # an approach went beyond approach_limit_m
         self._ramp_from_next = False  # ramp_from_measured: take f_contact from the next sample
 
+    def _set_matrices(self, spec: ForceSpec) -> None:
+        n = spec.n
+        self._free = force_task_matrices(n)  # the first approach, and tasks that neither align nor comply
+        self._contact = force_task_matrices(n, spec.align, spec.comply) if spec.align or spec.comply else self._free
+        self._reapproach = force_task_matrices(n, comply=True) if spec.comply else self._free
+
     @property
     def tm(self) -> TaskMatrices:
-        """Omega and Omega~ of this cycle: an aligning task's once in contact."""
-        return self._free if self.phase == ForcePhase.APPROACH else self._aligning
+        """Omega and Omega~ of this cycle: an aligning or complying task's once in contact (a
+        complying one keeps its translations free while approaching again)."""
+        if self.phase != ForcePhase.APPROACH:
+            return self._contact
+        return self._reapproach if self.engaged else self._free
 
     def retarget(self, spec: ForceSpec) -> None:
         """The next force segment along the same direction: keep the contact, and ramp from the
@@ -190,8 +218,9 @@ class ForceControl:
             self.f_contact = self.reference()
             self.phase, self.t_phase = ForcePhase.RAMP, 0.0
         if spec.align != self.spec.align:
-            self._aligning = force_task_matrices(spec.n, align=True) if spec.align else self._free
             self.integral_m = np.zeros(3)
+        if (spec.align, spec.comply) != (self.spec.align, self.spec.comply):
+            self._set_matrices(spec)
         self.spec = spec
 
     def ramp_from_measured(self) -> None:
@@ -230,6 +259,7 @@ class ForceControl:
                 self.f_contact, self.integral, self.below_s = f_n, 0.0, 0.0
                 self.integral_m = np.zeros(3)
                 self.contacts_made += 1
+                self.engaged = True
                 self.approach_from = None
             elif along - self.approach_from > spec.approach_limit_m:
                 self.no_contact = True
@@ -242,30 +272,35 @@ class ForceControl:
                 self.contacts_lost += 1
             elif self.phase == ForcePhase.RAMP and self.t_phase >= spec.ramp_s:
                 self.phase, self.t_phase = ForcePhase.REGULATE, 0.0
-        zero6 = np.zeros(6)
-        if self.phase == ForcePhase.APPROACH:
-            v = np.zeros(6)
-            v[:3] = spec.approach_speed_m_s * n
-            return ForceCommand(zero6, v, np.zeros(3), self.phase)
-        f_ref = self.reference()
-        err = f_ref - f_n
-        if g.kif > 0.0 and self.phase == ForcePhase.REGULATE:
-            lim = g.integral_limit_N / g.kif
-            self.integral = min(lim, max(-lim, self.integral + err * dt))
-        f_star = f_ref + g.kpf * err + g.kif * self.integral
-        f_a = np.zeros(6)
-        f_a[:3] = f_star * n
-        if spec.align:
-            m_t = m_applied_W - float(m_applied_W @ n) * n
-            if g.kim > 0.0 and self.phase == ForcePhase.REGULATE:
-                lim = g.integral_limit_Nm / g.kim
-                self.integral_m = np.clip(self.integral_m + m_t * dt, -lim, lim)
-            f_a[3:] = -g.kpm * m_t - g.kim * self.integral_m
-            w_a = -g.kam * m_t
-            speed = float(np.linalg.norm(w_a))
-            if speed > g.max_align_speed_rad_s:
-                w_a *= g.max_align_speed_rad_s / speed
-            xdot_a = np.zeros(6)
-            xdot_a[3:] = w_a
-            return ForceCommand(f_a, xdot_a, f_ref * n, self.phase)
-        return ForceCommand(f_a, zero6, f_ref * n, self.phase)
+        f_a, xdot = np.zeros(6), np.zeros(6)
+        if self.phase == ForcePhase.APPROACH or self.below_s > 0.0:
+            # approaching - or the force has just vanished (an edge, a hole, a surface giving way):
+            # a guarded move at once, never the force law pushing into nothing for loss_s; the
+            # contact counts as lost only if the force stays away that long
+            f_ref = 0.0 if self.phase == ForcePhase.APPROACH else self.reference()
+            xdot[:3] = spec.approach_speed_m_s * n
+        else:
+            f_ref = self.reference()
+            err = f_ref - f_n
+            if g.kif > 0.0 and self.phase == ForcePhase.REGULATE:
+                lim = g.integral_limit_N / g.kif
+                self.integral = min(lim, max(-lim, self.integral + err * dt))
+            f_a[:3] = (f_ref + g.kpf * err + g.kif * self.integral) * n
+            if spec.align:
+                m_t = m_applied_W - float(m_applied_W @ n) * n
+                if g.kim > 0.0 and self.phase == ForcePhase.REGULATE:
+                    lim = g.integral_limit_Nm / g.kim
+                    self.integral_m = np.clip(self.integral_m + m_t * dt, -lim, lim)
+                f_a[3:] = -g.kpm * m_t - g.kim * self.integral_m
+                xdot[3:] = _at_most(-g.kam * m_t, g.max_align_speed_rad_s)
+        if spec.comply and self.engaged:
+            f_t = f_applied_W - f_n * n
+            f_a[:3] -= g.kpf * f_t
+            xdot[:3] += _at_most(-g.kac * f_t, g.max_comply_speed_m_s)
+        return ForceCommand(f_a, xdot, f_ref * n, self.phase)
+
+
+def _at_most(v: np.ndarray, limit: float) -> np.ndarray:
+    """``v`` scaled down to the norm ``limit`` if longer."""
+    norm = float(np.linalg.norm(v))
+    return v * (limit / norm) if norm > limit else v

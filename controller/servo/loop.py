@@ -226,7 +226,7 @@ class ServoLoop:
         g = self.cfg.gains
         self.force_gains = ForceGains(g.kpf, g.kif, self.cfg.force_integral_limit_N, self.cfg.contact_loss_s,
                                       g.kpm, g.kim, self.cfg.moment_integral_limit_Nm, g.kam,
-                                      self.cfg.max_align_speed_rad_s)
+                                      self.cfg.max_align_speed_rad_s, g.kac, self.cfg.max_comply_speed_m_s)
         self.force_cmd: ForceCommand | None = None  # this cycle's, for the records
         self.X_TS = sensor_placement(run.robot)
         # after force tasks, every reference is shifted by where the contact left the tool: by
@@ -234,6 +234,7 @@ class ServoLoop:
         self.p_shift = np.zeros(3)
         self.R_shift = np.eye(3)
         self._shifting = False  # a shift is not the identity (a flag: the check runs every cycle)
+        self._complied = False  # the running force segments let the tool move across the force
         self.ft_status = 0
         self.ft_silent_cycles = 0  # cycles since the last whole F/T sample
 
@@ -881,6 +882,14 @@ class ServoLoop:
         if self.force.contacts_lost != lost:
             self.counters["contacts_lost"] += 1
             self.event("contact_lost", segment=self.seg_i)
+        if seg.force.comply and self.force.engaged:
+            d = p - ref.p_m
+            across = float(np.linalg.norm(d - float(d @ seg.force.n) * seg.force.n))
+            if across > cfg.max_comply_m:
+                self._fault(f"force task {seg.name}: complying moved the tool {1e3 * across:.1f} mm across the force "
+                            f"from its reference (more than servo.max_comply_m = {1e3 * cfg.max_comply_m:.1f} mm)")
+                return np.zeros(self.n)
+            self._complied = True
         if seg.force.align:
             turned = math.degrees(float(np.linalg.norm(log_so3(R @ ref.R.T))))
             if turned > cfg.max_align_angle_deg:
@@ -896,8 +905,11 @@ class ServoLoop:
         start height; a reference jump of millimetres into a stiff surface would be a force step)."""
         p, _ = self.estimated_pose()
         n = seg.force.n
-        self.p_shift = self.p_shift + float((p - (seg.p1 + self.p_shift)) @ n) * n
+        off = p - (seg.p1 + self.p_shift)
+        # along the force; after a complying task across it too (the tool is where it was guided)
+        self.p_shift = self.p_shift + (off if self._complied else float(off @ n) * n)
         self._shifting = True
+        self._complied = False
         self.force = None
         self.force_cmd = None
 
@@ -920,7 +932,9 @@ class ServoLoop:
         if force is not None:  # the position along the force direction is the force's to decide
             n = self.force.spec.n
             d = d - float(d @ n) * n
-        err = math.sqrt(float(d @ d))
+        # complying, across it too (bounded by servo.max_comply_m in _force instead)
+        free = force is not None and self.force.spec.comply and self.force.engaged
+        err = 0.0 if free else math.sqrt(float(d @ d))
         if self.mode == Mode.RUNNING and err > self.cfg.max_following_error_m:
             self._fault(f"following error {1e3 * err:.1f} mm beyond {1e3 * self.cfg.max_following_error_m:.1f} mm")
         v, w = self.op.twist(self.qd)

@@ -91,6 +91,7 @@ class TaskSpec:
     contact_N: float = 2.0  # force: a normal force above this is a contact
     approach_limit_m: float = 0.05  # force: no contact within this much approach is a fault
     align: bool = False  # force: in contact, control the moments about the axes across the force to zero
+    comply: bool = False  # force: after a contact, control the forces across the force direction to zero
     acceptance: Acceptance | None = None
 
     def __post_init__(self) -> None:
@@ -299,8 +300,9 @@ def plan(spec: TaskSpec, index: int, p0: np.ndarray, R0: np.ndarray, q0: np.ndar
     k = spec.kind
     p0 = np.asarray(p0, float)
     seg = Segment(spec, index, 0.0, p0, R0, p0, R0, q0=np.asarray(q0, float))
-    if spec.align and k != "force":
-        raise TaskRejected(f"{where}: align is for force tasks (a flat tool face pressed on a surface)")
+    if (spec.align or spec.comply) and k != "force":
+        raise TaskRejected(f"{where}: align and comply are for force tasks (a flat tool face pressed on a "
+                           "surface; an insertion)")
     if k == "hold":
         if spec.duration_s <= 0:
             raise TaskRejected(f"{where}: hold needs duration_s > 0")
@@ -398,7 +400,7 @@ def _plan_force(seg: Segment, where: str, limits: Limits, previous: Segment | No
     if spec.rpy_deg is not None or spec.rotate_deg is not None:
         raise TaskRejected(f"{where}: a force task keeps its orientation; use goto to rotate")
     seg.force = ForceSpec(f, spec.approach_speed_m_s, spec.force_ramp_s, spec.contact_N, spec.approach_limit_m,
-                          spec.align)
+                          spec.align, spec.comply)
     n = seg.force.n
     _validate_point(seg.p0 + spec.approach_limit_m * n, f"{where}: the farthest the approach may go,", limits)
     if spec.position_m is None and spec.offset_m is None:
@@ -414,9 +416,15 @@ def _plan_force(seg: Segment, where: str, limits: Limits, previous: Segment | No
         raise TaskRejected(f"{where}: the motion has {1e3 * along:.1f} mm along the force direction; a force task "
                            "moves only across it (the force decides where the tool is along it)")
     d = d - along * n
+    if spec.comply:
+        raise TaskRejected(f"{where}: a complying force task does not move (its translations across the force "
+                           "are free); give it a duration_s")
     if previous is None or previous.force is None or not np.allclose(previous.force.n, n, atol=1e-6):
         raise TaskRejected(f"{where}: a force task that moves must follow a force task along the same direction "
                            "(one without motion, that makes the contact first)")
+    if previous.force.comply:
+        raise TaskRejected(f"{where}: a force task that moves cannot follow a complying one (where the compliance "
+                           "left the tool across the force is known only then)")
     L = float(np.linalg.norm(d))
     if L <= 0:
         raise TaskRejected(f"{where}: a moving force task needs a target different from its start")
