@@ -212,8 +212,8 @@ class ForceControl:
 
     def retarget(self, spec: ForceSpec) -> None:
         """The next force segment along the same direction: keep the contact, and ramp from the
-        present reference to its force (no ramp if it asks the same force). A segment that stops
-        aligning forgets the moment integral."""
+        present reference to its force (no ramp if it asks the same force). A segment that starts or
+        stops aligning starts the moment integral afresh."""
         if self.phase != ForcePhase.APPROACH and float(np.linalg.norm(spec.f_d_W - self.spec.f_d_W)) > 1e-9:
             self.f_contact = self.reference()
             self.phase, self.t_phase = ForcePhase.RAMP, 0.0
