@@ -5,8 +5,8 @@ zenoh network without crosstalk. Keys that carry emulator ground truth are under
 ``.../plant/debug/`` and are never used by the controller: a real robot has no such topic.
 
 By default every process is a zenoh client of the stack's router on ``tcp/127.0.0.1:7447``;
-multicast scouting is always off and nothing listens on a non-loopback address unless the
-configuration says so (the distributed run).
+multicast scouting is always off, and shared memory (see :meth:`ZenohConfig.to_json5`), and
+nothing listens on a non-loopback address unless the configuration says so (the distributed run).
 """
 
 from __future__ import annotations
@@ -136,6 +136,10 @@ class ZenohConfig:
             "scouting/multicast/enabled": "false",
             "scouting/gossip/enabled": "false" if self.mode == "client" else "true",
             "transport/link/tx/lease": str(self.lease_ms),
+            # no shared memory: every process would allocate a 16 MB pool for messages over 3 kB,
+            # and a router maps its clients' pools and keeps them after they leave (the test
+            # process's router grew 60 MB and 6 /dev/shm descriptors per scenario run)
+            "transport/shared_memory/enabled": "false",
         }
         if self.tls is not None:
             t = self.tls

@@ -358,3 +358,42 @@ def test_burst_is_one_datagram_and_arrives_frame_by_frame_in_order(bus_pair, can
     a.send(six[0])
     got = _recv_all(b)
     assert [m.arbitration_id for m in got] == [0x201] and b.rx_invalid == 1
+
+
+# --- zenoh sessions -------------------------------------------------------------------------------
+
+CLIENT = """
+import sys
+from bus.topics import ZenohConfig
+from bus.zenoh_session import open_session
+s = open_session(ZenohConfig(mode="client", connect=(sys.argv[1],)))
+for _ in range(5):
+    s.put("opspace/test/shm", bytes(10_000))  # above zenoh's 3 kB shared-memory threshold
+s.close()
+"""
+
+
+def test_zenoh_sessions_share_no_memory_and_a_router_keeps_nothing_of_its_clients(zenoh_router):
+    """Shared memory is off in every session: with zenoh's default each process allocated a
+    16 MB pool for messages over 3 kB, and a router mapped its clients' pools and kept them after
+    they left (the test process's router grew 60 MB and 6 /dev/shm descriptors per scenario)."""
+    import os
+
+    from bus.topics import ZenohConfig
+    from bus.zenoh_session import zenoh_config
+    assert zenoh_config(ZenohConfig()).get_json("transport/shared_memory/enabled") == "false"
+    repo = Path(__file__).resolve().parents[1]
+    for _ in range(3):  # real client processes through the router, one after the other
+        subprocess.run([sys.executable, "-c", CLIENT, zenoh_router], cwd=repo, check=True, timeout=60)
+
+    def shm_descriptors() -> list[str]:
+        out = []
+        for fd in os.listdir("/proc/self/fd"):
+            try:
+                target = os.readlink(f"/proc/self/fd/{fd}")
+            except OSError:
+                continue
+            if target.startswith("/dev/shm/") and target.endswith(".zenoh"):
+                out.append(target)
+        return out
+    assert shm_descriptors() == []
