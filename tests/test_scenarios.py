@@ -48,6 +48,14 @@ def seg(report: dict, name: str) -> dict:
     return next(s for s in report["segments"] if s["name"] == name)
 
 
+def assert_faulted(report: dict, reason_prefix: str) -> None:
+    """Not ok, a fault whose reason starts with ``reason_prefix``, and every drive stopped."""
+    assert not report["ok"]
+    reasons = [f.get("reason", "") for f in report["faults"]]
+    assert any(x.startswith(reason_prefix) for x in reasons), report["faults"]
+    assert set(report["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, report["drives_at_end"]
+
+
 @pytest.mark.parametrize("path", sorted(EXAMPLES.glob("*.toml")), ids=lambda p: p.stem)
 def test_example_scenario_is_ok_in_lockstep(run_lockstep, path):
     report = run_lockstep(path)
@@ -237,11 +245,7 @@ def test_following_error_faults_cleanly(run_lockstep):
     """A plausibility bound crossed while running: the servo faults in that very cycle (quick
     stop, then disable) instead of computing on; the run reports it and no drive is left enabled."""
     r = run_lockstep(EXAMPLES / "goto.toml", servo={"max_following_error_m": 1e-6})
-    assert not r["ok"]
-    reasons = [f.get("reason", "") for f in r["faults"]]
-    assert any(x.startswith("following error") for x in reasons), r["faults"]
-    assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, r["drives_at_end"]
-
+    assert_faulted(r, "following error")
 
 
 def test_active_force_control_presses_slides_and_lets_go(run_lockstep):
@@ -328,10 +332,7 @@ def test_an_alignment_beyond_its_bound_faults(run_lockstep):
     servo faults naming the task (a surface not as the task said, or a point contact that holds
     nothing about the rotations the task set free) and stops the drives."""
     r = run_lockstep(EXAMPLES / "align.toml", servo={"max_align_angle_deg": 2.0})
-    assert not r["ok"]
-    reasons = [f.get("reason", "") for f in r["faults"]]
-    assert any(x.startswith("force task press_aligned: aligning turned the tool 2.0 deg") for x in reasons), r["faults"]
-    assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, r["drives_at_end"]
+    assert_faulted(r, "force task press_aligned: aligning turned the tool 2.0 deg")
 
 
 def test_a_complying_press_inserts_a_peg_off_its_hole(run_lockstep):
@@ -371,10 +372,7 @@ def test_a_compliance_beyond_its_bound_faults(run_lockstep):
     """The insertion's 1.3 mm of guided motion against a 1 mm servo.max_comply_m: FAULT, naming
     the task, drives stopped."""
     r = run_lockstep(EXAMPLES / "insert.toml", servo={"max_comply_m": 0.001})
-    assert not r["ok"]
-    reasons = [f.get("reason", "") for f in r["faults"]]
-    assert any(x.startswith("force task insert: complying moved the tool 1.0 mm") for x in reasons), r["faults"]
-    assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, r["drives_at_end"]
+    assert_faulted(r, "force task insert: complying moved the tool 1.0 mm")
 
 
 def test_a_silent_force_sensor_faults_a_force_task(run_lockstep):
@@ -383,11 +381,8 @@ def test_a_silent_force_sensor_faults_a_force_task(run_lockstep):
     the drives."""
     faults = [{"kind": "drop", "frame": "FT", "at_s": 3.0, "probability": 1.0}]
     r = run_lockstep(CONTACT, plant={"faults": faults})
-    assert not r["ok"]
-    reasons = [f.get("reason", "") for f in r["faults"]]
-    assert any(x.startswith("force task: no F/T sample for 21 cycles") for x in reasons), r["faults"]
+    assert_faulted(r, "force task: no F/T sample for 21 cycles")
     assert r["counters"]["servo"]["ft_stale_cycles"] == 21
-    assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, r["drives_at_end"]
 
 
 def test_a_press_that_finds_no_surface_faults(run_lockstep):
@@ -395,12 +390,9 @@ def test_a_press_that_finds_no_surface_faults(run_lockstep):
     servo faults when the press ends rather than slide along a surface it has not found (an
     approach longer than approach_limit_m faults too: tests/test_force_control.py)."""
     r = run_lockstep(CONTACT, plant={"contacts": []})
-    assert not r["ok"]
-    reasons = [f.get("reason", "") for f in r["faults"]]
-    assert any(x.startswith("force task press ended without contact") for x in reasons), r["faults"]
+    assert_faulted(r, "force task press ended without contact")
     press = seg(r, "press")
     assert press["force"]["contact_s"] is None and press["force"]["peak_normal_force_N"] == 0.0
-    assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, r["drives_at_end"]
 
 
 def test_overrides_win_over_the_scenarios_stack_table_in_every_process(session_can_config, tmp_path):
