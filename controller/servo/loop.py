@@ -224,9 +224,11 @@ class ServoLoop:
         # force tasks (controller/servo/force.py)
         self.force: ForceControl | None = None  # while force segments run
         g = self.cfg.gains
-        self.force_gains = ForceGains(g.kpf, g.kif, self.cfg.force_integral_limit_N, self.cfg.contact_loss_s,
-                                      g.kpm, g.kim, self.cfg.moment_integral_limit_Nm, g.kam,
-                                      self.cfg.max_align_speed_rad_s, g.kac, self.cfg.max_comply_speed_m_s)
+        c = self.cfg
+        self.force_gains = ForceGains(
+            kpf=g.kpf, kif=g.kif, integral_limit_N=c.force_integral_limit_N, loss_s=c.contact_loss_s,
+            kpm=g.kpm, kim=g.kim, integral_limit_Nm=c.moment_integral_limit_Nm,
+            kam=g.kam, max_align_speed_rad_s=c.max_align_speed_rad_s, kac=g.kac, max_comply_speed_m_s=c.max_comply_speed_m_s)
         self.force_cmd: ForceCommand | None = None  # this cycle's, for the records
         self.X_TS = sensor_placement(run.robot)
         # after force tasks, every reference is shifted by where the contact left the tool: by
