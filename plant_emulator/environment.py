@@ -140,13 +140,6 @@ def _hole_contacts(hole: tuple, normal: tuple, qx: float, qy: float, qz: float) 
     return ((best, out[0], out[1], out[2]),) + floor
 
 
-def contact_wrench_W(planes: tuple[PlaneContact, ...], p_W: np.ndarray, v_W: np.ndarray,
-                     R_WT: np.ndarray | None = None, w_W: np.ndarray | None = None,
-                     face_radius_m: float = 0.0) -> np.ndarray:
-    """:meth:`ContactModel.wrench_W` of these planes and this face, at once."""
-    return ContactModel(planes, face_radius_m).wrench_W(p_W, v_W, R_WT, w_W)
-
-
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b for 3-vectors (np.cross costs ~20 us a call; this is the hot path of every SYNC)."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])

@@ -15,7 +15,7 @@ from plant_emulator.drive import (
     EMCY_COMMUNICATION, EMCY_RPDO_TIMEOUT, Drive, DriveParams, State, decode_command,
 )
 from plant_emulator.dynamics import ArmDynamics, ArmState
-from plant_emulator.environment import contact_wrench_W
+from plant_emulator.environment import ContactModel
 from plant_emulator.ft_sensor import FtSensor
 from plant_emulator.wire import Wire
 from robots.description import load_robot
@@ -248,6 +248,11 @@ def test_ft_sensor_bias_before_the_first_sample_tares_that_sample():
     assert counts == (0,) * 6 and status == codec.FT_STATUS_BIASED
     counts, _, _ = s.measure(np.array([0.0, 0, 7.0, 0, 0, 0]), 0.001)
     assert counts == (0, 0, 100, 0, 0, 0)  # 2 N more than at the tare, at 50 counts/N
+
+
+def contact_wrench_W(planes, p_W, v_W, R_WT=None, w_W=None, face_radius_m=0.0):
+    """The emulator's contact model of these planes and face, evaluated once."""
+    return ContactModel(planes, face_radius_m).wrench_W(p_W, v_W, R_WT, w_W)
 
 
 def test_plane_contact_pushes_and_rubs():

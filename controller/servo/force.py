@@ -79,7 +79,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.servo.law import TaskMatrices
+from controller.servo.law import TaskMatrices, skew
 
 
 class ForcePhase(enum.IntEnum):
@@ -155,9 +155,7 @@ def applied_moment_W(wrench_S: np.ndarray, R_WS: np.ndarray, r_TS_W: np.ndarray)
     ``r_TS_W``: from the tool point to the sensor's origin. The sensor's moment about its own
     origin is the environment's moment about the tool point plus ``(p_T - p_S) x f``."""
     f = R_WS @ wrench_S[:3]
-    r = r_TS_W
-    r_x_f = np.array([r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2], r[0] * f[1] - r[1] * f[0]])  # np.cross: ~20 us
-    return -(R_WS @ wrench_S[3:] + r_x_f)
+    return -(R_WS @ wrench_S[3:] + skew(r_TS_W) @ f)
 
 
 def smoothstep(u: float) -> float:
