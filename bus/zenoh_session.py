@@ -7,13 +7,13 @@ router gets an :class:`InitError` naming the endpoints, instead of silently runn
 from __future__ import annotations
 
 import collections
-import os
 import threading
 import time
 
 import zenoh
 
 from bus.errors import InitError
+from bus.proc import just_below_the_loop
 from bus.topics import ZenohConfig
 
 
@@ -31,7 +31,12 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
 
 
 def open_session(cfg: ZenohConfig, retry_s: float = 10.0) -> zenoh.Session:
-    """Open a session; a client retries for ``retry_s`` while its router starts."""
+    """Open a session; a client retries for ``retry_s`` while its router starts.
+
+    Close it on every path (``with open_session(...) as session``, or a ``finally``): a session
+    with callback subscribers holds non-daemon threads, and an interpreter that exits with it
+    still open waits for them forever - an error at start-up would leave a process that prints
+    its error and never ends."""
     deadline = time.monotonic() + retry_s
     last: Exception | None = None
     while True:
@@ -43,48 +48,6 @@ def open_session(cfg: ZenohConfig, retry_s: float = 10.0) -> zenoh.Session:
             raise InitError(f"cannot open a zenoh {cfg.mode} session (connect {list(cfg.connect)}, "
                             f"listen {list(cfg.listen)}): {last}") from last
         time.sleep(0.2)
-
-
-def just_below_the_loop() -> None:
-    """A helper thread of a SCHED_FIFO loop that takes the GIL: one FIFO priority below the loop
-    (inherited at creation), not SCHED_OTHER. At normal priority, any other process can preempt
-    it while it holds the GIL, and the loop then waits for the GIL for a whole CFS time slice
-    (priority inversion; measured as multi-millisecond stalls of the servo). Below the loop it
-    never delays it by more than the interpreter's switch interval; it only ever blocks, never
-    spins. Outside FIFO this does nothing."""
-    try:
-        if os.sched_getscheduler(0) == os.SCHED_FIFO:
-            prio = os.sched_getparam(0).sched_priority
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
-    except (OSError, AttributeError):
-        pass
-
-
-def helper_threads_below_the_loop() -> int:
-    """Call from a SCHED_FIFO loop's thread once its helpers exist (zenoh's runtime threads,
-    which inherit the loop's priority when the session opens after it): move every other thread
-    of the process at that priority one below it. At equal FIFO priority a helper that wakes on
-    the loop's CPU keeps it until it blocks, and FIFO does not time-slice, so the loop would wait
-    behind it. Returns how many threads were moved."""
-    try:
-        if os.sched_getscheduler(0) != os.SCHED_FIFO:
-            return 0
-        prio = os.sched_getparam(0).sched_priority
-        me = threading.get_native_id()
-        moved = 0
-        for name in os.listdir("/proc/self/task"):
-            tid = int(name)
-            if tid == me:
-                continue
-            try:
-                if os.sched_getscheduler(tid) == os.SCHED_FIFO and os.sched_getparam(tid).sched_priority >= prio:
-                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
-                    moved += 1
-            except OSError:
-                continue  # the thread has exited
-        return moved
-    except (OSError, AttributeError):
-        return 0
 
 
 class AsyncKey:

@@ -17,19 +17,19 @@ from __future__ import annotations
 
 import gc
 import json
-import signal
 import sys
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import can
 import numpy as np
 
 from bus import messages
-from bus.factory import BusConfig, open_bus
+from bus.factory import BusConfig
+from bus.proc import bus_and_session, helper_threads_below_the_loop, stop_on_signals
 from bus.timing import BusTiming
-from bus.zenoh_session import helper_threads_below_the_loop
 from bus.topics import Topics, ZenohConfig
 from plant_emulator.config import PlantConfig
 from plant_emulator.node import PlantNode, Sinks
@@ -114,17 +114,19 @@ class _ZenohSinks:
 def run(r: PlantRun, stop: threading.Event | None = None) -> int:
     """Run the emulator until ``stop`` is set, SIGINT/SIGTERM, or ``duration_s`` of physics time."""
     stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
-    robot = with_payload(r.robot, r.plant.payload_kg, r.plant.payload_com_m) if r.plant.payload_kg else r.robot
-    bus = open_bus(r.bus)
-    session = token = sinks_z = None
+    restore_signals = stop_on_signals(stop.set)
+    try:
+        robot = with_payload(r.robot, r.plant.payload_kg, r.plant.payload_com_m) if r.plant.payload_kg else r.robot
+        with bus_and_session(r.bus, r.zenoh) as (bus, session):
+            return _serve(r, robot, bus, session, stop)
+    finally:
+        restore_signals()
+
+
+def _serve(r: PlantRun, robot, bus: can.BusABC, session, stop: threading.Event) -> int:
+    token = None
+    sinks_z = _ZenohSinks(r, session) if session is not None else None
     events_file = open(r.out_dir / "plant-events.jsonl", "w") if r.out_dir else None
-    if r.zenoh is not None:
-        from bus.zenoh_session import open_session
-        session = open_session(r.zenoh)
-        sinks_z = _ZenohSinks(r, session)
 
     def on_event(ev: dict) -> None:
         if not r.lockstep:
@@ -169,11 +171,8 @@ def run(r: PlantRun, stop: threading.Event | None = None) -> int:
                                                "counters": status["counters"]}), flush=True)
         if token is not None:
             token.undeclare()
-        if session is not None:
-            session.close()
         if events_file:
             events_file.close()
-        bus.shutdown()
     return 0
 
 

@@ -161,6 +161,18 @@ def test_plant_killed_policy_stops_the_stack(can_config, tmp_path):
     assert report["supervisor"]["exit_codes"]["servo"] in (0, 3)
 
 
+def test_a_stack_that_cannot_start_ends_with_the_reason(tmp_path):
+    """A bus that does not exist (a typo in --can-channel): the emulator cannot open it, and
+    ``opspace run`` says so and ends. It used to print the error and then never exit (its zenoh
+    session left open on that path kept the interpreter waiting; SIGTERM only set a flag)."""
+    r = opspace("run", str(EXAMPLES / "goto.toml"), "--can-interface", "socketcan", "--can-channel", "absent0",
+                "--out", str(tmp_path / "run"), "--quiet", "--zenoh-connect", f"tcp/127.0.0.1:{free_tcp_port()}",
+                timeout=120)  # a hang fails the test here, with subprocess.TimeoutExpired
+    assert r.returncode != 0
+    assert "plant exited with code 1 before it was ready" in r.stderr
+    assert "cannot open CAN bus socketcan:absent0" in r.stderr
+
+
 # Restarting params is a CPU burst (interpreter, pinocchio, zenoh) on a 2-vCPU machine that also
 # runs the plant, the servo and pytest; it can stall the servo past the drives' SYNC
 # watchdog, which then rightly faults the drives (and so can one of the VM's own 50 ms stalls:

@@ -15,7 +15,6 @@ only users of python-can (ARCHITECTURE.md).
 
 from __future__ import annotations
 
-import signal
 import threading
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ import can
 from bus import codec, ids
 from bus.errors import ConfigError, DecodeError
 from bus.factory import BusConfig, open_bus
+from bus.proc import stop_on_signals
 from bus.timing import BusTiming
 
 FORMATS = (".log", ".asc", ".blf")
@@ -40,11 +40,11 @@ def sent_by_node(can_id: int) -> bool:
 
 def _stopper(duration_s: float | None) -> threading.Event:
     stop = threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop.set)
     if duration_s:
-        threading.Timer(duration_s, stop.set).start()
+        timer = threading.Timer(duration_s, stop.set)
+        timer.daemon = True  # a dump stopped early must not wait for the timer to end
+        timer.start()
     return stop
 
 

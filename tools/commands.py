@@ -98,17 +98,15 @@ def _router_args(p: argparse.ArgumentParser) -> None:
 
 @command("router", "a zenoh router for the stack (loopback by default, multicast scouting off)", _router_args)
 def _router(args: argparse.Namespace) -> int:
-    import signal
+    from bus.proc import stop_on_signals
     from bus.topics import DEFAULT_ROUTER, ZenohConfig
     from bus.zenoh_session import open_session
     listen = tuple(args.listen or [DEFAULT_ROUTER])
-    session = open_session(ZenohConfig(mode="router", connect=(), listen=listen))
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    print(f"router ready: listening on {', '.join(listen)}", flush=True)
-    stop.wait()
-    session.close()
+    stop_on_signals(stop.set)
+    with open_session(ZenohConfig(mode="router", connect=(), listen=listen)):
+        print(f"router ready: listening on {', '.join(listen)}", flush=True)
+        stop.wait()
     return 0
 
 
@@ -241,7 +239,6 @@ def _task(args: argparse.Namespace) -> int:
     if args.duration is not None:
         fields["duration_s"] = args.duration
     msg = {"id": uuid.uuid4().hex[:8], "task": fields, "mode": "replace" if args.replace else "append"}
-    session = open_session(cfg.zenoh)
     got = threading.Event()
     reply: dict = {}
 
@@ -251,12 +248,12 @@ def _task(args: argparse.Namespace) -> int:
             reply.update(d)
             got.set()
 
-    sub = session.declare_subscriber(cfg.topics.task_reply, on_reply)
-    time.sleep(0.3)
-    session.put(cfg.topics.task_command, json.dumps(msg).encode())
-    ok = got.wait(args.timeout)
-    sub.undeclare()
-    session.close()
+    with open_session(cfg.zenoh) as session:
+        sub = session.declare_subscriber(cfg.topics.task_reply, on_reply)
+        time.sleep(0.3)
+        session.put(cfg.topics.task_command, json.dumps(msg).encode())
+        ok = got.wait(args.timeout)
+        sub.undeclare()
     if not ok:
         print(f"no reply from the servo within {args.timeout} s", file=sys.stderr)
         return 1

@@ -23,7 +23,6 @@ real time). Before its first message the recorder has logged the robot model and
 from __future__ import annotations
 
 import json
-import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ from rerun.urdf import UrdfTree
 
 from bus import messages
 from bus.errors import DecodeError
+from bus.proc import stop_on_signals
 from bus.topics import Topics, ZenohConfig
 from robots.description import RobotDescription
 
@@ -252,11 +252,16 @@ def _rss_mb() -> float:
 
 
 def run(r: RecordRun, stop: threading.Event | None = None) -> int:
-    from bus.zenoh_session import open_session
     stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    restore_signals = stop_on_signals(stop.set)
+    try:
+        return _record(r, stop)
+    finally:
+        restore_signals()
+
+
+def _record(r: RecordRun, stop: threading.Event) -> int:
+    from bus.zenoh_session import open_session
     rec = rr.RecordingStream(APP_ID, recording_id=f"{r.topics.robot}-{int(time.time())}")
     if r.out is not None:
         r.out.parent.mkdir(parents=True, exist_ok=True)
@@ -269,26 +274,29 @@ def run(r: RecordRun, stop: threading.Event | None = None) -> int:
     recorder.start()
     session = open_session(r.zenoh)
     t = r.topics
-    subs = [session.declare_subscriber(t.task_state, recorder.on_task),
-            session.declare_subscriber(t.timing("servo"), lambda s: recorder.on_timing("servo", s)),
-            session.declare_subscriber(t.timing("params"), lambda s: recorder.on_timing("params", s)),
-            session.declare_subscriber(t.bus_load, recorder.on_bus_load),
-            session.declare_subscriber(t.servo_events, recorder.on_event),
-            session.declare_subscriber(t.plant_events, recorder.on_event)]
-    if r.truth:
-        subs.append(session.declare_subscriber(t.plant_truth, recorder.on_truth))
-    token = session.liveliness().declare_token(t.alive("record"))
-    where = r.out or r.connect or "a gRPC server (--serve)"
-    print(f"record ready: recording to {where}", flush=True)
+    subs: list = []
+    token = None
     peak = 0.0
-    try:
+    try:  # whatever fails from here, the session is closed (see open_session)
+        subs += [session.declare_subscriber(t.task_state, recorder.on_task),
+                 session.declare_subscriber(t.timing("servo"), lambda s: recorder.on_timing("servo", s)),
+                 session.declare_subscriber(t.timing("params"), lambda s: recorder.on_timing("params", s)),
+                 session.declare_subscriber(t.bus_load, recorder.on_bus_load),
+                 session.declare_subscriber(t.servo_events, recorder.on_event),
+                 session.declare_subscriber(t.plant_events, recorder.on_event)]
+        if r.truth:
+            subs.append(session.declare_subscriber(t.plant_truth, recorder.on_truth))
+        token = session.liveliness().declare_token(t.alive("record"))
+        where = r.out or r.connect or "a gRPC server (--serve)"
+        print(f"record ready: recording to {where}", flush=True)
         while not stop.wait(FLUSH_PERIOD_S):
             recorder.flush()
             peak = max(peak, _rss_mb())
     finally:
         for s in subs:
             s.undeclare()
-        token.undeclare()
+        if token is not None:
+            token.undeclare()
         session.close()
         recorder.flush()
         rec.flush()

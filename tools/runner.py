@@ -25,7 +25,6 @@ its policy stopped the stack; 130 interrupted (the stack was still stopped clean
 from __future__ import annotations
 
 import json
-import signal
 import socket
 import threading
 import time
@@ -35,6 +34,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from bus.proc import stop_on_signals
 from bus.settings import from_mapping, merge
 from bus.zenoh_session import open_session
 from controller.config import params_config, params_derivatives, servo_config
@@ -128,6 +128,7 @@ class Launch:
         self.interrupted = threading.Event()
         self.outcome: dict[str, Any] = {"restarts": {}, "dead": [], "hung": [], "servo_deaths": []}
         self.servo_killed = False  # the supervisor killed a hung servo: its exit is a death
+        self.stopped_by_policy = False
 
     def spec(self, name: str, *extra: str, ready_timeout: float = 60.0) -> ProcessSpec:
         opts = from_mapping(ProcessOptions, self.sup.processes.get(name, {}), f"supervisor.processes.{name}")
@@ -142,8 +143,21 @@ class Launch:
         return ProcessSpec(name, (*args, *extra), ready_timeout_s=ready_timeout, policy=policy, wrapper=opts.wrapper)
 
     def run(self) -> tuple[dict, int]:
+        stack = self.stack
+        restore_signals = stop_on_signals(self.interrupted.set)
+        try:  # whatever fails from here, the session is closed (see open_session)
+            with open_session(stack.zenoh.as_router(self.listen) if self.listen else stack.zenoh) as session:
+                report = self._run(session)
+        finally:
+            restore_signals()
+        if self.interrupted.is_set():
+            return report, 130
+        if self.stopped_by_policy:
+            return report, 3
+        return report, 0 if report["ok"] else 1
+
+    def _run(self, session) -> dict:
         req, stack = self.req, self.stack
-        session = open_session(stack.zenoh.as_router(self.listen) if self.listen else stack.zenoh)
         robot = stack.load_robot()
         plant_robot = with_payload(robot, stack.plant.payload_kg, stack.plant.payload_com_m)
         collector = Collector(session, stack.topics, robot.nq)
@@ -151,35 +165,27 @@ class Launch:
                                    on_event=lambda k, i: self.events.append({k: i}))
         t_start = time.monotonic()
         out = str(self.out)
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: self.interrupted.set())
-        stopped_by_policy = False
         try:
-            procs.start(self.spec("plant", "--out", out))
-            procs.start(self.spec("params", "--out", out))
-            if req.record:
-                rec = ["--out", str(self.out / "recording.rrd"), "--memory-report", str(self.out / "record-memory.json")]
-                if req.record_connect:
-                    rec = ["--connect", req.record_connect]
-                elif req.record_serve:
-                    rec = ["--serve"]
-                procs.start(self.spec("record", *rec))
-            servo_extra = ["--out", out] + (["--duration", str(req.duration_s)] if req.duration_s else [])
-            procs.start(self.spec("servo", *servo_extra, ready_timeout=120.0))
-            stopped_by_policy = self.watch(procs)
-            time.sleep(0.3)  # let the last batches arrive
+            try:
+                procs.start(self.spec("plant", "--out", out))
+                procs.start(self.spec("params", "--out", out))
+                if req.record:
+                    rec = ["--out", str(self.out / "recording.rrd"), "--memory-report", str(self.out / "record-memory.json")]
+                    if req.record_connect:
+                        rec = ["--connect", req.record_connect]
+                    elif req.record_serve:
+                        rec = ["--serve"]
+                    procs.start(self.spec("record", *rec))
+                servo_extra = ["--out", out] + (["--duration", str(req.duration_s)] if req.duration_s else [])
+                procs.start(self.spec("servo", *servo_extra, ready_timeout=120.0))
+                self.stopped_by_policy = self.watch(procs)
+                time.sleep(0.3)  # let the last batches arrive
+            finally:
+                codes = procs.stop(order=["servo", "params", "plant", "record"])
+                procs.close()
+            return self.report(collector, plant_robot, codes, t_start)
         finally:
-            codes = procs.stop(order=["servo", "params", "plant", "record"])
-            procs.close()
-        report = self.report(collector, plant_robot, codes, t_start)
-        collector.close()
-        session.close()
-        if self.interrupted.is_set():
-            return report, 130
-        if stopped_by_policy:
-            return report, 3
-        return report, 0 if report["ok"] else 1
+            collector.close()
 
     def watch(self, procs: Stack) -> bool:
         """Until the servo finishes (or a stop): apply the policies. True if a policy stopped us."""

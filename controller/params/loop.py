@@ -25,7 +25,6 @@ import json
 import math
 import os
 import queue
-import signal
 import socket
 import sys
 import threading
@@ -34,10 +33,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from bus import messages
 from bus.errors import DecodeError
+from bus.proc import stop_on_signals
 from bus.topics import Topics, ZenohConfig
+from bus.zenoh_session import congestion, open_session
 from controller.config import ParamsConfig
 from controller.latency import LatencyWindow
 from controller.params.quantities import ModelQuantities, to_message
@@ -62,15 +64,19 @@ def controller_model(robot: RobotDescription, cfg: ParamsConfig) -> RobotDescrip
 
 
 def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
-    from bus.zenoh_session import congestion, open_session
     stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
-    model = controller_model(r.robot, r.cfg)
-    mq = ModelQuantities(model, r.cfg.frame, r.cfg.singularity)
+    restore_signals = stop_on_signals(stop.set)
+    try:  # whatever fails from here, the session is closed (see open_session)
+        model = controller_model(r.robot, r.cfg)
+        mq = ModelQuantities(model, r.cfg.frame, r.cfg.singularity)
+        with open_session(r.zenoh) as session:
+            return _serve(r, model, mq, session, stop)
+    finally:
+        restore_signals()
+
+
+def _serve(r: ParamsRun, model, mq: ModelQuantities, session: zenoh.Session, stop: threading.Event) -> int:
     n = model.nq
-    session = open_session(r.zenoh)
     inbox: queue.Queue = queue.Queue()
     latest: dict = {}
     rejected: dict[str, int] = {}
@@ -169,7 +175,6 @@ def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
         print("params stopped: " + json.dumps(summary), flush=True)
         token.undeclare()
         sub.undeclare()
-        session.close()
     return 0
 
 

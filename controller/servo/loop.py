@@ -54,7 +54,8 @@ from bus import codec, messages
 from bus.errors import OpspaceError
 from bus.factory import BusConfig
 from bus.topics import Topics, ZenohConfig
-from bus.zenoh_session import AsyncPublisher, congestion, just_below_the_loop
+from bus.proc import just_below_the_loop
+from bus.zenoh_session import AsyncPublisher, congestion
 from controller.config import ServoConfig
 from controller.params.quantities import Coefficients, ModelQuantities, qd_products
 from controller.servo.estimator import JointObserver, OperationalEstimator

@@ -6,14 +6,14 @@ from __future__ import annotations
 
 import gc
 import json
-import signal
 import sys
 import threading
 import time
 
+import can
+
 from bus.errors import InitError, OpspaceError
-from bus.factory import open_bus
-from bus.zenoh_session import helper_threads_below_the_loop
+from bus.proc import bus_and_session, helper_threads_below_the_loop, stop_on_signals
 from controller.servo.loop import Mode, ServoLoop, ServoRun
 
 FAULT_EXIT_S = 2.0  # the loop ends this long after a fault even if a drive never reports disabled
@@ -23,15 +23,17 @@ SWITCH_INTERVAL_S = 0.0002  # the GIL is taken back from a helper thread within 
 
 def run(r: ServoRun, stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
-    bus = open_bus(r.bus)
-    session = token = None
-    if r.zenoh is not None:
-        from bus.zenoh_session import open_session
-        session = open_session(r.zenoh)
+    restore_signals = stop_on_signals(stop.set)
+    try:
+        with bus_and_session(r.bus, r.zenoh) as (bus, session):
+            return _serve(r, bus, session, stop)
+    finally:
+        restore_signals()
+
+
+def _serve(r: ServoRun, bus: can.BusABC, session, stop: threading.Event) -> int:
     loop = ServoLoop(r, bus, session)
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: loop.stop_requested.set())
+    token = None
     rc = 0
     try:
         try:
@@ -60,9 +62,6 @@ def run(r: ServoRun, stop: threading.Event | None = None) -> int:
             result["counters"]["telemetry_dropped"] = loop.async_pub.dropped
         if token is not None:
             token.undeclare()
-        if session is not None:
-            session.close()
-        bus.shutdown()
     return rc
 
 
