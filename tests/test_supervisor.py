@@ -173,6 +173,28 @@ def test_a_stack_that_cannot_start_ends_with_the_reason(tmp_path):
     assert "cannot open CAN bus socketcan:absent0" in r.stderr
 
 
+def test_run_hosts_its_router_where_zenoh_connect_says(can_config, tmp_path):
+    """``opspace run`` picks a free port for its router unless --zenoh-connect names one; then a
+    tool started beside it joins the run there (here a client that hears the servo's events)."""
+    from bus.topics import Topics, ZenohConfig
+    from bus.zenoh_session import open_session
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", str(EXAMPLES / "goto.toml"), "--lockstep",
+                             "--out", str(tmp_path / "run"), "--quiet", "--zenoh-connect", endpoint, *bus_args(can_config)],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    events: list[dict] = []
+    try:
+        with open_session(ZenohConfig(mode="client", connect=(endpoint,)), retry_s=60.0) as session:
+            session.declare_subscriber(Topics().servo_events, lambda s: events.append(json.loads(s.payload.to_bytes())))
+            out, _ = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, out[-3000:]
+    assert any(e["type"] == "segment_end" for e in events), events[:5]
+
+
 # Restarting params is a CPU burst (interpreter, pinocchio, zenoh) on a 2-vCPU machine that also
 # runs the plant, the servo and pytest; it can stall the servo past the drives' SYNC
 # watchdog, which then rightly faults the drives (and so can one of the VM's own 50 ms stalls:

@@ -126,8 +126,10 @@ def _run_args(p: argparse.ArgumentParser) -> None:
 def _run(args: argparse.Namespace) -> int:
     from tools.cli import stack_overrides
     from tools.runner import RunRequest, run_scenario, summary_lines
+    # the router on a free loopback port (runs side by side never meet), or where --zenoh-connect
+    # says, so that other tools (opspace task, a recorder) can join the run
     req = RunRequest(args.scenario, args.config, stack_overrides(args), args.out, args.report, not args.quiet, args.timeout,
-                     record=args.record)
+                     record=args.record, fixed_router=bool(args.zenoh_connect))
     report, code = run_scenario(req)
     for line in summary_lines(report):
         print(line)

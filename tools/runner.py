@@ -2,7 +2,8 @@
 (the supervised stack with its recorder).
 
 Resolution: embedded defaults <- ``--config`` <- the scenario's ``[stack]`` table <- command
-line. The launcher hosts the stack's zenoh router itself (``opspace run``: a free loopback port;
+line. The launcher hosts the stack's zenoh router itself (``opspace run``: a free loopback port,
+or the ``--zenoh-connect`` endpoint when one is given;
 ``opspace up``: ``[supervisor] router_listen``, default the stack's ``zenoh.connect`` endpoint
 ``tcp/127.0.0.1:7447``, so ``opspace task`` finds it; ``host_router = false``: it joins the network
 at ``zenoh.connect`` instead, so several arms share one router) and records what the report needs. The
