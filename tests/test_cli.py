@@ -117,6 +117,13 @@ def test_bad_zenoh_and_timing_options(capsys):
     assert code == 2 and "servo_rate_hz" in text
 
 
+def test_bad_task_fields_are_a_usage_error(capsys):
+    code, text = run(capsys, "task", "circle", "--json", "{bad")
+    assert code == 2 and "argument --json: not JSON" in text
+    code, text = run(capsys, "task", "circle", "--json", "[1, 2]")
+    assert code == 2 and "expected a JSON object of task fields, got list" in text
+
+
 def test_bench_without_arguments_selects_every_benchmark(capsys):
     """A '*' positional must parse when nothing is given (Python 3.11's argparse checks the empty
     list against ``choices`` as one value and refuses it), and refuse an unknown name."""

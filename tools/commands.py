@@ -223,10 +223,22 @@ def _stats(args: argparse.Namespace) -> int:
 TASK_KINDS = ("hold", "goto", "line", "circle", "joint_goto", "force")
 
 
+def _task_fields(text: str) -> dict:
+    """--json: a JSON object of task fields (the servo validates the fields themselves)."""
+    try:
+        fields = json.loads(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON ({exc}): {text!r}") from exc
+    if not isinstance(fields, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object of task fields, got {type(fields).__name__}: {text!r}")
+    return fields
+
+
 def _task_args(p: argparse.ArgumentParser) -> None:
     add_stack_arguments(p, timing_mode=False)
     p.add_argument("kind", choices=TASK_KINDS)
-    p.add_argument("--json", metavar="FIELDS", default="{}", help='task fields as JSON, e.g. \'{"offset_m": [0, 0.1, 0]}\'')
+    p.add_argument("--json", metavar="FIELDS", type=_task_fields, default={},
+                   help='task fields as a JSON object, e.g. \'{"offset_m": [0, 0.1, 0]}\'')
     p.add_argument("--duration", type=float, metavar="S")
     p.add_argument("--replace", action="store_true", help="replace the queued tasks instead of appending")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="wait this long for the servo's reply")
@@ -236,8 +248,7 @@ def _task_args(p: argparse.ArgumentParser) -> None:
 def _task(args: argparse.Namespace) -> int:
     from bus.zenoh_session import open_session
     cfg = load_stack(args)
-    fields = json.loads(args.json)
-    fields["kind"] = args.kind
+    fields = {**args.json, "kind": args.kind}
     if args.duration is not None:
         fields["duration_s"] = args.duration
     msg = {"id": uuid.uuid4().hex[:8], "task": fields, "mode": "replace" if args.replace else "append"}
