@@ -124,6 +124,16 @@ def test_bad_task_fields_are_a_usage_error(capsys):
     assert code == 2 and "expected a JSON object of task fields, got list" in text
 
 
+def test_unreadable_files_are_errors_naming_the_file(capsys, tmp_path):
+    capture, recording = tmp_path / "capture.log", tmp_path / "run.rrd"
+    capture.write_text("(1.0) can0 181#00\nthis is not a frame\n")
+    recording.write_text("not a recording")
+    assert main(["bus", "replay", str(capture), "--can-interface", "virtual", "--can-channel", "cli-replay"]) == 1
+    assert f"DecodeError: {capture}: not a readable capture after 1 frames" in capsys.readouterr().err
+    assert main(["stats", str(recording)]) == 1
+    assert f"DecodeError: {recording}: not a readable rerun recording" in capsys.readouterr().err
+
+
 def test_bench_without_arguments_selects_every_benchmark(capsys):
     """A '*' positional must parse when nothing is given (Python 3.11's argparse checks the empty
     list against ``choices`` as one value and refuses it), and refuse an unknown name."""

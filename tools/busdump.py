@@ -98,9 +98,8 @@ def replay(cfg: BusConfig, path: Path, speed: float, from_nodes: bool) -> int:
     sent = 0
     print(f"bus replay ready: {path} -> {cfg.describe()}", flush=True)
     try:
-        reader = can.LogReader(str(path))
         t0_log = t0 = None
-        for msg in reader:
+        for msg in _frames(path):
             if stop.is_set():
                 break
             if msg.is_error_frame or (from_nodes and not sent_by_node(msg.arbitration_id)):
@@ -117,6 +116,18 @@ def replay(cfg: BusConfig, path: Path, speed: float, from_nodes: bool) -> int:
         bus.shutdown()
         print(f"bus replay done: {sent} frames", flush=True)
     return 0
+
+
+def _frames(path: Path):
+    """The frames of a capture (python-can's readers); a malformed one is a :class:`DecodeError`
+    naming the file and how far it was read, not the reader's own exception."""
+    n = 0
+    try:
+        for msg in can.LogReader(str(path)):
+            yield msg
+            n += 1
+    except (ValueError, IndexError, KeyError, EOFError) as exc:  # what python-can's readers raise on bad input
+        raise DecodeError(str(path), f"not a readable capture after {n} frames ({exc!r})") from exc
 
 
 def load(cfg: BusConfig, period_s: float, duration_s: float | None) -> int:

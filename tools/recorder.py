@@ -309,20 +309,28 @@ def _record(r: RecordRun, stop: threading.Event) -> int:
     return 0
 
 
-def entity_rows(path: Path) -> dict[str, int]:
-    """Rows per entity in an ``.rrd`` file (rerun's own reader)."""
+def _chunks(path: Path):
+    """The chunks of an ``.rrd`` file (rerun's own reader); a file it cannot read is a
+    :class:`DecodeError` naming the file, not rerun's RuntimeError."""
     from rerun.chunk import RrdReader
+    try:
+        yield from RrdReader(path).stream()
+    except RuntimeError as exc:
+        raise DecodeError(str(path), f"not a readable rerun recording ({exc})") from exc
+
+
+def entity_rows(path: Path) -> dict[str, int]:
+    """Rows per entity in an ``.rrd`` file."""
     counts: dict[str, int] = {}
-    for chunk in RrdReader(path).stream():
+    for chunk in _chunks(path):
         counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
     return counts
 
 
 def read_scalars(path: Path, prefix: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """``{entity: (time_s, values)}`` for the scalar series under ``prefix`` in an ``.rrd``."""
-    from rerun.chunk import RrdReader
     out: dict[str, list] = {}
-    for chunk in RrdReader(path).stream():
+    for chunk in _chunks(path):
         entity = chunk.entity_path
         if not entity.startswith(prefix) or chunk.is_static or "time" not in chunk.timeline_names:
             continue
