@@ -134,6 +134,16 @@ def test_unreadable_files_are_errors_naming_the_file(capsys, tmp_path):
     assert f"DecodeError: {recording}: not a readable rerun recording" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv", [("bench", "stack", "--duration", "-5"), ("bench", "stack", "--duration", "0"),
+                                  ("up", "--live", "--duration", "nan"), ("run", "x.toml", "--timeout", "0"),
+                                  ("bus", "replay", "x.log", "--speed", "0"), ("bus", "load", "--period", "inf"),
+                                  ("task", "hold", "--timeout", "-1"), ("plant", "--duration", "soon")])
+def test_durations_timeouts_and_speeds_must_be_positive(capsys, argv):
+    """(bench stack --duration -5 used to run a stack anyway; bus replay --speed 0 divided by it)"""
+    code, text = run(capsys, *argv)
+    assert code == 2 and f"argument {argv[-2]}: " in text and ("must be a finite number > 0" in text or "expected a number" in text)
+
+
 def test_bench_without_arguments_selects_every_benchmark(capsys):
     """A '*' positional must parse when nothing is given (Python 3.11's argparse checks the empty
     list against ``choices`` as one value and refuses it), and refuse an unknown name."""

@@ -16,6 +16,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import math  # noqa: E402
 import sys  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -54,6 +55,17 @@ def add_stack_arguments(p: argparse.ArgumentParser, timing_mode: bool = True, sc
         g.add_argument("--coefficient-delay", type=int, metavar="CYCLES",
                        help="lockstep: coefficients evaluated at cycle k are used from cycle k + CYCLES")
         g.add_argument("--preset", metavar="NAME", help="cosmos | classic-can | fd")
+
+
+def positive(text: str) -> float:
+    """An argparse type: a finite number > 0 (durations, timeouts, periods, speeds)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
 
 
 def stack_overrides(args: argparse.Namespace) -> dict[str, Any]:

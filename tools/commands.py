@@ -10,7 +10,7 @@ import time
 import uuid
 from pathlib import Path
 
-from tools.cli import add_stack_arguments, command, load_stack
+from tools.cli import add_stack_arguments, command, load_stack, positive
 
 
 def _out(args) -> Path | None:
@@ -29,7 +29,7 @@ def _process_args(p: argparse.ArgumentParser) -> None:
 def _plant_args(p: argparse.ArgumentParser) -> None:
     _process_args(p)
     p.add_argument("--no-zenoh", action="store_true", help="run without zenoh (no debug truth, no liveliness)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of physics time")
+    p.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds of physics time")
 
 
 @command("plant", "the PUMA 560 behind six emulated CiA 402 drives and an F/T sensor on CAN", _plant_args)
@@ -65,7 +65,7 @@ def _servo_args(p: argparse.ArgumentParser) -> None:
     _process_args(p)
     p.add_argument("--tasks", type=Path, metavar="SCENARIO.toml",
                    help="run a scenario's tasks without applying its [stack] (for a --config that already has it)")
-    p.add_argument("--duration", type=float, metavar="S", help="live mode: stop after S seconds")
+    p.add_argument("--duration", type=positive, metavar="S", help="live mode: stop after S seconds")
 
 
 @command("servo", "the servo control level: CiA 402 master, estimator, operational space law", _servo_args)
@@ -118,7 +118,7 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report", type=Path, metavar="FILE.json", help="report path (default DIR/report.json)")
     p.add_argument("--out", type=Path, metavar="DIR", help="output directory (default out/<scenario>)")
     p.add_argument("--quiet", action="store_true", help="do not echo the processes' output")
-    p.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds")
+    p.add_argument("--timeout", type=positive, metavar="S", help="give up after S seconds")
     p.add_argument("--record", action="store_true", help="also record to DIR/recording.rrd")
 
 
@@ -146,7 +146,7 @@ def _up_args(p: argparse.ArgumentParser) -> None:
                    help=f"what to run (default: the demo, {DEMO.relative_to(DEMO.parents[1])}); see --live")
     p.add_argument("--live", action="store_true", help="no scenario: hold and take tasks (opspace task ...) until stopped")
     add_stack_arguments(p, scenario_option=False)
-    p.add_argument("--duration", type=float, metavar="S", help="live mode: stop after S seconds")
+    p.add_argument("--duration", type=positive, metavar="S", help="live mode: stop after S seconds")
     p.add_argument("--out", type=Path, default=Path("out/up"), metavar="DIR", help="report, recording, logs (default out/up)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--no-record", action="store_true", help="no rerun recording")
@@ -239,9 +239,9 @@ def _task_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("kind", choices=TASK_KINDS)
     p.add_argument("--json", metavar="FIELDS", type=_task_fields, default={},
                    help='task fields as a JSON object, e.g. \'{"offset_m": [0, 0.1, 0]}\'')
-    p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--duration", type=positive, metavar="S")
     p.add_argument("--replace", action="store_true", help="replace the queued tasks instead of appending")
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="wait this long for the servo's reply")
+    p.add_argument("--timeout", type=positive, default=5.0, metavar="S", help="wait this long for the servo's reply")
 
 
 @command("task", "send a task to a running servo over zenoh and print its reply", _task_args)
@@ -291,8 +291,8 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("which", nargs="*", type=_benchmark, metavar="{" + ",".join(BENCHMARKS) + "}",
                    help="benchmarks to run (default: all)")
     p.add_argument("--out", type=Path, default=Path("out/bench"), metavar="DIR", help="where bench.json goes")
-    p.add_argument("--duration", type=float, default=60.0, metavar="S", help="length of each real-time stack run")
-    p.add_argument("--recorder-run", type=float, default=600.0, metavar="S",
+    p.add_argument("--duration", type=positive, default=60.0, metavar="S", help="length of each real-time stack run")
+    p.add_argument("--recorder-run", type=positive, default=600.0, metavar="S",
                    help="servo time of the recorder-memory run at 1 kHz, fed 10x faster than real time (default 600)")
 
 
@@ -319,19 +319,19 @@ def _bus_args(p: argparse.ArgumentParser) -> None:
     _bus_only(d)
     d.add_argument("--out", type=Path, metavar="FILE", help="capture file: .log, .asc or .blf")
     d.add_argument("--decode", action="store_true", help="print each frame decoded through bus/opspace.dbc")
-    d.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    d.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds")
     r = sub.add_parser("replay", help="play a capture back onto the bus with its original timing",
                        description="Play a .log/.asc/.blf capture back onto the bus with its original timing.")
     r.add_argument("capture", type=Path, help="a file written by opspace bus dump (or candump -l, CANalyzer)")
     _bus_only(r)
-    r.add_argument("--speed", type=float, default=1.0, metavar="X", help="time scale (2 = twice as fast)")
+    r.add_argument("--speed", type=positive, default=1.0, metavar="X", help="time scale (2 = twice as fast)")
     r.add_argument("--from-nodes", action="store_true",
                    help="only the frames the drives and F/T sensor sent (play the emulator's part to a servo)")
     ld = sub.add_parser("load", help="bus utilisation per period from the frames seen (exact bit lengths)",
                         description="Bus utilisation per period, from exact frame lengths including bit stuffing.")
     _bus_only(ld)
-    ld.add_argument("--period", type=float, default=1.0, metavar="S", help="reporting period (default 1 s)")
-    ld.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    ld.add_argument("--period", type=positive, default=1.0, metavar="S", help="reporting period (default 1 s)")
+    ld.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds")
 
 
 @command("bus", "CAN bus capture (dump), replay and utilisation (load)", _bus_args)
