@@ -144,6 +144,20 @@ def test_durations_timeouts_and_speeds_must_be_positive(capsys, argv):
     assert code == 2 and f"argument {argv[-2]}: " in text and ("must be a finite number > 0" in text or "expected a number" in text)
 
 
+def test_output_paths_are_checked_before_the_run(capsys, tmp_path):
+    """(a --report that named a directory failed after the whole run, losing its report)"""
+    goto = str(REPO / "examples" / "goto.toml")
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    code, text = run(capsys, "run", goto, "--out", str(a_file))
+    assert code == 2 and f"--out: cannot create the directory {a_file}: File exists" in text
+    code, text = run(capsys, "run", goto, "--out", str(tmp_path / "out"), "--report", str(tmp_path))
+    assert code == 2 and f"--report: {tmp_path} is a directory" in text
+    assert not (tmp_path / "out" / "stack.json").exists()  # nothing started
+    code, text = run(capsys, "plant", "--out", str(a_file / "sub"))
+    assert code == 2 and "--out: cannot create the directory" in text
+
+
 def test_bench_without_arguments_selects_every_benchmark(capsys):
     """A '*' positional must parse when nothing is given (Python 3.11's argparse checks the empty
     list against ``choices`` as one value and refuses it), and refuse an unknown name."""

@@ -10,12 +10,16 @@ import time
 import uuid
 from pathlib import Path
 
+from bus.errors import ConfigError
 from tools.cli import add_stack_arguments, command, load_stack, positive
 
 
 def _out(args) -> Path | None:
     if getattr(args, "out", None):
-        args.out.mkdir(parents=True, exist_ok=True)
+        try:
+            args.out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"--out: cannot create the directory {args.out}: {exc.strerror}") from exc
     return getattr(args, "out", None)
 
 
@@ -70,7 +74,6 @@ def _servo_args(p: argparse.ArgumentParser) -> None:
 
 @command("servo", "the servo control level: CiA 402 master, estimator, operational space law", _servo_args)
 def _servo(args: argparse.Namespace) -> int:
-    from bus.errors import ConfigError
     from controller.config import servo_config
     from controller.servo.loop import ServoRun
     from controller.servo.process import run
@@ -209,7 +212,6 @@ def _stats_args(p: argparse.ArgumentParser) -> None:
 
 @command("stats", "timing summary of a recording: min/avg/p50/p99/p99.9/max, misses, lateness histogram", _stats_args)
 def _stats(args: argparse.Namespace) -> int:
-    from bus.errors import ConfigError
     from tools.stats import main
     if not args.recording.exists():
         raise ConfigError(f"recording: {args.recording} does not exist")

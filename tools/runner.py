@@ -26,6 +26,7 @@ its policy stopped the stack; 130 interrupted (the stack was still stopped clean
 from __future__ import annotations
 
 import json
+import os
 import socket
 import threading
 import time
@@ -35,6 +36,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from bus.errors import ConfigError
 from bus.proc import stop_on_signals
 from bus.settings import from_mapping, merge
 from bus.zenoh_session import open_session
@@ -113,7 +115,8 @@ class Launch:
         params_derivatives(params_config(self.stack.params), servo_config(self.stack.servo))
         name = self.scenario.name if self.scenario else "live"
         self.out = req.out_dir or Path("out") / name
-        self.out.mkdir(parents=True, exist_ok=True)
+        self.report_path = req.report_path or self.out / "report.json"
+        writable_outputs(self.out, self.report_path)  # before the run, not after it: nothing is lost
         self.config_path = self.out / "stack.json"
         self.config_path.write_text(json.dumps(data, indent=1, default=_json_default))
         if not self.sup.host_router:
@@ -292,10 +295,22 @@ class Launch:
         report["wallclock"]["run_s"] = round(time.monotonic() - t_start, 3)
         if collector.rejected:
             report["wallclock"]["rejected_messages"] = dict(collector.rejected)
-        path = self.req.report_path or self.out / "report.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(report, indent=1, default=_json_default))
+        self.report_path.write_text(json.dumps(report, indent=1, default=_json_default))
         return report
+
+
+def writable_outputs(out_dir: Path, report_path: Path) -> None:
+    """Create the output directory and the report's; a path that cannot hold them is a
+    :class:`ConfigError` naming it (found after a run, it would lose the run's report)."""
+    for directory, option in ((out_dir, "--out"), (report_path.parent, "--report")):
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"{option}: cannot create the directory {directory}: {exc.strerror}") from exc
+        if not os.access(directory, os.W_OK):
+            raise ConfigError(f"{option}: the directory {directory} is not writable")
+    if report_path.is_dir():
+        raise ConfigError(f"--report: {report_path} is a directory; give a file, e.g. {report_path / 'report.json'}")
 
 
 def run_scenario(req: RunRequest) -> tuple[dict, int]:
