@@ -123,4 +123,4 @@ def test_bad_capture_arguments_are_reported(spawn, can_config, tmp_path):
     assert "does not exist" in missing.output()
     speed = spawn("bus", "replay", str(tmp_path / "nope.log"), "--speed", "0", *bus_args(can_config), name="bad-speed")
     assert speed.proc.wait(60) == 2
-    assert "--speed: 0.0 must be > 0" in speed.output()
+    assert "argument --speed: must be a finite number > 0, got '0'" in speed.output()

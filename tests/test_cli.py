@@ -139,7 +139,8 @@ def test_unreadable_files_are_errors_naming_the_file(capsys, tmp_path):
                                   ("bus", "replay", "x.log", "--speed", "0"), ("bus", "load", "--period", "inf"),
                                   ("task", "hold", "--timeout", "-1"), ("plant", "--duration", "soon")])
 def test_durations_timeouts_and_speeds_must_be_positive(capsys, argv):
-    """(bench stack --duration -5 used to run a stack anyway; bus replay --speed 0 divided by it)"""
+    """(bench stack --duration -5 used to run a stack anyway, up --live --duration nan ran and
+    stopped at once; each command used to check its own, or not)"""
     code, text = run(capsys, *argv)
     assert code == 2 and f"argument {argv[-2]}: " in text and ("must be a finite number > 0" in text or "expected a number" in text)
 

@@ -338,15 +338,10 @@ def _bus_args(p: argparse.ArgumentParser) -> None:
 
 @command("bus", "CAN bus capture (dump), replay and utilisation (load)", _bus_args)
 def _bus(args: argparse.Namespace) -> int:
-    from bus.errors import ConfigError
     from tools import busdump
     cfg = load_stack(args)
     if args.bus_command == "dump":
         return busdump.dump(cfg.bus, args.out, args.decode, args.duration)
-    if args.bus_command == "replay":
-        if not args.speed > 0:
-            raise ConfigError(f"--speed: {args.speed} must be > 0")
+    if args.bus_command == "replay":  # --speed and --period are checked by their type (positive)
         return busdump.replay(cfg.bus, args.capture, args.speed, args.from_nodes)
-    if not args.period > 0:
-        raise ConfigError(f"--period: {args.period} must be > 0")
     return busdump.load(cfg.bus, args.period, args.duration)
