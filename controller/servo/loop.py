@@ -222,6 +222,8 @@ class ServoLoop:
         self.products = (np.zeros(self.n * (self.n - 1) // 2), np.zeros(self.n))
         self.pose = None
         self.ori_err: np.ndarray | None = None
+        self.ref_now: Reference | None = None  # the reference the last law ran on (for the records)
+        self.saturated = False  # the last command hit a torque limit
         # force tasks (controller/servo/force.py)
         self.force: ForceControl | None = None  # while force segments run
         g = self.cfg.gains
@@ -1030,12 +1032,12 @@ class ServoLoop:
             self._flush_pending.add("timing")
         ts = self.tasks
         j = ts.i
-        ref = getattr(self, "ref_now", None)
+        ref = self.ref_now
         ts.cols["cycle"][j] = k
         ts.cols["t_s"][j] = k * run.period_s if lock else t_sync - self.t0
         ts.cols["segment"][j] = self.seg_i if self.mode == Mode.RUNNING else -1
         ts.cols["mode"][j] = self.mode.value
-        ts.cols["saturated"][j] = float(getattr(self, "saturated", False))
+        ts.cols["saturated"][j] = float(self.saturated)
         ts.cols["coeff_age_cycles"][j] = age / run.period_s if math.isfinite(age) else -1
         if self.current_coeffs is not None and ref is not None:
             p, R = self.estimated_pose()
