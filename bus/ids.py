@@ -91,3 +91,22 @@ def classify(can_id: int) -> tuple[str, int] | None:
         return None
     kind = _BY_BASE.get(base)
     return (kind, node) if kind else None
+
+
+# Frames a slave node transmits (drives 1-6, F/T sensor 7); the master sends the rest.
+_NODE_KINDS = {"EMCY", "TPDO1", "TPDO2", "SDO_TX", "HEARTBEAT"}
+_MASTER_KINDS = {"NMT", "SYNC", "RPDO1", "RPDO2", "SDO_RX"}
+
+
+def sent_by_node(can_id: int) -> bool:
+    """True for a frame a slave node sends (EMCY, TPDOs, SDO answers, its heartbeat), False for
+    the master's (NMT, SYNC, RPDOs, SDO requests, its heartbeat as node 127) and unknown ids."""
+    kind = classify(can_id)
+    return kind is not None and kind[0] in _NODE_KINDS and kind[1] != MASTER_NODE
+
+
+def sent_by_master(can_id: int) -> bool:
+    """True for a frame only a CANopen master sends: NMT, SYNC, RPDOs, SDO requests, or the
+    heartbeat of node 127."""
+    kind = classify(can_id)
+    return kind is not None and (kind[0] in _MASTER_KINDS or kind == ("HEARTBEAT", MASTER_NODE))

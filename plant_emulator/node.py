@@ -150,12 +150,12 @@ class PlantNode:
 
     def boot(self) -> None:
         """Power-on: every node sends its boot-up frame and enters NMT pre-operational."""
-        for nid in self._node_ids():
+        for nid in self.node_ids():
             self._queue(self.t, ids.cob_id(ids.Function.HEARTBEAT, nid), codec.encode_heartbeat(ids.NmtState.BOOTUP))
             self.next_heartbeat_s[nid] = self.t
         self.refresh_drives()
 
-    def _node_ids(self) -> list[int]:
+    def node_ids(self) -> list[int]:
         return [dr.p.node for dr in self.drives] + ([ids.FT_NODE] if self.ft_dict else [])
 
     def advance(self, t_target_s: float) -> None:
@@ -257,7 +257,7 @@ class PlantNode:
 
     def _heartbeats(self, t: float) -> None:
         """Queue every heartbeat due by ``t`` at its exact due time."""
-        for nid in self._node_ids():
+        for nid in self.node_ids():
             period_ms = self.ft_heartbeat_ms if nid == ids.FT_NODE else self.drives[nid - 1].heartbeat_producer_ms
             last = self.next_heartbeat_s.get(nid)
             if period_ms <= 0 or last is None:
@@ -365,7 +365,7 @@ class PlantNode:
         return self.ft_nmt if node == ids.FT_NODE else self.drives[node - 1].nmt
 
     def _nmt(self, command: int, node: int, t: float) -> None:
-        targets = self._node_ids() if node == 0 else [node] if node in self._node_ids() else []
+        targets = self.node_ids() if node == 0 else [node] if node in self.node_ids() else []
         states = {ids.NmtCommand.START: ids.NmtState.OPERATIONAL, ids.NmtCommand.STOP: ids.NmtState.STOPPED,
                   ids.NmtCommand.ENTER_PRE_OPERATIONAL: ids.NmtState.PRE_OPERATIONAL}
         if command not in (*states, ids.NmtCommand.RESET_NODE, ids.NmtCommand.RESET_COMMUNICATION):

@@ -27,6 +27,7 @@ import can
 import numpy as np
 
 from bus import messages
+from bus.claim import claim_as_nodes
 from bus.factory import BusConfig
 from bus.proc import bus_and_session, helper_threads_below_the_loop, stop_on_signals
 from bus.timing import BusTiming
@@ -145,6 +146,7 @@ def _serve(r: PlantRun, robot, bus: can.BusABC, session, stop: threading.Event) 
     node = PlantNode(r.plant, robot, bus, timing, r.sync_period_s, r.lockstep, sinks)
     mode = "lockstep" if r.lockstep else "realtime"
     try:
+        claim_as_nodes(bus, node.node_ids(), r.bus.describe())  # before its first frame: the bus is not another's
         node.boot()
         if r.lockstep:
             node.release(float("inf"))

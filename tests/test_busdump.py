@@ -19,7 +19,6 @@ import pytest
 from bus import ids
 from bus.factory import BusConfig, open_bus
 from bus.timing import BusTiming, frame_bits
-from tools.busdump import sent_by_node
 
 from tests.harness import bus_args
 from tests.scripted_master import ScriptedMaster, sdo_write
@@ -100,7 +99,7 @@ def test_dump_replay_round_trip_reproduces_the_frames(spawn, fd_bus, tmp_path):
 def test_replay_from_nodes_plays_only_the_emulators_part(spawn, fd_bus, tmp_path):
     original = tmp_path / "session.log"
     capture_live_session(spawn, fd_bus, original, cycles=20)
-    nodes_only = [f for f in frames_of(original) if sent_by_node(f[0])]
+    nodes_only = [f for f in frames_of(original) if ids.sent_by_node(f[0])]
     assert nodes_only and len(nodes_only) < len(frames_of(original))
 
     out = tmp_path / "nodes.log"

@@ -28,16 +28,6 @@ from bus.proc import stop_on_signals
 from bus.timing import BusTiming
 
 FORMATS = (".log", ".asc", ".blf")
-# Frames a slave node transmits (drives 1-6, F/T sensor 7); the master sends the rest.
-_NODE_KINDS = {"EMCY", "TPDO1", "TPDO2", "SDO_TX", "HEARTBEAT"}
-
-
-def sent_by_node(can_id: int) -> bool:
-    """True for a frame the emulated nodes send, False for the master's (NMT, SYNC, RPDO, SDO requests)."""
-    kind = ids.classify(can_id)
-    return kind is not None and kind[0] in _NODE_KINDS and kind[1] != ids.MASTER_NODE
-
-
 def _stopper(duration_s: float | None) -> threading.Event:
     stop = threading.Event()
     stop_on_signals(stop.set)
@@ -102,7 +92,7 @@ def replay(cfg: BusConfig, path: Path, speed: float, from_nodes: bool) -> int:
         for msg in _frames(path):
             if stop.is_set():
                 break
-            if msg.is_error_frame or (from_nodes and not sent_by_node(msg.arbitration_id)):
+            if msg.is_error_frame or (from_nodes and not ids.sent_by_node(msg.arbitration_id)):
                 continue
             if t0_log is None:
                 t0_log, t0 = msg.timestamp, time.monotonic()

@@ -51,10 +51,11 @@ from pathlib import Path
 import numpy as np
 
 from bus import codec, messages
+from bus.claim import claim_as_master
 from bus.errors import OpspaceError
 from bus.factory import BusConfig
-from bus.topics import Topics, ZenohConfig
 from bus.proc import just_below_the_loop
+from bus.topics import Topics, ZenohConfig
 from bus.zenoh_session import AsyncPublisher, congestion
 from controller.config import ServoConfig
 from controller.params.quantities import Coefficients, ModelQuantities, qd_products
@@ -247,6 +248,7 @@ class ServoLoop:
 
     def setup(self) -> None:
         cfg = self.cfg
+        claim_as_master(self.bus, self.run.bus.describe())  # before its first frame: no other master here
         self.master.configure(cfg.use_drive_velocity, cfg.drive_heartbeat_consumer_ms)
         self.inc_per_rad = np.array([d.inc_per_rad for d in self.master.drives])
         self.nm_per_permille = np.array([d.Nm_per_permille for d in self.master.drives])
