@@ -13,6 +13,14 @@ import os
 import signal
 import threading
 from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import can
+    import zenoh
+
+    from bus.factory import BusConfig
+    from bus.topics import ZenohConfig
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -42,7 +50,7 @@ def stop_on_signals(on_stop: Callable[[], None]) -> Callable[[], None]:
 
 
 @contextlib.contextmanager
-def bus_and_session(bus_cfg, zenoh_cfg) -> Iterator[tuple]:
+def bus_and_session(bus_cfg: BusConfig, zenoh_cfg: ZenohConfig | None) -> Iterator[tuple[can.BusABC, zenoh.Session | None]]:
     """A loop's CAN bus (``bus.factory.open_bus``) and, unless ``zenoh_cfg`` is None, its zenoh
     session, both closed on every path: whatever fails after they opened, set-up included."""
     from bus.factory import open_bus  # (bus.zenoh_session imports this module)
