@@ -23,7 +23,7 @@ import canopen
 from canopen.sdo import SdoAbortedError
 
 from bus.codec import DBC_PATH
-from plant_emulator.drive import Drive, MODE_CST
+from plant_emulator.drive import Drive
 
 EDS_DIR = DBC_PATH.parent / "eds"
 DRIVE_EDS = EDS_DIR / "drive.eds"
@@ -192,4 +192,4 @@ class SensorDictionary:
         return serve_sdo(self.node, self.adapter, can_id, data, t)
 
 
-__all__ = ["DriveDictionary", "SensorDictionary", "WireAdapter", "MODE_CST"]
+__all__ = ["DriveDictionary", "SensorDictionary", "WireAdapter"]

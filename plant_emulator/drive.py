@@ -32,77 +32,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import IntEnum
 
+from bus.cia402 import (
+    CW_FAULT_RESET, EMCY_COMMUNICATION, EMCY_EXCESS_TORQUE, EMCY_HEARTBEAT, EMCY_POSITION_LIMIT, EMCY_RPDO_TIMEOUT,
+    ERR_REG_COMMUNICATION, ERR_REG_GENERIC, ERR_REG_PROFILE, MODE_CST, State, command_of, encode_statusword,
+)
 from bus.ids import NmtState
 
 
-class State(IntEnum):
-    NOT_READY_TO_SWITCH_ON = 0
-    SWITCH_ON_DISABLED = 1
-    READY_TO_SWITCH_ON = 2
-    SWITCHED_ON = 3
-    OPERATION_ENABLED = 4
-    QUICK_STOP_ACTIVE = 5
-    FAULT_REACTION_ACTIVE = 6
-    FAULT = 7
-
-
-_STATUS_BITS = {
-    State.NOT_READY_TO_SWITCH_ON: 0x0000,
-    State.SWITCH_ON_DISABLED: 0x0040,
-    State.READY_TO_SWITCH_ON: 0x0021,
-    State.SWITCHED_ON: 0x0023,
-    State.OPERATION_ENABLED: 0x0027,
-    State.QUICK_STOP_ACTIVE: 0x0007,
-    State.FAULT_REACTION_ACTIVE: 0x000F,
-    State.FAULT: 0x0008,
-}
-SW_VOLTAGE_ENABLED = 0x0010
-SW_WARNING = 0x0080
-SW_REMOTE = 0x0200
-SW_TARGET_REACHED = 0x0400
-SW_INTERNAL_LIMIT = 0x0800  # torque limited (saturation) in this period
-
-CW_FAULT_RESET = 0x0080
-
-# EMCY error codes (CiA 301 / CiA 402)
-EMCY_GENERIC = 0x1000
-EMCY_COMMUNICATION = 0x8100  # used for SYNC loss (manufacturer byte 0 = FAULT_SOURCE_SYNC)
-EMCY_CAN_OVERRUN = 0x8110
-EMCY_HEARTBEAT = 0x8130
-EMCY_BUS_OFF_RECOVERED = 0x8140
-EMCY_PDO_LENGTH = 0x8210
-EMCY_RPDO_TIMEOUT = 0x8250
-EMCY_EXCESS_TORQUE = 0x8311
-EMCY_ENCODER = 0x7305
-EMCY_POSITION_LIMIT = 0x8612
-
-ERR_REG_GENERIC = 0x01
-ERR_REG_COMMUNICATION = 0x10
-ERR_REG_PROFILE = 0x20
-
-# manufacturer-specific byte 0 of our EMCY frames: what tripped
-FAULT_SOURCE = {"sync": 1, "rpdo": 2, "heartbeat": 3, "torque": 4, "limit": 5, "injected": 6, "encoder": 7,
-                "pdo_length": 8, "bus_off": 9, "nmt": 10}
-
-MODE_CST = 10
-
-
-def decode_command(cw: int) -> str:
-    """The CiA 402 device-control command in controlword bits 0-3 and 7."""
-    if not cw & 0x02:
-        return "disable_voltage"
-    if cw & 0x06 == 0x02:
-        return "quick_stop"
-    if cw & 0x87 == 0x06:
-        return "shutdown"
-    if cw & 0x8F == 0x07:
-        return "switch_on"
-    if cw & 0x8F == 0x0F:
-        return "enable_operation"
-    return "fault_reset"
-
+# the states in which the drive reports its power stage's voltage enabled (statusword bit 4)
+_VOLTAGE_ENABLED = frozenset({State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE})
 
 # (state, command) -> next state: the transitions of CiA 402 figure "state machine".
 _TRANSITIONS: dict[tuple[State, str], State] = {
@@ -211,16 +150,10 @@ class Drive:
 
     @property
     def statusword(self) -> int:
-        sw = _STATUS_BITS[self.state]
-        if self.state in (State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE):
-            sw |= SW_VOLTAGE_ENABLED
-        if self.nmt == NmtState.OPERATIONAL:
-            sw |= SW_REMOTE
-        if self.saturated:
-            sw |= SW_INTERNAL_LIMIT
-        if self.state == State.OPERATION_ENABLED and self.mode_display == MODE_CST:
-            sw |= SW_TARGET_REACHED
-        return sw
+        s = self.state
+        return encode_statusword(s, voltage_enabled=s in _VOLTAGE_ENABLED, remote=self.nmt == NmtState.OPERATIONAL,
+                                 internal_limit=self.saturated,
+                                 target_reached=s == State.OPERATION_ENABLED and self.mode_display == MODE_CST)
 
     @property
     def enabled(self) -> bool:
@@ -254,7 +187,7 @@ class Drive:
                 self.state = State.SWITCH_ON_DISABLED
                 self.error_code = self.error_register = 0
             return
-        command = decode_command(cw)
+        command = command_of(cw)
         if command == _HOLD.get(s) or (command == "disable_voltage" and s == State.SWITCH_ON_DISABLED):
             return  # the master re-sending the command of the state we are in
         new = _TRANSITIONS.get((s, command))

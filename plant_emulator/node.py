@@ -23,7 +23,6 @@ a drive does), ``rx_not_for_us`` (other ids, remote, error and FD-on-classic fra
 from __future__ import annotations
 
 import math
-import struct
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,14 +32,15 @@ import numpy as np
 import pinocchio as pin
 
 from bus import codec, ids
+from bus.cia402 import (
+    EMCY_BUS_OFF_RECOVERED, EMCY_COMMUNICATION, EMCY_PDO_LENGTH, ERR_REG_COMMUNICATION, ERR_REG_GENERIC, State,
+    emcy_manufacturer,
+)
 from bus.errors import DecodeError
 from bus.timing import BusTiming
 from plant_emulator.config import PlantConfig
 from plant_emulator.dictionary import DriveDictionary, SensorDictionary, WireAdapter
-from plant_emulator.drive import (
-    EMCY_BUS_OFF_RECOVERED, EMCY_COMMUNICATION, EMCY_PDO_LENGTH, ERR_REG_COMMUNICATION, ERR_REG_GENERIC,
-    FAULT_SOURCE, Drive, DriveParams, EmcyRecord, State,
-)
+from plant_emulator.drive import Drive, DriveParams, EmcyRecord
 from plant_emulator.dynamics import ArmDynamics, ArmState
 from plant_emulator.environment import ContactModel, sensor_wrench_S
 from plant_emulator.faults import FaultEvent, FaultInjector
@@ -472,7 +472,7 @@ class PlantNode:
     def _send_emcy(self, rec: EmcyRecord) -> None:
         self.emcy_log.append(rec)
         self.counters.inc("emcy_sent")
-        manufacturer = struct.pack("<BI", FAULT_SOURCE.get(rec.source, 0), min(int(rec.t_s * 1e4), 0xFFFFFFFF))
+        manufacturer = emcy_manufacturer(rec.source, rec.t_s)
         self._queue(rec.t_s, ids.cob_id(ids.Function.EMCY, rec.node), codec.encode_emergency(rec.error_code, rec.error_register, manufacturer))
         self.refresh_drives()
         ev = {"type": "emcy", "t_s": rec.t_s, "node": rec.node, "code": rec.error_code, "register": rec.error_register,

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from bus import codec, ids, messages
+from bus.cia402 import State
 from bus.factory import BusConfig, open_bus
 from bus.topics import Topics
 from plant_emulator.dictionary import DRIVE_EDS
@@ -216,10 +217,10 @@ def test_lockstep_enable_encoder_torque_and_watchdog(spawn, can_config, zenoh_ro
         codes = {f.arbitration_id: codec.decode_emergency(bytes(f.data))[0] for f in emcy}
         assert codes == {0x081: 0x8250, 0x086: 0x8250}  # RPDO timeout
         t_after = truth.wait(sync)
-        assert t_after["drive_state"][0] == 7 and t_after["tau_applied_Nm"][0] == 0.0  # FAULT, torque off
+        assert t_after["drive_state"][0] == State.FAULT and t_after["tau_applied_Nm"][0] == 0.0  # torque off
         assert t_after["brake_engaged"][0] == 1.0  # joint 1's holding brake closed
         assert c.statusword[1] & 0x4F == 0x08  # fault bit reported
-        fault_sync = next(s for s in range(silent_from, sync + 1) if truth.wait(s)["drive_state"][0] == 7)
+        fault_sync = next(s for s in range(silent_from, sync + 1) if truth.wait(s)["drive_state"][0] == State.FAULT)
         assert fault_sync - silent_from + 1 <= 3
 
 

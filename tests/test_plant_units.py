@@ -8,12 +8,11 @@ import numpy as np
 import pytest
 
 from bus import codec, ids
+from bus.cia402 import EMCY_COMMUNICATION, EMCY_RPDO_TIMEOUT, State, command_of
 from bus.errors import ConfigError
 from bus.timing import BusTiming
 from plant_emulator.config import BrakeConfig, FrictionConfig, FtSensorConfig, HardStopConfig, PlaneContact, PlantConfig
-from plant_emulator.drive import (
-    EMCY_COMMUNICATION, EMCY_RPDO_TIMEOUT, Drive, DriveParams, State, decode_command,
-)
+from plant_emulator.drive import Drive, DriveParams
 from plant_emulator.dynamics import ArmDynamics, ArmState
 from plant_emulator.environment import ContactModel
 from plant_emulator.ft_sensor import FtSensor
@@ -69,7 +68,7 @@ def test_out_of_order_controlwords_are_ignored_and_counted():
     assert d.counters["ignored_controlwords"] == 2
     d.write_controlword(0x00)  # holding "disable voltage" is not a mistake
     assert d.counters["ignored_controlwords"] == 2
-    assert decode_command(0x86) == "fault_reset" and decode_command(0x0B) == "quick_stop"
+    assert command_of(0x86) == "fault_reset" and command_of(0x0B) == "quick_stop"
 
 
 def test_fault_and_reset_on_rising_edge():

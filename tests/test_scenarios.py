@@ -395,6 +395,19 @@ def test_a_press_that_finds_no_surface_faults(run_lockstep):
     assert press["force"]["contact_s"] is None and press["force"]["peak_normal_force_N"] == 0.0
 
 
+def test_a_drive_fault_is_named_by_its_emcy_and_stops_every_drive(run_lockstep):
+    """Drive 3 faults in the emulator (an injected excess-torque fault): its EMCY, encoded with
+    bus/cia402.py's codes by one role and decoded by the other, ends the run with the code, its
+    meaning and what tripped, and the other five drives are brought down too."""
+    faults = [{"kind": "drive_fault", "node": 3, "at_s": 2.0, "code": 0x8311}]
+    r = run_lockstep(EXAMPLES / "goto.toml", plant={"faults": faults})
+    assert not r["ok"]
+    assert r["faults"][0]["reason"] == "EMCY from drive 3: 0x8311 excess torque (source: injected), register 0x01"
+    # drive 3 stays in FAULT (torque off, brake on: only a master's reset leaves it), the rest off
+    assert r["drives_at_end"] == {"1": "SWITCH_ON_DISABLED", "2": "SWITCH_ON_DISABLED", "3": "FAULT",
+                                  "4": "SWITCH_ON_DISABLED", "5": "SWITCH_ON_DISABLED", "6": "SWITCH_ON_DISABLED"}
+
+
 def test_overrides_win_over_the_scenarios_stack_table_in_every_process(session_can_config, tmp_path):
     """defaults <- --config <- the scenario's [stack] <- overrides, in the processes too: the
     runner hands them the resolved configuration and the servo only the scenario's tasks (it was

@@ -48,13 +48,14 @@ from dataclasses import asdict
 import numpy as np
 import pinocchio as pin
 
+from bus.cia402 import LIVE
 from controller.servo.force import ForcePhase
 from controller.servo.law import exp_so3, log_so3
 from controller.servo.tasks import Acceptance, Scenario
 from robots.description import TOOL_FRAME, RobotDescription
 
 SCHEMA = "opspace.report/1"
-ENABLED_STATES = ("OPERATION_ENABLED", "QUICK_STOP_ACTIVE", "SWITCHED_ON")
+LIVE_STATES = frozenset(s.name for s in LIVE)  # a drive left in one is not safe
 FINAL_WINDOW_S = 0.1  # a force segment's final moment: its mean over this end of the segment
 
 
@@ -284,7 +285,7 @@ def build_report(*, scenario: Scenario, mode: str, servo_rate_hz: float, params_
     # how the drives were left: a run that ends with a drive still enabled (torque on, brakes
     # open, nobody producing SYNC) did not stop cleanly, whatever else it achieved
     drives_at_end = {node: d.get("state") for node, d in sorted((plant_status or {}).get("drives", {}).items())}
-    left_enabled = [int(n) for n, st in drives_at_end.items() if st in ENABLED_STATES]
+    left_enabled = [int(n) for n, st in drives_at_end.items() if st in LIVE_STATES]
     if left_enabled:
         faults.append({"process": "plant", "drives_left_enabled": left_enabled})
     # a scenario must have run every task; a live run (no scenario tasks) whatever it was sent

@@ -51,6 +51,10 @@ from pathlib import Path
 import numpy as np
 
 from bus import codec, messages
+from bus.cia402 import (
+    CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_QUICK_STOP, CW_SHUTDOWN, LIVE, NEXT_CONTROLWORD, State, describe_emcy,
+    state_of,
+)
 from bus.claim import claim_as_master
 from bus.errors import OpspaceError
 from bus.factory import BusConfig
@@ -68,13 +72,17 @@ from controller.servo.law import (
     FrictionModel, Gains, MotionLaw, Reference, TaskMatrices, joint_computed_torque, joint_pd_gravity, log_so3,
     motion_command, orientation_error, saturate, unified_torque,
 )
-from controller.servo.master import NEXT_CONTROLWORD, Cia402Master, Feedback, drive_state
+from controller.servo.master import Cia402Master, Feedback
 from controller.servo.planning import Planner
 from controller.servo.records import Ring
 from controller.servo.tasks import (
     Limits, Scenario, Segment, TaskRejected, parse_task, plan, plan_all, rebase_joint_goto,
 )
 from robots.description import FT_SENSOR_FRAME, TOOL_FRAME, RobotDescription
+
+def _names(states: list[State]) -> list[str]:
+    return [s.name for s in states]
+
 
 # A fault reset (controlword 0x80) takes effect at the drive's next SYNC and shows in the feedback
 # one SYNC later; a drive still in FAULT this many cycles after its reset will not recover.
@@ -168,11 +176,11 @@ class ServoLoop:
         self.final_ref: Reference | None = None
         self.tau = np.zeros(self.n)
         self.tau_history = (np.zeros(self.n), np.zeros(self.n))  # commands of cycles k-2, k-1
-        self.cw = np.full(self.n, 0x06)
+        self.cw = np.full(self.n, CW_SHUTDOWN)
         self.settle = 0
         self.stop_cycles = self.shutdown_cycles = 0
         self.fault_cycles = 0
-        self.drive_states: list[str] = []
+        self.drive_states: list[State] = []
         self.feedback_missing = np.zeros(self.n, dtype=int)
         self.counters = {"cycles": 0, "deadline_misses": 0, "feedback_incomplete": 0, "late_feedback_frames": 0,
                          "torque_saturated": 0,
@@ -211,7 +219,7 @@ class ServoLoop:
         self._late_taken = np.zeros(self.n, dtype=bool)  # late frames of this cycle already given to the observer
         self._statusword_key = b""
         self.loss_fault_cycles = max(1, math.ceil(self.cfg.feedback_loss_fault_s / run.period_s - 1e-9))
-        self._states: list[str] = [drive_state(0)] * self.n  # the drives' states, from the last statuswords
+        self._states: list[State] = [state_of(0)] * self.n  # the drives' states, from the last statuswords
         self.last_sync = math.nan
         self.dt = run.period_s  # time between the last two samples (the observer's step)
         self.last_law_t = math.nan  # the time of the state the last law ran on: its SYNC, or its deadline
@@ -467,16 +475,16 @@ class ServoLoop:
             self._set_state(q, qd)
         self.wrench_frames = fb.wrench
         self.ft_silent_cycles = 0 if fb.got_wrench else self.ft_silent_cycles + 1
-        for node, code, register, _ in fb.emcy:
+        for node, code, register, manufacturer in fb.emcy:
             if node <= self.n and code != 0 and self.mode not in (Mode.FAULT, Mode.DONE):
-                self._fault(f"EMCY from drive {node}: error code 0x{code:04X}, register 0x{register:02X}")
+                self._fault(f"EMCY from drive {node}: {describe_emcy(code, register, manufacturer)}")
         key = fb.statusword.tobytes()
         if key != self._statusword_key:  # decoded only when a statusword changed
             self._statusword_key = key
-            self._states = [drive_state(int(sw)) for sw in fb.statusword]
+            self._states = [state_of(int(sw)) for sw in fb.statusword]
         states = self._states
-        if "FAULT" in states and self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS, Mode.ENABLING):
-            self._fault(f"drive {states.index('FAULT') + 1} reports FAULT")
+        if State.FAULT in states and self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS, Mode.ENABLING):
+            self._fault(f"drive {states.index(State.FAULT) + 1} reports FAULT")
 
     def _act(self, k: int) -> None:
         """Coefficients, tasks and the law per mode: this cycle's torques and controlwords."""
@@ -506,7 +514,7 @@ class ServoLoop:
         t_sent = time.monotonic()
         self._mark("send")
         applies = self.tau if self.mode in (Mode.ENABLING, Mode.SETTLING, Mode.RUNNING, Mode.SAFE_HOLD, Mode.STOPPING) \
-            and self.cw[0] == 0x0F else np.zeros(self.n)
+            and self.cw[0] == CW_ENABLE_OPERATION else np.zeros(self.n)
         self.tau_history = (self.tau_history[1], applies.copy())
         return t_cmd, t_sent
 
@@ -665,7 +673,7 @@ class ServoLoop:
 
     # --- the law, per mode ---------------------------------------------------------------------
 
-    def _update(self, states: list[str]) -> None:
+    def _update(self, states: list[State]) -> None:
         cfg = self.cfg
         c = self.current_coeffs
         mode = self.mode
@@ -674,7 +682,7 @@ class ServoLoop:
             self._enter_stopping()
             mode = self.mode
         if mode == Mode.WAIT_COEFFS:
-            self.cw[:] = 0x06
+            self.cw[:] = CW_SHUTDOWN
             self.tau[:] = 0.0
             if self.stop_requested.is_set():
                 self.mode = Mode.DONE
@@ -726,23 +734,23 @@ class ServoLoop:
         if mode == Mode.ENABLING:
             self.enable_cycles += 1
             for j, s in enumerate(states):
-                if s == "FAULT" and j not in self.fault_resets:
+                if s == State.FAULT and j not in self.fault_resets:
                     self.fault_resets[j] = self.enable_cycles
                     self.event("fault_reset", drive=j + 1)
-                elif s == "FAULT" and self.enable_cycles - self.fault_resets[j] > FAULT_RESET_CYCLES:
+                elif s == State.FAULT and self.enable_cycles - self.fault_resets[j] > FAULT_RESET_CYCLES:
                     self._fault(f"drive {j + 1} stays in FAULT after a fault reset")
                     return
             if self.enable_cycles * self.run.period_s > cfg.enable_timeout_s:
-                self._fault(f"drives not OPERATION_ENABLED within {cfg.enable_timeout_s} s: {states}")
+                self._fault(f"drives not OPERATION_ENABLED within {cfg.enable_timeout_s} s: {_names(states)}")
                 return
             self.cw[:] = [NEXT_CONTROLWORD[s] for s in states]
             self.tau = self._opspace(self.hold_ref, 6, cfg.gains, None)
-            if all(s == "OPERATION_ENABLED" for s in states):
+            if all(s == State.OPERATION_ENABLED for s in states):
                 self.mode = Mode.SETTLING
                 self.settle = 0
                 self.event("enabled")
             return
-        self.cw[:] = 0x0F
+        self.cw[:] = CW_ENABLE_OPERATION
         if mode == Mode.SAFE_HOLD:
             self.counters["safe_hold_cycles"] += 1
             e = self.hold_q - self.q
@@ -766,13 +774,13 @@ class ServoLoop:
             if self.shutdown_cycles:
                 # one way: once shut down, never re-enable (the unbraked wrist moving as its torque
                 # goes off must not read as "not still" and send 0x0F again)
-                self.cw[:] = 0x06  # shutdown: torque off, brakes on
+                self.cw[:] = CW_SHUTDOWN  # torque off, brakes on
                 self.tau[:] = 0.0
-                if all(s in ("READY_TO_SWITCH_ON", "SWITCH_ON_DISABLED") for s in states):
+                if all(s in (State.READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED) for s in states):
                     self.mode = Mode.DONE
                     self.event("stopped")
                 elif self.shutdown_cycles > SHUTDOWN_ACK_CYCLES:
-                    self._fault(f"drives did not acknowledge the shutdown within {SHUTDOWN_ACK_CYCLES} cycles: {states}")
+                    self._fault(f"drives did not acknowledge the shutdown within {SHUTDOWN_ACK_CYCLES} cycles: {_names(states)}")
                 self.shutdown_cycles += 1
         self.tau, sat = saturate(self.tau, self.torque_limit)
         if sat:
@@ -981,25 +989,25 @@ class ServoLoop:
         self.stop_cycles = self.shutdown_cycles = 0
         self.event("stopping")
 
-    def _fault_outputs(self, states: list[str]) -> None:
+    def _fault_outputs(self, states: list[State]) -> None:
         """No torque from the law. DONE: shutdown. FAULT, the CiA 402 fault reaction in two steps:
         quick stop (the drives brake the joints) while the arm still moves, for at most
         ``FAULT_QUICK_STOP_S``; then disable voltage (switch on disabled: power stage off, brakes
         on), the state the run ends in (:attr:`drives_safe`)."""
         self.tau[:] = 0.0
         if self.mode != Mode.FAULT:
-            self.cw[:] = 0x06
+            self.cw[:] = CW_SHUTDOWN
             return
         self.fault_cycles += 1
         moving = not np.isfinite(self.qd).all() or np.abs(self.qd).max() > 0.05
         braking = self.fault_cycles * self.run.period_s < FAULT_QUICK_STOP_S and (self.fault_cycles <= 3 or moving)
-        self.cw[:] = 0x02 if braking else 0x00
+        self.cw[:] = CW_QUICK_STOP if braking else CW_DISABLE_VOLTAGE
         self.drive_states = list(states)
 
     @property
     def drives_safe(self) -> bool:
         """No drive enabled or braking any more (after a fault, or at the end)."""
-        return not any(s in ("OPERATION_ENABLED", "QUICK_STOP_ACTIVE", "SWITCHED_ON") for s in self.drive_states)
+        return not any(s in LIVE for s in self.drive_states)
 
     def _fault(self, why: str) -> None:
         if self.mode == Mode.FAULT:

@@ -24,6 +24,7 @@ import numpy as np
 from canopen.network import MessageListener
 
 from bus import codec, ids
+from bus.cia402 import MODE_CST, SUPPORTED_MODES_CST_BIT
 from bus.codec import DBC_PATH
 from bus.errors import DecodeError, InitError, TimeoutError_
 
@@ -153,15 +154,15 @@ class Cia402Master:
             if device_type & 0xFFFF != 402:
                 raise InitError(f"drive {nid}: device type 0x{device_type:08X} is not a CiA 402 drive")
             modes = node.sdo[0x6502].raw
-            if not modes & 0x200:
+            if not modes & SUPPORTED_MODES_CST_BIT:
                 raise InitError(f"drive {nid}: does not support cyclic synchronous torque (0x6502 = 0x{modes:08X})")
             rated_mNm = node.sdo[0x6076].raw
             max_permille = node.sdo[0x6072].raw
             cpr = node.sdo[0x608F][1].raw / max(1, node.sdo[0x608F][2].raw)
             ratio = node.sdo[0x6091][1].raw / max(1, node.sdo[0x6091][2].raw)
             polarity = node.sdo[0x607E].raw
-            node.sdo[0x6060].raw = 10
-            if node.sdo[0x6061].raw != 10:
+            node.sdo[0x6060].raw = MODE_CST
+            if node.sdo[0x6061].raw != MODE_CST:
                 raise InitError(f"drive {nid}: did not enter cyclic synchronous torque mode")
             node.sdo[0x1016][1].raw = ((ids.MASTER_NODE << 16) | heartbeat_consumer_ms) if heartbeat_consumer_ms else 0
             cob = node.sdo[0x1801][1].raw
@@ -309,29 +310,3 @@ class Cia402Master:
                 self._count("rx_ignored")
         except DecodeError:
             self._count("rx_malformed")
-
-
-# CiA 402 state from a statusword (bits 0-3, 5, 6)
-def drive_state(statusword: int) -> str:
-    sw = statusword
-    if sw & 0x4F == 0x08:
-        return "FAULT"
-    if sw & 0x4F == 0x0F:
-        return "FAULT_REACTION_ACTIVE"
-    if sw & 0x4F == 0x40:
-        return "SWITCH_ON_DISABLED"
-    if sw & 0x6F == 0x21:
-        return "READY_TO_SWITCH_ON"
-    if sw & 0x6F == 0x23:
-        return "SWITCHED_ON"
-    if sw & 0x6F == 0x27:
-        return "OPERATION_ENABLED"
-    if sw & 0x6F == 0x07:
-        return "QUICK_STOP_ACTIVE"
-    return "NOT_READY_TO_SWITCH_ON"
-
-
-# the controlword that moves a drive one step towards OPERATION ENABLED
-NEXT_CONTROLWORD = {"SWITCH_ON_DISABLED": 0x06, "READY_TO_SWITCH_ON": 0x0F, "SWITCHED_ON": 0x0F,
-                    "OPERATION_ENABLED": 0x0F, "QUICK_STOP_ACTIVE": 0x0F, "FAULT": 0x80,
-                    "FAULT_REACTION_ACTIVE": 0x00, "NOT_READY_TO_SWITCH_ON": 0x00}
