@@ -52,6 +52,11 @@ MASTER_NODE = 127
 
 NMT_ID = Function.NMT.value
 SYNC_ID = Function.SYNC.value
+# the function-code bases as plain ints, and the masks that split a COB-ID (for per-frame paths)
+EMCY_BASE, TPDO1_BASE, RPDO1_BASE, TPDO2_BASE = (Function.EMCY.value, Function.TPDO1.value, Function.RPDO1.value,
+                                                 Function.TPDO2.value)
+HEARTBEAT_BASE = Function.HEARTBEAT.value
+FUNCTION_MASK, NODE_MASK = 0x780, 0x07F
 
 
 def cob_id(function: Function, node: int) -> int:

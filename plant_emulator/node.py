@@ -87,8 +87,8 @@ class PlantNode:
         self.dt = sync_period_s / max(1, round(sync_period_s / cfg.physics_dt_s))
         self.alpha = 1.0 - math.exp(-self.dt / cfg.drive.current_loop_tau_s) if cfg.drive.current_loop_tau_s > 0 else 1.0
         self.adapter_queue: list[tuple[int, bytes]] = []
-        self.wire = Wire(timing, feedback_ids=frozenset([0x180 + i for i in ids.DRIVE_NODES] + [0x280 + i for i in ids.DRIVE_NODES]
-                                                      + [0x187, 0x287]))
+        self.wire = Wire(timing, feedback_ids=frozenset(base + i for base in (ids.TPDO1_BASE, ids.TPDO2_BASE)
+                                                      for i in (*ids.DRIVE_NODES, ids.FT_NODE)))
         adapter = WireAdapter(lambda cid, data: self.adapter_queue.append((cid, data)))
         self.drives: list[Drive] = []
         self.dictionaries: list[DriveDictionary] = []
@@ -289,7 +289,7 @@ class PlantNode:
         if self.bus_off:
             c.inc("rx_dropped_injected")
             return
-        keep, data = self.faults.incoming(t, kind, cid & 0x7F, data)
+        keep, data = self.faults.incoming(t, kind, cid & ids.NODE_MASK, data)
         if not keep:
             c.inc("rx_dropped_injected")
             return
@@ -298,7 +298,7 @@ class PlantNode:
         except DecodeError:
             c.inc("rx_malformed")
             if kind in ("RPDO1", "FT_CMD"):
-                node = cid & 0x7F
+                node = cid & ids.NODE_MASK
                 self._send_emcy(EmcyRecord(node, t, EMCY_PDO_LENGTH, ERR_REG_GENERIC | ERR_REG_COMMUNICATION, "pdo_length"))
             return
         except Exception as exc:  # a bug of ours: count it, say where once per kind, keep the bus alive
@@ -316,8 +316,8 @@ class PlantNode:
             return "SYNC"
         if cid == ids.cob_id(ids.Function.HEARTBEAT, ids.MASTER_NODE):
             return "MASTER_HEARTBEAT"
-        node = cid & 0x7F
-        base = cid & 0x780
+        node = cid & ids.NODE_MASK
+        base = cid & ids.FUNCTION_MASK
         if node in ids.DRIVE_NODES[:len(self.drives)]:
             if base == ids.Function.RPDO1:
                 return "RPDO1"
@@ -337,14 +337,14 @@ class PlantNode:
             self.on_sync(t)
         elif kind == "RPDO1":
             cw, target = codec.decode_drive_command(data, cid)
-            self.drives[(cid & 0x7F) - 1].on_rpdo(cw, target)
+            self.drives[(cid & ids.NODE_MASK) - 1].on_rpdo(cw, target)
         elif kind == "NMT":
             command, node = codec.decode_nmt(data)
             self._nmt(command, node, t)
         elif kind == "SDO_RX":
             if len(data) != 8:
                 raise DecodeError(f"SDO_RX (0x{cid:03X})", f"data length {len(data)}, expected 8")
-            node = cid & 0x7F
+            node = cid & ids.NODE_MASK
             if self._nmt_state(node) == ids.NmtState.STOPPED:
                 return  # SDO is not served in NMT stopped
             target = self.ft_dict if node == ids.FT_NODE else self.dictionaries[node - 1]
@@ -413,9 +413,9 @@ class PlantNode:
             dr.torque_link_Nm = float(self.tau_motor[j])
         for j, dr in enumerate(self.drives):
             if dr.nmt == ids.NmtState.OPERATIONAL:
-                self._queue(t, 0x180 + dr.p.node, codec.encode_drive_feedback(dr.statusword, dr.position_inc))
+                self._queue(t, ids.TPDO1_BASE + dr.p.node, codec.encode_drive_feedback(dr.statusword, dr.position_inc))
                 if dr.tpdo2_enabled:
-                    self._queue(t, 0x280 + dr.p.node, codec.encode_drive_feedback2(dr.velocity_inc_s, dr.torque_actual_permille))
+                    self._queue(t, ids.TPDO2_BASE + dr.p.node, codec.encode_drive_feedback2(dr.velocity_inc_s, dr.torque_actual_permille))
             rec = dr.on_sync(t)
             if rec:
                 self._send_emcy(rec)
@@ -440,8 +440,8 @@ class PlantNode:
                                             f_ext if f_ext is not None else self.f_ext_W)
         counts, status, sample = self.ft.measure(self.wrench_S, dt)
         a, b = codec.encode_wrench(counts, status, sample)
-        self._queue(t, 0x180 + ids.FT_NODE, a)
-        self._queue(t, 0x280 + ids.FT_NODE, b)
+        self._queue(t, ids.TPDO1_BASE + ids.FT_NODE, a)
+        self._queue(t, ids.TPDO2_BASE + ids.FT_NODE, b)
 
     def _sensor_wrench(self, q: np.ndarray, f_ext_W: np.ndarray) -> np.ndarray:
         data = self.arm.data
@@ -519,7 +519,7 @@ class PlantNode:
             if self.bus_off:
                 self.counters.inc("tx_lost_bus_off")
                 continue
-            ok, data, latency = self.faults.outgoing(t_end, kind, cid & 0x7F, data)
+            ok, data, latency = self.faults.outgoing(t_end, kind, cid & ids.NODE_MASK, data)
             if not ok:
                 self.counters.inc("tx_dropped_injected")
                 continue
@@ -546,7 +546,7 @@ class PlantNode:
 
     @staticmethod
     def _tx_kind(cid: int) -> str:
-        base, node = cid & 0x780, cid & 0x7F
+        base, node = cid & ids.FUNCTION_MASK, cid & ids.NODE_MASK
         if node == ids.FT_NODE and base in (ids.Function.TPDO1, ids.Function.TPDO2):
             return "FT"
         return {ids.Function.TPDO1: "TPDO1", ids.Function.TPDO2: "TPDO2", ids.Function.EMCY: "EMCY",

@@ -26,7 +26,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from bus import messages
+from bus import ids, messages
 from bus.claim import claim_as_nodes
 from bus.factory import BusConfig
 from bus.proc import bus_and_session, helper_threads_below_the_loop, stop_on_signals
@@ -213,7 +213,7 @@ def _lockstep_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun) -> 
         msg = bus.recv(0.2)  # the wall clock only decides how often we look at the stop flag
         if msg is None:
             continue
-        if msg.arbitration_id == 0x080 and not msg.is_extended_id and not msg.is_remote_frame and len(msg.data) <= 1:
+        if msg.arbitration_id == ids.SYNC_ID and not msg.is_extended_id and not msg.is_remote_frame and len(msg.data) <= 1:
             node.advance((node.sync_count + 1) * r.sync_period_s)
             node.handle(msg, (node.sync_count + 1) * r.sync_period_s)
         else:

@@ -123,3 +123,16 @@ def test_decode_frame_never_raises_anything_but_decode_error():
         except DecodeError:
             rejected += 1
     assert decoded > 100 and rejected > 1000 and decoded + rejected == 5000
+
+
+def test_cob_id_bases_and_masks_split_every_id_of_the_predefined_set():
+    """bus/ids.py's plain-int bases (used on per-frame paths) are the function codes, and the masks
+    give back (base, node) for every 11-bit id classify() knows."""
+    assert (ids.EMCY_BASE, ids.TPDO1_BASE, ids.RPDO1_BASE, ids.TPDO2_BASE, ids.HEARTBEAT_BASE) == (
+        0x080, 0x180, 0x200, 0x280, 0x700)
+    for base, kind in ((ids.EMCY_BASE, "EMCY"), (ids.TPDO1_BASE, "TPDO1"), (ids.RPDO1_BASE, "RPDO1"),
+                       (ids.TPDO2_BASE, "TPDO2"), (ids.HEARTBEAT_BASE, "HEARTBEAT")):
+        for node in (1, 6, ids.FT_NODE, ids.MASTER_NODE):
+            cid = ids.cob_id(ids.Function(base), node)
+            assert cid == base + node and ids.classify(cid) == (kind, node)
+            assert (cid & ids.FUNCTION_MASK, cid & ids.NODE_MASK) == (base, node)

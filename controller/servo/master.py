@@ -110,7 +110,7 @@ class Cia402Master:
         self.cycle = 0
         self._hb = codec.encode_heartbeat(ids.NmtState.OPERATIONAL)
         self._sync = can.Message(arbitration_id=ids.SYNC_ID, data=b"", is_extended_id=False, is_fd=fd, bitrate_switch=fd)
-        self._rpdo = [can.Message(arbitration_id=0x200 + nid, data=bytes(4), is_extended_id=False, is_fd=fd,
+        self._rpdo = [can.Message(arbitration_id=ids.RPDO1_BASE + nid, data=bytes(4), is_extended_id=False, is_fd=fd,
                                   bitrate_switch=fd) for nid in self.nodes]
 
     def _count(self, key: str) -> None:
@@ -214,7 +214,7 @@ class Cia402Master:
         self.send(ids.cob_id(ids.Function.HEARTBEAT, ids.MASTER_NODE), self._hb)
 
     def ft_command(self, command: int) -> None:
-        self.send(0x200 + ids.FT_NODE, codec.encode_ft_command(command))
+        self.send(ids.RPDO1_BASE + ids.FT_NODE, codec.encode_ft_command(command))
 
     def send_commands(self, controlwords: np.ndarray, torque_permille: np.ndarray) -> int:
         """One RPDO1 per drive, queued at once (as one burst where the bus offers ``send_burst``,
@@ -273,10 +273,10 @@ class Cia402Master:
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
             self._count("rx_ignored")
             return
-        base, node = cid & 0x780, cid & 0x7F
+        base, node = cid & ids.FUNCTION_MASK, cid & ids.NODE_MASK
         data = bytes(msg.data)
         try:
-            if base == 0x180 and 1 <= node <= self.n:
+            if base == ids.TPDO1_BASE and 1 <= node <= self.n:
                 sw, pos = codec.decode_drive_feedback(data, cid)
                 if late:
                     fb.late_statusword[node - 1] = sw
@@ -287,23 +287,23 @@ class Cia402Master:
                 fb.position_inc[node - 1] = pos
                 fb.got_position[node - 1] = True
                 fb.last_frame_s = time.monotonic()
-            elif base == 0x280 and 1 <= node <= self.n:
+            elif base == ids.TPDO2_BASE and 1 <= node <= self.n:
                 if late:
                     return  # a late velocity is of no use: the observer's own estimate has moved on
                 vel, _ = codec.decode_drive_feedback2(data, cid)
                 fb.velocity_inc_s[node - 1] = vel
                 fb.got_velocity[node - 1] = True
                 fb.last_frame_s = time.monotonic()
-            elif cid == 0x180 + ids.FT_NODE:
+            elif cid == ids.TPDO1_BASE + ids.FT_NODE:
                 fb.wrench_a_pending = codec.decode_wrench_a(data, cid)
-            elif cid == 0x280 + ids.FT_NODE:
+            elif cid == ids.TPDO2_BASE + ids.FT_NODE:
                 b = codec.decode_wrench_b(data, cid)
                 if fb.wrench_a_pending is not None:  # a 0x287 without its 0x187 (lost) completes nothing
                     fb.wrench, fb.wrench_a_pending, fb.got_wrench = (fb.wrench_a_pending, b), None, True
-            elif base == 0x080 and node:
+            elif base == ids.EMCY_BASE and node:
                 fb.emcy.append((node, *codec.decode_emergency(data, cid)))
                 self._count("emcy")
-            elif base == 0x700 and node != ids.MASTER_NODE:
+            elif base == ids.HEARTBEAT_BASE and node != ids.MASTER_NODE:
                 self.heartbeat_state[node] = codec.decode_heartbeat(data, cid)
                 self.heartbeat_seen[node] = self.cycle
             else:
