@@ -7,11 +7,16 @@ from __future__ import annotations
 
 import json
 import math
+import threading
+import time
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
+from bus import ids
+from bus.factory import BusConfig, open_bus
 from tools.runner import RunRequest, run_scenario
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -406,6 +411,41 @@ def test_a_drive_fault_is_named_by_its_emcy_and_stops_every_drive(run_lockstep):
     # drive 3 stays in FAULT (torque off, brake on: only a master's reset leaves it), the rest off
     assert r["drives_at_end"] == {"1": "SWITCH_ON_DISABLED", "2": "SWITCH_ON_DISABLED", "3": "FAULT",
                                   "4": "SWITCH_ON_DISABLED", "5": "SWITCH_ON_DISABLED", "6": "SWITCH_ON_DISABLED"}
+
+
+def test_an_emcy_from_the_sensor_is_counted_and_named_and_the_servo_runs_on(session_can_config, tmp_path):
+    """A third party on the bus sends the F/T sensor a malformed command once the drives are
+    enabled: the emulated sensor answers with its EMCY (0x8210, PDO length), and the servo - for
+    which a sensor's EMCY is no fault of the drives - counts it, names it in an event and runs the
+    goto to its end within its bounds; the report lists the EMCY among the run's faults, as it
+    does every EMCY on the bus, so the run is not ok."""
+    bus = BusConfig(interface=session_can_config.interface, channel=session_can_config.channel)
+    out = tmp_path / "out"
+    sent = threading.Event()
+
+    def inject() -> None:
+        log = out / "servo.log"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not (log.exists() and "servo: enabled" in log.read_text()):
+            time.sleep(0.02)
+        with open_bus(bus) as third:
+            third.send(can.Message(arbitration_id=ids.RPDO1_BASE + ids.FT_NODE, data=b"\x02\x00\x00", is_extended_id=False))
+        sent.set()
+
+    t = threading.Thread(target=inject, daemon=True)
+    t.start()
+    report, _ = run_scenario(RunRequest(EXAMPLES / "goto.toml", None,
+                                        {"mode": "lockstep", "bus": {"interface": bus.interface, "channel": bus.channel}},
+                                        out, echo=False))
+    t.join(5)
+    assert sent.is_set()
+    assert [f["code"] for f in report["faults"]] == ["0x8210"] and report["faults"][0]["node"] == 7
+    assert not report["ok"]
+    assert all(not s["violations"] and not s.get("missing") for s in report["segments"]), report["segments"]
+    assert set(report["drives_at_end"].values()) == {"READY_TO_SWITCH_ON"}  # stopped cleanly, not faulted
+    assert report["counters"]["servo"]["other_node_emcy"] == 1
+    assert 'servo: other_node_emcy {"node": 7, "what": "0x8210 PDO length (source: pdo_length), register 0x11"}' in \
+        (out / "servo.log").read_text()
 
 
 def test_overrides_win_over_the_scenarios_stack_table_in_every_process(session_can_config, tmp_path):

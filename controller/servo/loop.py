@@ -186,7 +186,8 @@ class ServoLoop:
                          "torque_saturated": 0,
                          "stale_feedback_torque": 0, "safe_hold_cycles": 0, "coefficients_used": 0,
                          "skipped_cycles": 0, "same_cycle_after_gap": 0, "contacts_made": 0, "contacts_lost": 0,
-                         "ft_stale_cycles": 0}
+                         "ft_stale_cycles": 0, "other_node_emcy": 0}
+        self._emcy_said: set[tuple[int, int]] = set()  # (node, code) of the other nodes' EMCYs evented
         self.current_coeffs: Coefficients | None = None
         self.coeff_cycle = -1
         self.coeff_t = math.nan
@@ -476,8 +477,16 @@ class ServoLoop:
         self.wrench_frames = fb.wrench
         self.ft_silent_cycles = 0 if fb.got_wrench else self.ft_silent_cycles + 1
         for node, code, register, manufacturer in fb.emcy:
-            if node <= self.n and code != 0 and self.mode not in (Mode.FAULT, Mode.DONE):
-                self._fault(f"EMCY from drive {node}: {describe_emcy(code, register, manufacturer)}")
+            if code == 0:  # "error reset / no error" (CiA 301)
+                continue
+            if node <= self.n:
+                if self.mode not in (Mode.FAULT, Mode.DONE):
+                    self._fault(f"EMCY from drive {node}: {describe_emcy(code, register, manufacturer)}")
+            else:  # another node (the F/T sensor): no fault of the drives; counted, the first of each said
+                self.counters["other_node_emcy"] += 1
+                if (node, code) not in self._emcy_said:
+                    self._emcy_said.add((node, code))
+                    self.event("other_node_emcy", node=node, what=describe_emcy(code, register, manufacturer))
         key = fb.statusword.tobytes()
         if key != self._statusword_key:  # decoded only when a statusword changed
             self._statusword_key = key
