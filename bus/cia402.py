@@ -64,6 +64,7 @@ CW_SWITCH_ON = 0x07
 CW_ENABLE_OPERATION = 0x0F
 CW_FAULT_RESET = 0x80
 
+DEVICE_PROFILE = 402  # the low 16 bits of the device type 0x1000 of a CiA 402 drive
 MODE_CST = 10  # modes of operation 0x6060: cyclic synchronous torque
 SUPPORTED_MODES_CST_BIT = 0x200  # its bit in the supported drive modes 0x6502
 

@@ -24,13 +24,12 @@ import numpy as np
 from canopen.network import MessageListener
 
 from bus import codec, ids
-from bus.cia402 import MODE_CST, SUPPORTED_MODES_CST_BIT
+from bus.cia402 import DEVICE_PROFILE, MODE_CST, SUPPORTED_MODES_CST_BIT
 from bus.codec import DBC_PATH
 from bus.errors import DecodeError, InitError, TimeoutError_
 
 DRIVE_EDS = DBC_PATH.parent / "eds" / "drive.eds"
 FTS_EDS = DBC_PATH.parent / "eds" / "ftsensor.eds"
-DEVICE_TYPE_402_SERVO = 0x00020192
 
 
 @dataclass(frozen=True)
@@ -151,7 +150,7 @@ class Cia402Master:
                 if time.monotonic() > deadline:
                     raise TimeoutError_(f"drive {nid}: no SDO answer within {boot_wait_s} s ({exc})") from exc
         try:
-            if device_type & 0xFFFF != 402:
+            if device_type & 0xFFFF != DEVICE_PROFILE:
                 raise InitError(f"drive {nid}: device type 0x{device_type:08X} is not a CiA 402 drive")
             modes = node.sdo[0x6502].raw
             if not modes & SUPPORTED_MODES_CST_BIT:
