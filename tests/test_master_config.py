@@ -1,10 +1,11 @@
-"""The servo's CiA 402 master configuring a drive it cannot use: each refusal is a clear error
-of the init phase naming the drive and what is wrong, never a run on a misread drive.
+"""The servo's CiA 402 master configuring a drive or sensor it cannot use: each refusal is a
+clear error of the init phase naming the device and what is wrong, never a run on a misread one.
 
 The drive is python canopen's own SDO server (``LocalNode`` with this project's EDS, on a real
 bus of the test transport; the pattern of canopen's test/test_local.py), its answers changed by
 a read callback: a drive of another profile, one without cyclic synchronous torque, one that
-does not take the mode, one with an unusable rating, one that aborts, one that is absent. The
+does not take the mode, one with an unusable rating, one that aborts, one that is absent, and a
+wrist sensor whose calibration is not the DBC's (and good ones, to show what is read). The
 master's path through the emulator's own dictionary is exercised by every scenario run."""
 
 from __future__ import annotations
@@ -19,22 +20,29 @@ import pytest
 from canopen.network import MessageListener
 from canopen.sdo.exceptions import SdoAbortedError
 
+from bus import codec, ids
 from bus.cia402 import MODE_CST
 from bus.errors import InitError, TimeoutError_
-from controller.servo.master import DRIVE_EDS, Cia402Master
+from controller.servo.master import DRIVE_EDS, FTS_EDS, Cia402Master
 
 NODE = 1
 
 
 @contextmanager
 def served_drive(bus: can.BusABC, answers: dict[tuple[int, int], int | Exception] | None = None,
-                 follows_mode: bool = True) -> Iterator[canopen.LocalNode]:
+                 follows_mode: bool = True, sensor: dict[tuple[int, int], int] | None = None
+                 ) -> Iterator[canopen.LocalNode]:
     """Node 1 served from drive.eds; ``answers`` replaces what a read of (index, subindex)
     returns (an exception: the SDO transfer aborts); 0x6061 echoes the last 0x6060 written
-    unless ``follows_mode`` is False."""
+    unless ``follows_mode`` is False. ``sensor``: the F/T sensor (node 7, ftsensor.eds) is
+    served too, with these answers."""
     answers = answers or {}
     network = canopen.Network(bus)
     network.notifier = can.Notifier(bus, [MessageListener(network)], 0.1)
+    if sensor is not None:
+        ft = canopen.LocalNode(ids.FT_NODE, str(FTS_EDS))
+        ft.add_read_callback(lambda index, subindex, od: sensor.get((index, subindex)))
+        network.add_node(ft)
     node = canopen.LocalNode(NODE, str(DRIVE_EDS))
     mode = {"written": 0}
 
@@ -61,9 +69,10 @@ def served_drive(bus: can.BusABC, answers: dict[tuple[int, int], int | Exception
         network.notifier.stop()
 
 
-def configure(bus: can.BusABC, boot_wait_s: float = 2.0):
-    return Cia402Master(bus, fd=False, n_drives=1).configure(use_drive_velocity=False, heartbeat_consumer_ms=0,
-                                                             sdo_timeout_s=0.3, boot_wait_s=boot_wait_s)
+def configure(bus: can.BusABC, boot_wait_s: float = 2.0, master: Cia402Master | None = None):
+    master = master or Cia402Master(bus, fd=False, n_drives=1)
+    return master.configure(use_drive_velocity=False, heartbeat_consumer_ms=0, sdo_timeout_s=0.3,
+                            boot_wait_s=boot_wait_s)
 
 
 def test_a_good_drive_is_configured_from_what_it_answers(bus_pair):
@@ -100,3 +109,26 @@ def test_an_absent_drive_is_a_timeout_naming_it(bus_pair):
     with pytest.raises(TimeoutError_) as exc:
         configure(master_bus, boot_wait_s=0.5)
     assert str(exc.value).startswith("drive 1: no SDO answer within 0.5 s"), str(exc.value)
+
+
+def test_a_sensor_is_found_and_its_trigger_read(bus_pair):
+    master_bus, drive_bus = bus_pair
+    calibration = {(0x2110, 0): codec.FT_COUNTS_PER_N, (0x2111, 0): codec.FT_COUNTS_PER_NM}
+    for trigger, every_sync in ((1, True), (254, False)):
+        master = Cia402Master(master_bus, fd=False, n_drives=1)
+        with served_drive(drive_bus, sensor={**calibration, (0x1800, 2): trigger}):
+            configure(master_bus, master=master)
+        assert master.ft_present and master.ft_every_sync == every_sync
+    master = Cia402Master(master_bus, fd=False, n_drives=1)
+    with served_drive(drive_bus):  # no sensor on the bus: motion tasks only
+        configure(master_bus, master=master)
+    assert not master.ft_present
+
+
+def test_a_sensor_whose_calibration_is_not_the_dbcs_is_refused(bus_pair):
+    master_bus, drive_bus = bus_pair
+    with served_drive(drive_bus, sensor={(0x2110, 0): codec.FT_COUNTS_PER_N * 2, (0x2111, 0): codec.FT_COUNTS_PER_NM}):
+        with pytest.raises(InitError) as exc:
+            configure(master_bus)
+    assert str(exc.value) == (f"F/T sensor calibration {codec.FT_COUNTS_PER_N * 2} counts/N, {codec.FT_COUNTS_PER_NM} "
+                              f"counts/Nm differs from the DBC ({codec.FT_COUNTS_PER_N}, {codec.FT_COUNTS_PER_NM})")
