@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -42,6 +43,10 @@ class ServoConfig:
     friction_compensation: Literal["off", "desired", "measured"] = "desired"
     heartbeat_period_ms: int = 50
     drive_heartbeat_consumer_ms: int = 0  # written to each drive's 0x1016 (0 = off)
+    # the servo as heartbeat consumer of the drives: none heard from a drive for this many of its
+    # producer periods (0x1017, read at start) while the drives are enabled is a FAULT (0 = off);
+    # 3 periods of the default 100 ms: above this VM's stalls, long before anyone would notice
+    drive_heartbeat_timeout_periods: float = 3.0
     safe_hold_kp: float = 100.0  # joint-space hold in safe hold (1/s^2)
     safe_hold_kv: float = 20.0
     stop_timeout_s: float = 1.0
@@ -81,6 +86,9 @@ class ServoConfig:
     def __post_init__(self) -> None:
         if not self.feedback_loss_fault_s > 0:
             raise ConfigError("servo.feedback_loss_fault_s must be > 0")
+        if not (math.isfinite(self.drive_heartbeat_timeout_periods) and self.drive_heartbeat_timeout_periods >= 0):
+            raise ConfigError(f"servo.drive_heartbeat_timeout_periods: {self.drive_heartbeat_timeout_periods}; "
+                              "allowed >= 0 (0 = off)")
         if not self.max_joint_speed_rad_s > 0 or not self.max_following_error_m > 0:
             raise ConfigError("servo.max_joint_speed_rad_s and servo.max_following_error_m must be > 0")
         for name in ("feedback_timeout_fraction", "pipelined_feedback_timeout_fraction"):

@@ -87,6 +87,7 @@ def test_a_good_drive_is_configured_from_what_it_answers(bus_pair):
     assert math.isclose(info.inc_per_rad, sign * 50.0 * cpr / (2 * math.pi))
     assert math.isclose(info.Nm_per_permille, sign * 500e-6 * 50.0)
     assert math.isclose(info.torque_limit_Nm, od[0x6072].default * 500e-6 * 50.0)
+    assert info.heartbeat_ms == od[0x1017].default == 100
 
 
 @pytest.mark.parametrize("answers, follows_mode, error, message", [

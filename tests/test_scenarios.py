@@ -413,6 +413,16 @@ def test_a_drive_fault_is_named_by_its_emcy_and_stops_every_drive(run_lockstep):
                                   "4": "SWITCH_ON_DISABLED", "5": "SWITCH_ON_DISABLED", "6": "SWITCH_ON_DISABLED"}
 
 
+def _send_once_enabled(bus: BusConfig, out: Path, can_id: int, data: bytes) -> None:
+    """A third node on a run's bus: once the servo says its drives are enabled, one frame."""
+    log = out / "servo.log"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (log.exists() and "servo: enabled" in log.read_text()):
+        time.sleep(0.02)
+    with open_bus(bus) as third:
+        third.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+
+
 def test_an_emcy_from_the_sensor_is_counted_and_named_and_the_servo_runs_on(session_can_config, tmp_path):
     """A third party on the bus sends the F/T sensor a malformed command once the drives are
     enabled: the emulated sensor answers with its EMCY (0x8210, PDO length), and the servo - for
@@ -421,24 +431,13 @@ def test_an_emcy_from_the_sensor_is_counted_and_named_and_the_servo_runs_on(sess
     does every EMCY on the bus, so the run is not ok."""
     bus = BusConfig(interface=session_can_config.interface, channel=session_can_config.channel)
     out = tmp_path / "out"
-    sent = threading.Event()
-
-    def inject() -> None:
-        log = out / "servo.log"
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not (log.exists() and "servo: enabled" in log.read_text()):
-            time.sleep(0.02)
-        with open_bus(bus) as third:
-            third.send(can.Message(arbitration_id=ids.RPDO1_BASE + ids.FT_NODE, data=b"\x02\x00\x00", is_extended_id=False))
-        sent.set()
-
-    t = threading.Thread(target=inject, daemon=True)
+    t = threading.Thread(target=_send_once_enabled, args=(bus, out, ids.RPDO1_BASE + ids.FT_NODE, b"\x02\x00\x00"),
+                         daemon=True)
     t.start()
     report, _ = run_scenario(RunRequest(EXAMPLES / "goto.toml", None,
                                         {"mode": "lockstep", "bus": {"interface": bus.interface, "channel": bus.channel}},
                                         out, echo=False))
     t.join(5)
-    assert sent.is_set()
     assert [f["code"] for f in report["faults"]] == ["0x8210"] and report["faults"][0]["node"] == 7
     assert not report["ok"]
     assert all(not s["violations"] and not s.get("missing") for s in report["segments"]), report["segments"]
@@ -446,6 +445,34 @@ def test_an_emcy_from_the_sensor_is_counted_and_named_and_the_servo_runs_on(sess
     assert report["counters"]["servo"]["other_node_emcy"] == 1
     assert 'servo: other_node_emcy {"node": 7, "what": "0x8210 PDO length (source: pdo_length), register 0x11"}' in \
         (out / "servo.log").read_text()
+
+
+def test_a_drive_whose_heartbeat_stops_faults_naming_it(run_lockstep):
+    """The servo consumes the drives' heartbeats: drive 2's lost from 1 s on (its PDOs still
+    flow) is a fault after three of its producer periods (0x1017 = 100 ms, read at start)."""
+    faults = [{"kind": "drop", "frame": "HEARTBEAT", "node": 2, "at_s": 1.0}]
+    r = run_lockstep(EXAMPLES / "goto.toml", plant={"faults": faults})
+    assert not r["ok"]
+    reason = r["faults"][0]["reason"]
+    assert reason.startswith("drive 2: no heartbeat for 3") and reason.endswith(" ms (its producer time 100 ms)"), reason
+    assert 300 < int(reason.split("for ")[1].split(" ms")[0]) <= 310, reason  # judged every 10 ms
+    assert set(r["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}
+
+
+def test_a_heartbeat_that_says_a_drive_left_operational_faults(session_can_config, tmp_path):
+    """A heartbeat of drive 3 reporting NMT stopped once the drives run (a drive reset or stopped
+    by another party, here sent by a third node on the bus): the servo faults, naming it."""
+    bus = BusConfig(interface=session_can_config.interface, channel=session_can_config.channel)
+    out = tmp_path / "out"
+    t = threading.Thread(target=_send_once_enabled, args=(bus, out, ids.HEARTBEAT_BASE + 3, bytes([ids.NmtState.STOPPED])),
+                         daemon=True)
+    t.start()
+    report, _ = run_scenario(RunRequest(EXAMPLES / "goto.toml", None,
+                                        {"mode": "lockstep", "bus": {"interface": bus.interface, "channel": bus.channel}},
+                                        out, echo=False))
+    t.join(5)
+    assert not report["ok"]
+    assert report["faults"][0]["reason"] == "drive 3: its heartbeat reports NMT STOPPED", report["faults"]
 
 
 def test_overrides_win_over_the_scenarios_stack_table_in_every_process(session_can_config, tmp_path):

@@ -58,6 +58,7 @@ from bus.cia402 import (
 from bus.claim import claim_as_master
 from bus.errors import OpspaceError
 from bus.factory import BusConfig
+from bus.ids import NmtState
 from bus.proc import just_below_the_loop
 from bus.topics import Topics, ZenohConfig
 from bus.zenoh_session import AsyncPublisher, congestion
@@ -82,6 +83,13 @@ from robots.description import FT_SENSOR_FRAME, TOOL_FRAME, RobotDescription
 
 def _names(states: list[State]) -> list[str]:
     return [s.name for s in states]
+
+
+def _nmt_name(state: int) -> str:
+    try:
+        return NmtState(state).name
+    except ValueError:
+        return f"state 0x{state:02X} (not CiA 301's)"
 
 
 # A fault reset (controlword 0x80) takes effect at the drive's next SYNC and shows in the feedback
@@ -487,6 +495,7 @@ class ServoLoop:
                 if (node, code) not in self._emcy_said:
                     self._emcy_said.add((node, code))
                     self.event("other_node_emcy", node=node, what=describe_emcy(code, register, manufacturer))
+        self._consume_heartbeats(fb)
         key = fb.statusword.tobytes()
         if key != self._statusword_key:  # decoded only when a statusword changed
             self._statusword_key = key
@@ -494,6 +503,31 @@ class ServoLoop:
         states = self._states
         if State.FAULT in states and self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS, Mode.ENABLING):
             self._fault(f"drive {states.index(State.FAULT) + 1} reports FAULT")
+
+    def _consume_heartbeats(self, fb: Feedback) -> None:
+        """The servo as the drives' heartbeat consumer (CiA 301), while they are enabled: a drive
+        whose heartbeat says it left NMT operational (a reset, a stop) without an EMCY, or whose
+        heartbeat stopped for ``drive_heartbeat_timeout_periods`` of its producer time, is a FAULT
+        naming it (its frames may still come: the node is not what the run configured)."""
+        if self.mode not in (Mode.SETTLING, Mode.RUNNING, Mode.SAFE_HOLD):
+            return  # before: a heartbeat sent before the NMT start may still be on its way
+        for node, state in fb.heartbeats:
+            if node <= self.n and state != NmtState.OPERATIONAL:
+                self._fault(f"drive {node}: its heartbeat reports NMT {_nmt_name(state)}")
+                return
+        factor = self.cfg.drive_heartbeat_timeout_periods
+        if factor <= 0 or self.k % self.run.params_every:
+            return
+        master = self.master
+        for info in master.drives:
+            seen = master.heartbeat_seen.get(info.node)
+            if info.heartbeat_ms <= 0 or seen is None:
+                continue
+            silent_s = (master.cycle - seen) * self.run.period_s  # SYNCs since: skipped deadlines not counted
+            if silent_s > factor * info.heartbeat_ms * 1e-3:
+                self._fault(f"drive {info.node}: no heartbeat for {silent_s * 1e3:.0f} ms (its producer time "
+                            f"{info.heartbeat_ms} ms)")
+                return
 
     def _act(self, k: int) -> None:
         """Coefficients, tasks and the law per mode: this cycle's torques and controlwords."""

@@ -4,11 +4,11 @@ Configuration (before the cyclic loop) uses python ``canopen`` over the same bus
 pre-operational, then per drive an SDO read of what the control law needs to convert units -
 device type 0x1000 (must be a CiA 402 drive), supported modes 0x6502 (must include cyclic
 synchronous torque), motor rated torque 0x6076, max torque 0x6072, encoder resolution 0x608F,
-gear ratio 0x6091, polarity 0x607E - and SDO writes of the mode (0x6060 = 10), the heartbeat
+gear ratio 0x6091, polarity 0x607E, its heartbeat producer time 0x1017 - and SDO writes of the mode (0x6060 = 10), the heartbeat
 consumer (0x1016) and, if asked, TPDO2 (0x1801). The F/T sensor's calibration (0x2110/0x2111)
 is read and checked against the DBC. Then NMT start.
 
-The cyclic path (SYNC, TPDO in, RPDO out, heartbeat out, EMCY in) uses the precompiled codecs
+The cyclic path (SYNC, TPDO in, RPDO out, heartbeat out, EMCY and the nodes' heartbeats in) uses the precompiled codecs
 of :mod:`bus.codec` only. Bad frames are counted (``rx_malformed``), never raised.
 """
 
@@ -40,6 +40,7 @@ class DriveInfo:
     inc_per_rad: float  # position actual value increments per link radian
     Nm_per_permille: float  # link torque per per-mille of target torque
     torque_limit_Nm: float  # link-side peak torque (max torque 0x6072)
+    heartbeat_ms: int = 0  # its producer heartbeat time 0x1017 (0: it sends none)
 
 
 @dataclass
@@ -58,6 +59,7 @@ class Feedback:
     wrench_a_pending: tuple[int, ...] | None = None
     got_wrench: bool = False
     emcy: list[tuple[int, int, int, bytes]] = field(default_factory=list)
+    heartbeats: list[tuple[int, int]] = field(default_factory=list)  # (node, NMT state) heard this cycle
     last_frame_s: float = math.nan
     # TPDO1s that answered the previous SYNC but arrived after its deadline
     late_position_inc: np.ndarray = field(init=False)
@@ -81,6 +83,7 @@ class Feedback:
         self.got_late[:] = False
         self.got_wrench = False
         self.emcy.clear()
+        self.heartbeats.clear()
         self.last_frame_s = math.nan
 
 
@@ -105,7 +108,6 @@ class Cia402Master:
         self.use_drive_velocity = False
         self.counters: dict[str, int] = {}
         self.heartbeat_seen: dict[int, int] = {}
-        self.heartbeat_state: dict[int, int] = {}
         self.cycle = 0
         self._hb = codec.encode_heartbeat(ids.NmtState.OPERATIONAL)
         self._sync = can.Message(arbitration_id=ids.SYNC_ID, data=b"", is_extended_id=False, is_fd=fd, bitrate_switch=fd)
@@ -160,6 +162,7 @@ class Cia402Master:
             cpr = node.sdo[0x608F][1].raw / max(1, node.sdo[0x608F][2].raw)
             ratio = node.sdo[0x6091][1].raw / max(1, node.sdo[0x6091][2].raw)
             polarity = node.sdo[0x607E].raw
+            heartbeat_ms = node.sdo[0x1017].raw
             node.sdo[0x6060].raw = MODE_CST
             if node.sdo[0x6061].raw != MODE_CST:
                 raise InitError(f"drive {nid}: did not enter cyclic synchronous torque mode")
@@ -175,7 +178,7 @@ class Cia402Master:
         if rated_mNm <= 0 or cpr <= 0 or ratio <= 0:
             raise InitError(f"drive {nid}: unusable configuration rated={rated_mNm} cpr={cpr} ratio={ratio}")
         return DriveInfo(nid, g * cpr / (2 * math.pi), rated_mNm * 1e-6 * g,
-                         abs(max_permille * rated_mNm * 1e-6 * ratio))
+                         abs(max_permille * rated_mNm * 1e-6 * ratio), int(heartbeat_ms))
 
     def _configure_sensor(self, network, sdo_timeout_s: float) -> bool:
         node = canopen.RemoteNode(ids.FT_NODE, str(FTS_EDS))
@@ -303,8 +306,8 @@ class Cia402Master:
                 fb.emcy.append((node, *codec.decode_emergency(data, cid)))
                 self._count("emcy")
             elif base == ids.HEARTBEAT_BASE and node != ids.MASTER_NODE:
-                self.heartbeat_state[node] = codec.decode_heartbeat(data, cid)
-                self.heartbeat_seen[node] = self.cycle
+                fb.heartbeats.append((node, codec.decode_heartbeat(data, cid)))
+                self.heartbeat_seen[node] = self.cycle  # the SYNC count when it was last heard
             else:
                 self._count("rx_ignored")
         except DecodeError:
