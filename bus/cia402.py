@@ -4,8 +4,9 @@ One definition for two roles, as the DBC is for the frames: the emulated drive
 (plant_emulator/drive.py) encodes its state into the statusword with :func:`encode_statusword` and
 decodes the master's controlword with :func:`command_of`; the servo's master decodes the
 statusword with :func:`state_of` and drives the enable sequence with :data:`NEXT_CONTROLWORD`.
-Pure functions and tables, no I/O; tests/test_cia402.py checks them against the bit patterns of
-CiA 402's tables and each against the other.
+Pure functions and tables, no I/O (the EMCY codes' names come from the DBC's value table);
+tests/test_cia402.py checks them against the bit patterns of CiA 402's tables and each against
+the other.
 
 Statusword (0x6041), the bits used here: 0 ready to switch on, 1 switched on, 2 operation
 enabled, 3 fault, 4 voltage enabled, 5 quick stop (active low), 6 switch on disabled, 7 warning,
@@ -19,6 +20,8 @@ from __future__ import annotations
 
 import struct
 from enum import IntEnum
+
+from bus.codec import DATABASE
 
 
 class State(IntEnum):
@@ -124,12 +127,10 @@ EMCY_RPDO_TIMEOUT = 0x8250
 EMCY_EXCESS_TORQUE = 0x8311
 EMCY_ENCODER = 0x7305
 EMCY_POSITION_LIMIT = 0x8612
-EMCY_NAMES: dict[int, str] = {
-    EMCY_GENERIC: "generic error", EMCY_COMMUNICATION: "communication", EMCY_CAN_OVERRUN: "CAN overrun",
-    EMCY_HEARTBEAT: "heartbeat lost", EMCY_BUS_OFF_RECOVERED: "recovered from bus off",
-    EMCY_PDO_LENGTH: "PDO length", EMCY_RPDO_TIMEOUT: "RPDO timeout", EMCY_EXCESS_TORQUE: "excess torque",
-    EMCY_ENCODER: "encoder", EMCY_POSITION_LIMIT: "position limit",
-}
+# their names: the DBC's value table of the EMCY error code (one per node, all the same), which
+# `opspace bus dump --decode` prints too
+EMCY_NAMES: dict[int, str] = {int(v): str(n) for v, n in
+                              DATABASE.get_message_by_name("DRIVE1_EMCY").get_signal_by_name("DRIVE1_ErrorCode").choices.items()}
 
 ERR_REG_GENERIC = 0x01
 ERR_REG_COMMUNICATION = 0x10

@@ -8,8 +8,9 @@ import itertools
 import pytest
 from canopen.profiles.p402 import State402
 
-from bus import cia402
+from bus import cia402, codec
 from bus.cia402 import State, command_of, describe_emcy, encode_statusword, state_of
+from bus.ids import NmtState
 from tests.test_plant_units import make_drive
 
 
@@ -129,3 +130,19 @@ def test_emcy_described_by_code_and_source():
     assert describe_emcy(0x8250, 0x11, bytes([2, 9, 9, 9, 9])) == "0x8250 RPDO timeout (source: rpdo), register 0x11"
     assert describe_emcy(0x1234, 0x01, bytes(5)) == "0x1234 unknown code, register 0x01"
     assert describe_emcy(0x8311, 0x21, b"") == "0x8311 excess torque, register 0x21"
+
+
+def test_the_dbc_names_every_emcy_code_and_nmt_state_as_the_profile_does():
+    """One definition: each EMCY_* code of the profile has its name in every node's EMCY value
+    table of the DBC (which bus dump --decode prints), all seven tables are the same, and the
+    DBC's NMT state tables are bus/ids.py's NmtState."""
+    codes = {v for k, v in vars(cia402).items() if k.startswith("EMCY_") and isinstance(v, int)}
+    assert codes == set(cia402.EMCY_NAMES)
+    for name in [f"DRIVE{n}" for n in range(1, 7)] + ["FTS"]:
+        m = codec.DATABASE.get_message_by_name(f"{name}_EMCY")
+        choices = {int(v): str(n) for v, n in m.get_signal_by_name(f"{name}_ErrorCode").choices.items()}
+        assert choices == cia402.EMCY_NAMES, name
+        hb = codec.DATABASE.get_message_by_name(f"{name}_HEARTBEAT").get_signal_by_name(f"{name}_NmtState")
+        assert {int(v): str(n) for v, n in hb.choices.items()} == {s.value: s.name for s in NmtState}, name
+    decoded = codec.DATABASE.decode_message(0x83, bytes([0x50, 0x82, 0x11, 2, 0, 0, 0, 0]), decode_choices=True)
+    assert decoded["DRIVE3_ErrorCode"] == "RPDO timeout"
