@@ -81,6 +81,7 @@ from controller.servo.tasks import (
 )
 from robots.description import FT_SENSOR_FRAME, TOOL_FRAME, RobotDescription
 
+
 def _names(states: list[State]) -> list[str]:
     return [s.name for s in states]
 

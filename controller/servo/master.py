@@ -4,12 +4,14 @@ Configuration (before the cyclic loop) uses python ``canopen`` over the same bus
 pre-operational, then per drive an SDO read of what the control law needs to convert units -
 device type 0x1000 (must be a CiA 402 drive), supported modes 0x6502 (must include cyclic
 synchronous torque), motor rated torque 0x6076, max torque 0x6072, encoder resolution 0x608F,
-gear ratio 0x6091, polarity 0x607E, its heartbeat producer time 0x1017 - and SDO writes of the mode (0x6060 = 10), the heartbeat
-consumer (0x1016) and, if asked, TPDO2 (0x1801). The F/T sensor's calibration (0x2110/0x2111)
-is read and checked against the DBC. Then NMT start.
+gear ratio 0x6091, polarity 0x607E - and of its heartbeat producer time 0x1017, then SDO
+writes of the mode (0x6060 = 10), the heartbeat consumer (0x1016) and, if asked, TPDO2
+(0x1801). The F/T sensor's calibration (0x2110/0x2111) is read and checked against the DBC.
+Then NMT start.
 
-The cyclic path (SYNC, TPDO in, RPDO out, heartbeat out, EMCY and the nodes' heartbeats in) uses the precompiled codecs
-of :mod:`bus.codec` only. Bad frames are counted (``rx_malformed``), never raised.
+The cyclic path (SYNC, TPDO in, RPDO out, heartbeat out, EMCY and the nodes' heartbeats in)
+uses the precompiled codecs of :mod:`bus.codec` only. Bad frames are counted
+(``rx_malformed``), never raised.
 """
 
 from __future__ import annotations
