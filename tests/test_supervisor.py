@@ -116,6 +116,16 @@ class LiveStack:
         return self.result[0]
 
 
+# Restarting a process is a CPU burst (interpreter, pinocchio, zenoh) on a 2-vCPU machine that
+# also runs the plant, the servo and pytest; it can stall the servo past the drives' SYNC
+# watchdog, which then rightly faults the drives (and so can one of the VM's own 50 ms stalls:
+# the live-task test faulted so 0.5 s after enabling on a fresh clone, and the servo-restart test
+# once 0.3 s after its restart, a 52 ms cycle stalled in a receive). The tests after the first
+# are about the supervisor and the stack's inputs, so their drives allow a longer SYNC gap; the
+# watchdog itself is tested in the plant's tests and by the servo-killed test just below.
+PATIENT_DRIVES = {"drive": {"sync_timeout_s": 0.25}}
+
+
 def test_servo_killed_watchdog_takes_torque_off_and_policy_stops(can_config, tmp_path):
     stack = LiveStack(can_config, tmp_path, duration_s=60)
     stack.wait_for("servo", "servo: enabled")
@@ -132,7 +142,7 @@ def test_servo_killed_watchdog_takes_torque_off_and_policy_stops(can_config, tmp
 
 
 def test_servo_killed_and_restarted_resets_the_faults_and_holds(can_config, tmp_path):
-    stack = LiveStack(can_config, tmp_path, duration_s=6, policy={"servo": "restart"})
+    stack = LiveStack(can_config, tmp_path, duration_s=6, policy={"servo": "restart"}, plant=PATIENT_DRIVES)
     stack.wait_for("servo", "servo: enabled")
     time.sleep(0.5)
     os.kill(stack.child("servo").proc.pid, signal.SIGKILL)
@@ -195,13 +205,6 @@ def test_run_hosts_its_router_where_zenoh_connect_says(can_config, tmp_path):
     assert any(e["type"] == "segment_end" for e in events), events[:5]
 
 
-# Restarting params is a CPU burst (interpreter, pinocchio, zenoh) on a 2-vCPU machine that also
-# runs the plant, the servo and pytest; it can stall the servo past the drives' SYNC
-# watchdog, which then rightly faults the drives (and so can one of the VM's own 50 ms stalls:
-# the live-task test faulted so 0.5 s after enabling on a fresh clone). These tests are about the
-# supervisor and the stack's inputs, so their drives allow a longer SYNC gap; the watchdog itself
-# is tested in the plant's tests and by the servo-killed test above.
-PATIENT_DRIVES = {"drive": {"sync_timeout_s": 0.25}}
 
 
 def test_params_hung_is_killed_and_restarted_while_the_servo_holds(can_config, tmp_path):
