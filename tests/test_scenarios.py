@@ -447,6 +447,16 @@ def test_an_emcy_from_the_sensor_is_counted_and_named_and_the_servo_runs_on(sess
         (out / "servo.log").read_text()
 
 
+def test_a_drive_whose_feedback_stops_faults_after_the_loss_time(run_lockstep):
+    """Drive 4's TPDO1s lost from 2 s on (its heartbeats still come): the observer predicts and
+    counts for servo.feedback_loss_fault_s (40 ms: 40 cycles at 1 kHz), then the servo faults,
+    naming the drive, and stops every drive."""
+    faults = [{"kind": "drop", "frame": "TPDO1", "node": 4, "at_s": 2.0}]
+    r = run_lockstep(EXAMPLES / "goto.toml", plant={"faults": faults})
+    assert_faulted(r, "feedback lost from drive 4 for 40 cycles")
+    assert r["counters"]["servo"]["stale_feedback_torque"] >= 39
+
+
 def test_a_drive_whose_heartbeat_stops_faults_naming_it(run_lockstep):
     """The servo consumes the drives' heartbeats: drive 2's lost from 1 s on (its PDOs still
     flow) is a fault after three of its producer periods (0x1017 = 100 ms, read at start)."""

@@ -52,13 +52,11 @@ import numpy as np
 
 from bus import codec, messages
 from bus.cia402 import (
-    CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_QUICK_STOP, CW_SHUTDOWN, LIVE, NEXT_CONTROLWORD, State, describe_emcy,
-    state_of,
+    CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_QUICK_STOP, CW_SHUTDOWN, LIVE, NEXT_CONTROLWORD, State, state_of,
 )
 from bus.claim import claim_as_master
 from bus.errors import OpspaceError
 from bus.factory import BusConfig
-from bus.ids import NmtState
 from bus.proc import just_below_the_loop
 from bus.topics import Topics, ZenohConfig
 from bus.zenoh_session import AsyncPublisher, congestion
@@ -68,6 +66,7 @@ from controller.servo.estimator import JointObserver, OperationalEstimator
 from controller.servo.force import (
     ForceCommand, ForceControl, ForceGains, ForcePhase, applied_force_W, applied_moment_W,
 )
+from controller.servo import watch
 from controller.servo.inbox import CoefficientInbox
 from controller.servo.law import (
     FrictionModel, Gains, MotionLaw, Reference, TaskMatrices, joint_computed_torque, joint_pd_gravity, log_so3,
@@ -84,13 +83,6 @@ from robots.description import FT_SENSOR_FRAME, TOOL_FRAME, RobotDescription
 
 def _names(states: list[State]) -> list[str]:
     return [s.name for s in states]
-
-
-def _nmt_name(state: int) -> str:
-    try:
-        return NmtState(state).name
-    except ValueError:
-        return f"state 0x{state:02X} (not CiA 301's)"
 
 
 # A fault reset (controlword 0x80) takes effect at the drive's next SYNC and shows in the feedback
@@ -197,6 +189,7 @@ class ServoLoop:
                          "skipped_cycles": 0, "same_cycle_after_gap": 0, "contacts_made": 0, "contacts_lost": 0,
                          "ft_stale_cycles": 0, "other_node_emcy": 0}
         self._emcy_said: set[tuple[int, int]] = set()  # (node, code) of the other nodes' EMCYs evented
+        self._heartbeat_ms: dict[int, int] = {}  # each drive's heartbeat producer time (0x1017), from setup
         self.current_coeffs: Coefficients | None = None
         self.coeff_cycle = -1
         self.coeff_t = math.nan
@@ -271,6 +264,7 @@ class ServoLoop:
         self.inc_per_rad = np.array([d.inc_per_rad for d in self.master.drives])
         self.nm_per_permille = np.array([d.Nm_per_permille for d in self.master.drives])
         self.torque_limit = np.array([d.torque_limit_Nm for d in self.master.drives])
+        self._heartbeat_ms = {d.node: d.heartbeat_ms for d in self.master.drives}  # producer times (0x1017)
         r = self.run.robot
         shoulder = self.planner.mq.model.jointPlacements[2].translation.copy() if r.nq >= 2 else np.zeros(3)
         self.limits = Limits(cfg.max_speed_m_s, cfg.max_angular_speed_rad_s, cfg.max_acceleration_m_s2,
@@ -408,7 +402,8 @@ class ServoLoop:
         # (not after a cycle whose sample never came: a silent sensor - lost frames, a fault
         # injected - must not cost every cycle the grace; the servo's silence rule handles it)
         grace = LOCKSTEP_FT_GRACE_S if self.run.lockstep and self.ft_silent_cycles == 0 else None
-        complete = self.master.collect(self.fb, deadline, self.cfg.lockstep_stall_timeout_s, grace)
+        complete = self.master.collect(self.fb, deadline, self.cfg.lockstep_stall_timeout_s, grace,
+                                       sample_closes_answer=self.run.lockstep)
         self._mark("collect")
         return complete
 
@@ -467,15 +462,14 @@ class ServoLoop:
         the records, and for the next law to predict on from the observer). ``late_q``/``late``:
         the last SYNC's late frames not given to the observer yet, applied before this sample."""
         run, cfg, fb = self.run, self.cfg, self.fb
-        if run.lockstep and not complete:
+        if run.lockstep and not complete and not fb.answer_closed:  # closed: a lost frame, the rules below
             self._fault("lockstep: feedback did not arrive within the stall timeout")
         if not complete:
             self.counters["feedback_incomplete"] += 1
-        # loss is silence: a drive that answered, even late, resets its count
-        self.feedback_missing = np.where(fb.got_position | fb.got_late, 0, self.feedback_missing + 1)
-        if self.feedback_missing.max() >= self.loss_fault_cycles and self.mode not in (Mode.FAULT, Mode.DONE):
-            self._fault(f"feedback lost from drive {int(np.argmax(self.feedback_missing)) + 1} for "
-                        f"{int(self.feedback_missing.max())} cycles")
+        self.feedback_missing = watch.feedback_silence(self.feedback_missing, fb.got_position | fb.got_late)
+        if self.mode not in (Mode.FAULT, Mode.DONE) and (why := watch.feedback_loss(self.feedback_missing,
+                                                                                      self.loss_fault_cycles)):
+            self._fault(why)
         q_meas = fb.position_inc / self.inc_per_rad
         q, qd_obs = self.observer.update(q_meas, fb.got_position, self.next_accel, self.dt, late_q, late)
         qd = fb.velocity_inc_s / self.inc_per_rad if (cfg.use_drive_velocity and fb.got_velocity.all()) else qd_obs
@@ -485,50 +479,30 @@ class ServoLoop:
             self._set_state(q, qd)
         self.wrench_frames = fb.wrench
         self.ft_silent_cycles = 0 if fb.got_wrench else self.ft_silent_cycles + 1
-        for node, code, register, manufacturer in fb.emcy:
-            if code == 0:  # "error reset / no error" (CiA 301)
-                continue
-            if node <= self.n:
-                if self.mode not in (Mode.FAULT, Mode.DONE):
-                    self._fault(f"EMCY from drive {node}: {describe_emcy(code, register, manufacturer)}")
-            else:  # another node (the F/T sensor): no fault of the drives; counted, the first of each said
+        if fb.emcy:
+            if self.mode not in (Mode.FAULT, Mode.DONE) and (why := watch.drive_emcy(fb.emcy, self.n)):
+                self._fault(why)
+            for node, code, what in watch.other_node_emcys(fb.emcy, self.n):  # counted, the first of each said
                 self.counters["other_node_emcy"] += 1
                 if (node, code) not in self._emcy_said:
                     self._emcy_said.add((node, code))
-                    self.event("other_node_emcy", node=node, what=describe_emcy(code, register, manufacturer))
-        self._consume_heartbeats(fb)
+                    self.event("other_node_emcy", node=node, what=what)
+        # the drives' heartbeats, consumed while they are enabled (before: one sent before the NMT
+        # start may still be on its way); their silence judged every params period
+        if self.mode in (Mode.SETTLING, Mode.RUNNING, Mode.SAFE_HOLD):
+            why = watch.heartbeat_state(fb.heartbeats, self.n)
+            if why is None and self.k % self.run.params_every == 0:
+                why = watch.heartbeat_silence(self._heartbeat_ms, self.master.heartbeat_seen, self.master.cycle,
+                                              self.run.period_s, self.cfg.drive_heartbeat_timeout_periods)
+            if why:
+                self._fault(why)
         key = fb.statusword.tobytes()
         if key != self._statusword_key:  # decoded only when a statusword changed
             self._statusword_key = key
             self._states = [state_of(int(sw)) for sw in fb.statusword]
-        states = self._states
-        if State.FAULT in states and self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS, Mode.ENABLING):
-            self._fault(f"drive {states.index(State.FAULT) + 1} reports FAULT")
-
-    def _consume_heartbeats(self, fb: Feedback) -> None:
-        """The servo as the drives' heartbeat consumer (CiA 301), while they are enabled: a drive
-        whose heartbeat says it left NMT operational (a reset, a stop) without an EMCY, or whose
-        heartbeat stopped for ``drive_heartbeat_timeout_periods`` of its producer time, is a FAULT
-        naming it (its frames may still come: the node is not what the run configured)."""
-        if self.mode not in (Mode.SETTLING, Mode.RUNNING, Mode.SAFE_HOLD):
-            return  # before: a heartbeat sent before the NMT start may still be on its way
-        for node, state in fb.heartbeats:
-            if node <= self.n and state != NmtState.OPERATIONAL:
-                self._fault(f"drive {node}: its heartbeat reports NMT {_nmt_name(state)}")
-                return
-        factor = self.cfg.drive_heartbeat_timeout_periods
-        if factor <= 0 or self.k % self.run.params_every:
-            return
-        master = self.master
-        for info in master.drives:
-            seen = master.heartbeat_seen.get(info.node)
-            if info.heartbeat_ms <= 0 or seen is None:
-                continue
-            silent_s = (master.cycle - seen) * self.run.period_s  # SYNCs since: skipped deadlines not counted
-            if silent_s > factor * info.heartbeat_ms * 1e-3:
-                self._fault(f"drive {info.node}: no heartbeat for {silent_s * 1e3:.0f} ms (its producer time "
-                            f"{info.heartbeat_ms} ms)")
-                return
+        if self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS, Mode.ENABLING) and \
+                (why := watch.drive_in_fault(self._states)):
+            self._fault(why)
 
     def _act(self, k: int) -> None:
         """Coefficients, tasks and the law per mode: this cycle's torques and controlwords."""

@@ -60,6 +60,9 @@ class Feedback:
     wrench: tuple[tuple[int, ...], tuple[int, ...]] | None = None
     wrench_a_pending: tuple[int, ...] | None = None
     got_wrench: bool = False
+    # lockstep: the sensor's sample came before some drive's frame, which is then not coming (the
+    # emulator releases a SYNC's answer at once, in wire order, the sample last)
+    answer_closed: bool = False
     emcy: list[tuple[int, int, int, bytes]] = field(default_factory=list)
     heartbeats: list[tuple[int, int]] = field(default_factory=list)  # (node, NMT state) heard this cycle
     last_frame_s: float = math.nan
@@ -84,6 +87,7 @@ class Feedback:
         self.got_velocity[:] = False
         self.got_late[:] = False
         self.got_wrench = False
+        self.answer_closed = False
         self.emcy.clear()
         self.heartbeats.clear()
         self.last_frame_s = math.nan
@@ -236,7 +240,7 @@ class Cia402Master:
         return sat
 
     def collect(self, fb: Feedback, deadline_s: float | None, stall_s: float = 10.0,
-                ft_grace_s: float | None = None) -> bool:
+                ft_grace_s: float | None = None, sample_closes_answer: bool = False) -> bool:
         """Receive until every drive's feedback of this cycle arrived, or ``deadline_s`` (monotonic;
         None = lockstep: wait, up to ``stall_s``). Returns True when complete.
 
@@ -245,12 +249,21 @@ class Cia402Master:
         which keeps ~90 us of wire time off the control path. With ``ft_grace_s`` (lockstep) and a
         sensor that samples at every SYNC, once the drives' frames are in it waits up to that much
         longer for the sensor's sample, so that which cycle records it does not depend on the host.
-        With host-clock timestamps, frames stamped before the SYNC are sorted as late."""
+        With host-clock timestamps, frames stamped before the SYNC are sorted as late.
+
+        ``sample_closes_answer`` (lockstep, a sensor sampling at every SYNC): the emulator sends a
+        SYNC's whole answer at once in wire order - the drives' TPDO1s, then the sensor's frames,
+        lowest ids first - so once the sample is in, a drive frame still missing is not coming
+        (dropped): it returns incomplete at once, with ``fb.answer_closed``, instead of waiting
+        ``stall_s`` (which in a run with a lost frame made every cycle wait that long)."""
         need_vel = self.use_drive_velocity
         stall_end = time.monotonic() + stall_s
         while True:
             if fb.got_position.all() and (not need_vel or fb.got_velocity.all()):
                 break
+            if sample_closes_answer and self.ft_every_sync and fb.got_wrench:
+                fb.answer_closed = True
+                return False
             now = time.monotonic()
             timeout = (deadline_s if deadline_s is not None else stall_end) - now
             if timeout <= 0:
