@@ -413,14 +413,24 @@ def test_a_drive_fault_is_named_by_its_emcy_and_stops_every_drive(run_lockstep):
                                   "4": "SWITCH_ON_DISABLED", "5": "SWITCH_ON_DISABLED", "6": "SWITCH_ON_DISABLED"}
 
 
-def _send_once_enabled(bus: BusConfig, out: Path, can_id: int, data: bytes) -> None:
-    """A third node on a run's bus: once the servo says its drives are enabled, one frame."""
-    log = out / "servo.log"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (log.exists() and "servo: enabled" in log.read_text()):
-        time.sleep(0.02)
-    with open_bus(bus) as third:
-        third.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+def goto_with_a_third_node(can_config: BusConfig, out: Path, can_id: int, data: bytes) -> dict:
+    """The lockstep goto with a third node on its bus, which sends one frame once the servo says
+    its drives are enabled; the run's report."""
+    bus = {"interface": can_config.interface, "channel": can_config.channel}
+
+    def send_once_enabled() -> None:
+        log = out / "servo.log"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not (log.exists() and "servo: enabled" in log.read_text()):
+            time.sleep(0.02)
+        with open_bus(BusConfig(**bus)) as third:
+            third.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+
+    t = threading.Thread(target=send_once_enabled, daemon=True)
+    t.start()
+    report, _ = run_scenario(RunRequest(EXAMPLES / "goto.toml", None, {"mode": "lockstep", "bus": bus}, out, echo=False))
+    t.join(5)
+    return report
 
 
 def test_an_emcy_from_the_sensor_is_counted_and_named_and_the_servo_runs_on(session_can_config, tmp_path):
@@ -429,15 +439,8 @@ def test_an_emcy_from_the_sensor_is_counted_and_named_and_the_servo_runs_on(sess
     which a sensor's EMCY is no fault of the drives - counts it, names it in an event and runs the
     goto to its end within its bounds; the report lists the EMCY among the run's faults, as it
     does every EMCY on the bus, so the run is not ok."""
-    bus = BusConfig(interface=session_can_config.interface, channel=session_can_config.channel)
     out = tmp_path / "out"
-    t = threading.Thread(target=_send_once_enabled, args=(bus, out, ids.RPDO1_BASE + ids.FT_NODE, b"\x02\x00\x00"),
-                         daemon=True)
-    t.start()
-    report, _ = run_scenario(RunRequest(EXAMPLES / "goto.toml", None,
-                                        {"mode": "lockstep", "bus": {"interface": bus.interface, "channel": bus.channel}},
-                                        out, echo=False))
-    t.join(5)
+    report = goto_with_a_third_node(session_can_config, out, ids.RPDO1_BASE + ids.FT_NODE, b"\x02\x00\x00")
     assert [f["code"] for f in report["faults"]] == ["0x8210"] and report["faults"][0]["node"] == 7
     assert not report["ok"]
     assert all(not s["violations"] and not s.get("missing") for s in report["segments"]), report["segments"]
@@ -472,15 +475,8 @@ def test_a_drive_whose_heartbeat_stops_faults_naming_it(run_lockstep):
 def test_a_heartbeat_that_says_a_drive_left_operational_faults(session_can_config, tmp_path):
     """A heartbeat of drive 3 reporting NMT stopped once the drives run (a drive reset or stopped
     by another party, here sent by a third node on the bus): the servo faults, naming it."""
-    bus = BusConfig(interface=session_can_config.interface, channel=session_can_config.channel)
-    out = tmp_path / "out"
-    t = threading.Thread(target=_send_once_enabled, args=(bus, out, ids.HEARTBEAT_BASE + 3, bytes([ids.NmtState.STOPPED])),
-                         daemon=True)
-    t.start()
-    report, _ = run_scenario(RunRequest(EXAMPLES / "goto.toml", None,
-                                        {"mode": "lockstep", "bus": {"interface": bus.interface, "channel": bus.channel}},
-                                        out, echo=False))
-    t.join(5)
+    report = goto_with_a_third_node(session_can_config, tmp_path / "out", ids.HEARTBEAT_BASE + 3,
+                                    bytes([ids.NmtState.STOPPED]))
     assert not report["ok"]
     assert report["faults"][0]["reason"] == "drive 3: its heartbeat reports NMT STOPPED", report["faults"]
 
