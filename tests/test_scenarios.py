@@ -460,6 +460,19 @@ def test_a_drive_whose_feedback_stops_faults_after_the_loss_time(run_lockstep):
     assert r["counters"]["servo"]["stale_feedback_torque"] >= 39
 
 
+def test_without_a_sensor_a_lost_frame_is_a_lockstep_stall_once_not_every_cycle(run_lockstep):
+    """The same loss with no F/T sensor, whose sample would close each SYNC's answer: lockstep
+    cannot tell a dropped frame from a stalled host but by waiting, so the first cycle waits
+    servo.lockstep_stall_timeout_s (here 1 s) and faults; the fault's quick stop and shutdown
+    then run without waiting for the silent drive again (each cycle did, for the full timeout:
+    the run never ended), and every drive is stopped."""
+    faults = [{"kind": "drop", "frame": "TPDO1", "node": 4, "at_s": 2.0}]
+    r = run_lockstep(EXAMPLES / "goto.toml", plant={"faults": faults, "ft_sensor": {"enabled": False}},
+                     servo={"lockstep_stall_timeout_s": 1.0})
+    assert_faulted(r, "lockstep: feedback did not arrive within the stall timeout")
+    assert r["counters"]["servo"]["cycles"] > 2000 + 100  # the fault's cycles ran after it
+
+
 def test_a_drive_whose_heartbeat_stops_faults_naming_it(run_lockstep):
     """The servo consumes the drives' heartbeats: drive 2's lost from 1 s on (its PDOs still
     flow) is a fault after three of its producer periods (0x1017 = 100 ms, read at start)."""

@@ -402,8 +402,11 @@ class ServoLoop:
         # (not after a cycle whose sample never came: a silent sensor - lost frames, a fault
         # injected - must not cost every cycle the grace; the servo's silence rule handles it)
         grace = LOCKSTEP_FT_GRACE_S if self.run.lockstep and self.ft_silent_cycles == 0 else None
+        # lockstep: a drive silent last cycle (its frame dropped) is not waited for again - with no
+        # sensor sample to close the answer, each cycle would wait the stall timeout for it
+        expect = (self.feedback_missing == 0) if self.run.lockstep and self.feedback_missing.any() else None
         complete = self.master.collect(self.fb, deadline, self.cfg.lockstep_stall_timeout_s, grace,
-                                       sample_closes_answer=self.run.lockstep)
+                                       sample_closes_answer=self.run.lockstep, expect=expect)
         self._mark("collect")
         return complete
 

@@ -240,7 +240,8 @@ class Cia402Master:
         return sat
 
     def collect(self, fb: Feedback, deadline_s: float | None, stall_s: float = 10.0,
-                ft_grace_s: float | None = None, sample_closes_answer: bool = False) -> bool:
+                ft_grace_s: float | None = None, sample_closes_answer: bool = False,
+                expect: np.ndarray | None = None) -> bool:
         """Receive until every drive's feedback of this cycle arrived, or ``deadline_s`` (monotonic;
         None = lockstep: wait, up to ``stall_s``). Returns True when complete.
 
@@ -255,11 +256,19 @@ class Cia402Master:
         SYNC's whole answer at once in wire order - the drives' TPDO1s, then the sensor's frames,
         lowest ids first - so once the sample is in, a drive frame still missing is not coming
         (dropped): it returns incomplete at once, with ``fb.answer_closed``, instead of waiting
-        ``stall_s`` (which in a run with a lost frame made every cycle wait that long)."""
+        ``stall_s`` (which in a run with a lost frame made every cycle wait that long).
+        ``expect`` (lockstep): the drives waited for; the others' frames are taken if they come
+        with the rest, and the result says whether all drives answered."""
         need_vel = self.use_drive_velocity
         stall_end = time.monotonic() + stall_s
         while True:
-            if fb.got_position.all() and (not need_vel or fb.got_velocity.all()):
+            if expect is None:
+                if fb.got_position.all() and (not need_vel or fb.got_velocity.all()):
+                    break
+            elif fb.got_position[expect].all() and (not need_vel or fb.got_velocity[expect].all()):
+                if not (fb.got_position.all() and (not need_vel or fb.got_velocity.all())):
+                    fb.answer_closed = True  # what was expected is in; a silent drive stays silent
+                    return False
                 break
             if sample_closes_answer and self.ft_every_sync and fb.got_wrench:
                 fb.answer_closed = True
