@@ -262,14 +262,12 @@ class Cia402Master:
         need_vel = self.use_drive_velocity
         stall_end = time.monotonic() + stall_s
         while True:
-            if expect is None:
-                if fb.got_position.all() and (not need_vel or fb.got_velocity.all()):
-                    break
-            elif fb.got_position[expect].all() and (not need_vel or fb.got_velocity[expect].all()):
-                if not (fb.got_position.all() and (not need_vel or fb.got_velocity.all())):
-                    fb.answer_closed = True  # what was expected is in; a silent drive stays silent
-                    return False
+            have = fb.got_position & fb.got_velocity if need_vel else fb.got_position
+            if have.all():
                 break
+            if expect is not None and have[expect].all():
+                fb.answer_closed = True  # what was expected is in; a silent drive stays silent
+                return False
             if sample_closes_answer and self.ft_every_sync and fb.got_wrench:
                 fb.answer_closed = True
                 return False
