@@ -73,8 +73,10 @@ from controller.servo.law import (
     motion_command, orientation_error, saturate, unified_torque,
 )
 from controller.servo.master import Cia402Master, Feedback
+from controller.servo.phases import CyclePhases
 from controller.servo.planning import Planner
 from controller.servo.records import Ring
+from controller.servo.sequence import TaskSequence, still
 from controller.servo.tasks import (
     Limits, Scenario, Segment, TaskRejected, parse_task, plan, plan_all, rebase_joint_goto,
 )
@@ -94,7 +96,6 @@ START_COEFFICIENT_TOLERANCE_RAD = 0.01  # first coefficients must be evaluated t
 # pipelined: a gap since the last SYNC longer than both computes on this SYNC's samples instead
 PIPELINE_MAX_GAP_PERIODS = 1.5
 PIPELINE_MAX_GAP_S = 0.010
-PHASE_WINDOW = 8192  # cycles of phase times kept for the percentiles
 LOCKSTEP_FT_GRACE_S = 0.2  # lockstep: after the drives' frames, wait this long for the F/T sample of the SYNC
 
 
@@ -167,14 +168,11 @@ class ServoLoop:
         d = run.robot.drives
         self.friction = FrictionModel(d.viscous_link_Nms, d.coulomb_pos_link_Nm, np.abs(d.coulomb_neg_link_Nm))
         self.planner = Planner(ModelQuantities(run.robot))
-        self.segments: list[Segment] = []
-        self.seg_i = 0
-        self.t_task = 0.0
+        self.seq = TaskSequence(None)  # the scenario's, once planned; live tasks join it
         self.hold_q: np.ndarray | None = None
         self.enable_cycles = 0
         self.fault_resets: dict[int, int] = {}  # drive index -> ENABLING cycle of its fault reset
-        self.hold_ref: Reference | None = None
-        self.final_ref: Reference | None = None
+        self.hold_ref: Reference | None = None  # enabling, settling, stopping: hold this pose
         self.tau = np.zeros(self.n)
         self.tau_history = (np.zeros(self.n), np.zeros(self.n))  # commands of cycles k-2, k-1
         self.cw = np.full(self.n, CW_SHUTDOWN)
@@ -213,10 +211,7 @@ class ServoLoop:
         self._pending_record: tuple | None = None
         self._planner_thread: threading.Thread | None = None
         self.async_pub: AsyncPublisher | None = None
-        self._slowest: list[tuple[float, int, list[int]]] = []
-        self._phases = np.zeros((PHASE_WINDOW, len(self.PHASES)))  # per-cycle phase times (s), ring
-        self._ph = np.zeros(len(self.PHASES))  # this cycle's phase times (s)
-        self._t_mark = 0.0
+        self.phases = CyclePhases()
         self.pipelined = self.cfg.pipelined == "on" or (self.cfg.pipelined == "auto" and not run.lockstep)
         self._unsampled = np.zeros(self.n, dtype=bool)  # pipelined: drives whose last TPDO1 was not in by the deadline
         self._late_taken = np.zeros(self.n, dtype=bool)  # late frames of this cycle already given to the observer
@@ -246,12 +241,6 @@ class ServoLoop:
             kam=g.kam, max_align_speed_rad_s=c.max_align_speed_rad_s, kac=g.kac, max_comply_speed_m_s=c.max_comply_speed_m_s)
         self.force_cmd: ForceCommand | None = None  # this cycle's, for the records
         self.X_TS = sensor_placement(run.robot)
-        # after force tasks, every reference is shifted by where the contact left the tool: by
-        # p_shift along the force, and by R_shift (R -> R_shift R) after an aligning task
-        self.p_shift = np.zeros(3)
-        self.R_shift = np.eye(3)
-        self._shifting = False  # a shift is not the identity (a flag: the check runs every cycle)
-        self._complied = False  # the running force segments let the tool move across the force
         self.ft_status = 0
         self.ft_silent_cycles = 0  # cycles since the last whole F/T sample
 
@@ -323,12 +312,11 @@ class ServoLoop:
         run, cfg, master, fb = self.run, self.cfg, self.master, self.fb
         self.k += 1
         k = self.k
-        self._ph[:] = 0.0
-        self._t_mark = time.perf_counter()
+        self.phases.start()
         fb.reset()
         self._late_taken[:] = False
         master.drain(fb)  # what came after the last cycle's deadline: its late frames, EMCY, heartbeats
-        self._mark("drain")
+        self.phases.mark("drain")
         # when this SYNC goes out (lockstep: one period after the last; real time: at its deadline,
         # or now if that has passed), and so how far the pipelined law predicts
         t_due = t_sched if run.lockstep else max(t_sched, time.monotonic())
@@ -351,27 +339,27 @@ class ServoLoop:
             # stale: a drive's sample of the last SYNC neither on time nor among the late frames
             if self.counters["cycles"] and (self._unsampled & ~late).any() and self._acting():
                 self.counters["stale_feedback_torque"] += 1
-            self._mark("estimate")
+            self.phases.mark("estimate")
             self._act(k)
             self._sleep_until(t_sched)
             master.drain(fb)  # frames of the last SYNC that came during the law: for the observer below
             t_sync = self._sync()
             t_cmd, t_sent = self._write()
             self.background()
-            self._mark("overlapped")
+            self.phases.mark("overlapped")
             complete = self._collect(deadline)
             self._sense(complete, *self._take_late(), for_next_cycle=True)
-            self._mark("estimate")
+            self.phases.mark("estimate")
         else:
             self._sleep_until(t_sched)
             t_sync = self._sync()
             self._overlapped()  # the last cycle's records and background work, while the drives answer
-            self._mark("overlapped")
+            self.phases.mark("overlapped")
             complete = self._collect(deadline)
             self._sense(complete, *self._take_late(), for_next_cycle=False)
             if not complete and self._acting():
                 self.counters["stale_feedback_torque"] += 1
-            self._mark("estimate")
+            self.phases.mark("estimate")
             self.law_dt = self.dt
             self.last_law_t = t_sync
             self._act(k)
@@ -380,7 +368,7 @@ class ServoLoop:
         if k % run.params_every == 0 and not run.lockstep:
             self._publish_joint_state(t_sync)
         self.next_accel = self._model_acceleration()  # for the observer's next prediction
-        self._note_slow(k)
+        self.phases.end(k)
         if k % max(1, round(cfg.heartbeat_period_ms * 1e-3 / run.period_s)) == 0:
             master.send_heartbeat()
         self.counters["cycles"] += 1
@@ -388,7 +376,7 @@ class ServoLoop:
         missed = (not run.lockstep) and t_sent > t_sched + run.period_s
         self.counters["deadline_misses"] += int(missed)
         # the cycle's own work up to its commands, without the wait for the SYNC deadline
-        compute = t_sent - t_sync if run.lockstep else t_sent - woke - self._ph[self._PHASE_INDEX["ahead"]]
+        compute = t_sent - t_sync if run.lockstep else t_sent - woke - self.phases["ahead"]
         record = (k, t_sched - self.lead_s, woke, t_sync, fb.last_frame_s, t_cmd, compute, missed, self.coefficient_age_s())
         if pipelined:  # this cycle's state is final now: record it (off the deadline path)
             self._record(*record)
@@ -407,7 +395,7 @@ class ServoLoop:
         expect = (self.feedback_missing == 0) if self.run.lockstep and self.feedback_missing.any() else None
         complete = self.master.collect(self.fb, deadline, self.cfg.lockstep_stall_timeout_s, grace,
                                        sample_closes_answer=self.run.lockstep, expect=expect)
-        self._mark("collect")
+        self.phases.mark("collect")
         return complete
 
     def _sleep_until(self, t_sync_due: float) -> None:
@@ -416,7 +404,7 @@ class ServoLoop:
             wait = t_sync_due - time.monotonic()
             if wait > 0.0:
                 time.sleep(wait)
-            self._mark("ahead")
+            self.phases.mark("ahead")
 
     def _since(self, t_last: float, t: float) -> float:
         """Time from ``t_last`` to ``t``: the period in lockstep (virtual time) and at the first."""
@@ -428,14 +416,8 @@ class ServoLoop:
         t_sync = self.master.send_sync()
         self.dt = self._since(self.last_sync, t_sync)
         self.last_sync = t_sync
-        self._mark("sync")
+        self.phases.mark("sync")
         return t_sync
-
-    def _mark(self, phase: str) -> None:
-        """The time since the last mark goes to ``phase`` (one of :attr:`PHASES`)."""
-        now = time.perf_counter()
-        self._ph[self._PHASE_INDEX[phase]] += now - self._t_mark
-        self._t_mark = now
 
     def _acting(self) -> bool:
         return self.mode in (Mode.RUNNING, Mode.SETTLING, Mode.SAFE_HOLD, Mode.ENABLING)
@@ -525,7 +507,7 @@ class ServoLoop:
             self._fault("non-finite torque from the control law")
         if self.mode == Mode.FAULT and not was_fault:
             self._fault_outputs(states)  # the cycle that detects a fault already sends the quick stop
-        self._mark("law")
+        self.phases.mark("law")
 
     def _write(self) -> tuple[float, float]:
         """The RPDOs of :meth:`_act`'s commands; returns (t_cmd: handed to the bus, t_sent)."""
@@ -533,33 +515,11 @@ class ServoLoop:
         torque_permille = np.where(self.nm_per_permille != 0, self.tau / self.nm_per_permille, 0.0)
         self.master.send_commands(self.cw, torque_permille)
         t_sent = time.monotonic()
-        self._mark("send")
+        self.phases.mark("send")
         applies = self.tau if self.mode in (Mode.ENABLING, Mode.SETTLING, Mode.RUNNING, Mode.SAFE_HOLD, Mode.STOPPING) \
             and self.cw[0] == CW_ENABLE_OPERATION else np.zeros(self.n)
         self.tau_history = (self.tau_history[1], applies.copy())
         return t_cmd, t_sent
-
-    PHASES = ("drain", "estimate", "law", "ahead", "sync", "send", "overlapped", "collect")
-    _PHASE_INDEX = {name: i for i, name in enumerate(PHASES)}
-
-    def _phase_percentiles(self) -> dict:
-        rows = self._phases if self.k >= PHASE_WINDOW else self._phases[1:self.k + 1]  # cycle k is row k % W
-        if rows.shape[0] == 0:
-            return {}
-        q = np.percentile(rows, [50, 99], axis=0) * 1e6
-        return {name: {"p50": round(float(q[0, i]), 1), "p99": round(float(q[1, i]), 1)} for i, name in enumerate(self.PHASES)}
-
-    def _note_slow(self, k: int) -> None:
-        """Keep the phase breakdown of every cycle (the last ``PHASE_WINDOW``, for the percentiles
-        of servo-result.json's ``phase_us``) and of the slowest ten (``slowest_cycles``)."""
-        ph = self._ph
-        self._phases[k % PHASE_WINDOW] = ph
-        total = float(ph.sum())
-        slow = self._slowest
-        if len(slow) < 10 or total > slow[-1][0]:
-            slow.append((total, k, [round(x * 1e6) for x in ph.tolist()]))
-            slow.sort(key=lambda x: -x[0])
-            del slow[10:]
 
     def _publish_joint_state(self, t_s: float) -> None:
         """``t_s``: the sample's time (real time: its SYNC, monotonic; lockstep: virtual)."""
@@ -652,16 +612,15 @@ class ServoLoop:
         preempt it while it does, the loop waiting for the GIL meanwhile (at 1 kHz: 1-4 ms late
         wake-ups, a dozen missed deadlines in the first 0.1 s of every run)."""
         just_below_the_loop()
-        self.hold_ref = Reference(p, np.zeros(3), np.zeros(3), R, np.zeros(3), np.zeros(3))
-        self.final_ref = self.hold_ref
+        self.hold_ref = still(p, R)
         sc = self.run.scenario
-        if sc is None:
-            return
         try:
-            self.segments = plan_all(sc.tasks, p, R, q, self.limits, self.planner, self.run.period_s)
+            segments = [] if sc is None else plan_all(sc.tasks, p, R, q, self.limits, self.planner, self.run.period_s)
         except TaskRejected as exc:
+            segments = []
             self.result["rejections"].append(str(exc))
             self.event("task_rejected", message=str(exc))
+        self.seq = TaskSequence(self.hold_ref, segments)
 
     def _handle_tasks(self) -> None:
         while True:
@@ -676,14 +635,10 @@ class ServoLoop:
                 if self.mode not in (Mode.RUNNING, Mode.SETTLING):
                     raise TaskRejected(f"the servo is {self.mode.name}, not accepting tasks")
                 spec = parse_task(msg.get("task", {}), "task")
-                start = self.segments[-1] if self.segments[self.seg_i:] else None
-                # planned in the scenario's frame: references get p_shift and R_shift (after force tasks) when used
-                p0, R0 = (start.p1, start.R1) if start else (self.final_ref.p_m - self.p_shift,
-                                                             self.R_shift.T @ self.final_ref.R)
-                seg = plan(spec, len(self.segments), p0, R0, self.q, self.limits, self.planner, self.run.period_s, start)
-                if msg.get("mode") == "replace":
-                    del self.segments[self.seg_i + 1:]
-                self.segments.append(seg)
+                start, p0, R0 = self.seq.live_start()  # in the scenario's frame (shifted when used)
+                seg = plan(spec, len(self.seq.segments), p0, R0, self.q, self.limits, self.planner,
+                           self.run.period_s, start)
+                self.seq.add(seg, replace=msg.get("mode") == "replace")
                 reply.update(accepted=True, message=f"queued as segment {seg.index} ({seg.name}), {seg.duration:.2f} s")
             except (ValueError, OpspaceError) as exc:
                 reply.update(accepted=False, message=str(exc))
@@ -781,7 +736,7 @@ class ServoLoop:
             self.settle += 1
             if self.settle >= cfg.settle_cycles:
                 self.mode = Mode.RUNNING
-                self.seg_i, self.t_task = 0, 0.0
+                self.seq.restart()
                 self._segment_started()
         elif mode == Mode.RUNNING:
             self.tau = self._running()
@@ -809,12 +764,11 @@ class ServoLoop:
         self.saturated = sat
 
     def _segment_started(self) -> None:
-        if self.seg_i < len(self.segments):
-            seg = self.segments[self.seg_i]
-            self.event("segment_start", segment=self.seg_i, name=seg.name, kind=seg.spec.kind, duration_s=seg.duration)
+        seg = self.seq.current
+        if seg is not None:
+            self.event("segment_start", segment=self.seq.index, name=seg.name, kind=seg.spec.kind, duration_s=seg.duration)
             if seg.joint_space or seg.spec.controller == "joint_pd":
-                # joint references are absolute: no shift after them
-                self.p_shift, self.R_shift, self._shifting = np.zeros(3), np.eye(3), False
+                self.seq.absolute()
             if seg.spec.kind == "joint_goto":
                 # from where the arm is (the plan's q0 is its estimate of that): never a step in q
                 try:
@@ -824,10 +778,10 @@ class ServoLoop:
 
     def _running(self) -> np.ndarray:
         cfg = self.cfg
-        while self.seg_i < len(self.segments) and self.t_task >= self.segments[self.seg_i].duration:
-            seg = self.segments[self.seg_i]
-            self.event("segment_end", segment=self.seg_i, name=seg.name)
-            nxt = self.segments[self.seg_i + 1] if self.seg_i + 1 < len(self.segments) else None
+        seq = self.seq
+        while (seg := seq.expired()) is not None:
+            self.event("segment_end", segment=seq.index, name=seg.name)
+            nxt = seq.following
             if seg.force is not None and self.force is not None and self.force.phase == ForcePhase.APPROACH \
                     and (nxt is None or nxt.force is None or nxt.slides):
                 # only another press may go on approaching: a slide needs the surface, and after
@@ -835,21 +789,22 @@ class ServoLoop:
                 self._fault(f"force task {seg.name} ended without contact"
                             + (f"; {nxt.name} slides along a surface it has not found" if nxt is not None and nxt.slides else ""))
                 return np.zeros(self.n)
-            if seg.force is not None and seg.force.align and (nxt is None or nxt.force is None or not nxt.force.align):
-                self._keep_alignment(seg)
-            if seg.force is not None and (nxt is None or nxt.force is None):
-                self._leave_force(seg)
-            self.final_ref = self._shifted(seg.reference(seg.duration))
-            self.seg_i += 1
-            self.t_task -= seg.duration
+            if seg.force is not None:  # the frame the tool's contact leaves for what follows
+                p, R = self.estimated_pose()
+                if seg.force.align and (nxt is None or nxt.force is None or not nxt.force.align):
+                    seq.keep_alignment(seg, R)
+                if nxt is None or nxt.force is None:
+                    seq.leave_force(seg, p)
+                    self.force = None
+                    self.force_cmd = None
+            seq.advance()
             self._segment_started()
-        if self.seg_i >= len(self.segments):
+        seg = seq.current
+        if seg is None:
             if self.run.scenario is not None and not self.stop_requested.is_set():
                 self.stop_requested.set()  # scenario done
-            return self._opspace(self.final_ref, 6, cfg.gains, None)
-        seg = self.segments[self.seg_i]
-        t = self.t_task
-        self.t_task += self.law_dt  # the task clock follows the states the law runs on (their SYNCs)
+            return self._opspace(seq.final_ref, 6, cfg.gains, None)
+        t = seq.tick(self.law_dt)  # the task clock follows the states the law runs on (their SYNCs)
         gains = cfg.gains if seg.spec.kvq is None else Gains(**{**cfg.gains.__dict__, "kvq": seg.spec.kvq})
         kick = None
         if seg.spec.perturb_qd_rad_s is not None and t < 0.1:
@@ -858,7 +813,7 @@ class ServoLoop:
             q_d, qd_d, qdd_d = seg.joint_reference(t)
             if seg.joint_space:  # the pose of the joint reference (the estimator's, at q_d)
                 p_d, R_d = self.op.pose_of(q_d)
-                self.ref_now = Reference(p_d, np.zeros(3), np.zeros(3), R_d, np.zeros(3), np.zeros(3))
+                self.ref_now = still(p_d, R_d)
             else:  # the baseline tracks the Cartesian task's reference
                 self.ref_now = seg.reference(t)
             c = self.current_coeffs
@@ -868,7 +823,7 @@ class ServoLoop:
             else:
                 tau = joint_computed_torque(c.A, c.Bj, c.Cj, c.g, self.q, self.qd, q_d, qd_d, qdd_d, gains)
             return tau + self._friction(qd_d)
-        ref = self._shifted(seg.reference(t))
+        ref = seq.shifted(seg.reference(t))
         if seg.force is not None:
             return self._force(seg, ref, gains)
         return self._opspace(ref, seg.m, gains, kick)
@@ -878,12 +833,6 @@ class ServoLoop:
         if mode == "off":
             return np.zeros(self.n)
         return self.friction.torque(qd_desired if mode == "desired" else self.qd)
-
-    def _shifted(self, ref: Reference) -> Reference:
-        if not self._shifting:
-            return ref
-        Rs = self.R_shift
-        return Reference(ref.p_m + self.p_shift, ref.v_m_s, ref.a_m_s2, Rs @ ref.R, Rs @ ref.w_rad_s, Rs @ ref.dw_rad_s2)
 
     def _force(self, seg: Segment, ref: Reference, gains: Gains) -> np.ndarray:
         """A force segment: the force-controlled direction from the wrist sensor's last sample
@@ -914,10 +863,10 @@ class ServoLoop:
             return np.zeros(self.n)
         if self.force.contacts_made != made:
             self.counters["contacts_made"] += 1
-            self.event("contact", segment=self.seg_i, force_N=round(self.force.f_contact, 3))
+            self.event("contact", segment=self.seq.index, force_N=round(self.force.f_contact, 3))
         if self.force.contacts_lost != lost:
             self.counters["contacts_lost"] += 1
-            self.event("contact_lost", segment=self.seg_i)
+            self.event("contact_lost", segment=self.seq.index)
         if seg.force.comply and self.force.engaged:
             d = p - ref.p_m
             across = float(np.linalg.norm(d - float(d @ seg.force.n) * seg.force.n))
@@ -925,7 +874,7 @@ class ServoLoop:
                 self._fault(f"force task {seg.name}: complying moved the tool {1e3 * across:.1f} mm across the force "
                             f"from its reference (more than servo.max_comply_m = {1e3 * cfg.max_comply_m:.1f} mm)")
                 return np.zeros(self.n)
-            self._complied = True
+            self.seq.complied()
         if seg.force.align:
             turned = math.degrees(float(np.linalg.norm(log_so3(R @ ref.R.T))))
             if turned > cfg.max_align_angle_deg:
@@ -934,29 +883,6 @@ class ServoLoop:
                 return np.zeros(self.n)
         self.force_cmd = cmd
         return self._opspace(ref, 6, gains, None, cmd)
-
-    def _leave_force(self, seg: Segment) -> None:
-        """After the last of consecutive force segments: where the contact left the tool along the
-        force direction becomes the reference there for everything after (the plan assumed the
-        start height; a reference jump of millimetres into a stiff surface would be a force step)."""
-        p, _ = self.estimated_pose()
-        n = seg.force.n
-        off = p - (seg.p1 + self.p_shift)
-        # along the force; after a complying task across it too (the tool is where it was guided)
-        self.p_shift = self.p_shift + (off if self._complied else float(off @ n) * n)
-        self._shifting = True
-        self._complied = False
-        self.force = None
-        self.force_cmd = None
-
-    def _keep_alignment(self, seg: Segment) -> None:
-        """After the last of consecutive aligning segments: the orientation the face found becomes
-        the reference for everything after (a step back to the planned orientation would press an
-        edge into the surface, or turn the tool as it leaves); the rotation about the force stayed
-        under motion control, so this is the tilt the moments removed."""
-        _, R = self.estimated_pose()
-        self.R_shift = R @ seg.R1.T
-        self._shifting = True
 
     def _opspace(self, ref: Reference, m: int, gains: Gains, posture_kick, force: ForceCommand | None = None) -> np.ndarray:
         """eq. 32 for a motion task (``force`` None: Omega = I) or a force task (Omega of its
@@ -1005,7 +931,7 @@ class ServoLoop:
             return
         if self.current_coeffs is not None and self.observer.initialised:
             p, R = self.estimated_pose()
-            self.hold_ref = Reference(p, np.zeros(3), np.zeros(3), R, np.zeros(3), np.zeros(3))
+            self.hold_ref = still(p, R)
         self.mode = Mode.STOPPING
         self.stop_cycles = self.shutdown_cycles = 0
         self.event("stopping")
@@ -1066,7 +992,7 @@ class ServoLoop:
         ref = self.ref_now
         ts.cols["cycle"][j] = k
         ts.cols["t_s"][j] = k * run.period_s if lock else t_sync - self.t0
-        ts.cols["segment"][j] = self.seg_i if self.mode == Mode.RUNNING else -1
+        ts.cols["segment"][j] = self.seq.index if self.mode == Mode.RUNNING else -1
         ts.cols["mode"][j] = self.mode.value
         ts.cols["saturated"][j] = float(self.saturated)
         ts.cols["coeff_age_cycles"][j] = age / run.period_s if math.isfinite(age) else -1
@@ -1126,12 +1052,10 @@ class ServoLoop:
                                  "dropped": self.coeffs.dropped,
                                  "latency_ms": None if self.run.lockstep else
                                  {k: v.summary_ms() for k, v in self.coeffs.latency_s.items()}},
-                   slowest_cycles=[{"cycle": k, "total_us": round(t * 1e6), "phases_us": dict(zip(self.PHASES, ph))}
-                                   for t, k, ph in self._slowest],
-                   phase_us=self._phase_percentiles(),
+                   slowest_cycles=self.phases.slowest(), phase_us=self.phases.percentiles_us(),
                    mode=self.mode.name, segments=[{"index": s.index, "name": s.name, "kind": s.spec.kind,
-                                                    "duration_s": s.duration} for s in self.segments])
-        if self.segments and self.seg_i < len(self.segments) and self.mode != Mode.FAULT and self.run.scenario:
+                                                    "duration_s": s.duration} for s in self.seq.segments])
+        if self.seq.pending and self.mode != Mode.FAULT and self.run.scenario:
             out["ok"] = False
             out.setdefault("faults", []).append({"cycle": self.k, "reason": "stopped before the scenario ended"})
         return out
