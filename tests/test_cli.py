@@ -202,6 +202,41 @@ def test_bench_counts_late_and_skipped_deadlines_inside_its_window(tmp_path: Pat
     assert _window_misses(tmp_path, {}, T) == {}  # the stack never ran: no window
 
 
+def test_interval_overlap_finds_every_stall_that_touches_an_interval():
+    import numpy as np
+    from tools.bench import overlapping
+    stall_start = np.array([1.0, 2.0, 10.0])
+    stall_end = np.array([5.0, 2.5, 10.5])  # the first stall outlasts the second
+    starts = np.array([0.0, 3.0, 5.5, 9.0, 10.5, 11.0])
+    ends = np.array([0.9, 3.5, 9.9, 10.0, 12.0, 12.0])
+    assert overlapping(starts, ends, stall_start, stall_end).tolist() == [False, True, False, True, True, False]
+    assert overlapping(starts, ends, np.array([]), np.array([])).tolist() == [False] * 6
+
+
+def test_bench_attributes_a_miss_to_the_machine_only_when_the_idle_probe_stalled_in_its_span(tmp_path: Path):
+    import numpy as np
+    from tools.bench import _miss_attribution
+    T, lead = 1e-3, 0.25e-3
+    k = np.array([0, 1, 2, 3, 4, 8, 9, 10, 11, 12, 13, 14], dtype=float)  # 5-7 skipped
+    missed = np.zeros(k.size)
+    missed[[2, 9]] = 1  # cycles 2 and 12
+    np.savez(tmp_path / "timing.npz", scheduled_s=k * T, deadline_missed=missed)
+    (tmp_path / "servo-result.json").write_text(json.dumps({"t0_monotonic_s": 100.0, "lead_s": lead}))
+    late = np.full(20, 20e-6)
+    late[3] = 0.6e-3  # a stall over cycle 2's span (its wake-up at 2 T to 3.25 T): the machine's
+    late[6] = 2.5e-3  # over the skipped deadlines
+    late[15] = 0.4e-3  # beside cycle 12, but under half a period: not a stall
+    probe = tmp_path / "probe.json"
+    probe.write_text(json.dumps({"fifo": True, "t0_s": 100.0 - 0.2 * T, "period_s": T, "late_s": late.tolist()}))
+    a = _miss_attribution(tmp_path, probe, {"start": 100.0, "end": 101.0}, T)
+    assert a == {"stall_over_us": 500.0, "probe_stalls": 2, "misses": 2, "misses_in_a_stall": 1,
+                 "skips": 1, "skips_in_a_stall": 1}
+    # a probe of an older bench (no schedule), or no window: nothing to say
+    probe.write_text(json.dumps({"fifo": True, "late_s": late.tolist()}))
+    assert _miss_attribution(tmp_path, probe, {"start": 100.0, "end": 101.0}, T) == {}
+    assert _miss_attribution(tmp_path, tmp_path / "missing.json", {"start": 100.0}, T) == {}
+
+
 def test_bench_says_whether_the_target_was_met_and_whether_the_machine_allowed_it():
     from tools.bench import _target_verdict
     quiet = {"late_over_half_period_percent": 0.02}

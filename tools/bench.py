@@ -342,7 +342,7 @@ for k in range(int(seconds / period)):
     if d > 0:
         time.sleep(d)
     late.append(time.monotonic() - t)
-json.dump({"fifo": fifo, "late_s": late}, open(out, "w"))
+json.dump({"fifo": fifo, "t0_s": t0, "period_s": period, "late_s": late}, open(out, "w"))
 '''
 
 
@@ -355,6 +355,47 @@ def _probe_summary(path: Path, period: float) -> dict:
     return {"fifo": d["fifo"], "wakeups": int(late.size), "lateness_us": pct(late, 1e6),
             "late_over_half_period_percent": round(100.0 * float((late > 0.5 * period).sum()) / n, 3),
             "late_over_1ms_percent": round(100.0 * float((late > 1e-3).sum()) / n, 3)}
+
+
+def overlapping(starts_s: np.ndarray, ends_s: np.ndarray, stall_starts_s: np.ndarray,
+                stall_ends_s: np.ndarray) -> np.ndarray:
+    """For each interval [start, end]: does any stall interval overlap it? (Stalls sorted by start.)"""
+    if stall_starts_s.size == 0:
+        return np.zeros(starts_s.size, dtype=bool)
+    reach = np.maximum.accumulate(stall_ends_s)  # the latest end among the stalls begun so far
+    last = np.searchsorted(stall_starts_s, ends_s, side="right") - 1  # the last stall begun by the end
+    return (last >= 0) & (reach[np.clip(last, 0, None)] >= starts_s)
+
+
+def _miss_attribution(run_dir: Path, probe_path: Path, span: dict, period_s: float) -> dict:
+    """Which missed and skipped deadlines of the window fell in a stall of the machine itself: the
+    idle FIFO probe beside the stack woke more than half a period late in the cycle's span (its
+    scheduled wake-up to one period after its SYNC deadline; a skip, the whole gap). The probe
+    sleeps at the servo's rate and priority and does nothing else, so a stall it shows is the VM's
+    or the kernel's; a miss outside every such stall is the stack's own."""
+    try:
+        res = json.loads((run_dir / "servo-result.json").read_text())
+        tim = np.load(run_dir / "timing.npz")
+        probe = json.loads(probe_path.read_text())
+    except (OSError, ValueError, KeyError):
+        return {}
+    t0, lead = res.get("t0_monotonic_s"), res.get("lead_s", 0.0)
+    if t0 is None or "start" not in span or "t0_s" not in probe:
+        return {}
+    late = np.asarray(probe["late_s"])
+    sched = probe["t0_s"] + probe["period_s"] * np.arange(late.size)
+    stalled = late > 0.5 * period_s
+    st_start, st_end = sched[stalled], sched[stalled] + late[stalled]
+    t = t0 + tim["scheduled_s"]
+    inside = (t >= span["start"]) & (t <= span.get("end", math.inf))
+    t_in = t[inside]
+    missed = t_in[tim["deadline_missed"][inside] > 0]
+    in_stall = overlapping(missed, missed + lead + period_s, st_start, st_end)
+    gap = np.flatnonzero(np.diff(t_in) > 1.5 * period_s)  # deadlines skipped after cycle i
+    gap_in_stall = overlapping(t_in[gap], t_in[gap + 1] + lead, st_start, st_end)
+    return {"stall_over_us": round(0.5 * period_s * 1e6, 1), "probe_stalls": int(stalled.sum()),
+            "misses": int(missed.size), "misses_in_a_stall": int(in_stall.sum()),
+            "skips": int(gap.size), "skips_in_a_stall": int(gap_in_stall.sum())}
 
 
 def _jitter(times: list[float], period: float) -> dict:
@@ -453,6 +494,8 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         "coefficient_latency_ms": _coefficient_chain(out_dir / config),
         # the deadlines of the measurement window alone (the floors, jitter and CPU are over it too)
         "in_window": _window_misses(out_dir / config, span, 1.0 / rate),
+        # ... and how many of those fell in a stall that the idle probe beside the stack saw too
+        "miss_attribution": _miss_attribution(out_dir / config, probe_file, span, 1.0 / rate),
         **cpu,
     }
     if "abs_jitter_us" in ours and "abs_jitter_us" in theirs:
@@ -584,6 +627,10 @@ def _print_stack(r: dict) -> None:
     if w:
         print(f"  in the measurement window ({w['cycles']} cycles): misses {w['deadline_misses']} ({w['miss_percent']} %), "
               f"skipped {w['skipped']} (together {w['missed_or_skipped_percent']} %)")
+    if a := r.get("miss_attribution"):
+        print(f"  in a stall of the machine (the idle probe beside the stack > {a['stall_over_us']} us late, "
+              f"{a['probe_stalls']} such wake-ups): {a['misses_in_a_stall']} of the window's {a['misses']} misses, "
+              f"{a['skips_in_a_stall']} of its {a['skips']} skips")
     for key, where in (("machine_floor_probe", "beside the stack"), ("machine_floor_alone", "with the stack not running")):
         if fl := r.get(key):  # an idle FIFO sleeper at the servo's rate
             print(f"  machine floor {where}: lateness {fl['lateness_us']} us, late > half a period "

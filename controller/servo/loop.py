@@ -1047,6 +1047,7 @@ class ServoLoop:
         self._flush_tasks()
         out = dict(self.result)
         out.update(t0_monotonic_s=None if self.run.lockstep else self.t0,  # timing.npz times are from here
+                   lead_s=self.lead_s,  # a cycle starts this long before its SYNC deadline (scheduled_s)
                    counters=dict(self.counters), master=dict(self.master.counters),
                    coefficients={"received": self.coeffs.received, "rejected": dict(self.coeffs.rejected),
                                  "dropped": self.coeffs.dropped,
