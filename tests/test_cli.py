@@ -213,28 +213,39 @@ def test_interval_overlap_finds_every_stall_that_touches_an_interval():
     assert overlapping(starts, ends, np.array([]), np.array([])).tolist() == [False] * 6
 
 
-def test_bench_attributes_a_miss_to_the_machine_only_when_the_idle_probe_stalled_in_its_span(tmp_path: Path):
+def test_bench_attributes_a_miss_to_the_machine_only_when_a_stall_probe_stalled_in_its_span(tmp_path: Path):
     import numpy as np
     from tools.bench import _miss_attribution
     T, lead = 1e-3, 0.25e-3
     k = np.array([0, 1, 2, 3, 4, 8, 9, 10, 11, 12, 13, 14], dtype=float)  # 5-7 skipped
     missed = np.zeros(k.size)
-    missed[[2, 9]] = 1  # cycles 2 and 12
+    missed[[2, 9, 11]] = 1  # cycles 2, 12 and 14
     np.savez(tmp_path / "timing.npz", scheduled_s=k * T, deadline_missed=missed)
     (tmp_path / "servo-result.json").write_text(json.dumps({"t0_monotonic_s": 100.0, "lead_s": lead}))
-    late = np.full(20, 20e-6)
-    late[3] = 0.6e-3  # a stall over cycle 2's span (its wake-up at 2 T to 3.25 T): the machine's
-    late[6] = 2.5e-3  # over the skipped deadlines
-    late[15] = 0.4e-3  # beside cycle 12, but under half a period: not a stall
-    probe = tmp_path / "probe.json"
-    probe.write_text(json.dumps({"fifo": True, "t0_s": 100.0 - 0.2 * T, "period_s": T, "late_s": late.tolist()}))
-    a = _miss_attribution(tmp_path, probe, {"start": 100.0, "end": 101.0}, T)
-    assert a == {"stall_over_us": 500.0, "probe_stalls": 2, "misses": 2, "misses_in_a_stall": 1,
-                 "skips": 1, "skips_in_a_stall": 1}
-    # a probe of an older bench (no schedule), or no window: nothing to say
-    probe.write_text(json.dumps({"fifo": True, "late_s": late.tolist()}))
-    assert _miss_attribution(tmp_path, probe, {"start": 100.0, "end": 101.0}, T) == {}
-    assert _miss_attribution(tmp_path, tmp_path / "missing.json", {"start": 100.0}, T) == {}
+
+    def probe(name: str, stalls: dict[int, float]) -> Path:
+        late = np.full(20, 20e-6)
+        for i, v in stalls.items():
+            late[i] = v
+        path = tmp_path / name
+        path.write_text(json.dumps({"fifo": True, "t0_s": 100.0 - 0.2 * T, "period_s": T, "late_s": late.tolist()}))
+        return path
+
+    # CPU 0: a stall over cycle 2's span (its wake-up at 2 T to 3.25 T) and one over the skipped
+    # deadlines; beside cycle 12 a wake-up late by less than half a period (not a stall)
+    cpu0 = probe("cpu0.json", {3: 0.6e-3, 6: 2.5e-3, 13: 0.4e-3})
+    cpu1 = probe("cpu1.json", {15: 0.7e-3})  # CPU 1: a stall over cycle 14's span
+    one = _miss_attribution(tmp_path, [cpu0], {"start": 100.0, "end": 101.0}, T)
+    assert one == {"stall_over_us": 500.0, "probes": 1, "probe_stalls": 2, "misses": 3, "misses_in_a_stall": 1,
+                   "skips": 1, "skips_in_a_stall": 1}
+    both = _miss_attribution(tmp_path, [cpu1, cpu0], {"start": 100.0, "end": 101.0}, T)
+    assert (both["probes"], both["probe_stalls"], both["misses_in_a_stall"]) == (2, 3, 2)
+    # a probe of an older bench (no schedule), none at all, or no window: nothing to say
+    (tmp_path / "old.json").write_text(json.dumps({"fifo": True, "late_s": [0.0] * 20}))
+    assert _miss_attribution(tmp_path, [cpu0, tmp_path / "old.json"], {"start": 100.0, "end": 101.0}, T) == {}
+    assert _miss_attribution(tmp_path, [tmp_path / "missing.json"], {"start": 100.0}, T) == {}
+    assert _miss_attribution(tmp_path, [], {"start": 100.0}, T) == {}
+    assert _miss_attribution(tmp_path, [cpu0], {}, T) == {}
 
 
 def test_bench_says_whether_the_target_was_met_and_whether_the_machine_allowed_it():

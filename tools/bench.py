@@ -324,10 +324,15 @@ _PROBE_CODE = r'''
 import json, os, sys, time
 # cyclictest in miniature: a thread that only sleeps to absolute deadlines, at the servo's
 # rate and priority, beside the stack. Its lateness is the machine's own floor (hypervisor
-# steal, kernel work): what no loop on this machine can do better than.
+# steal, kernel work): what no loop on this machine can do better than. Optionally pinned to
+# one CPU at another priority (the stall probes: what that CPU alone went through).
 period, seconds, out = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3]
+cpu = int(sys.argv[4]) if len(sys.argv) > 4 else None
+priority = int(sys.argv[5]) if len(sys.argv) > 5 else 60
+if cpu is not None:
+    os.sched_setaffinity(0, {cpu})
 try:
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(60))
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     fifo = True
 except OSError:
     fifo = False
@@ -342,7 +347,8 @@ for k in range(int(seconds / period)):
     if d > 0:
         time.sleep(d)
     late.append(time.monotonic() - t)
-json.dump({"fifo": fifo, "t0_s": t0, "period_s": period, "late_s": late}, open(out, "w"))
+json.dump({"fifo": fifo, "cpu": cpu, "priority": priority, "t0_s": t0, "period_s": period, "late_s": late},
+          open(out, "w"))
 '''
 
 
@@ -367,25 +373,35 @@ def overlapping(starts_s: np.ndarray, ends_s: np.ndarray, stall_starts_s: np.nda
     return (last >= 0) & (reach[np.clip(last, 0, None)] >= starts_s)
 
 
-def _miss_attribution(run_dir: Path, probe_path: Path, span: dict, period_s: float) -> dict:
-    """Which missed and skipped deadlines of the window fell in a stall of the machine itself: the
-    idle FIFO probe beside the stack woke more than half a period late in the cycle's span (its
-    scheduled wake-up to one period after its SYNC deadline; a skip, the whole gap). The probe
-    sleeps at the servo's rate and priority and does nothing else, so a stall it shows is the VM's
-    or the kernel's; a miss outside every such stall is the stack's own."""
+STALL_PROBE_PRIORITY = 99  # above everything of ours: what such a probe waits for is the kernel's or the VM's
+
+
+def _miss_attribution(run_dir: Path, probe_paths: list[Path], span: dict, period_s: float) -> dict:
+    """Which missed and skipped deadlines of the window fell in a stall of the machine itself: a
+    stall probe (one per CPU, pinned, at FIFO 99, sleeping to absolute deadlines at the servo's
+    rate and doing nothing else) woke more than half a period late in the cycle's span (its
+    scheduled wake-up to one period after its SYNC deadline; a skip, the whole gap). Nothing of
+    ours can delay such a probe, so its stalls are the kernel's or the VM's (a vCPU held by the
+    host); either CPU's counts, since the servo waits for the emulator's answer. A miss outside
+    every stall is the stack's own."""
     try:
         res = json.loads((run_dir / "servo-result.json").read_text())
         tim = np.load(run_dir / "timing.npz")
-        probe = json.loads(probe_path.read_text())
+        probes = [json.loads(p.read_text()) for p in probe_paths]
     except (OSError, ValueError, KeyError):
         return {}
     t0, lead = res.get("t0_monotonic_s"), res.get("lead_s", 0.0)
-    if t0 is None or "start" not in span or "t0_s" not in probe:
+    if t0 is None or "start" not in span or not probes or any("t0_s" not in p for p in probes):
         return {}
-    late = np.asarray(probe["late_s"])
-    sched = probe["t0_s"] + probe["period_s"] * np.arange(late.size)
-    stalled = late > 0.5 * period_s
-    st_start, st_end = sched[stalled], sched[stalled] + late[stalled]
+    starts, ends = [], []
+    for probe in probes:
+        late = np.asarray(probe["late_s"])
+        sched = probe["t0_s"] + probe["period_s"] * np.arange(late.size)
+        stalled = late > 0.5 * period_s
+        starts.append(sched[stalled])
+        ends.append(sched[stalled] + late[stalled])
+    order = np.argsort(np.concatenate(starts), kind="stable")
+    st_start, st_end = np.concatenate(starts)[order], np.concatenate(ends)[order]
     t = t0 + tim["scheduled_s"]
     inside = (t >= span["start"]) & (t <= span.get("end", math.inf))
     t_in = t[inside]
@@ -393,7 +409,8 @@ def _miss_attribution(run_dir: Path, probe_path: Path, span: dict, period_s: flo
     in_stall = overlapping(missed, missed + lead + period_s, st_start, st_end)
     gap = np.flatnonzero(np.diff(t_in) > 1.5 * period_s)  # deadlines skipped after cycle i
     gap_in_stall = overlapping(t_in[gap], t_in[gap + 1] + lead, st_start, st_end)
-    return {"stall_over_us": round(0.5 * period_s * 1e6, 1), "probe_stalls": int(stalled.sum()),
+    return {"stall_over_us": round(0.5 * period_s * 1e6, 1), "probes": len(probes),
+            "probe_stalls": int(st_start.size),
             "misses": int(missed.size), "misses_in_a_stall": int(in_stall.sum()),
             "skips": int(gap.size), "skips_in_a_stall": int(gap_in_stall.sum())}
 
@@ -415,7 +432,9 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
     group, port = channel.split(":")
     times_file = out_dir / f"sync-times-{config}.json"
     probe_file = out_dir / f"probe-{config}.json"
-    for stale in (times_file, probe_file):  # never report a previous run's figures
+    cpus = sorted(os.sched_getaffinity(0))
+    stall_files = [out_dir / f"stall-probe-{config}-cpu{c}.json" for c in cpus]
+    for stale in (times_file, probe_file, *stall_files):  # never report a previous run's figures
         stale.unlink(missing_ok=True)
     scenario = out_dir / f"stack-{config}.toml"
     text = (REPO / "benchmarks" / "stack.toml").read_text()
@@ -433,12 +452,14 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
     window = max(4.0, duration_s - 4.0)
     helpers: list[subprocess.Popen] = []
 
-    # listener, canopen's SYNC producer and the probe start (interpreters, imports, sockets) before
+    # listener, canopen's SYNC producer and the probes start (interpreters, imports, sockets) before
     # the stack and wait for "go": three interpreters starting beside the two FIFO loops made runs
     # fault ~2 s in (a loop stalled 40-55 ms: the kernel's RT bandwidth limit making room for them)
+    stall_probes = [(_PROBE_CODE, [repr(1.0 / rate), str(window), str(f), str(c), str(STALL_PROBE_PRIORITY)])
+                    for c, f in zip(cpus, stall_files)]
     for code, args in ((_LISTENER_CODE.replace("{canopen_id}", str(CANOPEN_SYNC_ID)), [group, port, str(window), str(times_file)]),
                        (_PRODUCER_CODE.replace("{canopen_id}", str(CANOPEN_SYNC_ID)), [channel, repr(1.0 / rate), str(window)]),
-                       (_PROBE_CODE, [repr(1.0 / rate), str(window), str(probe_file)])):
+                       (_PROBE_CODE, [repr(1.0 / rate), str(window), str(probe_file)]), *stall_probes):
         h = subprocess.Popen([sys.executable, "-c", code, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         h.stdout.readline()
         helpers.append(h)
@@ -456,7 +477,8 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
             h.stdin.write("go\n")
             h.stdin.flush()
         span["start"] = time.monotonic()
-        sampler.pids = {**find_stack_pids(), "canopen_sync": producer.pid}
+        sampler.pids = {**find_stack_pids(), "canopen_sync": producer.pid,
+                        **{f"stall_probe_cpu{c}": h.pid for c, h in zip(cpus, helpers[3:])}}
         sampler.start()
         time.sleep(window)
         span["end"] = time.monotonic()
@@ -495,7 +517,7 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         # the deadlines of the measurement window alone (the floors, jitter and CPU are over it too)
         "in_window": _window_misses(out_dir / config, span, 1.0 / rate),
         # ... and how many of those fell in a stall that the idle probe beside the stack saw too
-        "miss_attribution": _miss_attribution(out_dir / config, probe_file, span, 1.0 / rate),
+        "miss_attribution": _miss_attribution(out_dir / config, stall_files, span, 1.0 / rate),
         **cpu,
     }
     if "abs_jitter_us" in ours and "abs_jitter_us" in theirs:
@@ -628,9 +650,9 @@ def _print_stack(r: dict) -> None:
         print(f"  in the measurement window ({w['cycles']} cycles): misses {w['deadline_misses']} ({w['miss_percent']} %), "
               f"skipped {w['skipped']} (together {w['missed_or_skipped_percent']} %)")
     if a := r.get("miss_attribution"):
-        print(f"  in a stall of the machine (the idle probe beside the stack > {a['stall_over_us']} us late, "
-              f"{a['probe_stalls']} such wake-ups): {a['misses_in_a_stall']} of the window's {a['misses']} misses, "
-              f"{a['skips_in_a_stall']} of its {a['skips']} skips")
+        print(f"  in a stall of the machine (a CPU's FIFO 99 probe > {a['stall_over_us']} us late, "
+              f"{a['probe_stalls']} such wake-ups on {a['probes']} CPUs): {a['misses_in_a_stall']} of the window's "
+              f"{a['misses']} misses, {a['skips_in_a_stall']} of its {a['skips']} skips")
     for key, where in (("machine_floor_probe", "beside the stack"), ("machine_floor_alone", "with the stack not running")):
         if fl := r.get(key):  # an idle FIFO sleeper at the servo's rate
             print(f"  machine floor {where}: lateness {fl['lateness_us']} us, late > half a period "
