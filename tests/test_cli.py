@@ -236,10 +236,16 @@ def test_bench_attributes_a_miss_to_the_machine_only_when_a_stall_probe_stalled_
     cpu0 = probe("cpu0.json", {3: 0.6e-3, 6: 2.5e-3, 13: 0.4e-3})
     cpu1 = probe("cpu1.json", {15: 0.7e-3})  # CPU 1: a stall over cycle 14's span
     one = _miss_attribution(tmp_path, [cpu0], {"start": 100.0, "end": 101.0}, T)
-    assert one == {"stall_over_us": 500.0, "probes": 1, "probe_stalls": 2, "misses": 3, "misses_in_a_stall": 1,
-                   "skips": 1, "skips_in_a_stall": 1}
+    assert (one["probes"], one["cycles"], one["misses"], one["skips"]) == (1, 12, 3, 1)
+    over_100us, over_200us, over_500us = one["by_stall"]
+    assert over_500us == {"stall_over_us": 500.0, "probe_stalls": 2, "misses_in_a_stall": 1, "skips_in_a_stall": 1,
+                          # cycles 2, 3 (the first stall) and 8 (the second, over the skip, ends in its span)
+                          "cycles_in_a_stall_percent": round(100 * 3 / 12, 2)}
+    # the 0.4 ms wake-up beside cycle 12 is a stall of more than 0.2 T (and 0.1 T: the others are 20 us)
+    assert over_200us["probe_stalls"] == over_100us["probe_stalls"] == 3
+    assert over_200us["misses_in_a_stall"] == 2 and over_200us["stall_over_us"] == 200.0
     both = _miss_attribution(tmp_path, [cpu1, cpu0], {"start": 100.0, "end": 101.0}, T)
-    assert (both["probes"], both["probe_stalls"], both["misses_in_a_stall"]) == (2, 3, 2)
+    assert (both["probes"], both["by_stall"][2]["probe_stalls"], both["by_stall"][2]["misses_in_a_stall"]) == (2, 3, 2)
     # a probe of an older bench (no schedule), none at all, or no window: nothing to say
     (tmp_path / "old.json").write_text(json.dumps({"fifo": True, "late_s": [0.0] * 20}))
     assert _miss_attribution(tmp_path, [cpu0, tmp_path / "old.json"], {"start": 100.0, "end": 101.0}, T) == {}

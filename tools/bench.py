@@ -374,16 +374,20 @@ def overlapping(starts_s: np.ndarray, ends_s: np.ndarray, stall_starts_s: np.nda
 
 
 STALL_PROBE_PRIORITY = 99  # above everything of ours: what such a probe waits for is the kernel's or the VM's
+STALL_FRACTIONS = (0.1, 0.2, 0.5)  # a probe this many periods late: a stall (0.5 as in the machine floor)
 
 
 def _miss_attribution(run_dir: Path, probe_paths: list[Path], span: dict, period_s: float) -> dict:
-    """Which missed and skipped deadlines of the window fell in a stall of the machine itself: a
-    stall probe (one per CPU, pinned, at FIFO 99, sleeping to absolute deadlines at the servo's
-    rate and doing nothing else) woke more than half a period late in the cycle's span (its
-    scheduled wake-up to one period after its SYNC deadline; a skip, the whole gap). Nothing of
-    ours can delay such a probe, so its stalls are the kernel's or the VM's (a vCPU held by the
-    host); either CPU's counts, since the servo waits for the emulator's answer. A miss outside
-    every stall is the stack's own."""
+    """How the missed and skipped deadlines of the window line up with the machine's own stalls.
+
+    A stall probe (one per CPU, pinned, at FIFO 99, sleeping to absolute deadlines at the servo's
+    rate and doing nothing else) late by more than a threshold marks a stall: nothing of ours can
+    delay such a probe, so what it waits for is the kernel's or the VM's (a vCPU held by the
+    host). Either CPU's counts, since the servo waits for the emulator's answer. A cycle is in a
+    stall when one overlaps its span (its scheduled wake-up to one period after its SYNC
+    deadline; a skip's, the whole gap). Per threshold: the misses and skips in a stall, beside
+    the share of all the window's cycles in one - misses far more often in a stall than cycles
+    in general are the machine's; misses outside every stall are the stack's own."""
     try:
         res = json.loads((run_dir / "servo-result.json").read_text())
         tim = np.load(run_dir / "timing.npz")
@@ -393,26 +397,30 @@ def _miss_attribution(run_dir: Path, probe_paths: list[Path], span: dict, period
     t0, lead = res.get("t0_monotonic_s"), res.get("lead_s", 0.0)
     if t0 is None or "start" not in span or not probes or any("t0_s" not in p for p in probes):
         return {}
-    starts, ends = [], []
-    for probe in probes:
-        late = np.asarray(probe["late_s"])
-        sched = probe["t0_s"] + probe["period_s"] * np.arange(late.size)
-        stalled = late > 0.5 * period_s
-        starts.append(sched[stalled])
-        ends.append(sched[stalled] + late[stalled])
-    order = np.argsort(np.concatenate(starts), kind="stable")
-    st_start, st_end = np.concatenate(starts)[order], np.concatenate(ends)[order]
     t = t0 + tim["scheduled_s"]
     inside = (t >= span["start"]) & (t <= span.get("end", math.inf))
     t_in = t[inside]
     missed = t_in[tim["deadline_missed"][inside] > 0]
-    in_stall = overlapping(missed, missed + lead + period_s, st_start, st_end)
     gap = np.flatnonzero(np.diff(t_in) > 1.5 * period_s)  # deadlines skipped after cycle i
-    gap_in_stall = overlapping(t_in[gap], t_in[gap + 1] + lead, st_start, st_end)
-    return {"stall_over_us": round(0.5 * period_s * 1e6, 1), "probes": len(probes),
-            "probe_stalls": int(st_start.size),
-            "misses": int(missed.size), "misses_in_a_stall": int(in_stall.sum()),
-            "skips": int(gap.size), "skips_in_a_stall": int(gap_in_stall.sum())}
+    by_stall = []
+    for fraction in STALL_FRACTIONS:
+        starts, ends = [], []
+        for probe in probes:
+            late = np.asarray(probe["late_s"])
+            sched = probe["t0_s"] + probe["period_s"] * np.arange(late.size)
+            stalled = late > fraction * period_s
+            starts.append(sched[stalled])
+            ends.append(sched[stalled] + late[stalled])
+        order = np.argsort(np.concatenate(starts), kind="stable")
+        st_start, st_end = np.concatenate(starts)[order], np.concatenate(ends)[order]
+        cycles_in = overlapping(t_in, t_in + lead + period_s, st_start, st_end)
+        by_stall.append({
+            "stall_over_us": round(fraction * period_s * 1e6, 1), "probe_stalls": int(st_start.size),
+            "misses_in_a_stall": int(overlapping(missed, missed + lead + period_s, st_start, st_end).sum()),
+            "skips_in_a_stall": int(overlapping(t_in[gap], t_in[gap + 1] + lead, st_start, st_end).sum()),
+            "cycles_in_a_stall_percent": round(100.0 * float(cycles_in.mean()), 2) if t_in.size else 0.0})
+    return {"probes": len(probes), "cycles": int(t_in.size), "misses": int(missed.size), "skips": int(gap.size),
+            "by_stall": by_stall}
 
 
 def _jitter(times: list[float], period: float) -> dict:
@@ -650,9 +658,11 @@ def _print_stack(r: dict) -> None:
         print(f"  in the measurement window ({w['cycles']} cycles): misses {w['deadline_misses']} ({w['miss_percent']} %), "
               f"skipped {w['skipped']} (together {w['missed_or_skipped_percent']} %)")
     if a := r.get("miss_attribution"):
-        print(f"  in a stall of the machine (a CPU's FIFO 99 probe > {a['stall_over_us']} us late, "
-              f"{a['probe_stalls']} such wake-ups on {a['probes']} CPUs): {a['misses_in_a_stall']} of the window's "
-              f"{a['misses']} misses, {a['skips_in_a_stall']} of its {a['skips']} skips")
+        print(f"  misses and skips in a stall of the machine (a CPU's FIFO 99 probe late by more than X, "
+              f"{a['probes']} CPUs), of the window's {a['misses']} misses and {a['skips']} skips:")
+        for b in a["by_stall"]:
+            print(f"    X = {b['stall_over_us']:6.1f} us ({b['probe_stalls']} such wake-ups): misses {b['misses_in_a_stall']}, "
+                  f"skips {b['skips_in_a_stall']}; of all its cycles {b['cycles_in_a_stall_percent']} % in a stall")
     for key, where in (("machine_floor_probe", "beside the stack"), ("machine_floor_alone", "with the stack not running")):
         if fl := r.get(key):  # an idle FIFO sleeper at the servo's rate
             print(f"  machine floor {where}: lateness {fl['lateness_us']} us, late > half a period "
