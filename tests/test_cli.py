@@ -246,6 +246,10 @@ def test_bench_attributes_a_miss_to_the_machine_only_when_a_stall_probe_stalled_
     assert over_200us["misses_in_a_stall"] == 2 and over_200us["stall_over_us"] == 200.0
     both = _miss_attribution(tmp_path, [cpu1, cpu0], {"start": 100.0, "end": 101.0}, T)
     assert (both["probes"], both["by_stall"][2]["probe_stalls"], both["by_stall"][2]["misses_in_a_stall"]) == (2, 3, 2)
+    # probes that could not run at SCHED_FIFO measure the stack's load as well: said, not counted
+    nofifo = json.loads(cpu0.read_text())
+    (tmp_path / "nofifo.json").write_text(json.dumps({**nofifo, "fifo": False}))
+    assert "SCHED_FIFO" in _miss_attribution(tmp_path, [cpu1, tmp_path / "nofifo.json"], {"start": 100.0}, T)["skipped"]
     # a probe of an older bench (no schedule), none at all, or no window: nothing to say
     (tmp_path / "old.json").write_text(json.dumps({"fifo": True, "late_s": [0.0] * 20}))
     assert _miss_attribution(tmp_path, [cpu0, tmp_path / "old.json"], {"start": 100.0, "end": 101.0}, T) == {}

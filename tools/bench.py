@@ -397,6 +397,8 @@ def _miss_attribution(run_dir: Path, probe_paths: list[Path], span: dict, period
     t0, lead = res.get("t0_monotonic_s"), res.get("lead_s", 0.0)
     if t0 is None or "start" not in span or not probes or any("t0_s" not in p for p in probes):
         return {}
+    if not all(p.get("fifo") for p in probes):  # at normal priority the stack itself delays them
+        return {"skipped": "the stall probes could not run at SCHED_FIFO (not permitted)"}
     t = t0 + tim["scheduled_s"]
     inside = (t >= span["start"]) & (t <= span.get("end", math.inf))
     t_in = t[inside]
@@ -657,7 +659,9 @@ def _print_stack(r: dict) -> None:
     if w:
         print(f"  in the measurement window ({w['cycles']} cycles): misses {w['deadline_misses']} ({w['miss_percent']} %), "
               f"skipped {w['skipped']} (together {w['missed_or_skipped_percent']} %)")
-    if a := r.get("miss_attribution"):
+    if (a := r.get("miss_attribution")) and "skipped" in a:
+        print(f"  misses in a stall of the machine: not measured, {a['skipped']}")
+    elif a:
         print(f"  misses and skips in a stall of the machine (a CPU's FIFO 99 probe late by more than X, "
               f"{a['probes']} CPUs), of the window's {a['misses']} misses and {a['skips']} skips:")
         for b in a["by_stall"]:
