@@ -27,9 +27,10 @@ def still(p_m: np.ndarray, R: np.ndarray) -> Reference:
 
 
 class TaskSequence:
-    """Before the first segment and after the last, the sequence holds :attr:`final_ref`."""
+    """Before the first segment and after the last, the sequence holds :attr:`final_ref` (None
+    only before the scenario is planned, when the servo runs no task)."""
 
-    def __init__(self, hold: Reference, segments: list[Segment] | None = None) -> None:
+    def __init__(self, hold: Reference | None, segments: list[Segment] | None = None) -> None:
         self.segments: list[Segment] = list(segments or [])
         self.index = 0  # the segment that runs
         self.t_s = 0.0  # time into it
