@@ -388,33 +388,27 @@ def _miss_attribution(run_dir: Path, probe_paths: list[Path], span: dict, period
     deadline; a skip's, the whole gap). Per threshold: the misses and skips in a stall, beside
     the share of all the window's cycles in one - misses far more often in a stall than cycles
     in general are the machine's; misses outside every stall are the stack's own."""
+    window = _window_cycles(run_dir, span)
     try:
-        res = json.loads((run_dir / "servo-result.json").read_text())
-        tim = np.load(run_dir / "timing.npz")
         probes = [json.loads(p.read_text()) for p in probe_paths]
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError):
         return {}
-    t0, lead = res.get("t0_monotonic_s"), res.get("lead_s", 0.0)
-    if t0 is None or "start" not in span or not probes or any("t0_s" not in p for p in probes):
+    if window is None or not probes or any("t0_s" not in p for p in probes):
         return {}
     if not all(p.get("fifo") for p in probes):  # at normal priority the stack itself delays them
         return {"skipped": "the stall probes could not run at SCHED_FIFO (not permitted)"}
-    t = t0 + tim["scheduled_s"]
-    inside = (t >= span["start"]) & (t <= span.get("end", math.inf))
-    t_in = t[inside]
-    missed = t_in[tim["deadline_missed"][inside] > 0]
+    t_in, missed_mask, lead = window
+    missed = t_in[missed_mask]
     gap = np.flatnonzero(np.diff(t_in) > 1.5 * period_s)  # deadlines skipped after cycle i
+    # every probe's wake-ups, one list: when each was due, and how late it woke
+    late = np.concatenate([np.asarray(p["late_s"], float) for p in probes])
+    sched = np.concatenate([p["t0_s"] + p["period_s"] * np.arange(len(p["late_s"])) for p in probes])
+    order = np.argsort(sched, kind="stable")
+    late, sched = late[order], sched[order]
     by_stall = []
     for fraction in STALL_FRACTIONS:
-        starts, ends = [], []
-        for probe in probes:
-            late = np.asarray(probe["late_s"])
-            sched = probe["t0_s"] + probe["period_s"] * np.arange(late.size)
-            stalled = late > fraction * period_s
-            starts.append(sched[stalled])
-            ends.append(sched[stalled] + late[stalled])
-        order = np.argsort(np.concatenate(starts), kind="stable")
-        st_start, st_end = np.concatenate(starts)[order], np.concatenate(ends)[order]
+        stalled = late > fraction * period_s
+        st_start, st_end = sched[stalled], sched[stalled] + late[stalled]
         cycles_in = overlapping(t_in, t_in + lead + period_s, st_start, st_end)
         by_stall.append({
             "stall_over_us": round(fraction * period_s * 1e6, 1), "probe_stalls": int(st_start.size),
@@ -474,6 +468,7 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         h.stdout.readline()
         helpers.append(h)
     producer = helpers[1]
+    stall_pids = {f"stall_probe_cpu{c}": h.pid for c, h in zip(cpus, helpers[-len(stall_probes):])}
     span: dict[str, float] = {}  # the measurement window, monotonic clock
 
     def watch() -> None:
@@ -487,8 +482,7 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
             h.stdin.write("go\n")
             h.stdin.flush()
         span["start"] = time.monotonic()
-        sampler.pids = {**find_stack_pids(), "canopen_sync": producer.pid,
-                        **{f"stall_probe_cpu{c}": h.pid for c, h in zip(cpus, helpers[3:])}}
+        sampler.pids = {**find_stack_pids(), "canopen_sync": producer.pid, **stall_pids}
         sampler.start()
         time.sleep(window)
         span["end"] = time.monotonic()
@@ -526,7 +520,7 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         "coefficient_latency_ms": _coefficient_chain(out_dir / config),
         # the deadlines of the measurement window alone (the floors, jitter and CPU are over it too)
         "in_window": _window_misses(out_dir / config, span, 1.0 / rate),
-        # ... and how many of those fell in a stall that the idle probe beside the stack saw too
+        # ... and how many of those fell in a stall of a CPU (its FIFO 99 stall probe late)
         "miss_attribution": _miss_attribution(out_dir / config, stall_files, span, 1.0 / rate),
         **cpu,
     }
@@ -551,23 +545,33 @@ def _target_verdict(r: dict) -> dict:
             "floor_over_target": {k: v is not None and v > TARGET_MISS_PERCENT for k, v in floors.items()}}
 
 
+def _window_cycles(run_dir: Path, span: dict) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """The servo's cycles between ``span["start"]`` and ``span["end"]`` (``timing.npz``): their
+    scheduled wake-ups (monotonic s), whether each missed its deadline, and the servo's lead;
+    None without a window or a real-time servo result."""
+    try:
+        res = json.loads((run_dir / "servo-result.json").read_text())
+        tim = np.load(run_dir / "timing.npz")
+        t0 = res["t0_monotonic_s"]
+    except (OSError, ValueError, KeyError):
+        return None
+    if t0 is None or "start" not in span:
+        return None
+    t = t0 + tim["scheduled_s"]
+    inside = (t >= span["start"]) & (t <= span.get("end", math.inf))
+    return t[inside], tim["deadline_missed"][inside] > 0, res.get("lead_s", 0.0)
+
+
 def _window_misses(run_dir: Path, span: dict, period_s: float) -> dict:
     """Late and skipped deadlines between ``span["start"]`` and ``span["end"]``, from the servo's
     per-cycle timing (``timing.npz``; skipped deadlines are the gaps between recorded cycles)."""
-    try:
-        t0 = json.loads((run_dir / "servo-result.json").read_text())["t0_monotonic_s"]
-        tim = np.load(run_dir / "timing.npz")
-    except (OSError, ValueError, KeyError):
+    window = _window_cycles(run_dir, span)
+    if window is None or window[0].size == 0:
         return {}
-    if t0 is None or "start" not in span:
-        return {}
-    t = t0 + tim["scheduled_s"]
-    inside = (t >= span["start"]) & (t <= span.get("end", math.inf))
-    cycles = int(inside.sum())
-    if cycles == 0:
-        return {}
-    late = int((tim["deadline_missed"][inside] > 0).sum())
-    gaps = np.round(np.diff(tim["scheduled_s"][inside]) / period_s) - 1
+    t_in, missed, _ = window
+    cycles = int(t_in.size)
+    late = int(missed.sum())
+    gaps = np.round(np.diff(t_in) / period_s) - 1
     skipped = int(np.clip(gaps, 0, None).sum())
     return {"cycles": cycles, "deadline_misses": late, "skipped": skipped, **_miss_percents(late, skipped, cycles)}
 

@@ -72,14 +72,13 @@ class TaskSequence:
         self.t_s += dt_s
         return t
 
-    def advance(self) -> Segment | None:
+    def advance(self) -> None:
         """End the current segment: its end becomes the hold reference, the time beyond its
-        duration carries into the next one. Returns the next segment (None: the sequence ended)."""
+        duration carries into the next one (:attr:`current`)."""
         seg = self.segments[self.index]
         self.final_ref = self.shifted(seg.reference(seg.duration))
         self.index += 1
         self.t_s -= seg.duration
-        return self.current
 
     # --- live tasks ----------------------------------------------------------------------------
 
