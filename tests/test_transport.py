@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 from bus.errors import ConfigError
@@ -293,6 +294,32 @@ def test_master_sorts_frames_stamped_before_its_sync_as_late(bus_pair, can_confi
     other.send_sync()
     assert fb.got_late.tolist() == [False, True, False] and fb.late_position_inc[1] == 202
     assert not fb.got_position.any()
+
+
+def test_master_sends_sync_and_staged_commands_at_once(bus_pair, can_config):
+    """The pipelined servo's deadline path: the SYNC and the staged RPDO1s leave together, SYNC
+    first (as arbitration orders them on a wire); over udp_loopback as one datagram (one kernel
+    timestamp for all seven)."""
+    from bus import codec
+    from controller.servo.master import Cia402Master
+
+    master_bus, drive_bus = bus_pair
+    master = Cia402Master(master_bus, can_config.fd, 6, can_config.host_clock_timestamps)
+    kernel_timestamps_on(drive_bus, master_bus)
+    torque = np.array([100.0, -200.0, 0.0, 40000.0, -40000.0, 1.5])
+    master.stage_commands(np.full(6, 0x000F), torque)
+    master.send_sync(with_commands=True)
+    got = _recv_all(drive_bus)
+    assert [m.arbitration_id for m in got] == [0x080, 0x201, 0x202, 0x203, 0x204, 0x205, 0x206]
+    assert len(got[0].data) == 0
+    assert [codec.decode_drive_command(bytes(m.data)) for m in got[1:]] == [
+        (0x000F, 100), (0x000F, -200), (0x000F, 0), (0x000F, 32767), (0x000F, -32768), (0x000F, 2)]
+    if can_config.interface == "udp_loopback":
+        assert len({m.timestamp for m in got}) == 1
+    # without commands, the SYNC alone; the staged frames go on their own when asked
+    master.send_sync()
+    master.send_commands()
+    assert [m.arbitration_id for m in _recv_all(drive_bus)] == [0x080, 0x201, 0x202, 0x203, 0x204, 0x205, 0x206]
 
 
 def test_master_takes_an_ft_sample_only_whole(bus_pair, can_config):

@@ -293,6 +293,8 @@ while time.monotonic() < end:
     except socket.timeout:
         continue
     can_id, length = struct.unpack_from("<IB", data)
+    if can_id == 0xFFFFFFFF and len(data) > 13:  # a burst (bus/transport/udp_loopback.py): a SYNC is its first frame
+        can_id, length = struct.unpack_from("<IB", data, 8)
     if length == 0 and can_id in (0x080, {canopen_id}):
         for level, kind, value in anc:
             if level == socket.SOL_SOCKET and kind == 35:

@@ -341,10 +341,12 @@ class ServoLoop:
                 self.counters["stale_feedback_torque"] += 1
             self.phases.mark("estimate")
             self._act(k)
+            self._stage()
             self._sleep_until(t_sched)
             master.drain(fb)  # frames of the last SYNC that came during the law: for the observer below
-            t_sync = self._sync()
-            t_cmd, t_sent = self._write()
+            t_cmd = time.monotonic()
+            t_sync = t_sent = self._sync(with_commands=True)  # SYNC and RPDOs at once
+            self._written()
             self.background()
             self.phases.mark("overlapped")
             complete = self._collect(deadline)
@@ -363,7 +365,11 @@ class ServoLoop:
             self.law_dt = self.dt
             self.last_law_t = t_sync
             self._act(k)
-            t_cmd, t_sent = self._write()
+            self._stage()
+            t_cmd = time.monotonic()
+            self.master.send_commands()
+            t_sent = time.monotonic()
+            self._written()
         self._unsampled = ~fb.got_position  # for the next pipelined cycle's stale count
         if k % run.params_every == 0 and not run.lockstep:
             self._publish_joint_state(t_sync)
@@ -410,10 +416,11 @@ class ServoLoop:
         """Time from ``t_last`` to ``t``: the period in lockstep (virtual time) and at the first."""
         return self.run.period_s if self.run.lockstep or math.isnan(t_last) else t - t_last
 
-    def _sync(self) -> float:
-        """Send this cycle's SYNC; ``self.dt`` becomes the time since the last one (the observer's
-        step: the period in lockstep; in real time what really elapsed)."""
-        t_sync = self.master.send_sync()
+    def _sync(self, with_commands: bool = False) -> float:
+        """Send this cycle's SYNC (``with_commands``: and the staged RPDOs with it); ``self.dt``
+        becomes the time since the last one (the observer's step: the period in lockstep; in
+        real time what really elapsed)."""
+        t_sync = self.master.send_sync(with_commands)
         self.dt = self._since(self.last_sync, t_sync)
         self.last_sync = t_sync
         self.phases.mark("sync")
@@ -509,17 +516,18 @@ class ServoLoop:
             self._fault_outputs(states)  # the cycle that detects a fault already sends the quick stop
         self.phases.mark("law")
 
-    def _write(self) -> tuple[float, float]:
-        """The RPDOs of :meth:`_act`'s commands; returns (t_cmd: handed to the bus, t_sent)."""
-        t_cmd = time.monotonic()
+    def _stage(self) -> None:
+        """Encode :meth:`_act`'s commands into the RPDOs (pipelined: before the deadline, so that
+        at it only the send is left)."""
         torque_permille = np.where(self.nm_per_permille != 0, self.tau / self.nm_per_permille, 0.0)
-        self.master.send_commands(self.cw, torque_permille)
-        t_sent = time.monotonic()
+        self.master.stage_commands(self.cw, torque_permille)
+
+    def _written(self) -> None:
+        """After the RPDOs went out: the torques the drives apply from the next SYNC on."""
         self.phases.mark("send")
         applies = self.tau if self.mode in (Mode.ENABLING, Mode.SETTLING, Mode.RUNNING, Mode.SAFE_HOLD, Mode.STOPPING) \
             and self.cw[0] == CW_ENABLE_OPERATION else np.zeros(self.n)
         self.tau_history = (self.tau_history[1], applies.copy())
-        return t_cmd, t_sent
 
     def _publish_joint_state(self, t_s: float) -> None:
         """``t_s``: the sample's time (real time: its SYNC, monotonic; lockstep: virtual)."""

@@ -119,6 +119,7 @@ class Cia402Master:
         self._sync = can.Message(arbitration_id=ids.SYNC_ID, data=b"", is_extended_id=False, is_fd=fd, bitrate_switch=fd)
         self._rpdo = [can.Message(arbitration_id=ids.RPDO1_BASE + nid, data=bytes(4), is_extended_id=False, is_fd=fd,
                                   bitrate_switch=fd) for nid in self.nodes]
+        self._sync_and_rpdo = [self._sync, *self._rpdo]
 
     def _count(self, key: str) -> None:
         self.counters[key] = self.counters.get(key, 0) + 1
@@ -212,9 +213,18 @@ class Cia402Master:
     def nmt(self, command: int, node: int = 0) -> None:
         self.send(ids.NMT_ID, codec.encode_nmt(command, node))
 
-    def send_sync(self) -> float:
+    def send_sync(self, with_commands: bool = False) -> float:
+        """Send the SYNC; returns the monotonic time just after. ``with_commands``: the RPDO1s
+        staged by :meth:`stage_commands` go with it, queued at the same instant (the pipelined
+        servo has its commands ready at the deadline) - where the bus offers ``send_burst`` one
+        datagram for all seven, one ``sendto`` and one wake-up of every member instead of two
+        (on this VM each is ~35 us with two other members). The SYNC is first, as on a wire,
+        where its COB-ID wins arbitration."""
         self.t_sync_wall = time.time()
-        self.bus.send(self._sync)
+        if with_commands:
+            self._send_all(self._sync_and_rpdo)
+        else:
+            self.bus.send(self._sync)
         self.cycle += 1
         return time.monotonic()
 
@@ -224,20 +234,25 @@ class Cia402Master:
     def ft_command(self, command: int) -> None:
         self.send(ids.RPDO1_BASE + ids.FT_NODE, codec.encode_ft_command(command))
 
-    def send_commands(self, controlwords: np.ndarray, torque_permille: np.ndarray) -> int:
-        """One RPDO1 per drive, queued at once (as one burst where the bus offers ``send_burst``,
-        e.g. udp_loopback; frame by frame elsewhere); returns how many torques saturated."""
-        sat = 0
+    def stage_commands(self, controlwords: np.ndarray, torque_permille: np.ndarray) -> None:
+        """Encode one RPDO1 per drive for the next :meth:`send_commands` (or
+        ``send_sync(with_commands=True)``). The law has already limited the torques to the drives'
+        limits, far inside the +-32767 per mille the codec saturates at."""
         for j, msg in enumerate(self._rpdo):
-            data, s = codec.encode_drive_command(int(controlwords[j]), float(torque_permille[j]))
-            msg.data = bytearray(data)
-            sat += s
+            msg.data = bytearray(codec.encode_drive_command(int(controlwords[j]), float(torque_permille[j]))[0])
+
+    def send_commands(self) -> None:
+        """The staged RPDO1s, queued at once."""
+        self._send_all(self._rpdo)
+
+    def _send_all(self, frames: list[can.Message]) -> None:
+        """Frames queued at one instant: one burst where the bus offers ``send_burst`` (e.g.
+        udp_loopback), frame by frame elsewhere."""
         if self._send_burst is not None:
-            self._send_burst(self._rpdo)
+            self._send_burst(frames)
         else:
-            for msg in self._rpdo:
+            for msg in frames:
                 self.bus.send(msg)
-        return sat
 
     def collect(self, fb: Feedback, deadline_s: float | None, stall_s: float = 10.0,
                 ft_grace_s: float | None = None, sample_closes_answer: bool = False,
