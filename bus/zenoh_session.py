@@ -66,7 +66,14 @@ class AsyncPublisher:
     A zenoh ``put`` usually takes tens of microseconds but can block for milliseconds (a full
     transmit queue, the first put on a link); a loop with deadlines must never wait for that. The
     loop calls :meth:`put` (a deque append); the worker puts in order. At most ``limit`` payloads
-    wait; beyond that the oldest is dropped and counted (``dropped``)."""
+    wait; beyond that the oldest is dropped and counted (``dropped``).
+
+    The worker needs the GIL around each put (zenoh releases it inside). Woken while the loop
+    runs Python, it takes the GIL from the loop by a forced switch and gives it back a moment
+    later, two cross-CPU wake-ups: on this VM about one stall of the loop longer than 100 us per
+    put (docs/benchmarks.md). So :meth:`put` only queues, and
+    the loop calls :meth:`wake` just before it blocks (on its next deadline, on the bus): the
+    worker then runs while the GIL is free."""
 
     def __init__(self, session: zenoh.Session, limit: int = 2000) -> None:
         self._session = session
@@ -90,7 +97,12 @@ class AsyncPublisher:
                 self._queue.popleft()
                 self.dropped += 1
             self._queue.append((key, payload))
-            self._cv.notify()
+
+    def wake(self) -> None:
+        """Let the worker send what is queued: call just before the loop blocks."""
+        if self._queue:
+            with self._cv:
+                self._cv.notify()
 
     def _run(self) -> None:
         just_below_the_loop()

@@ -22,6 +22,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import can
 import numpy as np
@@ -159,7 +160,11 @@ def _serve(r: PlantRun, robot, bus: can.BusABC, session, stop: threading.Event) 
             gc.freeze()
         sys.setswitchinterval(0.0002)  # the GIL comes back from a helper thread within 0.2 ms
         helper_threads_below_the_loop()
-        (_lockstep_loop if r.lockstep else _realtime_loop)(node, bus, stop, r)
+        if r.lockstep:
+            _lockstep_loop(node, bus, stop, r)
+        else:
+            wake = sinks_z.async_pub.wake if sinks_z is not None and sinks_z.async_pub is not None else None
+            _realtime_loop(node, bus, stop, r, wake)
     finally:
         status = node.status()
         if sinks_z:
@@ -178,9 +183,11 @@ def _serve(r: PlantRun, robot, bus: can.BusABC, session, stop: threading.Event) 
     return 0
 
 
-def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun) -> None:
+def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun,
+                   before_blocking: Callable[[], None] | None = None) -> None:
     """Physics follows the monotonic clock; the loop sleeps until the next frame release (within
-    ``release_resolution_s``) or at most a SYNC period."""
+    ``release_resolution_s``) or at most a SYNC period. ``before_blocking``: called before each
+    such wait (the telemetry worker sends then, see :class:`~bus.zenoh_session.AsyncPublisher`)."""
     t0 = time.monotonic()
     tick = min(r.sync_period_s, 0.001)
     slack = r.plant.release_resolution_s
@@ -194,6 +201,8 @@ def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun) -> 
         nxt = node.next_release_s()
         if nxt is not None:
             wake = min(wake, nxt - slack)
+        if before_blocking is not None:
+            before_blocking()
         msg = bus.recv(max(0.0, wake - (time.monotonic() - t0)))
         now = time.monotonic() - t0
         node.advance(now)

@@ -424,3 +424,40 @@ def test_zenoh_sessions_share_no_memory_and_a_router_keeps_nothing_of_its_client
                 out.append(target)
         return out
     assert shm_descriptors() == []
+
+
+def test_async_publisher_sends_only_once_woken_in_order_and_counts_what_it_drops(zenoh_router, zenoh_client):
+    """The real-time loops' telemetry path: ``put`` queues without waking the worker (which
+    would take the GIL from the loop), ``wake`` - called just before the loop blocks - sends
+    the queue in order, over a real session to a real subscriber; past ``limit`` the oldest
+    payload is dropped and counted; ``close`` sends what is left."""
+    import zenoh
+
+    from bus.topics import ZenohConfig
+    from bus.zenoh_session import AsyncPublisher, open_session
+
+    got: list[bytes] = []
+    sub = zenoh_client.declare_subscriber("opspace/test/async", lambda s: got.append(s.payload.to_bytes()))
+    session = open_session(ZenohConfig(mode="client", connect=(zenoh_router,)))
+    try:
+        pub = AsyncPublisher(session, limit=3)
+        key = pub.declare("opspace/test/async", zenoh.CongestionControl.BLOCK)
+        time.sleep(0.5)  # the subscriber's declaration reaches the publisher's session
+        for i in range(4):
+            key.put(bytes([i]))
+        time.sleep(0.3)
+        assert got == [] and pub.dropped == 1  # queued, not sent; the first of four dropped
+        pub.wake()
+        deadline = time.monotonic() + 5.0
+        while len(got) < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert got == [b"\x01", b"\x02", b"\x03"]
+        key.put(b"\x04")
+        pub.close()
+        deadline = time.monotonic() + 5.0
+        while len(got) < 4 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert got[-1] == b"\x04"
+    finally:
+        sub.undeclare()
+        session.close()

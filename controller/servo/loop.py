@@ -399,6 +399,7 @@ class ServoLoop:
         # lockstep: a drive silent last cycle (its frame dropped) is not waited for again - with no
         # sensor sample to close the answer, each cycle would wait the stall timeout for it
         expect = (self.feedback_missing == 0) if self.run.lockstep and self.feedback_missing.any() else None
+        self.before_blocking()
         complete = self.master.collect(self.fb, deadline, self.cfg.lockstep_stall_timeout_s, grace,
                                        sample_closes_answer=self.run.lockstep, expect=expect)
         self.phases.mark("collect")
@@ -409,8 +410,15 @@ class ServoLoop:
         if not self.run.lockstep:
             wait = t_sync_due - time.monotonic()
             if wait > 0.0:
+                self.before_blocking()
                 time.sleep(wait)
             self.phases.mark("ahead")
+
+    def before_blocking(self) -> None:
+        """The loop is about to block (on the bus, on a deadline): the telemetry worker may take
+        the GIL now to send what the cycle queued (:class:`~bus.zenoh_session.AsyncPublisher`)."""
+        if self.async_pub is not None:
+            self.async_pub.wake()
 
     def _since(self, t_last: float, t: float) -> float:
         """Time from ``t_last`` to ``t``: the period in lockstep (virtual time) and at the first."""

@@ -93,6 +93,7 @@ def _realtime(loop: ServoLoop, r: ServoRun, stop: threading.Event) -> None:
         t_sched = t0 + k * T  # the SYNC deadline; the cycle starts lead_s before it
         now = time.monotonic()
         if now < t_sched - lead:
+            loop.before_blocking()
             time.sleep(t_sched - lead - now)
         woke = time.monotonic()
         loop.step(t_sched, woke)
