@@ -429,7 +429,12 @@ class PlantNode:
             self.pending_truth = self.truth()  # published once the feedback is on the wire
 
     def after_sync(self) -> None:
-        """The SYNC work that can follow the first frame out: the F/T sample (state at SYNC)."""
+        """The SYNC work that can follow the first frame out: the F/T sample (state at SYNC).
+
+        After a stall the real-time loop handles a backlog of SYNCs at once. The drives answer
+        each of them; the sensor only the last, on purpose: a sample is two frames the master
+        pairs in order (0x187 then 0x287), and the samples of a backlog, queued together, would
+        arbitrate every 0x187 before any 0x287 and pair one sample's forces with another's."""
         if self.pending_ft is not None:
             t, dt, q, f_ext = self.pending_ft
             self.pending_ft = None

@@ -132,6 +132,38 @@ def test_power_stage_current_loop_lag_in_the_node():
         bus.shutdown()
 
 
+def test_a_backlog_of_syncs_gets_every_drive_answer_and_one_whole_ft_sample():
+    """After a stall the real-time loop handles several SYNCs before ``after_sync``: every drive
+    answers each of them, the sensor only the last, with one whole sample (its two frames in
+    order). Samples for all three, queued together, would arbitrate 0x187 0x187 0x187 0x287 ...
+    and the master would pair one sample's forces with another's."""
+    import can
+    from plant_emulator.node import PlantNode
+    bus = can.Bus(interface="virtual", channel="ft-backlog-test", receive_own_messages=False)
+    master = can.Bus(interface="virtual", channel="ft-backlog-test", receive_own_messages=False)
+    try:
+        node = PlantNode(PlantConfig(), load_robot(), bus, BusTiming(1e6), 0.001, lockstep=True)
+        node.boot()
+        node.handle(can.Message(arbitration_id=ids.NMT_ID, data=bytes([0x01, 0]), is_extended_id=False), 0.0)
+        node.release(float("inf"))
+        while master.recv(0.0) is not None:  # boot-up and configuration traffic
+            pass
+        for k in (1, 2, 3):
+            node.advance(k * 0.001)
+            node.on_sync(k * 0.001)
+        node.after_sync()
+        node.release(float("inf"))
+        frames = []
+        while (m := master.recv(0.0)) is not None:
+            frames.append(m)
+        assert [m.arbitration_id for m in frames if m.arbitration_id in (0x187, 0x287)] == [0x187, 0x287]
+        assert all(sum(m.arbitration_id == 0x180 + d for m in frames) == 3 for d in range(1, 7))
+        assert node.pending_ft is None
+    finally:
+        bus.shutdown()
+        master.shutdown()
+
+
 def test_over_torque_fault_when_configured():
     d = make_drive(over_torque_fault=True)
     for cw in (0x06, 0x0F):
