@@ -75,7 +75,7 @@ from controller.servo.law import (
 from controller.servo.master import Cia402Master, Feedback
 from controller.servo.phases import CyclePhases
 from controller.servo.planning import Planner
-from controller.servo.records import Ring
+from controller.servo.records import CycleRecords
 from controller.servo.sequence import TaskSequence, still
 from controller.servo.tasks import (
     Limits, Scenario, Segment, TaskRejected, parse_task, plan, plan_all, rebase_joint_goto,
@@ -195,18 +195,12 @@ class ServoLoop:
         self.qd = np.zeros(self.n)
         self.wrench_S = np.full(6, math.nan)
         self.task_queue: queue.Queue = queue.Queue()
-        self.timing = Ring(("cycle", "scheduled_s", "woke_s", "period_s", "compute_s", "feedback_latency_s",
-                            "command_latency_s", "coeff_age_s", "deadline_missed"), self.cfg.timing_batch)
-        self.tasks = Ring(("cycle", "t_s", "segment", "mode", "saturated", "coeff_age_cycles", "force_phase"),
-                          self.cfg.task_record_batch,
-                          vector_columns={"p_des_m": 3, "r_des": 3, "p_m": 3, "ori_err_rad": 3, "q_rad": self.n, "tau_Nm": self.n,
-                                          "wrench_S": 6, "f_des_W": 3})
+        self.records = CycleRecords(self.n, self.cfg.timing_batch, self.cfg.task_record_batch)
         self.t0 = 0.0
         self.last_woke = math.nan
         self._pubs: dict = {}
         self._subs: list = []
         self._motion = {3: TaskMatrices.motion(3), 6: TaskMatrices.motion(6)}
-        self._flush_pending: set[str] = set()
         self.next_accel: np.ndarray | None = None
         self._pending_record: tuple | None = None
         self._planner_thread: threading.Thread | None = None
@@ -987,7 +981,7 @@ class ServoLoop:
         """Cycle ``k``'s timing and task record (written during the next cycle's feedback wait,
         from state that the next cycle has not touched yet)."""
         run = self.run
-        tm = self.timing
+        tm = self.records.timing
         i = tm.i
         lock = run.lockstep
         tm.cols["cycle"][i] = k
@@ -999,11 +993,9 @@ class ServoLoop:
         tm.cols["command_latency_s"][i] = t_cmd - t_sync
         tm.cols["coeff_age_s"][i] = age
         tm.cols["deadline_missed"][i] = float(missed)
-        tm.i += 1
+        tm.advance()
         self.last_woke = woke
-        if tm.full():
-            self._flush_pending.add("timing")
-        ts = self.tasks
+        ts = self.records.tasks
         j = ts.i
         ref = self.ref_now
         ts.cols["cycle"][j] = k
@@ -1027,40 +1019,22 @@ class ServoLoop:
         fc = self.force_cmd if self.mode == Mode.RUNNING else None
         ts.cols["f_des_W"][j] = fc.f_ref_W if fc is not None else 0.0
         ts.cols["force_phase"][j] = float(fc.phase if fc is not None else ForcePhase.NONE)
-        ts.i += 1
-        if ts.full():
-            self._flush_pending.add("tasks")
+        ts.advance()
 
     def background(self) -> None:
         """Work that has no deadline: decode new coefficients, ship full record batches (same-cycle:
         while the drives answer; pipelined: after the commands went out)."""
         self.coeffs.process(None if self.run.lockstep else CoefficientInbox.PER_CYCLE)
-        if "timing" in self._flush_pending:
-            self._flush_timing()
-        if "tasks" in self._flush_pending:
-            self._flush_tasks()
-        self._flush_pending.clear()
+        self.records.ship(self._put_record if self._pubs else None)
 
-    def _flush(self, ring: Ring, topic: str, schema: messages.Schema) -> None:
-        """Ship a ring's records as one batch (or drop them when nobody publishes)."""
-        if ring.i and topic in self._pubs:
-            r = ring.i
-            self._pubs[topic].put(schema.encode(ring.take(), self.n, r))
-        else:
-            ring.i = 0
-
-    def _flush_timing(self) -> None:
-        self._flush(self.timing, "timing", messages.TIMING)
-
-    def _flush_tasks(self) -> None:
-        self._flush(self.tasks, "task_state", messages.TASK_STATE)
+    def _put_record(self, topic: str, payload: bytes) -> None:
+        self._pubs[topic].put(payload)
 
     def finish(self) -> dict:
         if self._pending_record is not None:
             self._record(*self._pending_record)
         self.coeffs.process()
-        self._flush_timing()
-        self._flush_tasks()
+        self.records.ship(self._put_record if self._pubs else None, everything=True)
         out = dict(self.result)
         out.update(t0_monotonic_s=None if self.run.lockstep else self.t0,  # timing.npz times are from here
                    lead_s=self.lead_s,  # a cycle starts this long before its SYNC deadline (scheduled_s)
