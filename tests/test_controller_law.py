@@ -315,6 +315,28 @@ def test_observer_applies_late_frames_as_the_sample_of_their_own_sync():
     np.testing.assert_array_equal(twice.v, v)
 
 
+def test_model_acceleration_is_the_dynamics_for_driven_joints_and_zero_for_held_ones():
+    """The observer's acceleration input against pinocchio's ABA at the same state (an
+    independent computation: qdd = A^-1 (tau - b - g)); a joint whose drive is not enabled (its
+    brake closed) gets none, whatever the model's free fall says."""
+    from controller.servo.estimator import model_acceleration
+    robot = load_robot()
+    mq = ModelQuantities(robot)
+    q = np.array([0.2, -0.7, 0.9, 0.3, 0.6, -0.4])
+    qd = np.array([0.3, -0.2, 0.4, 0.5, -0.6, 0.7])
+    tau = np.array([5.0, 40.0, 10.0, 0.5, 0.3, 0.1])
+    friction = np.array([-0.4, 0.3, -0.5, -0.05, 0.04, -0.03])
+    c = mq.evaluate(q, derivatives=False)
+    expected = pin.aba(robot.model, robot.model.createData(), q, qd, tau + friction)
+    everyone = np.ones(6, dtype=bool)
+    np.testing.assert_allclose(model_acceleration(c, tau, qd, -friction, everyone), expected, rtol=1e-9, atol=1e-9)
+    assert not model_acceleration(c, tau, qd, -friction, ~everyone).any()  # all brakes closed: held
+    wrist_only = np.array([False, False, False, True, True, True])
+    a = model_acceleration(c, tau, qd, -friction, wrist_only)
+    assert not a[:3].any()
+    np.testing.assert_allclose(a[3:], expected[3:], rtol=1e-9, atol=1e-9)
+
+
 def test_pipelined_predicts_across_skipped_deadlines_but_not_across_a_stall():
     from controller.servo.loop import predict_across
     assert predict_across(0.001, 0.001) and predict_across(0.002, 0.001)  # one skipped deadline at 1 kHz

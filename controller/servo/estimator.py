@@ -38,7 +38,7 @@ import math
 
 import numpy as np
 
-from controller.params.quantities import Coefficients
+from controller.params.quantities import Coefficients, qd_products
 from controller.servo.law import exp_so3
 
 
@@ -101,6 +101,23 @@ class JointObserver:
         self._last_dt = dt
         q = np.where(valid, q_meas, x_pred)
         return q, self.v.copy()
+
+
+def model_acceleration(c: Coefficients, tau_acting_Nm: np.ndarray, qd: np.ndarray, tau_friction_Nm: np.ndarray,
+                       driven: np.ndarray) -> np.ndarray:
+    """The observer's acceleration input, ``A^-1 (tau - b(q, qd) - g - tau_friction)``, for the
+    joints whose drive applies torque (``driven``: OPERATION_ENABLED); 0 for the others.
+
+    A drive that is not enabled has its brake closed (or, on an unbraked joint, nothing the
+    model knows acts): the model's free fall under gravity is not what the joint does. Fed to the
+    observer it biases the prediction, and across a stall before the drives enable the pipelined
+    law predicts the arm falling: seen at a demo's start, q2 estimated 18 mrad off after a 20 ms
+    stall and 892 Nm commanded as the drives enabled (the arm moved 3.7 mm)."""
+    if not driven.any():
+        return np.zeros_like(qd)
+    qq, q2 = qd_products(qd)
+    a = c.A_inv @ (tau_acting_Nm - c.Bj @ qq - c.Cj @ q2 - c.g - tau_friction_Nm)
+    return a if driven.all() else np.where(driven, a, 0.0)
 
 
 class OperationalEstimator:

@@ -62,7 +62,7 @@ from bus.topics import Topics, ZenohConfig
 from bus.zenoh_session import AsyncPublisher, congestion
 from controller.config import ServoConfig
 from controller.params.quantities import Coefficients, ModelQuantities, qd_products
-from controller.servo.estimator import JointObserver, OperationalEstimator
+from controller.servo.estimator import JointObserver, OperationalEstimator, model_acceleration
 from controller.servo.force import (
     ForceCommand, ForceControl, ForceGains, ForcePhase, applied_force_W, applied_moment_W,
 )
@@ -556,9 +556,9 @@ class ServoLoop:
         c = self.current_coeffs
         if c is None or not self.cfg.observer_model_acceleration:
             return None
-        qq, q2 = qd_products(self.qd)  # this cycle's measured qd (pipelined: the law's is a prediction)
-        tau_acting = self.tau_history[0]
-        return c.A_inv @ (tau_acting - c.Bj @ qq - c.Cj @ q2 - c.g - self.friction.torque(self.qd))
+        # this cycle's measured qd (pipelined: the law's is a prediction); joints not driven: 0
+        driven = np.array([s == State.OPERATION_ENABLED for s in self._states])
+        return model_acceleration(c, self.tau_history[0], self.qd, self.friction.torque(self.qd), driven)
 
     def _wrench(self) -> None:
         """The sensor's last whole sample in N and N m (decoded once per sample: a force task's law
