@@ -212,6 +212,7 @@ class ServoLoop:
         self._statusword_key = b""
         self.loss_fault_cycles = max(1, math.ceil(self.cfg.feedback_loss_fault_s / run.period_s - 1e-9))
         self._states: list[State] = [state_of(0)] * self.n  # the drives' states, from the last statuswords
+        self._driven = np.zeros(self.n, dtype=bool)  # which of them apply torque (OPERATION_ENABLED)
         self.last_sync = math.nan
         self.dt = run.period_s  # time between the last two samples (the observer's step)
         self.last_law_t = math.nan  # the time of the state the last law ran on: its SYNC, or its deadline
@@ -494,6 +495,7 @@ class ServoLoop:
         if key != self._statusword_key:  # decoded only when a statusword changed
             self._statusword_key = key
             self._states = [state_of(int(sw)) for sw in fb.statusword]
+            self._driven = np.array([s == State.OPERATION_ENABLED for s in self._states])
         if self.mode not in (Mode.FAULT, Mode.DONE, Mode.WAIT_COEFFS, Mode.ENABLING) and \
                 (why := watch.drive_in_fault(self._states)):
             self._fault(why)
@@ -557,8 +559,7 @@ class ServoLoop:
         if c is None or not self.cfg.observer_model_acceleration:
             return None
         # this cycle's measured qd (pipelined: the law's is a prediction); joints not driven: 0
-        driven = np.array([s == State.OPERATION_ENABLED for s in self._states])
-        return model_acceleration(c, self.tau_history[0], self.qd, self.friction.torque(self.qd), driven)
+        return model_acceleration(c, self.tau_history[0], self.qd, self.friction.torque(self.qd), self._driven)
 
     def _wrench(self) -> None:
         """The sensor's last whole sample in N and N m (decoded once per sample: a force task's law
