@@ -102,7 +102,7 @@ def toml_value(v) -> str:
 
 
 def write_stack(path: Path, hosts: Hosts, link_endpoint: str, local_endpoint: str, tls: dict | None) -> Path:
-    lines = ['mode = "realtime"', "servo_rate_hz = 500.0", "params_rate_hz = 100.0",
+    lines = ['mode = "lockstep"', "servo_rate_hz = 500.0", "params_rate_hz = 100.0",
              "[bus]", 'interface = "udp_loopback"', f'channel = "239.74.{os.getpid() % 250}.7:{free_udp_port()}"',
              "[zenoh]", f"connect = [{toml_value(local_endpoint)}]"]
     if tls:
@@ -119,9 +119,10 @@ def run_across_the_link(hosts: Hosts, tmp_path: Path, scheme: str, tls: dict | N
     local = f"tcp/127.0.0.1:{free_tcp_port()}"
     conf = write_stack(tmp_path / "stack.toml", hosts, link, local, tls)
     out = tmp_path / "out"
-    # a short real-time scenario (hold, goto 0.2 m): the run is about where the coefficients come
-    # from; the longer it runs, the likelier one of this VM's 50 ms stalls trips the drives'
-    # SYNC watchdog (goto.toml grew a joint_goto home, and this test tripped on it once)
+    # a short scenario (hold, goto 0.2 m) in lockstep: the run is about where the coefficients come
+    # from (each cycle's over the link, the servo waiting for them), not about timing. In real time
+    # one of this VM's 50-100 ms stalls tripped the drives' SYNC watchdog now and then (a fault of
+    # the machine, not of the link), failing a fresh-clone run
     scenario = tmp_path / "goto.toml"
     scenario.write_text('name = "goto"\ninitial_q = "qn"\n'
                         '[[task]]\nkind = "hold"\nname = "start"\nduration_s = 0.3\n'
@@ -133,7 +134,7 @@ def run_across_the_link(hosts: Hosts, tmp_path: Path, scheme: str, tls: dict | N
     report_path = out / "report.json"
     assert report_path.exists(), r.stdout[-3000:] + r.stderr[-3000:]
     report = json.loads(report_path.read_text())
-    params = report["counters"]["params"]
+    params = report["wallclock"]["params"]  # lockstep: the parameter level's own result, with its host
     # the parameter level really ran on host B
     assert params["host"]["net_namespace"] == f"net:[{os.stat(f'/run/netns/{hosts.b}').st_ino}]"
     servo_ns = subprocess.run([*hosts.exec_prefix(hosts.a), "readlink", "/proc/self/ns/net"], capture_output=True,
