@@ -202,6 +202,27 @@ def test_bench_counts_late_and_skipped_deadlines_inside_its_window(tmp_path: Pat
     assert _window_misses(tmp_path, {}, T) == {}  # the stack never ran: no window
 
 
+def test_a_probe_measures_at_its_priority_and_writes_its_result_at_normal_priority(tmp_path: Path):
+    """The stall probes run at FIFO 99 on every CPU and write ~56 000 wake-ups when their window
+    ends, while the stack still runs: written at FIFO 99 that held both CPUs for 40-80 ms and
+    tripped the drives' SYNC watchdog. The real probe, 0.2 s at FIFO 99 (where permitted)."""
+    import os
+    from tools.bench import _PROBE_CODE, STALL_PROBE_PRIORITY
+    out = tmp_path / "probe.json"
+    subprocess.run([sys.executable, "-c", _PROBE_CODE, "0.002", "0.2", str(out), "0", str(STALL_PROBE_PRIORITY)],
+                   input="go\n", text=True, capture_output=True, check=True, timeout=30)
+    d = json.loads(out.read_text())
+    assert d["cpu"] == 0 and d["priority"] == STALL_PROBE_PRIORITY and len(d["late_s"]) == 100
+    assert d["written_at_policy"] == os.SCHED_OTHER
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        fifo_permitted = True
+    except OSError:
+        fifo_permitted = False
+    assert d["fifo"] == fifo_permitted  # measured under FIFO wherever the OS allows it
+
+
 def test_interval_overlap_finds_every_stall_that_touches_an_interval():
     import numpy as np
     from tools.bench import overlapping

@@ -349,8 +349,12 @@ for k in range(int(seconds / period)):
     if d > 0:
         time.sleep(d)
     late.append(time.monotonic() - t)
-json.dump({"fifo": fifo, "cpu": cpu, "priority": priority, "t0_s": t0, "period_s": period, "late_s": late},
-          open(out, "w"))
+# the write at normal priority: serialising a minute of wake-ups takes 40-80 ms of CPU, and at
+# FIFO 99 on both CPUs at once it held the stack off them past the drives' 50 ms SYNC watchdog
+# (the faults 57 s into 60 s runs: every probe writes at the end of the window, the stack runs on)
+os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+json.dump({"fifo": fifo, "cpu": cpu, "priority": priority, "t0_s": t0, "period_s": period, "late_s": late,
+           "written_at_policy": os.sched_getscheduler(0)}, open(out, "w"))
 '''
 
 
