@@ -30,7 +30,7 @@ Declared behaviour (modes):
 * any drive in FAULT, an EMCY from a drive, an implausible joint speed estimate
   (``max_joint_speed_rad_s``), a following error beyond ``max_following_error_m``, or a law that
   fails (NaN, overflow): FAULT in that very cycle - quick stop to all drives while the arm moves
-  (at most ``FAULT_QUICK_STOP_S``), then disable voltage (brakes on); the run ends, with the fault
+  (at most ``modes.FAULT_QUICK_STOP_S``), then disable voltage (brakes on); the run ends, with the fault
   reported, once the drives say so;
 * a stop request (SIGINT/SIGTERM, scenario done): STOPPING - hold the current pose until the arm
   is still (or ``stop_timeout_s``), then shutdown (drives READY_TO_SWITCH_ON, brakes on) - DONE.
@@ -45,15 +45,12 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from enum import Enum
 from pathlib import Path
 
 import numpy as np
 
 from bus import codec, messages
-from bus.cia402 import (
-    CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_QUICK_STOP, CW_SHUTDOWN, LIVE, NEXT_CONTROLWORD, State, state_of,
-)
+from bus.cia402 import CW_ENABLE_OPERATION, CW_SHUTDOWN, LIVE, State, state_of
 from bus.claim import claim_as_master
 from bus.errors import OpspaceError
 from bus.factory import BusConfig
@@ -73,6 +70,8 @@ from controller.servo.law import (
     motion_command, orientation_error, saturate, unified_torque,
 )
 from controller.servo.master import Cia402Master, Feedback
+from controller.servo import modes
+from controller.servo.modes import ACTING, ENDED, STOPPABLE, Mode
 from controller.servo.phases import CyclePhases
 from controller.servo.planning import Planner
 from controller.servo.records import CycleRecords
@@ -83,31 +82,11 @@ from controller.servo.tasks import (
 from robots.description import FT_SENSOR_FRAME, TOOL_FRAME, RobotDescription
 
 
-def _names(states: list[State]) -> list[str]:
-    return [s.name for s in states]
-
-
-# A fault reset (controlword 0x80) takes effect at the drive's next SYNC and shows in the feedback
-# one SYNC later; a drive still in FAULT this many cycles after its reset will not recover.
-FAULT_RESET_CYCLES = 10
-SHUTDOWN_ACK_CYCLES = 20  # cycles for every drive to report the shutdown (it needs 2: latched at SYNC)
-FAULT_QUICK_STOP_S = 0.3  # fault reaction: quick stop at most this long, then disable voltage
 START_COEFFICIENT_TOLERANCE_RAD = 0.01  # first coefficients must be evaluated this close to the arm's q
 # pipelined: a gap since the last SYNC longer than both computes on this SYNC's samples instead
 PIPELINE_MAX_GAP_PERIODS = 1.5
 PIPELINE_MAX_GAP_S = 0.010
 LOCKSTEP_FT_GRACE_S = 0.2  # lockstep: after the drives' frames, wait this long for the F/T sample of the SYNC
-
-
-class Mode(Enum):
-    WAIT_COEFFS = 0
-    ENABLING = 1
-    SETTLING = 2
-    RUNNING = 3
-    SAFE_HOLD = 4
-    STOPPING = 5
-    DONE = 6
-    FAULT = 7
 
 
 @dataclass(frozen=True)
@@ -430,7 +409,7 @@ class ServoLoop:
         return t_sync
 
     def _acting(self) -> bool:
-        return self.mode in (Mode.RUNNING, Mode.SETTLING, Mode.SAFE_HOLD, Mode.ENABLING)
+        return self.mode in ACTING
 
     def _take_late(self) -> tuple[np.ndarray | None, np.ndarray]:
         """The previous SYNC's TPDO1s that came after its deadline and were not taken yet this
@@ -462,7 +441,7 @@ class ServoLoop:
         if not complete:
             self.counters["feedback_incomplete"] += 1
         self.feedback_missing = watch.feedback_silence(self.feedback_missing, fb.got_position | fb.got_late)
-        if self.mode not in (Mode.FAULT, Mode.DONE) and (why := watch.feedback_loss(self.feedback_missing,
+        if self.mode not in ENDED and (why := watch.feedback_loss(self.feedback_missing,
                                                                                       self.loss_fault_cycles)):
             self._fault(why)
         q_meas = fb.position_inc / self.inc_per_rad
@@ -475,7 +454,7 @@ class ServoLoop:
         self.wrench_frames = fb.wrench
         self.ft_silent_cycles = 0 if fb.got_wrench else self.ft_silent_cycles + 1
         if fb.emcy:
-            if self.mode not in (Mode.FAULT, Mode.DONE) and (why := watch.drive_emcy(fb.emcy, self.n)):
+            if self.mode not in ENDED and (why := watch.drive_emcy(fb.emcy, self.n)):
                 self._fault(why)
             for node, code, what in watch.other_node_emcys(fb.emcy, self.n):  # counted, the first of each said
                 self.counters["other_node_emcy"] += 1
@@ -664,8 +643,7 @@ class ServoLoop:
         cfg = self.cfg
         c = self.current_coeffs
         mode = self.mode
-        if self.stop_requested.is_set() and mode in (Mode.WAIT_COEFFS, Mode.ENABLING, Mode.SETTLING, Mode.RUNNING,
-                                                     Mode.SAFE_HOLD):
+        if self.stop_requested.is_set() and mode in STOPPABLE:
             self._enter_stopping()
             mode = self.mode
         if mode == Mode.WAIT_COEFFS:
@@ -694,7 +672,7 @@ class ServoLoop:
                     self.enable_cycles, self.fault_resets = 0, {}
                     self.event("enabling")
             return
-        if mode in (Mode.FAULT, Mode.DONE):
+        if mode in ENDED:
             self._fault_outputs(states)
             return
         speed = np.abs(self.qd).max()
@@ -720,19 +698,16 @@ class ServoLoop:
                 self.force.ramp_from_measured()
         if mode == Mode.ENABLING:
             self.enable_cycles += 1
-            for j, s in enumerate(states):
-                if s == State.FAULT and j not in self.fault_resets:
-                    self.fault_resets[j] = self.enable_cycles
-                    self.event("fault_reset", drive=j + 1)
-                elif s == State.FAULT and self.enable_cycles - self.fault_resets[j] > FAULT_RESET_CYCLES:
-                    self._fault(f"drive {j + 1} stays in FAULT after a fault reset")
-                    return
-            if self.enable_cycles * self.run.period_s > cfg.enable_timeout_s:
-                self._fault(f"drives not OPERATION_ENABLED within {cfg.enable_timeout_s} s: {_names(states)}")
+            step = modes.enabling(states, self.enable_cycles, self.fault_resets, self.run.period_s,
+                                  cfg.enable_timeout_s)
+            for j in step.fault_resets:
+                self.event("fault_reset", drive=j + 1)
+            if step.fault:
+                self._fault(step.fault)
                 return
-            self.cw[:] = [NEXT_CONTROLWORD[s] for s in states]
+            self.cw[:] = step.controlwords
             self.tau = self._opspace(self.hold_ref, 6, cfg.gains, None)
-            if all(s == State.OPERATION_ENABLED for s in states):
+            if step.enabled:
                 self.mode = Mode.SETTLING
                 self.settle = 0
                 self.event("enabled")
@@ -755,19 +730,19 @@ class ServoLoop:
             self.stop_cycles += 1
             if self.shutdown_cycles == 0:
                 self.tau = self._opspace(self.hold_ref, 6, cfg.gains, None)
-                still = np.abs(self.qd).max() < 0.02
-                if (still and self.stop_cycles > 5) or self.stop_cycles * self.run.period_s > cfg.stop_timeout_s:
+                if not modes.stop_holding(self.stop_cycles, self.qd, self.run.period_s, cfg.stop_timeout_s):
                     self.shutdown_cycles = 1
             if self.shutdown_cycles:
                 # one way: once shut down, never re-enable (the unbraked wrist moving as its torque
                 # goes off must not read as "not still" and send 0x0F again)
                 self.cw[:] = CW_SHUTDOWN  # torque off, brakes on
                 self.tau[:] = 0.0
-                if all(s in (State.READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED) for s in states):
+                done, why = modes.shutdown_done(states, self.shutdown_cycles)
+                if done:
                     self.mode = Mode.DONE
                     self.event("stopped")
-                elif self.shutdown_cycles > SHUTDOWN_ACK_CYCLES:
-                    self._fault(f"drives did not acknowledge the shutdown within {SHUTDOWN_ACK_CYCLES} cycles: {_names(states)}")
+                elif why:
+                    self._fault(why)
                 self.shutdown_cycles += 1
         self.tau, sat = saturate(self.tau, self.torque_limit)
         if sat:
@@ -948,18 +923,15 @@ class ServoLoop:
         self.event("stopping")
 
     def _fault_outputs(self, states: list[State]) -> None:
-        """No torque from the law. DONE: shutdown. FAULT, the CiA 402 fault reaction in two steps:
-        quick stop (the drives brake the joints) while the arm still moves, for at most
-        ``FAULT_QUICK_STOP_S``; then disable voltage (switch on disabled: power stage off, brakes
-        on), the state the run ends in (:attr:`drives_safe`)."""
+        """No torque from the law. DONE: shutdown. FAULT: the CiA 402 fault reaction
+        (:func:`~controller.servo.modes.fault_reaction`) until the drives say they are safe
+        (:attr:`drives_safe`)."""
         self.tau[:] = 0.0
         if self.mode != Mode.FAULT:
             self.cw[:] = CW_SHUTDOWN
             return
         self.fault_cycles += 1
-        moving = not np.isfinite(self.qd).all() or np.abs(self.qd).max() > 0.05
-        braking = self.fault_cycles * self.run.period_s < FAULT_QUICK_STOP_S and (self.fault_cycles <= 3 or moving)
-        self.cw[:] = CW_QUICK_STOP if braking else CW_DISABLE_VOLTAGE
+        self.cw[:] = modes.fault_reaction(self.fault_cycles, self.qd, self.run.period_s)
         self.drive_states = list(states)
 
     @property

@@ -14,7 +14,8 @@ import can
 
 from bus.errors import InitError, OpspaceError
 from bus.proc import bus_and_session, helper_threads_below_the_loop, stop_on_signals
-from controller.servo.loop import Mode, ServoLoop, ServoRun
+from controller.servo.loop import ServoLoop, ServoRun
+from controller.servo.modes import Mode
 
 FAULT_EXIT_S = 2.0  # the loop ends this long after a fault even if a drive never reports disabled
 LATE_START_FRACTION = 0.5  # an overrun shorter than this of a period starts the next cycle late, not skipped
