@@ -137,6 +137,12 @@ def min_jerk(tau: float) -> tuple[float, float, float]:
     return (t ** 3 * (10 - 15 * t + 6 * t * t), 30 * t * t * (1 - t) ** 2, 60 * t * (1 - t) * (1 - 2 * t))
 
 
+def min_jerk_at(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`min_jerk` at many times at once (validation; the loop keeps the scalar one)."""
+    t = np.clip(tau, 0.0, 1.0)
+    return (t ** 3 * (10 - 15 * t + 6 * t * t), 30 * t * t * (1 - t) ** 2, 60 * t * (1 - t) * (1 - 2 * t))
+
+
 @dataclass(frozen=True)
 class SmoothTrapezoid:
     """Distance ``D`` at cruise speed ``v``, speed ramps (smoothstep) of ``T_r`` at both ends."""
@@ -165,6 +171,23 @@ class SmoothTrapezoid:
             return (s_end + v * Tr * (u - (u ** 3 - u ** 4 / 2)), v * (1 - (3 * u * u - 2 * u ** 3)),
                     -v / Tr * (6 * u - 6 * u * u))
         return v * Tr / 2 + v * (t - Tr), v, 0.0
+
+    def at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``self(t)`` at many times at once (validation; the loop keeps the scalar call)."""
+        t = np.asarray(t, float)
+        if self.v <= 0:
+            return np.zeros_like(t), np.zeros_like(t), np.zeros_like(t)
+        T, v, Tr = self.duration, self.v, self.t_ramp
+        t = np.clip(t, 0.0, T)
+        u = t / Tr
+        u2 = (t - (T - Tr)) / Tr
+        s_end = self(T - Tr)[0]
+        start, end = t < Tr, t > T - Tr
+        s = np.where(start, v * Tr * (u ** 3 - u ** 4 / 2),
+                     np.where(end, s_end + v * Tr * (u2 - (u2 ** 3 - u2 ** 4 / 2)), v * Tr / 2 + v * (t - Tr)))
+        ds = np.where(start, v * (3 * u * u - 2 * u ** 3), np.where(end, v * (1 - (3 * u2 * u2 - 2 * u2 ** 3)), v))
+        dds = np.where(start, v / Tr * (6 * u - 6 * u * u), np.where(end, -v / Tr * (6 * u2 - 6 * u2 * u2), 0.0))
+        return s, ds, dds
 
 
 def trapezoid_for(distance: float, duration: float, speed: float, ramp: float) -> SmoothTrapezoid:
@@ -248,6 +271,36 @@ class Segment:
         acc = -r * ddth * tangent + r * dth * dth * radial
         zero = np.zeros(3)
         return Reference(p, vel, acc, self.R0, zero, zero)
+
+    def motion_at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The reference's position, velocity, angular velocity and acceleration (each N x 3) at the
+        times ``t``: what :meth:`reference` gives at each, for validating a whole segment at once
+        (a minute's circle sampled every 20 ms: 3000 references, 40 ms one by one)."""
+        t = np.asarray(t, float)
+        k = self.spec.kind
+        zero = np.zeros((t.size, 3))
+        motion_T = self.duration - self.spec.settle_s
+        if k == "hold" or motion_T <= 0 or (k == "force" and self._profile is None):
+            return np.broadcast_to(self.p1, (t.size, 3)), zero, zero, zero
+        if k == "circle":
+            c = self._circle
+            th, dth, ddth = self._profile.at(t)
+            radial = np.cos(th)[:, None] * c["u"] + np.sin(th)[:, None] * c["v"]
+            tangent = -np.sin(th)[:, None] * c["u"] + np.cos(th)[:, None] * c["v"]
+            r = c["r"]
+            return (c["center"] - r * radial, -r * dth[:, None] * tangent,
+                    zero, -r * ddth[:, None] * tangent + r * (dth * dth)[:, None] * radial)
+        if k in ("line", "force"):
+            s, ds, dds = self._profile.at(t)
+            d = self.p1 - self.p0
+            L = float(np.linalg.norm(d))
+            u = d / L if L > 0 else np.zeros(3)
+            return self.p0 + s[:, None] * u, ds[:, None] * u, zero, dds[:, None] * u
+        s, ds, dds = min_jerk_at(t / motion_T)  # goto
+        ds, dds = ds / motion_T, dds / motion_T ** 2
+        d = self.p1 - self.p0
+        rot = log_so3(self.R1 @ self.R0.T)
+        return self.p0 + s[:, None] * d, ds[:, None] * d, ds[:, None] * rot, dds[:, None] * d
 
     def joint_reference(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_d, qd_d, qdd_d) for joint-space segments and the baseline controller."""
@@ -459,13 +512,12 @@ def _validate_joint_speed(seg: Segment, where: str, limits: Limits) -> None:
 def _validate_cartesian(seg: Segment, where: str, limits: Limits, dt: float) -> None:
     motion = max(seg.duration - seg.spec.settle_s, 0.0)
     times = np.linspace(0.0, motion, max(2, int(motion / 0.02) + 1))
-    vmax = wmax = amax = 0.0
-    for t in times:
-        r = seg.reference(t)
-        _validate_point(r.p_m, f"{where}: point at t = {t:.2f} s", limits)
-        vmax = max(vmax, float(np.linalg.norm(r.v_m_s)))
-        wmax = max(wmax, float(np.linalg.norm(r.w_rad_s)))
-        amax = max(amax, float(np.linalg.norm(r.a_m_s2)))
+    p, v, w, a = seg.motion_at(times)
+    outside = (np.linalg.norm(p - limits.shoulder, axis=1) > limits.workspace_radius) | (p[:, 2] < limits.min_z)
+    if outside.any():
+        i = int(np.argmax(outside))  # the first point out, as it would be met
+        _validate_point(p[i], f"{where}: point at t = {times[i]:.2f} s", limits)
+    vmax, wmax, amax = (float(np.linalg.norm(x, axis=1).max()) for x in (v, w, a))
     if vmax > limits.max_speed:
         raise TaskRejected(f"{where}: peak speed {vmax:.3f} m/s exceeds {limits.max_speed} m/s; slow it down")
     if wmax > limits.max_angular_speed:
