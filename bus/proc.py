@@ -12,6 +12,7 @@ import contextlib
 import os
 import signal
 import threading
+import time
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING
 
@@ -80,6 +81,30 @@ def just_below_the_loop() -> None:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
     except (OSError, AttributeError):
         pass
+
+
+class DutyCycle:
+    """Paces a CPU-bound helper of a SCHED_FIFO loop (planning): call it often; after ``work_s``
+    of work since the last rest it sleeps ``rest_s``. Under FIFO a thread that computes for
+    hundreds of ms is a spinning thread, and beside the stack's other FIFO load the loop then
+    waited for the GIL for tens of ms at a time (the RT bandwidth limit, 950 ms per second and
+    CPU, throttling the GIL's holder is the likeliest mechanism): a 16 s joint PD line planned
+    live (~320 ms of IK) gave a 250 Hz servo cycles of 60-130 ms and a following-error fault. A
+    FIFO 60 loop at 250 Hz beside two FIFO 50 loads (60 % of a core each) and a 1.5 s CPU-bound
+    FIFO 59 thread woke up to 17-44 ms late; with the thread paced so, 0.5-1.9 ms. Resting, it
+    holds its CPU at most half the time and leaves the GIL free; the work takes twice as long."""
+
+    def __init__(self, work_s: float = 0.5e-3, rest_s: float = 0.5e-3) -> None:
+        self.work_s = work_s
+        self.rest_s = rest_s
+        self._since = time.monotonic()
+        self.rests = 0
+
+    def __call__(self) -> None:
+        if time.monotonic() - self._since >= self.work_s:
+            time.sleep(self.rest_s)
+            self.rests += 1
+            self._since = time.monotonic()
 
 
 def helper_threads_below_the_loop() -> int:

@@ -55,3 +55,23 @@ def test_the_handlers_found_are_restored():
     restore()
     assert {s: signal.getsignal(s) for s in before} == before
     assert calls == []
+
+
+def test_a_paced_helper_rests_after_each_stretch_of_work(monkeypatch):
+    """``DutyCycle`` on a clock the test drives (a pure unit: no timing asserted on this VM):
+    after every ``work_s`` of work it sleeps ``rest_s``, and never between."""
+    import bus.proc as proc
+    now = [100.0]
+    slept: list[float] = []
+
+    def sleep(s: float) -> None:
+        slept.append(s)
+        now[0] += s
+
+    monkeypatch.setattr(proc.time, "monotonic", lambda: now[0])
+    monkeypatch.setattr(proc.time, "sleep", sleep)
+    pace = proc.DutyCycle(work_s=1e-3, rest_s=0.5e-3)
+    for _ in range(42):  # steps of 0.3 ms of work: a rest after every fourth (1.2 ms >= 1 ms)
+        now[0] += 0.3e-3
+        pace()
+    assert slept == [0.5e-3] * 10 and pace.rests == 10  # the eleventh stretch is still under way

@@ -262,6 +262,21 @@ def test_live_tasks_are_accepted_or_rejected_with_a_reason(can_config, tmp_path)
     assert not report["segments"][0].get("missing") and report["segments"][0]["cycles"] > 0
 
 
+def test_a_live_task_is_planned_off_the_loop(can_config, tmp_path):
+    """A joint-space baseline plans differential IK along its path, ~20 ms per second of motion:
+    planned inside a cycle, this 16 s line (~320 ms) held the SYNC past even patient drives'
+    watchdog (0.25 s). Planned by a worker, the loop runs on and the reply comes when it is done."""
+    stack = LiveStack(can_config, tmp_path, duration_s=24, plant=PATIENT_DRIVES)
+    stack.wait_for("servo", "servo: enabled")
+    common = ["--zenoh-connect", zenoh_endpoint(stack), "--timeout", "20"]
+    line = opspace("task", "line", "--json", '{"offset_m": [0.0, 0.04, 0.0], "controller": "joint_pd"}',
+                   "--duration", "16.0", *common)
+    assert line.returncode == 0 and line.stdout.startswith("accepted: queued as segment 0"), line.stdout + line.stderr
+    report, code = stack.finish()
+    assert report["ok"] and code == 0 and not report["faults"], report["faults"]
+    assert [s["kind"] for s in report["segments"]] == ["line"] and report["segments"][0]["cycles"] > 0
+
+
 def test_malformed_coefficients_are_rejected_counted_and_never_used(can_config, tmp_path):
     import numpy as np
     import zenoh

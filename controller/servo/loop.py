@@ -44,7 +44,7 @@ import queue
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +54,7 @@ from bus.cia402 import CW_ENABLE_OPERATION, CW_SHUTDOWN, LIVE, State, state_of
 from bus.claim import claim_as_master
 from bus.errors import OpspaceError
 from bus.factory import BusConfig
-from bus.proc import just_below_the_loop
+from bus.proc import DutyCycle, just_below_the_loop
 from bus.topics import Topics, ZenohConfig
 from bus.zenoh_session import AsyncPublisher, congestion
 from controller.config import ServoConfig
@@ -105,6 +105,27 @@ class ServoRun:
     duration_s: float | None = None  # live mode: stop after this long (None: until a stop request)
 
 
+@dataclass
+class LiveTask:
+    """A live task on its way: planned by :meth:`plan` (in a worker thread in real time), then
+    queued or rejected by the loop."""
+    reply: dict = field(default_factory=dict)
+    replace: bool = False
+    worker: threading.Thread | None = None
+    segment: Segment | None = None
+    error: str | None = None
+
+    def plan(self, *args) -> None:
+        try:
+            self.segment = plan(*args)
+        except (ValueError, OpspaceError) as exc:
+            self.error = str(exc)
+
+    def plan_in_worker(self, *args) -> None:
+        just_below_the_loop()  # one FIFO priority below the loop (bus/proc.py)
+        self.plan(*args)
+
+
 def predict_across(gap_s: float, period_s: float) -> bool:
     """Pipelined: may the torque of a SYNC ``gap_s`` after the last one come from the observer's
     prediction across that gap? A skipped deadline or two is a short extrapolation with the known
@@ -146,7 +167,8 @@ class ServoLoop:
         self.result: dict = {"ok": True, "faults": [], "rejections": []}
         d = run.robot.drives
         self.friction = FrictionModel(d.viscous_link_Nms, d.coulomb_pos_link_Nm, np.abs(d.coulomb_neg_link_Nm))
-        self.planner = Planner(ModelQuantities(run.robot))
+        # real time: planning runs in helper threads under FIFO, paced so that it never spins
+        self.planner = Planner(ModelQuantities(run.robot), pace=None if run.lockstep else DutyCycle())
         self.seq = TaskSequence(None)  # the scenario's, once planned; live tasks join it
         self.hold_q: np.ndarray | None = None
         self.enable_cycles = 0
@@ -183,6 +205,7 @@ class ServoLoop:
         self.next_accel: np.ndarray | None = None
         self._pending_record: tuple | None = None
         self._planner_thread: threading.Thread | None = None
+        self._live_job: LiveTask | None = None  # the live task being planned
         self.async_pub: AsyncPublisher | None = None
         self.phases = CyclePhases()
         self.pipelined = self.cfg.pipelined == "on" or (self.cfg.pipelined == "auto" and not run.lockstep)
@@ -613,29 +636,61 @@ class ServoLoop:
         self.seq = TaskSequence(self.hold_ref, segments)
 
     def _handle_tasks(self) -> None:
-        while True:
+        """Live tasks, one at a time in arrival order (each starts where the one before ends). In
+        real time each is planned by a worker thread, never inside a cycle: a joint-space
+        baseline's plan (differential IK along the path) takes ~20 ms per second of motion, and
+        a 4 s one inline stalled the loop past the drives' SYNC watchdog. The reply goes out once
+        it is planned; in lockstep it is planned inline (the cycle count must not depend on how
+        long the host took)."""
+        job = self._live_job
+        if job is not None:
+            if job.worker is not None and job.worker.is_alive():
+                return
+            self._live_job = None
+            self._task_planned(job)
+        while self._live_job is None:
             try:
                 raw = self.task_queue.get_nowait()
             except queue.Empty:
                 return
-            reply: dict = {}
+            job = LiveTask()
             try:
                 msg = json.loads(raw)
-                reply["id"] = msg.get("id")
+                job.reply["id"] = msg.get("id")
                 if self.mode not in (Mode.RUNNING, Mode.SETTLING):
                     raise TaskRejected(f"the servo is {self.mode.name}, not accepting tasks")
                 spec = parse_task(msg.get("task", {}), "task")
-                start, p0, R0 = self.seq.live_start()  # in the scenario's frame (shifted when used)
-                seg = plan(spec, len(self.seq.segments), p0, R0, self.q, self.limits, self.planner,
-                           self.run.period_s, start)
-                self.seq.add(seg, replace=msg.get("mode") == "replace")
-                reply.update(accepted=True, message=f"queued as segment {seg.index} ({seg.name}), {seg.duration:.2f} s")
+                job.replace = msg.get("mode") == "replace"
             except (ValueError, OpspaceError) as exc:
-                reply.update(accepted=False, message=str(exc))
-                self.result["rejections"].append(str(exc))
-            if "task_reply" in self._pubs:
-                self._pubs["task_reply"].put(json.dumps(reply).encode())
-            self.event("task_reply", **reply)
+                job.error = str(exc)
+                self._task_planned(job)
+                continue
+            start, p0, R0 = self.seq.live_start()  # in the scenario's frame (shifted when used)
+            args = (spec, len(self.seq.segments), p0, R0, self.q.copy(), self.limits, self.planner,
+                    self.run.period_s, start)
+            if self.run.lockstep:
+                job.plan(*args)
+                self._task_planned(job)
+            else:
+                job.worker = threading.Thread(target=job.plan_in_worker, args=args, daemon=True, name="live-task")
+                self._live_job = job
+                job.worker.start()
+
+    def _task_planned(self, job: "LiveTask") -> None:
+        """A live task's outcome: queued (if the servo still takes tasks), or rejected; replied."""
+        reply = job.reply
+        if job.error is None and self.mode in (Mode.STOPPING, *ENDED):  # a safe hold only pauses the tasks
+            job.error = f"the servo is {self.mode.name}, not accepting tasks"
+        if job.error is None:
+            seg = job.segment
+            self.seq.add(seg, replace=job.replace)
+            reply.update(accepted=True, message=f"queued as segment {seg.index} ({seg.name}), {seg.duration:.2f} s")
+        else:
+            reply.update(accepted=False, message=job.error)
+            self.result["rejections"].append(job.error)
+        if "task_reply" in self._pubs:
+            self._pubs["task_reply"].put(json.dumps(reply).encode())
+        self.event("task_reply", **reply)
 
     # --- the law, per mode ---------------------------------------------------------------------
 

@@ -9,6 +9,8 @@ loop).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from controller.params.quantities import ModelQuantities
@@ -16,11 +18,16 @@ from controller.servo.law import orientation_error
 
 
 class Planner:
-    def __init__(self, mq: ModelQuantities, step_s: float = 0.002, damping: float = 1e-4, gain: float = 50.0) -> None:
+    """``pace``: called at every IK step (real time: a :class:`~bus.proc.DutyCycle`, so that a
+    long plan in a helper thread never spins under SCHED_FIFO); None: no pauses (lockstep)."""
+
+    def __init__(self, mq: ModelQuantities, step_s: float = 0.002, damping: float = 1e-4, gain: float = 50.0,
+                 pace: Callable[[], None] | None = None) -> None:
         self.mq = mq
         self.step_s = step_s
         self.damping = damping
         self.gain = gain
+        self.pace = pace
 
     def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p, R, _ = self.mq.kinematics(q)
@@ -33,6 +40,8 @@ class Planner:
         qs, qds = [], []
         m = segment.m
         for t in ts:
+            if self.pace is not None:
+                self.pace()
             r = segment.reference(t)
             p, R, J = self.mq.kinematics(q)
             err = np.concatenate([r.p_m - p, -orientation_error(R, r.R)])[:m]
