@@ -40,11 +40,10 @@ from __future__ import annotations
 
 import json
 import math
-import queue
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +51,6 @@ import numpy as np
 from bus import codec, messages
 from bus.cia402 import CW_ENABLE_OPERATION, CW_SHUTDOWN, LIVE, State, state_of
 from bus.claim import claim_as_master
-from bus.errors import OpspaceError
 from bus.factory import BusConfig
 from bus.proc import DutyCycle, just_below_the_loop
 from bus.topics import Topics, ZenohConfig
@@ -65,6 +63,7 @@ from controller.servo.force import (
 )
 from controller.servo import watch
 from controller.servo.inbox import CoefficientInbox
+from controller.servo.live import LiveTasks
 from controller.servo.law import (
     FrictionModel, Gains, MotionLaw, Reference, TaskMatrices, joint_computed_torque, joint_pd_gravity, log_so3,
     motion_command, orientation_error, saturate, unified_torque,
@@ -76,9 +75,7 @@ from controller.servo.phases import CyclePhases
 from controller.servo.planning import Planner
 from controller.servo.records import CycleRecords
 from controller.servo.sequence import TaskSequence, still
-from controller.servo.tasks import (
-    Limits, Scenario, Segment, TaskRejected, parse_task, plan, plan_all, rebase_joint_goto,
-)
+from controller.servo.tasks import Limits, Scenario, Segment, TaskRejected, plan_all, rebase_joint_goto
 from robots.description import FT_SENSOR_FRAME, TOOL_FRAME, RobotDescription
 
 
@@ -103,27 +100,6 @@ class ServoRun:
     scenario: Scenario | None = None
     out_dir: Path | None = None
     duration_s: float | None = None  # live mode: stop after this long (None: until a stop request)
-
-
-@dataclass
-class LiveTask:
-    """A live task on its way: planned by :meth:`plan` (in a worker thread in real time), then
-    queued or rejected by the loop."""
-    reply: dict = field(default_factory=dict)
-    replace: bool = False
-    worker: threading.Thread | None = None
-    segment: Segment | None = None
-    error: str | None = None
-
-    def plan(self, *args) -> None:
-        try:
-            self.segment = plan(*args)
-        except (ValueError, OpspaceError) as exc:
-            self.error = str(exc)
-
-    def plan_in_worker(self, *args) -> None:
-        just_below_the_loop()  # one FIFO priority below the loop (bus/proc.py)
-        self.plan(*args)
 
 
 def predict_across(gap_s: float, period_s: float) -> bool:
@@ -195,7 +171,6 @@ class ServoLoop:
         self.q = np.zeros(self.n)
         self.qd = np.zeros(self.n)
         self.wrench_S = np.full(6, math.nan)
-        self.task_queue: queue.Queue = queue.Queue()
         self.records = CycleRecords(self.n, self.cfg.timing_batch, self.cfg.task_record_batch)
         self.t0 = 0.0
         self.last_woke = math.nan
@@ -205,7 +180,6 @@ class ServoLoop:
         self.next_accel: np.ndarray | None = None
         self._pending_record: tuple | None = None
         self._planner_thread: threading.Thread | None = None
-        self._live_job: LiveTask | None = None  # the live task being planned
         self.async_pub: AsyncPublisher | None = None
         self.phases = CyclePhases()
         self.pipelined = self.cfg.pipelined == "on" or (self.cfg.pipelined == "auto" and not run.lockstep)
@@ -257,6 +231,7 @@ class ServoLoop:
                              cfg.max_force_N, cfg.max_approach_speed_m_s,
                              cfg.workspace_radius_m, cfg.workspace_min_z_m, shoulder, r.q_min_rad, r.q_max_rad,
                              self.master.ft_every_sync and self.X_TS is not None)
+        self.live = LiveTasks(self.limits, self.planner, self.run.period_s, self.run.lockstep)
         if self.session is not None:
             t = self.run.topics
             # lockstep: never lose a record (reports are complete and reproducible); real time:
@@ -270,13 +245,10 @@ class ServoLoop:
                 self.async_pub = AsyncPublisher(self.session)
                 self._pubs = {name: self.async_pub.declare(key, cc) for name, key in keys.items()}
             self._subs = [self.session.declare_subscriber(t.coefficients, self.coeffs.on_sample),
-                          self.session.declare_subscriber(t.task_command, self._on_task_command),
+                          self.session.declare_subscriber(t.task_command, self.live.on_sample),
                           self.session.declare_subscriber(t.control, self._on_control)]
         if cfg.ft_bias_on_start and self.master.ft_present:
             self.master.ft_command(codec.FT_CMD_BIAS)
-
-    def _on_task_command(self, sample) -> None:
-        self.task_queue.put(sample.payload.to_bytes())
 
     def _on_control(self, sample) -> None:
         try:
@@ -621,9 +593,10 @@ class ServoLoop:
 
     def _plan_scenario(self, p: np.ndarray, R: np.ndarray, q: np.ndarray) -> None:
         """Runs in a worker thread while the loop keeps the drives disabled, one FIFO priority below
-        the loop: it holds the GIL for tens of ms, and at normal priority any other process could
-        preempt it while it does, the loop waiting for the GIL meanwhile (at 1 kHz: 1-4 ms late
-        wake-ups, a dozen missed deadlines in the first 0.1 s of every run)."""
+        the loop: at normal priority any other process could preempt it while it holds the GIL,
+        the loop waiting for the GIL meanwhile (at 1 kHz: 1-4 ms late wake-ups, a dozen missed
+        deadlines in the first 0.1 s of every run). Its IK is paced (``Planner.pace``); a minute
+        of Cartesian tasks validates in ~2 ms."""
         just_below_the_loop()
         self.hold_ref = still(p, R)
         sc = self.run.scenario
@@ -636,61 +609,13 @@ class ServoLoop:
         self.seq = TaskSequence(self.hold_ref, segments)
 
     def _handle_tasks(self) -> None:
-        """Live tasks, one at a time in arrival order (each starts where the one before ends). In
-        real time each is planned by a worker thread, never inside a cycle: a joint-space
-        baseline's plan (differential IK along the path) takes ~20 ms per second of motion, and
-        a 4 s one inline stalled the loop past the drives' SYNC watchdog. The reply goes out once
-        it is planned; in lockstep it is planned inline (the cycle count must not depend on how
-        long the host took)."""
-        job = self._live_job
-        if job is not None:
-            if job.worker is not None and job.worker.is_alive():
-                return
-            self._live_job = None
-            self._task_planned(job)
-        while self._live_job is None:
-            try:
-                raw = self.task_queue.get_nowait()
-            except queue.Empty:
-                return
-            job = LiveTask()
-            try:
-                msg = json.loads(raw)
-                job.reply["id"] = msg.get("id")
-                if self.mode not in (Mode.RUNNING, Mode.SETTLING):
-                    raise TaskRejected(f"the servo is {self.mode.name}, not accepting tasks")
-                spec = parse_task(msg.get("task", {}), "task")
-                job.replace = msg.get("mode") == "replace"
-            except (ValueError, OpspaceError) as exc:
-                job.error = str(exc)
-                self._task_planned(job)
-                continue
-            start, p0, R0 = self.seq.live_start()  # in the scenario's frame (shifted when used)
-            args = (spec, len(self.seq.segments), p0, R0, self.q.copy(), self.limits, self.planner,
-                    self.run.period_s, start)
-            if self.run.lockstep:
-                job.plan(*args)
-                self._task_planned(job)
-            else:
-                job.worker = threading.Thread(target=job.plan_in_worker, args=args, daemon=True, name="live-task")
-                self._live_job = job
-                job.worker.start()
-
-    def _task_planned(self, job: "LiveTask") -> None:
-        """A live task's outcome: queued (if the servo still takes tasks), or rejected; replied."""
-        reply = job.reply
-        if job.error is None and self.mode in (Mode.STOPPING, *ENDED):  # a safe hold only pauses the tasks
-            job.error = f"the servo is {self.mode.name}, not accepting tasks"
-        if job.error is None:
-            seg = job.segment
-            self.seq.add(seg, replace=job.replace)
-            reply.update(accepted=True, message=f"queued as segment {seg.index} ({seg.name}), {seg.duration:.2f} s")
-        else:
-            reply.update(accepted=False, message=job.error)
-            self.result["rejections"].append(job.error)
-        if "task_reply" in self._pubs:
-            self._pubs["task_reply"].put(json.dumps(reply).encode())
-        self.event("task_reply", **reply)
+        """Live tasks (controller/servo/live.py): this cycle's replies, said and counted."""
+        for reply in self.live.poll(self.mode, self.seq, self.q):
+            if not reply["accepted"]:
+                self.result["rejections"].append(reply["message"])
+            if "task_reply" in self._pubs:
+                self._pubs["task_reply"].put(json.dumps(reply).encode())
+            self.event("task_reply", **reply)
 
     # --- the law, per mode ---------------------------------------------------------------------
 
