@@ -205,16 +205,38 @@ def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun,
             before_blocking()
         msg = bus.recv(max(0.0, wake - (time.monotonic() - t0)))
         now = time.monotonic() - t0
-        node.advance(now)
         if msg is not None:
-            node.handle(msg, now)
+            # this loop's clock from a frame's receive stamp (the host's wall clock), if it has one
+            wall_to_loop = (time.monotonic() - t0) - time.time() if r.bus.host_clock_timestamps else None
+            take(node, msg, now, wall_to_loop)
             # drain what already arrived without sleeping
             while (more := bus.recv(0.0)) is not None:
-                node.handle(more, now)
+                take(node, more, now, wall_to_loop)
+        node.advance(now)
         node.release(now + slack)
         node.after_sync()
         node.release(time.monotonic() - t0 + slack)
         node.background()
+
+
+def arrival_s(msg: can.Message, now_s: float, physics_s: float, wall_to_loop_s: float | None) -> float:
+    """When ``msg`` reached the bus, on the real-time loop's clock: its receive stamp where the
+    bus stamps on the host's clock (``wall_to_loop_s`` converts it), else ``now_s``; never
+    before the physics already is, nor after ``now_s``."""
+    if wall_to_loop_s is None or not msg.timestamp:
+        return now_s
+    return min(max(msg.timestamp + wall_to_loop_s, physics_s), now_s)
+
+
+def take(node: PlantNode, msg: can.Message, now_s: float, wall_to_loop_s: float | None) -> None:
+    """Handle a frame at the time it arrived: the physics first runs up to then. After a stall
+    of the emulator (its loop not scheduled for 40+ ms, the machine's probes quiet) the frames
+    wait in its socket; handled at the time it read them, with the physics run up to that time
+    first, the drives' SYNC watchdog fired on SYNCs that had all come on time (EMCY 0x8100
+    blaming the master). A real drive sees each frame when it comes."""
+    t = arrival_s(msg, now_s, node.t, wall_to_loop_s)
+    node.advance(t)
+    node.handle(msg, t)
 
 
 def _lockstep_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun) -> None:

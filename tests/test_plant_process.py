@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import random
+import signal
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -382,6 +383,38 @@ def test_realtime_sync_loss_takes_torque_off_within_three_periods(spawn, can_con
     e = sync_faults[0]
     assert e["code"] == 0x8100 and e["state"] == "FAULT" and e["torque_cmd_Nm"] == 0.0 and e["brake_engaged"]
     assert 2.5 * period < e["t_s"] - e["last_sync_s"] <= 3 * period
+
+
+def test_a_stall_of_the_emulator_is_not_blamed_on_the_master(spawn, can_config, tmp_path):
+    """The emulator's own process stopped (SIGSTOP) for 8 SYNC periods while the master keeps
+    sending SYNC and RPDOs on time: when it runs again it handles the frames that waited in its
+    socket at the times they arrived, so its drives' SYNC watchdog (2.5 periods) does not trip.
+    (Handled at the time it read them, after the physics had run up to then, every drive
+    faulted with EMCY 0x8100.) The master's real silence still trips it."""
+    period = 0.005
+    conf = write_config(tmp_path / "plant.toml", f"[plant.drive]\nsync_timeout_s = {2.5 * period}\n")
+    out = tmp_path / "out"
+    bus_cfg = fd(can_config)
+    plant = start_plant(spawn, bus_cfg, "--servo-rate", str(1 / period), "--out", str(out), config=conf)
+    with open_bus(bus_cfg) as bus:
+        m = ScriptedMaster(bus, fd=True)
+        m.nmt(ids.NmtCommand.START)
+        next_t = time.monotonic()
+        for k in range(200):
+            if k == 100:
+                plant.signal(signal.SIGSTOP)
+            if k == 108:
+                plant.signal(signal.SIGCONT)
+            m.rpdo(1, 0x06 if k < 3 else 0x0F, 0)
+            m.send(ids.SYNC_ID, b"")
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+        time.sleep(0.5)  # now the master is silent
+    plant.stop()
+    events = [json.loads(l) for l in (out / "plant-events.jsonl").read_text().splitlines()]
+    sync_faults = [e for e in events if e["type"] == "emcy" and e["source"] == "sync" and e["node"] == 1]
+    assert len(sync_faults) == 1, sync_faults  # the silence at the end, not the stall
+    assert sync_faults[0]["sync_count"] == 200
 
 
 # --- bad input: 10 000 random frames ---------------------------------------------------------------

@@ -365,3 +365,18 @@ def test_wire_releases_in_arbitration_order_at_modelled_times():
     ends = [t for _, _, t in out]
     durations = [timing.duration_s(0x180 + n, bytes(6)) for n in (1, 2, 3)]
     assert ends == pytest.approx(np.cumsum(durations).tolist())
+
+
+def test_a_frame_is_handled_at_its_arrival_on_the_loops_clock():
+    """The real-time loop's time of a received frame: its receive stamp (host wall clock)
+    converted to the loop's clock, never before the physics nor after now; no stamp or a bus
+    with its own clock: now."""
+    import can
+    from plant_emulator.process import arrival_s
+    wall_to_loop = -1000.0  # loop time = wall time - 1000 s
+    stamped = can.Message(arbitration_id=0x080, data=b"", timestamp=1010.25)
+    assert arrival_s(stamped, now_s=10.5, physics_s=10.0, wall_to_loop_s=wall_to_loop) == pytest.approx(10.25)
+    assert arrival_s(stamped, now_s=10.5, physics_s=10.3, wall_to_loop_s=wall_to_loop) == 10.3  # physics is past it
+    assert arrival_s(stamped, now_s=10.2, physics_s=10.0, wall_to_loop_s=wall_to_loop) == 10.2  # stamped "later"
+    assert arrival_s(stamped, now_s=10.5, physics_s=10.0, wall_to_loop_s=None) == 10.5  # not the host's clock
+    assert arrival_s(can.Message(arbitration_id=0x080, timestamp=0.0), 10.5, 10.0, wall_to_loop) == 10.5
