@@ -61,7 +61,7 @@ from controller.servo.estimator import JointObserver, OperationalEstimator, mode
 from controller.servo.force import (
     ForceCommand, ForceControl, ForceGains, ForcePhase, applied_force_W, applied_moment_W,
 )
-from controller.servo import watch
+from controller.servo import modes, watch
 from controller.servo.inbox import CoefficientInbox
 from controller.servo.live import LiveTasks
 from controller.servo.law import (
@@ -69,7 +69,6 @@ from controller.servo.law import (
     motion_command, orientation_error, saturate, unified_torque,
 )
 from controller.servo.master import Cia402Master, Feedback
-from controller.servo import modes
 from controller.servo.modes import ACTING, ENDED, STOPPABLE, Mode
 from controller.servo.phases import CyclePhases
 from controller.servo.planning import Planner
