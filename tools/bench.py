@@ -488,7 +488,10 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
             h.stdin.write("go\n")
             h.stdin.flush()
         span["start"] = time.monotonic()
-        sampler.pids = {**find_stack_pids(), "canopen_sync": producer.pid, **stall_pids}
+        # every process of the run: the stack's FIFO levels, and at normal priority the runner
+        # (this process: supervisor and telemetry collector), canopen's producer and the listener
+        sampler.pids = {**find_stack_pids(), "canopen_sync": producer.pid, "listener": helpers[0].pid,
+                        "floor_probe": helpers[2].pid, "runner": os.getpid(), **stall_pids}
         sampler.start()
         time.sleep(window)
         span["end"] = time.monotonic()
