@@ -304,21 +304,23 @@ json.dump(times, open(out, "w"))
 '''
 
 _PRODUCER_CODE = r'''
-import sys, time, canopen
+import sys, time, can, canopen
 channel, period, seconds = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
 # normal scheduling, as a canopen user runs it (its cyclic send thread is busy enough that
-# SCHED_FIFO would starve the stack on two cores)
-net = canopen.Network()
-net.connect(interface="udp_loopback", channel=channel, fd=True)
+# SCHED_FIFO would starve the stack on two cores). canopen's Network on a bus it did not open:
+# no Notifier thread, since a SYNC producer reads nothing (connect() starts one, and it took
+# ~10 % of a core receiving the stack's 3-4 datagrams a millisecond)
+bus = can.Bus(interface="udp_loopback", channel=channel, fd=True)
+net = canopen.Network(bus)
 net.sync.cob_id = {canopen_id}
 print("producer ready", flush=True)
 if not sys.stdin.readline():  # "go"; EOF: the stack never ran
-    net.disconnect()
+    bus.shutdown()
     sys.exit(0)
 net.sync.start(period)
 time.sleep(seconds)
 net.sync.stop()
-net.disconnect()
+bus.shutdown()
 '''
 
 
