@@ -358,10 +358,14 @@ def test_bus_load_and_frame_timing_match_hand_computation(spawn, can_config, zen
 
 # --- real time: SYNC loss ------------------------------------------------------------------------
 
-def test_realtime_sync_loss_takes_torque_off_within_three_periods(spawn, can_config, tmp_path):
-    """The master goes silent (no SYNC, no RPDO): the drive's SYNC watchdog trips in emulator
-    time within 3 SYNC periods of the last SYNC, with torque off and the brake closed."""
-    period = 0.005
+WATCHDOG_PERIOD_S = 0.005
+
+
+def sync_watchdog_faults(spawn, can_config, tmp_path, cycles: int, each_cycle=lambda k, plant: None) -> list[dict]:
+    """A real-time emulator whose drives' SYNC watchdog is 2.5 periods; a scripted master enables
+    drive 1 and sends SYNC and RPDO every period for ``cycles`` (``each_cycle(k, plant)`` first),
+    then goes silent. Returns drive 1's SYNC-watchdog EMCY events."""
+    period = WATCHDOG_PERIOD_S
     conf = write_config(tmp_path / "plant.toml", f"[plant.drive]\nsync_timeout_s = {2.5 * period}\n")
     out = tmp_path / "out"
     bus_cfg = fd(can_config)
@@ -370,7 +374,8 @@ def test_realtime_sync_loss_takes_torque_off_within_three_periods(spawn, can_con
         m = ScriptedMaster(bus, fd=True)
         m.nmt(ids.NmtCommand.START)
         next_t = time.monotonic()
-        for k in range(120):
+        for k in range(cycles):
+            each_cycle(k, plant)
             m.rpdo(1, 0x06 if k < 3 else 0x0F, 0)
             m.send(ids.SYNC_ID, b"")
             next_t += period
@@ -378,11 +383,17 @@ def test_realtime_sync_loss_takes_torque_off_within_three_periods(spawn, can_con
         time.sleep(0.5)  # silence
     plant.stop()
     events = [json.loads(l) for l in (out / "plant-events.jsonl").read_text().splitlines()]
-    sync_faults = [e for e in events if e["type"] == "emcy" and e["source"] == "sync" and e["node"] == 1]
-    assert len(sync_faults) == 1, events
+    return [e for e in events if e["type"] == "emcy" and e["source"] == "sync" and e["node"] == 1]
+
+
+def test_realtime_sync_loss_takes_torque_off_within_three_periods(spawn, can_config, tmp_path):
+    """The master goes silent (no SYNC, no RPDO): the drive's SYNC watchdog trips in emulator
+    time within 3 SYNC periods of the last SYNC, with torque off and the brake closed."""
+    sync_faults = sync_watchdog_faults(spawn, can_config, tmp_path, 120)
+    assert len(sync_faults) == 1, sync_faults
     e = sync_faults[0]
     assert e["code"] == 0x8100 and e["state"] == "FAULT" and e["torque_cmd_Nm"] == 0.0 and e["brake_engaged"]
-    assert 2.5 * period < e["t_s"] - e["last_sync_s"] <= 3 * period
+    assert 2.5 * WATCHDOG_PERIOD_S < e["t_s"] - e["last_sync_s"] <= 3 * WATCHDOG_PERIOD_S
 
 
 def test_a_stall_of_the_emulator_is_not_blamed_on_the_master(spawn, can_config, tmp_path):
@@ -391,28 +402,13 @@ def test_a_stall_of_the_emulator_is_not_blamed_on_the_master(spawn, can_config, 
     socket at the times they arrived, so its drives' SYNC watchdog (2.5 periods) does not trip.
     (Handled at the time it read them, after the physics had run up to then, every drive
     faulted with EMCY 0x8100.) The master's real silence still trips it."""
-    period = 0.005
-    conf = write_config(tmp_path / "plant.toml", f"[plant.drive]\nsync_timeout_s = {2.5 * period}\n")
-    out = tmp_path / "out"
-    bus_cfg = fd(can_config)
-    plant = start_plant(spawn, bus_cfg, "--servo-rate", str(1 / period), "--out", str(out), config=conf)
-    with open_bus(bus_cfg) as bus:
-        m = ScriptedMaster(bus, fd=True)
-        m.nmt(ids.NmtCommand.START)
-        next_t = time.monotonic()
-        for k in range(200):
-            if k == 100:
-                plant.signal(signal.SIGSTOP)
-            if k == 108:
-                plant.signal(signal.SIGCONT)
-            m.rpdo(1, 0x06 if k < 3 else 0x0F, 0)
-            m.send(ids.SYNC_ID, b"")
-            next_t += period
-            time.sleep(max(0.0, next_t - time.monotonic()))
-        time.sleep(0.5)  # now the master is silent
-    plant.stop()
-    events = [json.loads(l) for l in (out / "plant-events.jsonl").read_text().splitlines()]
-    sync_faults = [e for e in events if e["type"] == "emcy" and e["source"] == "sync" and e["node"] == 1]
+    def stall(k: int, plant) -> None:
+        if k == 100:
+            plant.signal(signal.SIGSTOP)
+        elif k == 108:
+            plant.signal(signal.SIGCONT)
+
+    sync_faults = sync_watchdog_faults(spawn, can_config, tmp_path, 200, stall)
     assert len(sync_faults) == 1, sync_faults  # the silence at the end, not the stall
     assert sync_faults[0]["sync_count"] == 200
 
