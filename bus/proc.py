@@ -87,9 +87,11 @@ class DutyCycle:
     """Paces a CPU-bound helper of a SCHED_FIFO loop (planning): call it often; after ``work_s``
     of work since the last rest it sleeps ``rest_s``. Under FIFO a thread that computes for
     hundreds of ms is a spinning thread, and beside the stack's other FIFO load the loop then
-    waited for the GIL for tens of ms at a time (the RT bandwidth limit, 950 ms per second and
-    CPU, throttling the GIL's holder is the likeliest mechanism): a 16 s joint PD line planned
-    live (~320 ms of IK) gave a 250 Hz servo cycles of 60-130 ms and a following-error fault. A
+    waited for the GIL for tens of ms at a time (the kernel's RT bandwidth control stopping the
+    GIL's holder is the likeliest mechanism; on this 6.18 kernel that is its fair server, which
+    gives starved normal tasks 50 ms of a CPU at once, docs/benchmarks.md): a 16 s joint PD
+    line planned live (~320 ms of IK) gave a 250 Hz servo cycles of 60-130 ms and a
+    following-error fault. A
     FIFO 60 loop at 250 Hz beside two FIFO 50 loads (60 % of a core each) and a 1.5 s CPU-bound
     FIFO 59 thread woke up to 17-44 ms late; with the thread paced so, 0.5-1.9 ms. Resting, it
     holds its CPU at most half the time and leaves the GIL free; the work takes twice as long."""
