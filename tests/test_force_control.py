@@ -322,3 +322,29 @@ def test_after_a_safe_hold_the_force_ramps_again_from_what_is_measured():
     approaching = ForceControl(DOWN_20N, GAINS)
     approaching.ramp_from_measured()  # nothing to ramp from before contact
     assert step_n(approaching, 0.0, 1).phase == ForcePhase.APPROACH
+
+
+def test_a_force_tasks_rules_name_what_went_wrong():
+    """The servo's rules for a force task (pure; the scenarios trip them through the emulator)."""
+    from bus import codec
+    from controller.servo.force import alignment_fault, compliance_fault, sensor_fault
+    w = np.zeros(6)
+    assert sensor_fault(20, 1e-3, 0.02, w, 0) is None  # silent exactly as long as allowed: the sample held
+    assert sensor_fault(21, 1e-3, 0.02, w, 0) == ("force task: no F/T sample for 21 cycles "
+                                                 "(more than servo.ft_silence_fault_s = 0.02 s)")
+    assert sensor_fault(0, 1e-3, 0.02, np.full(6, np.nan), 0).startswith("force task: no F/T sample")
+    assert sensor_fault(0, 1e-3, 0.02, w, codec.FT_STATUS_SATURATED) == \
+        f"force task: the F/T sensor reports status 0x{codec.FT_STATUS_SATURATED:04X} (saturated or faulty)"
+    n = np.array([0.0, 0.0, -1.0])
+    ref = np.array([0.4, 0.1, 0.2])
+    along = ref + np.array([0.0, 0.0, -0.05])  # along the force: the force's to decide, never a fault
+    assert compliance_fault("insert", along, ref, n, 0.001) is None
+    across = ref + np.array([0.0012, 0.0, -0.05])
+    assert compliance_fault("insert", across, ref, n, 0.001) == (
+        "force task insert: complying moved the tool 1.2 mm across the force from its reference "
+        "(more than servo.max_comply_m = 1.0 mm)")
+    R_ref = exp_so3(np.array([0.1, 0.2, 0.3]))
+    assert alignment_fault("press", exp_so3(np.radians([0.0, 1.9, 0.0])) @ R_ref, R_ref, 2.0) is None
+    assert alignment_fault("press", exp_so3(np.radians([0.0, 3.0, 0.0])) @ R_ref, R_ref, 2.0) == (
+        "force task press: aligning turned the tool 3.0 deg from its reference orientation "
+        "(more than servo.max_align_angle_deg = 2.0)")

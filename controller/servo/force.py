@@ -75,11 +75,13 @@ from __future__ import annotations
 
 import enum
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from controller.servo.law import TaskMatrices, skew
+from bus import codec
+from controller.servo.law import TaskMatrices, log_so3, skew
 
 
 class ForcePhase(enum.IntEnum):
@@ -302,3 +304,39 @@ def _at_most(v: np.ndarray, limit: float) -> np.ndarray:
     """``v`` scaled down to the norm ``limit`` if longer."""
     norm = float(np.linalg.norm(v))
     return v * (limit / norm) if norm > limit else v
+
+
+# --- a force task's declared rules (the servo faults on the reason returned) ----------------------
+
+def sensor_fault(silent_cycles: int, period_s: float, silence_limit_s: float, wrench_S: np.ndarray,
+                 status: int) -> str | None:
+    """The wrist sensor cannot serve a force task: silent for longer than ``silence_limit_s``
+    (its last sample is held until then, and counted), a sample that is not finite, or a sensor
+    saying it is saturated or faulty (``codec.FT_STATUS_*``)."""
+    if silent_cycles * period_s > silence_limit_s or not np.isfinite(wrench_S).all():
+        return (f"force task: no F/T sample for {silent_cycles} cycles "
+                f"(more than servo.ft_silence_fault_s = {silence_limit_s} s)")
+    if status & (codec.FT_STATUS_SATURATED | codec.FT_STATUS_FAULT):
+        return f"force task: the F/T sensor reports status 0x{status:04X} (saturated or faulty)"
+    return None
+
+
+def compliance_fault(name: str, p_W: np.ndarray, p_ref_W: np.ndarray, n: np.ndarray, limit_m: float) -> str | None:
+    """A complying task let the tool move farther than ``limit_m`` across its force ``n`` from
+    the reference (the insertion found no hole where it should be)."""
+    d = p_W - p_ref_W
+    across = float(np.linalg.norm(d - float(d @ n) * n))
+    if across <= limit_m:
+        return None
+    return (f"force task {name}: complying moved the tool {1e3 * across:.1f} mm across the force from its "
+            f"reference (more than servo.max_comply_m = {1e3 * limit_m:.1f} mm)")
+
+
+def alignment_fault(name: str, R_WE: np.ndarray, R_ref_WE: np.ndarray, limit_deg: float) -> str | None:
+    """An aligning task turned the tool farther than ``limit_deg`` from its reference orientation
+    (the surface is not the one the task expects)."""
+    turned = math.degrees(float(np.linalg.norm(log_so3(R_WE @ R_ref_WE.T))))
+    if turned <= limit_deg:
+        return None
+    return (f"force task {name}: aligning turned the tool {turned:.1f} deg from its reference "
+            f"orientation (more than servo.max_align_angle_deg = {limit_deg})")

@@ -59,7 +59,8 @@ from controller.config import ServoConfig
 from controller.params.quantities import Coefficients, ModelQuantities, qd_products
 from controller.servo.estimator import JointObserver, OperationalEstimator, model_acceleration
 from controller.servo.force import (
-    ForceCommand, ForceControl, ForceGains, ForcePhase, applied_force_W, applied_moment_W,
+    ForceCommand, ForceControl, ForceGains, ForcePhase, alignment_fault, applied_force_W, applied_moment_W,
+    compliance_fault, sensor_fault,
 )
 from controller.servo import modes, watch
 from controller.servo.inbox import CoefficientInbox
@@ -810,12 +811,9 @@ class ServoLoop:
         if self.ft_silent_cycles:
             self.counters["ft_stale_cycles"] += 1  # the last sample held (and counted)
         self._wrench()
-        if self.ft_silent_cycles * self.run.period_s > cfg.ft_silence_fault_s or not np.isfinite(self.wrench_S).all():
-            self._fault(f"force task: no F/T sample for {self.ft_silent_cycles} cycles "
-                        f"(more than servo.ft_silence_fault_s = {cfg.ft_silence_fault_s} s)")
-            return np.zeros(self.n)
-        if self.ft_status & (codec.FT_STATUS_SATURATED | codec.FT_STATUS_FAULT):
-            self._fault(f"force task: the F/T sensor reports status 0x{self.ft_status:04X} (saturated or faulty)")
+        if why := sensor_fault(self.ft_silent_cycles, self.run.period_s, cfg.ft_silence_fault_s, self.wrench_S,
+                               self.ft_status):
+            self._fault(why)
             return np.zeros(self.n)
         p, R = self.estimated_pose()
         made, lost = self.force.contacts_made, self.force.contacts_lost
@@ -833,19 +831,13 @@ class ServoLoop:
             self.counters["contacts_lost"] += 1
             self.event("contact_lost", segment=self.seq.index)
         if seg.force.comply and self.force.engaged:
-            d = p - ref.p_m
-            across = float(np.linalg.norm(d - float(d @ seg.force.n) * seg.force.n))
-            if across > cfg.max_comply_m:
-                self._fault(f"force task {seg.name}: complying moved the tool {1e3 * across:.1f} mm across the force "
-                            f"from its reference (more than servo.max_comply_m = {1e3 * cfg.max_comply_m:.1f} mm)")
+            if why := compliance_fault(seg.name, p, ref.p_m, seg.force.n, cfg.max_comply_m):
+                self._fault(why)
                 return np.zeros(self.n)
             self.seq.complied()
-        if seg.force.align:
-            turned = math.degrees(float(np.linalg.norm(log_so3(R @ ref.R.T))))
-            if turned > cfg.max_align_angle_deg:
-                self._fault(f"force task {seg.name}: aligning turned the tool {turned:.1f} deg from its reference "
-                            f"orientation (more than servo.max_align_angle_deg = {cfg.max_align_angle_deg})")
-                return np.zeros(self.n)
+        if seg.force.align and (why := alignment_fault(seg.name, R, ref.R, cfg.max_align_angle_deg)):
+            self._fault(why)
+            return np.zeros(self.n)
         self.force_cmd = cmd
         return self._opspace(ref, 6, gains, None, cmd)
 
