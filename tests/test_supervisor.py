@@ -83,8 +83,9 @@ class LiveStack:
     """``opspace up --live`` in a thread, real time, so the test can kill its processes."""
 
     def __init__(self, can_config, tmp_path: Path, duration_s: float, policy: dict | None = None,
-                 supervisor: dict | None = None, plant: dict | None = None) -> None:
+                 supervisor: dict | None = None, plant: dict | None = None, servo: dict | None = None) -> None:
         overrides = {"mode": "realtime", "servo_rate_hz": 250.0, "params_rate_hz": 50.0, "plant": plant or {},
+                     "servo": servo or {},
                      "bus": {"interface": can_config.interface, "channel": can_config.channel},
                      "zenoh": {"connect": [f"tcp/127.0.0.1:{free_tcp_port()}"], "lease_ms": 1000},
                      "supervisor": {"policy": policy or {}, "hung_after_s": 1.0, **(supervisor or {})}}
@@ -124,6 +125,7 @@ class LiveStack:
 # are about the supervisor and the stack's inputs, so their drives allow a longer SYNC gap; the
 # watchdog itself is tested in the plant's tests and by the servo-killed test just below.
 PATIENT_DRIVES = {"drive": {"sync_timeout_s": 0.25}}
+PATIENT_SERVO = {"feedback_loss_fault_s": 0.25}
 
 
 def test_servo_killed_watchdog_takes_torque_off_and_policy_stops(can_config, tmp_path):
@@ -264,13 +266,15 @@ def test_live_tasks_are_accepted_or_rejected_with_a_reason(can_config, tmp_path)
 
 def test_a_live_task_is_planned_off_the_loop(can_config, tmp_path):
     """A joint-space baseline plans differential IK along its path, ~20 ms per second of motion:
-    planned inside a cycle, this 16 s line (~320 ms) held the SYNC past even patient drives'
-    watchdog (0.25 s). Planned by a worker, the loop runs on and the reply comes when it is done."""
-    stack = LiveStack(can_config, tmp_path, duration_s=24, plant=PATIENT_DRIVES)
+    planned inside a cycle, this 20 s line (~400 ms) held the SYNC past even patient drives'
+    watchdog (0.25 s). Planned by a worker, the loop runs on and the reply comes when it is done.
+    The servo is as patient with silent feedback (0.25 s): the subject is where the plan is made,
+    not this machine's 40-50 ms stalls."""
+    stack = LiveStack(can_config, tmp_path, duration_s=28, plant=PATIENT_DRIVES, servo=PATIENT_SERVO)
     stack.wait_for("servo", "servo: enabled")
     common = ["--zenoh-connect", zenoh_endpoint(stack), "--timeout", "20"]
     line = opspace("task", "line", "--json", '{"offset_m": [0.0, 0.04, 0.0], "controller": "joint_pd"}',
-                   "--duration", "16.0", *common)
+                   "--duration", "20.0", *common)
     assert line.returncode == 0 and line.stdout.startswith("accepted: queued as segment 0"), line.stdout + line.stderr
     report, code = stack.finish()
     assert report["ok"] and code == 0 and not report["faults"], report["faults"]
