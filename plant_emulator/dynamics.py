@@ -138,11 +138,12 @@ class ArmDynamics:
 
     # --- integration -------------------------------------------------------------------------
 
-    def step(self, state: ArmState, tau_motor_Nm: np.ndarray, dt: float) -> None:
-        """Advance ``state`` in place by ``dt`` (call :meth:`set_external_wrench` first if any)."""
+    def step(self, state: ArmState, tau_motor_Nm: np.ndarray, dt: float, inside_stops: bool = False) -> None:
+        """Advance ``state`` in place by ``dt`` (call :meth:`set_external_wrench` first if any).
+        ``inside_stops``: the caller knows every joint is inside its limits (no stop torque)."""
         q, qd = state.q_rad, state.qd_rad_s
         passive = self.friction_torque(qd)
-        stops = self.stop_torque(q, qd)
+        stops = None if inside_stops else self.stop_torque(q, qd)
         if stops is not None:
             passive += stops
         brakes = self.brake_torque(state)

@@ -48,6 +48,7 @@ from plant_emulator.ft_sensor import FtSensor
 from plant_emulator.wire import PeriodLoad, Wire
 from robots.description import FT_SENSOR_FRAME, RobotDescription
 
+_all = np.logical_and.reduce  # without ndarray.all's Python wrapper: ~1 us less, at every physics step
 _CONSUMED = ("NMT", "SYNC", "RPDO1", "FT_CMD", "SDO_RX", "MASTER_HEARTBEAT")
 
 
@@ -118,12 +119,18 @@ class PlantNode:
         self.ft_heartbeat_ms = cfg.drive.heartbeat_producer_ms
         self.ft_dict = SensorDictionary(ids.FT_NODE, adapter, lambda: (self.ft.last_counts, self.ft.status, self.ft.sample),
                                         self._ft_command, cfg.ft_sensor.trigger == "sync") if cfg.ft_sensor.enabled else None
+        self._node_ids = tuple(dr.p.node for dr in self.drives) + ((ids.FT_NODE,) if self.ft_dict else ())
         self.faults = FaultInjector(cfg.faults, cfg.seed, self._on_fault_event)
         self.fault_log: list[FaultEvent] = []
         self.emcy_log: list[EmcyRecord] = []
         self.sync_count = 0
         self.last_sync_s: float | None = None
         self.next_heartbeat_s: dict[int, float] = {}
+        # lower bounds of the next heartbeat due and the next consumer timeout (-inf: look again);
+        # advance() runs for every frame and every wake-up, and scanning the nodes each time was
+        # the emulator's largest single cost
+        self._heartbeat_due_s = -math.inf
+        self._consumer_trip_s = -math.inf
         self.f_ext_W = np.zeros(6)
         self.contact = ContactModel(cfg.contacts, cfg.tool_face_radius_m)
         self.wrench_S = np.zeros(6)
@@ -140,7 +147,20 @@ class PlantNode:
         limits = [dr.p.position_limit_inc for dr in self.drives]
         self._limit_check = (np.array([min(l) for l in limits]), np.array([max(l) for l in limits])) \
             if all(l is not None for l in limits) else None
+        self._inside_mid, self._inside_half = self._inside_box()
         self.refresh_drives()
+
+    def _inside_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """Centre and half-width of the joint box strictly inside both the hard stops and the
+        drives' position limits (1e-9 rad in). An arm inside it needs neither the stop torques
+        nor the exact limit test (increments against the limits), and one test of all six costs
+        a fifth of those two: it runs at every physics step."""
+        lo, hi = self.robot.q_min_rad.astype(float), self.robot.q_max_rad.astype(float)
+        if self._limit_check is not None:
+            a, b = self._limit_check[0] / self._inc_per_rad, self._limit_check[1] / self._inc_per_rad
+            lo, hi = np.maximum(lo, np.minimum(a, b)), np.minimum(hi, np.maximum(a, b))
+        lo, hi = lo + 1e-9, hi - 1e-9
+        return (lo + hi) / 2.0, (hi - lo) / 2.0
 
     # --- time ------------------------------------------------------------------------------------
 
@@ -156,7 +176,7 @@ class PlantNode:
         self.refresh_drives()
 
     def node_ids(self) -> list[int]:
-        return [dr.p.node for dr in self.drives] + ([ids.FT_NODE] if self.ft_dict else [])
+        return list(self._node_ids)
 
     def advance(self, t_target_s: float) -> None:
         """Integrate the arm in fixed steps up to ``t_target_s`` (physics time).
@@ -178,8 +198,10 @@ class PlantNode:
                 brake = np.clip(-self._qs_damping * st.qd_rad_s, -self._peak, self._peak)
                 cmd = np.where(self._quick_stop, brake, cmd)
             tau += self.alpha * (cmd - tau)
-            tau[self._power_off] = 0.0
-            if self._limit_check is not None:
+            if self._any_power_off:
+                tau[self._power_off] = 0.0
+            inside = bool(_all(np.abs(st.q_rad - self._inside_mid) < self._inside_half))
+            if not inside and self._limit_check is not None:
                 inc = st.q_rad * self._inc_per_rad
                 out = self._enabled & ((inc < self._limit_check[0]) | (inc > self._limit_check[1]))
                 if out.any():
@@ -188,7 +210,7 @@ class PlantNode:
                 p, R, v, w = self.arm.tool_pose_and_velocity(st.q_rad, st.qd_rad_s)
                 self.f_ext_W = self.contact.wrench_W(p, v, R, w)
                 self.arm.set_external_wrench(st.q_rad, self.f_ext_W)
-            self.arm.step(st, tau, dt)
+            self.arm.step(st, tau, dt, inside_stops=inside)
         self._heartbeats(st.t_s)
         self._heartbeat_consumers(st.t_s)
         if self._any_quick_stop:
@@ -211,7 +233,9 @@ class PlantNode:
             cmd[j] = dr.torque_cmd_link_Nm if self._enabled[j] else 0.0
 
     def refresh_drives(self) -> None:
-        """Mirror the drives' states into the arrays the step loop uses; close/open brakes."""
+        """Mirror the drives' states into the arrays the step loop uses; close/open brakes.
+        Heartbeat times are looked at again (an SDO write or an NMT command may have changed them)."""
+        self._heartbeat_due_s = self._consumer_trip_s = -math.inf
         states = [dr.state for dr in self.drives]
         self._states = tuple(states)
         self._enabled = np.array([s == State.OPERATION_ENABLED for s in states])
@@ -219,6 +243,7 @@ class PlantNode:
         self._any_quick_stop = bool(self._quick_stop.any())
         self._power_off = np.array([s in (State.FAULT, State.FAULT_REACTION_ACTIVE, State.SWITCH_ON_DISABLED)
                                     for s in states])
+        self._any_power_off = bool(self._power_off.any())
         self._cmd = np.where(self._enabled, [dr.torque_cmd_link_Nm for dr in self.drives], 0.0)
         self._peak = np.abs([dr.max_torque_permille * dr.link_Nm_per_permille for dr in self.drives])
         self.arm.set_brakes(self.state, np.array([dr.brake_engaged for dr in self.drives]))
@@ -246,6 +271,12 @@ class PlantNode:
         self.refresh_drives()
 
     def _heartbeat_consumers(self, t: float) -> None:
+        if t < self._consumer_trip_s:
+            return
+        trips = [dr.last_master_heartbeat_s + dr.heartbeat_consumer_ms * 1e-3 for dr in self.drives
+                 if dr.heartbeat_consumer_ms > 0 and dr.last_master_heartbeat_s is not None]
+        # a lower bound (the exact test below is the drive's own): no consumer can trip before it
+        self._consumer_trip_s = min(trips, default=math.inf) - 1e-6
         for dr in self.drives:
             if dr.heartbeat_consumer_ms > 0 and dr.last_master_heartbeat_s is not None \
                     and t - dr.last_master_heartbeat_s > dr.heartbeat_consumer_ms * 1e-3:
@@ -257,7 +288,10 @@ class PlantNode:
 
     def _heartbeats(self, t: float) -> None:
         """Queue every heartbeat due by ``t`` at its exact due time."""
-        for nid in self.node_ids():
+        if t < self._heartbeat_due_s:
+            return
+        due = math.inf
+        for nid in self._node_ids:
             period_ms = self.ft_heartbeat_ms if nid == ids.FT_NODE else self.drives[nid - 1].heartbeat_producer_ms
             last = self.next_heartbeat_s.get(nid)
             if period_ms <= 0 or last is None:
@@ -268,6 +302,8 @@ class PlantNode:
                 state = self.ft_nmt if nid == ids.FT_NODE else self.drives[nid - 1].nmt
                 self._queue(last, ids.cob_id(ids.Function.HEARTBEAT, nid), codec.encode_heartbeat(state))
             self.next_heartbeat_s[nid] = last
+            due = min(due, last + period)
+        self._heartbeat_due_s = due
 
     # --- receive ---------------------------------------------------------------------------------
 
@@ -360,6 +396,7 @@ class PlantNode:
             codec.decode_heartbeat(data, cid)
             for dr in self.drives:
                 dr.on_master_heartbeat(t)
+            self._consumer_trip_s = -math.inf
 
     def _nmt_state(self, node: int) -> ids.NmtState:
         return self.ft_nmt if node == ids.FT_NODE else self.drives[node - 1].nmt
@@ -517,9 +554,12 @@ class PlantNode:
         """Send every frame that has finished on the modelled wire by ``now_s``: frames due
         together go out as one burst where the bus offers ``send_burst`` (udp_loopback: one
         datagram, one wake-up of each receiver), else one by one."""
+        done = self.wire.release(now_s)
+        if not done:
+            return 0
         out: list[can.Message] = []
         fd = self.wire.timing.fd
-        for cid, data, t_end in self.wire.release(now_s):
+        for cid, data, t_end in done:
             kind = self._tx_kind(cid)
             if self.bus_off:
                 self.counters.inc("tx_lost_bus_off")

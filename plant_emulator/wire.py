@@ -118,6 +118,9 @@ class Wire:
 
     def release(self, now_s: float) -> list[tuple[int, bytes, float]]:
         """Frames whose last bit has left the wire by ``now_s`` (in wire order)."""
+        head = self._head
+        if head is not None and head.end_s > now_s:
+            return []  # the usual case: the loop looks far more often than a frame ends
         out = []
         while (slot := self._next()) is not None and slot.end_s <= now_s:
             self._head = None

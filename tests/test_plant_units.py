@@ -380,3 +380,108 @@ def test_a_frame_is_handled_at_its_arrival_on_the_loops_clock():
     assert arrival_s(stamped, now_s=10.2, physics_s=10.0, wall_to_loop_s=wall_to_loop) == 10.2  # stamped "later"
     assert arrival_s(stamped, now_s=10.5, physics_s=10.0, wall_to_loop_s=None) == 10.5  # not the host's clock
     assert arrival_s(can.Message(arbitration_id=0x080, timestamp=0.0), 10.5, 10.0, wall_to_loop) == 10.5
+
+
+def _node(channel: str, cfg: PlantConfig | None = None):
+    import can
+    from plant_emulator.node import PlantNode
+    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    node = PlantNode(cfg or PlantConfig(), load_robot(), bus, BusTiming(1e6), 0.001, lockstep=True)
+    node.boot()
+    return bus, node
+
+
+def _sdo_download(node, drive: int, index: int, sub: int, value: int, size: int) -> None:
+    import can
+    cs = {1: 0x2F, 2: 0x2B, 4: 0x23}[size]
+    data = bytes([cs, index & 0xFF, index >> 8, sub]) + value.to_bytes(4, "little")
+    node.handle(can.Message(arbitration_id=ids.cob_id(ids.Function.SDO_RX, drive), data=data, is_extended_id=False), node.t)
+
+
+def _heartbeat_times(steps: list[float], change_period_at: float) -> list[tuple[float, int]]:
+    """Heartbeats queued (time, COB-ID) while the node is advanced over ``steps``; drive 1's
+    producer time becomes 30 ms by SDO at ``change_period_at``."""
+    bus, node = _node(f"hb-{len(steps)}")
+    try:
+        queued: list[tuple[float, int]] = []
+        queue = node._queue
+        node._queue = lambda t, cid, data: (queued.append((round(t, 9), cid)) if cid & 0x780 == 0x700 else None,
+                                            queue(t, cid, data))
+        changed = False
+        for t in steps:
+            if not changed and t >= change_period_at:
+                node.advance(change_period_at)
+                _sdo_download(node, 1, 0x1017, 0, 30, 2)
+                changed = True
+            node.advance(t)
+        return queued
+    finally:
+        bus.shutdown()
+
+
+def test_heartbeats_are_due_at_their_times_however_finely_the_node_is_advanced():
+    """The node remembers when the next heartbeat is due instead of scanning its nodes at every
+    frame; the heartbeats must not depend on how often it is advanced, and a producer time
+    written by SDO applies from then on."""
+    fine = _heartbeat_times([k * 1e-4 for k in range(1, 5006)], 0.2505)
+    coarse = _heartbeat_times([0.5005], 0.2505)
+    assert sorted(fine) == sorted(coarse)  # (one call queues node by node)
+    drive1 = [t for t, cid in fine if cid == 0x701]
+    drive2 = [t for t, cid in fine if cid == 0x702]
+    assert drive2 == pytest.approx([0.1 * k for k in range(1, 6)])  # 100 ms default
+    assert drive1 == pytest.approx([0.1, 0.2, 0.23, 0.26, 0.29, 0.32, 0.35, 0.38, 0.41, 0.44, 0.47, 0.5])
+
+
+def test_a_heartbeat_consumer_trips_30_ms_after_the_last_master_heartbeat_and_not_before():
+    import can
+    from bus.cia402 import EMCY_HEARTBEAT
+    bus, node = _node("hb-consumer")
+    try:
+        _sdo_download(node, 2, 0x1016, 1, (ids.MASTER_NODE << 16) | 30, 4)
+        hb = can.Message(arbitration_id=0x700 + ids.MASTER_NODE, data=bytes([0x05]), is_extended_id=False)
+        for k in range(1, 11):  # a master heartbeat every 20 ms, the node advanced every 0.1 ms
+            for j in range(200):
+                node.advance((k - 1) * 0.02 + j * 1e-4)
+            node.handle(hb, node.t)
+        assert not [r for r in node.emcy_log if r.error_code == EMCY_HEARTBEAT]
+        last = node.t
+        node.advance(last + 0.1)
+        trips = [r for r in node.emcy_log if r.error_code == EMCY_HEARTBEAT]
+        assert [r.node for r in trips] == [2]
+        assert trips[0].t_s == pytest.approx(last + 0.03, abs=2e-9)
+    finally:
+        bus.shutdown()
+
+
+def test_the_position_limit_fault_comes_at_the_first_step_past_the_limit():
+    """The node tests six joints against one box inside the stops and the limits at every step
+    and only looks at the increments when the arm leaves it: the drive still faults (EMCY
+    0x8612) at the first physics step that starts past its limit, and the hard stop pushes."""
+    from bus.cia402 import EMCY_POSITION_LIMIT
+    from plant_emulator.config import DriveConfig
+    bus, node = _node("limit", PlantConfig(drive=DriveConfig(position_limit_fault=True)))
+    try:
+        dr = node.drives[3]  # joint 4: no brake, light
+        dr.on_nmt(ids.NmtState.OPERATIONAL)
+        dr.set_mode(10)
+        for k, cw in enumerate((0x06, 0x0F), start=1):
+            dr.on_rpdo(cw, 0)
+            node.advance(k * 0.001)
+            node.on_sync(k * 0.001)
+        lo, hi = sorted(dr.p.position_limit_inc)
+        node.state.q_rad[3] = (hi - 3) / dr.p.increments_per_rad if dr.p.increments_per_rad > 0 else (lo + 3) / dr.p.increments_per_rad
+        node.state.qd_rad_s[3] = 0.5 * np.sign(node.robot.q_max_rad[3] - node.robot.q_min_rad[3])
+        first_out = None
+        while not [r for r in node.emcy_log if r.error_code == EMCY_POSITION_LIMIT] and node.t < 0.2:
+            t = node.t
+            inc = node.state.q_rad[3] * dr.p.increments_per_rad
+            if first_out is None and not lo <= inc <= hi:
+                first_out = t
+            node.advance(t + node.dt)
+            if node.sync_count and t - node.last_sync_s > 0.004:
+                node.on_sync(node.t)  # keep the SYNC watchdog fed
+        faults = [r for r in node.emcy_log if r.error_code == EMCY_POSITION_LIMIT]
+        assert faults and faults[0].node == 4
+        assert first_out is not None and faults[0].t_s == pytest.approx(first_out, abs=1e-12)
+    finally:
+        bus.shutdown()
