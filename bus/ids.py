@@ -115,3 +115,24 @@ def sent_by_master(can_id: int) -> bool:
     heartbeat of node 127."""
     kind = classify(can_id)
     return kind is not None and (kind[0] in _MASTER_KINDS or kind == ("HEARTBEAT", MASTER_NODE))
+
+
+def _exact(can_id: int) -> dict:
+    return {"can_id": can_id, "can_mask": 0x7FF, "extended": False}
+
+
+def slave_acceptance(nodes: list[int] | tuple[int, ...]) -> list[dict]:
+    """python-can ``can_filters`` for what the slave ``nodes`` consume (the emulator): NMT, SYNC,
+    the master's heartbeat, and each node's RPDO1 and SDO requests. Set on the bus, as a CAN
+    controller's acceptance filters, the others' traffic does not wake the node (in the kernel
+    on socketcan and udp_loopback)."""
+    out = [_exact(NMT_ID), _exact(SYNC_ID), _exact(cob_id(Function.HEARTBEAT, MASTER_NODE))]
+    for n in nodes:
+        out += [_exact(cob_id(Function.RPDO1, n)), _exact(cob_id(Function.SDO_RX, n))]
+    return out
+
+
+# what a master consumes: every node's EMCY, TPDO1/2, SDO answers and heartbeat (the function
+# code under the 0x780 mask, any node; its own SYNC 0x080 shares EMCY's code and is its own echo)
+MASTER_ACCEPTANCE = [{"can_id": f.value, "can_mask": FUNCTION_MASK, "extended": False}
+                     for f in (Function.EMCY, Function.TPDO1, Function.TPDO2, Function.SDO_TX, Function.HEARTBEAT)]

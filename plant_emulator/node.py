@@ -6,7 +6,9 @@ and queues every answer on the modelled wire (:mod:`plant_emulator.wire`), sendi
 would have finished on a real bus.
 
 Inputs:  NMT (0x000), SYNC (0x080), RPDO1 (0x201-0x206), F/T command (0x207), SDO requests
-         (0x601-0x607), the master's heartbeat (0x77F). Anything else is counted and ignored.
+         (0x601-0x607), the master's heartbeat (0x77F). The process sets these as the bus's
+         acceptance filters (:func:`bus.ids.slave_acceptance`); anything else that reaches the
+         node (another bus's filters, a test) is counted and ignored.
 Outputs: boot-up and heartbeats (0x701-0x707), TPDO1/TPDO2 of each drive at SYNC, the sensor's
          two frames (0x187, 0x287), EMCY (0x081-0x087), SDO answers (0x581-0x587).
 

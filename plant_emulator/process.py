@@ -148,6 +148,9 @@ def _serve(r: PlantRun, robot, bus: can.BusABC, session, stop: threading.Event) 
     mode = "lockstep" if r.lockstep else "realtime"
     try:
         claim_as_nodes(bus, node.node_ids(), r.bus.describe())  # before its first frame: the bus is not another's
+        # then only what the nodes consume reaches the loop: every other frame (another master's SYNC
+        # producer: 1000 a second in the bench) cost a wake-up and a pass through it
+        bus.set_filters(ids.slave_acceptance(node.node_ids()))
         node.boot()
         if r.lockstep:
             node.release(float("inf"))

@@ -468,9 +468,11 @@ def test_ten_thousand_random_frames_leave_the_emulator_running(spawn, can_config
     counters = status["counters"]
     used = sum(v for k, v in counters.items() if k.startswith("rx_") and k not in
                ("rx_frames", "rx_malformed", "rx_not_for_us", "rx_dropped_injected"))
-    assert counters["rx_frames"] == sent
+    # frames for ids no node of the emulator consumes stop at the bus's acceptance filters (the
+    # kernel's, on udp_loopback and socketcan): never received, so neither counted
+    assert counters["rx_frames"] == sent - tally["not_for_us"]
     assert "internal_errors" not in counters
-    assert counters.get("rx_not_for_us", 0) == tally["not_for_us"]
+    assert counters.get("rx_not_for_us", 0) == 0
     assert counters.get("rx_malformed", 0) == tally["malformed"]
     assert used == tally["used"]
     assert sent >= 10_000

@@ -485,3 +485,25 @@ def test_the_position_limit_fault_comes_at_the_first_step_past_the_limit():
         assert first_out is not None and faults[0].t_s == pytest.approx(first_out, abs=1e-12)
     finally:
         bus.shutdown()
+
+
+def test_acceptance_filters_pass_exactly_what_each_end_consumes():
+    """The emulator's acceptance filters let through every id its node handles and nothing
+    else; the master's every frame a slave node sends, and none of another master's frames
+    but the SYNC id it shares with EMCY and node 127's heartbeat (its own echoes, dropped)."""
+    import can
+    bus, node = _node("acceptance")
+    probe = can.Bus(interface="virtual", channel="acceptance-probe", can_filters=ids.slave_acceptance(node.node_ids()))
+    master = can.Bus(interface="virtual", channel="acceptance-probe", can_filters=ids.MASTER_ACCEPTANCE)
+    try:
+        for cid in range(0x800):
+            msg = can.Message(arbitration_id=cid, is_extended_id=False)
+            assert probe._matches_filters(msg) == (node._kind(cid) is not None), hex(cid)
+            if ids.sent_by_node(cid):
+                assert master._matches_filters(msg), hex(cid)
+            elif ids.sent_by_master(cid) and cid not in (ids.SYNC_ID, 0x700 + ids.MASTER_NODE):
+                assert not master._matches_filters(msg), hex(cid)
+        assert not probe._matches_filters(can.Message(arbitration_id=0x080, is_extended_id=True))
+    finally:
+        for b in (bus, probe, master):
+            b.shutdown()

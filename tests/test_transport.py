@@ -69,6 +69,52 @@ def _igmp_memberships() -> dict[str, set[str]]:
     return out
 
 
+def _raw_ids(bus: UdpLoopbackBus) -> list[int]:
+    """The first can_id field of every datagram waiting in the socket (below python-can)."""
+    out = []
+    while True:
+        try:
+            datagram = bus._rx.recv(2048)
+        except BlockingIOError:
+            return out
+        out.append(struct.unpack_from("<I", datagram)[0])
+
+
+def test_can_filters_are_applied_in_the_kernel(can_config):
+    """python-can's can_filters on udp_loopback: frames of other ids never reach the socket's
+    queue (read below python-can), matching ones and bursts do, python-can still filters the
+    frames of a burst, extended filters test the EFF flag, and set_filters(None) opens it again
+    with the own-echo drop kept."""
+    if can_config.interface != "udp_loopback":
+        pytest.skip("udp_loopback specific")
+    filters = [{"can_id": 0x181, "can_mask": 0x7FF}, {"can_id": 0x700, "can_mask": 0x780},
+               {"can_id": 0x1ABCDE, "can_mask": 0x1FFFFFFF, "extended": True}]
+    rx = UdpLoopbackBus(channel=can_config.channel, can_filters=filters)
+    tx = UdpLoopbackBus(channel=can_config.channel)
+    try:
+        assert rx.kernel_id_filter and rx.kernel_own_filter
+        ids = [0x181, 0x182, 0x701, 0x77F, 0x780, 0x080, 0x7E0]
+        for cid in ids:
+            tx.send(can.Message(arbitration_id=cid, data=b"\x01", is_extended_id=False))
+        tx.send(can.Message(arbitration_id=0x1ABCDE, data=b"", is_extended_id=True))
+        tx.send(can.Message(arbitration_id=0x1ABCDE, data=b"", is_extended_id=False))  # 0x1ABCDE & 0x7FF as standard
+        rx.send(can.Message(arbitration_id=0x181, data=b"own", is_extended_id=False))  # our own echo: still dropped
+        time.sleep(0.1)
+        assert _raw_ids(rx) == [0x181, 0x701, 0x77F, 0x1ABCDE | 0x80000000]
+        tx.send_burst([can.Message(arbitration_id=cid, data=b"", is_extended_id=False) for cid in (0x182, 0x181, 0x702)])
+        assert [m.arbitration_id for m in _recv_all(rx)] == [0x181, 0x702]
+        rx.set_filters(None)
+        assert not rx.kernel_id_filter
+        for cid in (0x182, 0x7E0):
+            tx.send(can.Message(arbitration_id=cid, data=b"", is_extended_id=False))
+        rx.send(can.Message(arbitration_id=0x183, data=b"own", is_extended_id=False))
+        time.sleep(0.1)
+        assert _raw_ids(rx) == [0x182, 0x7E0]
+    finally:
+        rx.shutdown()
+        tx.shutdown()
+
+
 def test_own_echoes_are_dropped_in_the_kernel(can_config):
     """With the socket filter attached, the receive queue never holds our own datagrams (read
     straight from the socket, below python-can), and every other member's still arrive."""

@@ -30,6 +30,10 @@ an echo then neither wakes the receiver nor costs it a ``recvmsg`` - a servo sen
 frames a cycle would otherwise read eight of its own back every cycle. Where the filter cannot
 be attached (``kernel_own_filter`` False), the same test runs in Python.
 
+Acceptance filters: python-can's ``can_filters`` (``set_filters``) are compiled into the same
+socket filter (:func:`acceptance_filter`), as socketcan applies them with ``CAN_RAW_FILTER``,
+so a frame for ids a node does not accept neither wakes it nor costs it a ``recvmsg``.
+
 ``Message.timestamp`` is the kernel's receive time (``SO_TIMESTAMPNS``, wall clock), as on a
 raw CAN socket: when the datagram was queued, not when it was read, so a reader can tell which
 frames arrived before an instant of its own (the servo tells a previous cycle's late feedback
@@ -84,6 +88,7 @@ _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # == SCM_TIMESTAMPNS
 _TIMESPEC = struct.Struct("@ll")
 _CMSG_SPACE = socket.CMSG_SPACE(4) + socket.CMSG_SPACE(_TIMESPEC.size)
 _SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
+_SO_DETACH_FILTER = getattr(socket, "SO_DETACH_FILTER", 27)
 
 
 def parse_channel(channel: str | None, port: int | None = None) -> tuple[str, int]:
@@ -120,6 +125,46 @@ def own_echo_filter(source_port: int) -> list[tuple[int, int, int, int]]:
         (0x06, 0, 0, 0),                   # ret #0: drop
         (0x06, 0, 0, 0xFFFFFFFF),          # accept: ret #all
     ]
+
+
+MAX_KERNEL_FILTERS = 64  # more python-can filters than this are applied in Python only
+
+
+def _bswap32(v: int) -> int:
+    return int.from_bytes((v & 0xFFFFFFFF).to_bytes(4, "little"), "big")
+
+
+def acceptance_filter(filters, own_port: int | None) -> list[tuple[int, int, int, int]] | None:
+    """Classic BPF for python-can ``can_filters`` (and the own-echo drop when ``own_port`` is
+    given), or ``None`` when the kernel cannot apply them (too many).
+
+    A single-frame datagram is kept when its ``can_id`` field matches a filter as python-can
+    matches (``id & mask == can_id & mask``, and the EFF flag when ``extended`` is given); a
+    burst is always kept and python-can filters its frames (a program without loops cannot
+    walk it). BPF loads words big-endian and the field is little-endian, so the constants are
+    byte-swapped. Datagrams too short to hold a ``can_id`` are dropped by the kernel then."""
+    filters = list(filters or ())
+    if len(filters) > MAX_KERNEL_FILTERS:
+        return None
+    prog: list[tuple[int, int, int, int]] = []
+    if own_port is not None:
+        prog += [(0x28, 0, 0, 0), (0x15, 0, 1, own_port), (0x06, 0, 0, 0)]  # ldh [0]; own source port: drop
+    if not filters:
+        return prog + [(0x06, 0, 0, 0xFFFFFFFF)] if prog else None
+    tests = []
+    for f in filters:
+        mask = int(f["can_mask"]) & CAN_EFF_MASK
+        want = int(f["can_id"]) & mask
+        if "extended" in f:
+            mask |= CAN_EFF_FLAG
+            want |= CAN_EFF_FLAG if f["extended"] else 0
+        tests.append((_bswap32(mask), _bswap32(want)))
+    n = len(tests)
+    prog += [(0x20, 0, 0, 8), (0x15, 3 * n + 1, 0, BURST_MAGIC)]  # ld [8] (the can_id field); a burst: accept
+    for i, (mask, want) in enumerate(tests):
+        to_accept = 3 * (n - i - 1) + 1  # past the remaining tests and the drop
+        prog += [(0x20, 0, 0, 8), (0x54, 0, 0, mask), (0x15, to_accept, 0, want)]  # ld; and #mask; jeq #want
+    return prog + [(0x06, 0, 0, 0), (0x06, 0, 0, 0xFFFFFFFF)]
 
 
 def _attach_filter(sock: socket.socket, program: list[tuple[int, int, int, int]]) -> bool:
@@ -252,7 +297,23 @@ class UdpLoopbackBus(BusABC):
         self._own = self._tx.getsockname()
         # True when the kernel drops our own echoes before they reach the receive queue
         self.kernel_own_filter = not self._receive_own and _attach_filter(self._rx, own_echo_filter(self._own[1]))
+        self.kernel_id_filter = False  # True while python-can's can_filters are applied in the kernel too
         super().__init__(channel=self._channel, **kwargs)
+
+    def _apply_filters(self, filters) -> None:
+        """python-can's ``can_filters`` in the kernel as well (python-can still checks every
+        frame): a node that sets acceptance filters, as a CAN controller does, is not woken by
+        the others' traffic. The own-echo drop stays."""
+        own = None if self._receive_own or not self.kernel_own_filter else self._own[1]
+        program = acceptance_filter(filters, own)
+        if program is None:  # too many filters, or none and our own echoes wanted
+            if self.kernel_id_filter:
+                self._rx.setsockopt(socket.SOL_SOCKET, _SO_DETACH_FILTER, 0)
+                if own is not None:
+                    _attach_filter(self._rx, own_echo_filter(own))
+            self.kernel_id_filter = False
+            return
+        self.kernel_id_filter = _attach_filter(self._rx, program) and bool(filters)
 
     # --- sockets -------------------------------------------------------------------------------
 

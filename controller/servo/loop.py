@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bus import codec, messages
+from bus import codec, ids, messages
 from bus.cia402 import CW_ENABLE_OPERATION, CW_SHUTDOWN, LIVE, State, state_of
 from bus.claim import claim_as_master
 from bus.factory import BusConfig
@@ -220,6 +220,7 @@ class ServoLoop:
     def setup(self) -> None:
         cfg = self.cfg
         claim_as_master(self.bus, self.run.bus.describe())  # before its first frame: no other master here
+        self.bus.set_filters(ids.MASTER_ACCEPTANCE)  # then what a master consumes: no other master's SYNCs
         self.master.configure(cfg.use_drive_velocity, cfg.drive_heartbeat_consumer_ms)
         self.inc_per_rad = np.array([d.inc_per_rad for d in self.master.drives])
         self.nm_per_permille = np.array([d.Nm_per_permille for d in self.master.drives])
