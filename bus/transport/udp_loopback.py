@@ -134,7 +134,8 @@ def _bswap32(v: int) -> int:
     return int.from_bytes((v & 0xFFFFFFFF).to_bytes(4, "little"), "big")
 
 
-def acceptance_filter(filters, own_port: int | None) -> list[tuple[int, int, int, int]] | None:
+def acceptance_filter(filters: can.typechecking.CanFilters | None,
+                      own_port: int | None) -> list[tuple[int, int, int, int]] | None:
     """Classic BPF for python-can ``can_filters`` (and the own-echo drop when ``own_port`` is
     given), or ``None`` when the kernel cannot apply them (too many).
 
@@ -300,7 +301,7 @@ class UdpLoopbackBus(BusABC):
         self.kernel_id_filter = False  # True while python-can's can_filters are applied in the kernel too
         super().__init__(channel=self._channel, **kwargs)
 
-    def _apply_filters(self, filters) -> None:
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
         """python-can's ``can_filters`` in the kernel as well (python-can still checks every
         frame): a node that sets acceptance filters, as a CAN controller does, is not woken by
         the others' traffic. The own-echo drop stays."""
