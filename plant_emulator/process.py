@@ -190,15 +190,41 @@ def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun,
                    before_blocking: Callable[[], None] | None = None) -> None:
     """Physics follows the monotonic clock; the loop sleeps until the next frame release (within
     ``release_resolution_s``) or at most a SYNC period. ``before_blocking``: called before each
-    such wait (the telemetry worker sends then, see :class:`~bus.zenoh_session.AsyncPublisher`)."""
+    such wait (the telemetry worker sends then, see :class:`~bus.zenoh_session.AsyncPublisher`).
+
+    Physics never runs to "now" past a frame still waiting in the socket: the clock is read
+    first, then the socket drained (each frame taken at its arrival), then the arm advanced to
+    that reading. Advanced first, a stall of this process (not scheduled, or stopped) anywhere
+    but inside its wait let the drives' SYNC watchdog fire on SYNCs that had all come on time
+    and were still unread."""
     t0 = time.monotonic()
     tick = min(r.sync_period_s, 0.001)
     slack = r.plant.release_resolution_s
-    while not stop.is_set():
+    wall = r.bus.host_clock_timestamps
+
+    def catch_up(first: can.Message | None = None) -> float:
+        """Take what waits in the socket, then advance to when it was last found empty. Each
+        frame is taken no later than when it was read: a backlog takes a while, and frames go
+        on arriving during it (clamped to the time the drain began, a SYNC 15 ms later was
+        taken as if it had come before, and the watchdog fired on it)."""
         now = time.monotonic() - t0
+        # this loop's clock from a frame's receive stamp (the host's wall clock), if it has one
+        wall_to_loop = now - time.time() if wall else None
+        if first is not None:
+            take(node, first, now, wall_to_loop)
+        while True:
+            now = time.monotonic() - t0  # the socket is looked at after this reading
+            more = bus.recv(0.0)
+            if more is None:
+                break
+            take(node, more, now, wall_to_loop)
+        node.advance(now)
+        return now
+
+    now = catch_up()
+    while not stop.is_set():
         if r.duration_s is not None and now >= r.duration_s:
             break
-        node.advance(now)
         node.release(now + slack)
         wake = now + tick
         nxt = node.next_release_s()
@@ -207,15 +233,7 @@ def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun,
         if before_blocking is not None:
             before_blocking()
         msg = bus.recv(max(0.0, wake - (time.monotonic() - t0)))
-        now = time.monotonic() - t0
-        if msg is not None:
-            # this loop's clock from a frame's receive stamp (the host's wall clock), if it has one
-            wall_to_loop = (time.monotonic() - t0) - time.time() if r.bus.host_clock_timestamps else None
-            take(node, msg, now, wall_to_loop)
-            # drain what already arrived without sleeping
-            while (more := bus.recv(0.0)) is not None:
-                take(node, more, now, wall_to_loop)
-        node.advance(now)
+        now = catch_up(msg)  # after a timeout too: the stop may fall between the wait and the clock
         node.release(now + slack)
         node.after_sync()
         node.release(time.monotonic() - t0 + slack)

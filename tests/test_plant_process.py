@@ -401,7 +401,10 @@ def test_a_stall_of_the_emulator_is_not_blamed_on_the_master(spawn, can_config, 
     sending SYNC and RPDOs on time: when it runs again it handles the frames that waited in its
     socket at the times they arrived, so its drives' SYNC watchdog (2.5 periods) does not trip.
     (Handled at the time it read them, after the physics had run up to then, every drive
-    faulted with EMCY 0x8100.) The master's real silence still trips it."""
+    faulted with EMCY 0x8100.) The master's real silence still trips it. Two ways this failed:
+    physics advanced to "now" before the socket was read, when the stop fell outside the loop's
+    wait (fault at SYNC 100); and the SYNCs arriving during the backlog's handling (~15 ms here)
+    taken as at its start (fault at SYNC 111-112, the master's SYNCs 5 ms apart throughout)."""
     def stall(k: int, plant) -> None:
         if k == 100:
             plant.signal(signal.SIGSTOP)
