@@ -115,6 +115,47 @@ def test_can_filters_are_applied_in_the_kernel(can_config):
         tx.shutdown()
 
 
+def test_the_bench_listener_hears_only_syncs(can_config):
+    """The bench's SYNC listener (a plain UDP socket in the group, as in tools/bench.py) with
+    its kernel filter gets the two SYNC streams and the servo's bursts that lead with a SYNC,
+    and none of the emulator's feedback: single frames or bursts."""
+    if can_config.interface != "udp_loopback":
+        pytest.skip("udp_loopback specific")
+    from bus.transport.udp_loopback import attach_filter, parse_channel
+    from tools.bench import sync_only_filter
+    group, port = parse_channel(can_config.channel)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx = UdpLoopbackBus(channel=can_config.channel, fd=True)
+    try:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        assert attach_filter(s, sync_only_filter((0x080, 0x7E0)))
+        s.bind((group, port))
+        s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + socket.inet_aton("127.0.0.1"))
+        s.setblocking(False)
+
+        def frame(cid: int) -> can.Message:
+            return can.Message(arbitration_id=cid, data=b"" if cid in (0x080, 0x7E0) else bytes(4), is_extended_id=False, is_fd=True)
+
+        for cid in (0x080, 0x181, 0x7E0, 0x701):
+            tx.send(frame(cid))
+        tx.send_burst([frame(0x080), frame(0x201), frame(0x202)])
+        tx.send_burst([frame(0x181), frame(0x182)])
+        tx.send_burst([frame(0x201), frame(0x080)])
+        time.sleep(0.1)
+        got = []
+        while True:
+            try:
+                d = s.recv(2048)
+            except BlockingIOError:
+                break
+            first = struct.unpack_from("<I", d)[0]
+            got.append(("burst", struct.unpack_from("<I", d, 8)[0]) if first == 0xFFFFFFFF else ("frame", first))
+        assert got == [("frame", 0x080), ("frame", 0x7E0), ("burst", 0x080)]
+    finally:
+        s.close()
+        tx.shutdown()
+
+
 def test_own_echoes_are_dropped_in_the_kernel(can_config):
     """With the socket filter attached, the receive queue never holds our own datagrams (read
     straight from the socket, below python-can), and every other member's still arrive."""

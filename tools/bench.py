@@ -29,7 +29,8 @@ from pathlib import Path
 import can
 import numpy as np
 
-from bus.transport.udp_loopback import UdpLoopbackBus
+from bus import ids
+from bus.transport.udp_loopback import BURST_MAGIC, UdpLoopbackBus, bswap32
 
 REPO = Path(__file__).resolve().parents[1]
 CANOPEN_SYNC_ID = 0x7E0  # not consumed by the emulated drives: counted as "not for us"
@@ -263,11 +264,31 @@ def bench_plant(rates: tuple[float, ...] = (250, 500, 1000, 1500, 2000), seconds
 
 # --- stack ----------------------------------------------------------------------------------------
 
+def sync_only_filter(sync_ids: tuple[int, ...]) -> list[tuple[int, int, int, int]]:
+    """Classic BPF for the listener's UDP socket: keep a single-frame datagram whose can_id is
+    one of ``sync_ids`` and a burst whose first frame is the first of them (the pipelined servo's
+    SYNC leads its burst); drop the rest (the emulator's feedback, heartbeats) in the kernel. The
+    listener then wakes for the SYNCs only: at 1 kHz ~2 000 times a second instead of ~9 000,
+    each a wake-up the FIFO senders paid for."""
+    n = len(sync_ids)
+    accept, drop = n + 5, n + 4
+    prog = [(0x20, 0, 0, 8)]  # ld [8]: the can_id field of a frame, or a burst's magic
+    for i, cid in enumerate(sync_ids):
+        prog.append((0x15, accept - (i + 2), 0, bswap32(cid)))
+    prog += [(0x15, 0, drop - (n + 2), BURST_MAGIC),  # not a burst: drop
+             (0x20, 0, 0, 16),  # ld [16]: the burst's first frame
+             (0x15, accept - (n + 4), 0, bswap32(sync_ids[0])),
+             (0x06, 0, 0, 0), (0x06, 0, 0, 0xFFFFFFFF)]
+    return prog
+
+
 _LISTENER_CODE = r'''
-import socket, struct, sys, time, json
-group, port, seconds, out = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
+import json, socket, struct, sys, time
+from bus.transport.udp_loopback import attach_filter
+group, port, seconds, out, program = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), sys.argv[4], sys.argv[5]
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+attach_filter(s, [tuple(i) for i in json.loads(program)])  # SYNCs only (tools/bench.py sync_only_filter)
 s.setsockopt(socket.SOL_SOCKET, 35, 1)  # SO_TIMESTAMPNS: the kernel's arrival time of each datagram
 try:  # the listener runs at normal priority beside two FIFO loops: a deep queue, so a starved
     s.setsockopt(socket.SOL_SOCKET, 33, 8 << 20)  # SO_RCVBUFFORCE: the listener loses no SYNC
@@ -469,7 +490,8 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
     # fault ~2 s in (a loop stalled 40-55 ms: the kernel's RT bandwidth limit making room for them)
     stall_probes = [(_PROBE_CODE, [repr(1.0 / rate), str(window), str(f), str(c), str(STALL_PROBE_PRIORITY)])
                     for c, f in zip(cpus, stall_files)]
-    for code, args in ((_LISTENER_CODE.replace("{canopen_id}", str(CANOPEN_SYNC_ID)), [group, port, str(window), str(times_file)]),
+    listen = json.dumps(sync_only_filter((ids.SYNC_ID, CANOPEN_SYNC_ID)))
+    for code, args in ((_LISTENER_CODE.replace("{canopen_id}", str(CANOPEN_SYNC_ID)), [group, port, str(window), str(times_file), listen]),
                        (_PRODUCER_CODE.replace("{canopen_id}", str(CANOPEN_SYNC_ID)), [channel, repr(1.0 / rate), str(window)]),
                        (_PROBE_CODE, [repr(1.0 / rate), str(window), str(probe_file)]), *stall_probes):
         h = subprocess.Popen([sys.executable, "-c", code, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)

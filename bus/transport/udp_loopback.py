@@ -130,7 +130,8 @@ def own_echo_filter(source_port: int) -> list[tuple[int, int, int, int]]:
 MAX_KERNEL_FILTERS = 64  # more python-can filters than this are applied in Python only
 
 
-def _bswap32(v: int) -> int:
+def bswap32(v: int) -> int:
+    """A 32-bit word byte-swapped: classic BPF loads words big-endian, the can_id field is little-endian."""
     return int.from_bytes((v & 0xFFFFFFFF).to_bytes(4, "little"), "big")
 
 
@@ -159,7 +160,7 @@ def acceptance_filter(filters: can.typechecking.CanFilters | None,
         if "extended" in f:
             mask |= CAN_EFF_FLAG
             want |= CAN_EFF_FLAG if f["extended"] else 0
-        tests.append((_bswap32(mask), _bswap32(want)))
+        tests.append((bswap32(mask), bswap32(want)))
     n = len(tests)
     prog += [(0x20, 0, 0, 8), (0x15, 3 * n + 1, 0, BURST_MAGIC)]  # ld [8] (the can_id field); a burst: accept
     for i, (mask, want) in enumerate(tests):
@@ -168,7 +169,7 @@ def acceptance_filter(filters: can.typechecking.CanFilters | None,
     return prog + [(0x06, 0, 0, 0), (0x06, 0, 0, 0xFFFFFFFF)]
 
 
-def _attach_filter(sock: socket.socket, program: list[tuple[int, int, int, int]]) -> bool:
+def attach_filter(sock: socket.socket, program: list[tuple[int, int, int, int]]) -> bool:
     """``SO_ATTACH_FILTER`` (the kernel copies the program, so the buffer may go afterwards)."""
     code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *ins) for ins in program))
     try:
@@ -297,7 +298,7 @@ class UdpLoopbackBus(BusABC):
             raise can.CanInitializationError(f"udp_loopback {self._channel}: cannot open sockets: {exc}") from exc
         self._own = self._tx.getsockname()
         # True when the kernel drops our own echoes before they reach the receive queue
-        self.kernel_own_filter = not self._receive_own and _attach_filter(self._rx, own_echo_filter(self._own[1]))
+        self.kernel_own_filter = not self._receive_own and attach_filter(self._rx, own_echo_filter(self._own[1]))
         self.kernel_id_filter = False  # True while python-can's can_filters are applied in the kernel too
         super().__init__(channel=self._channel, **kwargs)
 
@@ -311,10 +312,10 @@ class UdpLoopbackBus(BusABC):
             if self.kernel_id_filter:
                 self._rx.setsockopt(socket.SOL_SOCKET, _SO_DETACH_FILTER, 0)
                 if own is not None:
-                    _attach_filter(self._rx, own_echo_filter(own))
+                    attach_filter(self._rx, own_echo_filter(own))
             self.kernel_id_filter = False
             return
-        self.kernel_id_filter = _attach_filter(self._rx, program) and bool(filters)
+        self.kernel_id_filter = attach_filter(self._rx, program) and bool(filters)
 
     # --- sockets -------------------------------------------------------------------------------
 
