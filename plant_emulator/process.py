@@ -206,18 +206,24 @@ def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun,
         """Take what waits in the socket, then advance to when it was last found empty. Each
         frame is taken no later than when it was read: a backlog takes a while, and frames go
         on arriving during it (clamped to the time the drain began, a SYNC 15 ms later was
-        taken as if it had come before, and the watchdog fired on it)."""
-        now = time.monotonic() - t0
+        taken as if it had come before, and the watchdog fired on it). The drain ends at the
+        first frame that came after it began, the arm advanced to that frame: an emulator
+        slower than its SYNCs (a saturated CPU) would otherwise drain for ever and never send
+        the answers waiting on the wire."""
+        began = time.monotonic() - t0
         # this loop's clock from a frame's receive stamp (the host's wall clock), if it has one
-        wall_to_loop = now - time.time() if wall else None
+        wall_to_loop = began - time.time() if wall else None
         if first is not None:
-            take(node, first, now, wall_to_loop)
+            take(node, first, began, wall_to_loop)
         while True:
             now = time.monotonic() - t0  # the socket is looked at after this reading
             more = bus.recv(0.0)
             if more is None:
                 break
-            take(node, more, now, wall_to_loop)
+            t = take(node, more, now, wall_to_loop)
+            if t > began:
+                now = t  # what came after it is read next time round, after the answers went out
+                break
         node.advance(now)
         return now
 
@@ -249,7 +255,7 @@ def arrival_s(msg: can.Message, now_s: float, physics_s: float, wall_to_loop_s: 
     return min(max(msg.timestamp + wall_to_loop_s, physics_s), now_s)
 
 
-def take(node: PlantNode, msg: can.Message, now_s: float, wall_to_loop_s: float | None) -> None:
+def take(node: PlantNode, msg: can.Message, now_s: float, wall_to_loop_s: float | None) -> float:
     """Handle a frame at the time it arrived: the physics first runs up to then. After a stall
     of the emulator (its loop not scheduled for 40+ ms, the machine's probes quiet) the frames
     wait in its socket; handled at the time it read them, with the physics run up to that time
@@ -258,6 +264,7 @@ def take(node: PlantNode, msg: can.Message, now_s: float, wall_to_loop_s: float 
     t = arrival_s(msg, now_s, node.t, wall_to_loop_s)
     node.advance(t)
     node.handle(msg, t)
+    return t
 
 
 def _lockstep_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun) -> None:

@@ -416,6 +416,40 @@ def test_a_stall_of_the_emulator_is_not_blamed_on_the_master(spawn, can_config, 
     assert sync_faults[0]["sync_count"] == 200
 
 
+def test_an_emulator_slower_than_its_syncs_still_answers(spawn, can_config, tmp_path):
+    """SYNCs and RPDOs as fast as this process can send them (here ~11 000 a second), faster
+    than the emulator handles them: it falls behind and answers late, but it answers while the
+    flood lasts. (Its drain used to run until the socket was empty, which a master faster than
+    the emulator never lets happen: not one answer during the flood.)"""
+    bus_cfg = fd(can_config)
+    plant = start_plant(spawn, bus_cfg, "--servo-rate", "4000")  # its highest; the master goes faster
+    flood_s = 1.5
+    with open_bus(bus_cfg) as bus:
+        m = ScriptedMaster(bus, fd=True)
+        m.nmt(ids.NmtCommand.START)
+        m.drain(0.3)
+        frames = [can.Message(arbitration_id=ids.SYNC_ID, data=b"", is_extended_id=False, is_fd=True, bitrate_switch=True)]
+        frames += [can.Message(arbitration_id=0x200 + n, data=codec.encode_drive_command(0x06, 0)[0], is_extended_id=False,
+                               is_fd=True, bitrate_switch=True) for n in ids.DRIVE_NODES]
+        burst = getattr(bus, "send_burst", None)
+        sent = answered = 0
+        end = time.monotonic() + flood_s
+        while time.monotonic() < end:
+            if burst is not None:
+                burst(frames)
+            else:
+                for f in frames:
+                    bus.send(f)
+            sent += 1
+            while (msg := bus.recv(0.0)) is not None:
+                answered += msg.arbitration_id == 0x181  # drive 1's TPDO1: one per SYNC handled
+            time.sleep(0)  # (yield: the emulator may share this CPU)
+    assert plant.stop() == 0
+    assert sent > 3000 * flood_s  # a flood: above the emulator's own highest rate
+    # answers while flooded (this machine: ~5 000 of ~16 000; before the drain was bounded, 0)
+    assert answered > 0.05 * sent, (answered, sent)
+
+
 # --- bad input: 10 000 random frames ---------------------------------------------------------------
 
 CONSUMED_DLC = {0x000: {2}, 0x080: {0, 1}, 0x207: {1}, 0x77F: {1}}
