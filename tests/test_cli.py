@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import subprocess
+import time
 import sys
 from pathlib import Path
 
@@ -200,6 +201,28 @@ def test_bench_counts_late_and_skipped_deadlines_inside_its_window(tmp_path: Pat
     tail = _window_misses(tmp_path, {"start": 100.0 + 6.5 * T, "end": 101.0}, T)  # cycles 7, 8, 9, 12, 13
     assert (tail["cycles"], tail["deadline_misses"], tail["skipped"]) == (5, 1, 2)
     assert _window_misses(tmp_path, {}, T) == {}  # the stack never ran: no window
+
+
+def test_a_probe_writes_its_result_only_once_told(tmp_path: Path):
+    """A probe whose window has ended holds its wake-ups until its stdin says the stack has
+    stopped (a line or EOF): serialised while the stack still runs, the helpers' writes were a
+    burst of normal load beside the FIFO stack at the end of every window."""
+    from tools.bench import _PROBE_CODE
+    out = tmp_path / "probe.json"
+    p = subprocess.Popen([sys.executable, "-c", _PROBE_CODE, "0.002", "0.1", str(out)], stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "probe ready"
+        p.stdin.write("go\n")
+        p.stdin.flush()
+        time.sleep(1.0)  # ten times its window
+        assert not out.exists() and p.poll() is None
+        p.stdin.close()
+        assert p.wait(30) == 0
+        assert len(json.loads(out.read_text())["late_s"]) == 50
+    finally:
+        p.kill()
+        p.wait(5)
 
 
 def test_a_probe_measures_at_its_priority_and_writes_its_result_at_normal_priority(tmp_path: Path):

@@ -321,6 +321,7 @@ while time.monotonic() < end:
             if level == socket.SOL_SOCKET and kind == 35:
                 sec, nsec = struct.unpack("=qq", value[:16])
                 times.setdefault(str(can_id), []).append(sec + nsec * 1e-9)
+sys.stdin.readline()  # written once the stack has stopped (a line or EOF): see _PROBE_CODE
 json.dump(times, open(out, "w"))
 '''
 
@@ -372,10 +373,14 @@ for k in range(int(seconds / period)):
     if d > 0:
         time.sleep(d)
     late.append(time.monotonic() - t)
-# the write at normal priority: serialising a minute of wake-ups takes 40-80 ms of CPU, and at
-# FIFO 99 on both CPUs at once it held the stack off them past the drives' 50 ms SYNC watchdog
-# (the faults 57 s into 60 s runs: every probe writes at the end of the window, the stack runs on)
+# the write at normal priority, and once the stack has stopped (told by a line or EOF):
+# serialising a minute of wake-ups takes 40-80 ms of CPU. At FIFO 99 on both CPUs at once it
+# held the stack off them past the drives' 50 ms SYNC watchdog (faults 57 s into 60 s runs); at
+# normal priority while the stack still ran, three probes and the listener were a burst of
+# normal load beside a FIFO load near two whole CPUs, which the kernel's fair server answers by
+# stopping a FIFO task for up to 50 ms (a 1 kHz run faulted 1.6 s after the window's end)
 os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+sys.stdin.readline()
 json.dump({"fifo": fifo, "cpu": cpu, "priority": priority, "t0_s": t0, "period_s": period, "late_s": late,
            "written_at_policy": os.sched_getscheduler(0)}, open(out, "w"))
 '''
@@ -526,7 +531,7 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
     report, _ = run_scenario(RunRequest(scenario, None, overrides, out_dir / config, echo=False,
                                         timeout_s=duration_s * 4 + 120))
     watcher.join(window + 30)
-    for h in helpers:  # EOF tells a helper still waiting for "go" (the stack never ran) to exit
+    for h in helpers:  # EOF: the stack has stopped, write (or, still waiting for "go", exit)
         h.stdin.close()
     for h in helpers:
         h.wait(30)
