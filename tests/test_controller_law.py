@@ -253,6 +253,25 @@ def test_derivatives_travel_only_when_evaluated_and_a_second_order_servo_rejects
         params_derivatives(ParamsConfig(derivatives="off"), second)
 
 
+def test_the_real_time_inbox_keeps_only_the_latest_coefficients():
+    """Real time uses the latest coefficients only: 500 payloads leave one set held (they piled
+    up by cycle for the whole run, ~5 kB each: 1.8 GB an hour at 100 Hz). Lockstep keeps them by
+    the cycle of their q until :meth:`wait_for` has passed that cycle."""
+    from controller.servo.inbox import CoefficientInbox
+    q = REGULAR[1]
+    payloads = [messages.COEFFICIENTS.encode(to_message(MQ.evaluate(q, derivatives=False), k, k, 0, 0), 6)
+                for k in range(1, 501)]
+    live, lockstep = CoefficientInbox(6), CoefficientInbox(6, lockstep=True)
+    for inbox in (live, lockstep):
+        for i in range(0, 500, 100):  # (a backlog beyond BACKLOG drops its oldest)
+            inbox._raw.extend((0.0, b) for b in payloads[i:i + 100])
+            inbox.process()
+        assert inbox.received == 500
+    assert live.by_cycle == {} and live.latest is not None
+    assert len(lockstep.by_cycle) == 500
+    assert lockstep.wait_for(400, 0.1) is not None and sorted(lockstep.by_cycle) == list(range(400, 501))
+
+
 @pytest.mark.parametrize("field, corrupt, reason", [
     ("R_WE", lambda m: m * 1.01, "not a rotation matrix"),
     ("R_WE", lambda m: -m, "not a rotation matrix"),

@@ -22,10 +22,14 @@ class CoefficientInbox:
     BACKLOG = 256  # payloads waiting at most (a flood beyond the rate the loop decodes)
     PER_CYCLE = 2  # real time: payloads decoded per cycle (the parameter level sends one per 2-10)
 
-    def __init__(self, n: int, need_derivatives: bool = False) -> None:
+    def __init__(self, n: int, need_derivatives: bool = False, lockstep: bool = False) -> None:
         self.n = n
         self.need_derivatives = need_derivatives  # the second-order estimator: dJ/dq and dg/dq
         self.latest: tuple[float, Coefficients] | None = None  # (t_eval_s, coefficients)
+        # lockstep: by the cycle of their q, for :meth:`wait_for` (which drops the older). Real
+        # time uses :attr:`latest` only; kept there too, they piled up for the whole run (100 a
+        # second, ~5 kB each: 1.8 GB an hour)
+        self.lockstep = lockstep
         self.by_cycle: dict[int, Coefficients] = {}
         self.rejected: dict[str, int] = {}
         self.received = 0
@@ -64,7 +68,8 @@ class CoefficientInbox:
             self.received += 1
             self.latency_s["arrived"].append(arrived - d["t_eval_s"])
             self.latest = (d["t_eval_s"], c)
-            self.by_cycle[int(d["cycle"])] = c
+            if self.lockstep:
+                self.by_cycle[int(d["cycle"])] = c
 
     def wait_for(self, cycle: int, timeout: float) -> Coefficients | None:
         deadline = time.monotonic() + timeout

@@ -133,7 +133,8 @@ class ServoLoop:
         self.bus = bus
         self.session = session
         self.master = Cia402Master(bus, run.bus.fd, self.n, run.bus.host_clock_timestamps)
-        self.coeffs = CoefficientInbox(self.n, need_derivatives=self.cfg.estimator == "second_order")
+        self.coeffs = CoefficientInbox(self.n, need_derivatives=self.cfg.estimator == "second_order",
+                                       lockstep=run.lockstep)
         self.observer = JointObserver(self.n, run.period_s, self.cfg.velocity_filter_hz)
         self.op = OperationalEstimator(second_order=self.cfg.estimator == "second_order")
         self.fb = Feedback(self.n)
