@@ -77,6 +77,11 @@ class ArmDynamics:
             self.fext.append(pin.Force.Zero())
         self.tau_passive = np.zeros(n)
         self._engaged_idx = np.zeros(0, dtype=int)
+        # every point of the tool lies within this of every joint axis (the chain's lengths, the
+        # tool's offset): a point moves at most this times sum |qd| (m/s)
+        self.chain_length_m = float(sum(np.linalg.norm(self.model.jointPlacements[i].translation)
+                                        for i in range(1, self.model.njoints))
+                                    + np.linalg.norm(self.model.frames[self.tool_frame].placement.translation))
 
     # --- passive torques ---------------------------------------------------------------------
 
@@ -123,14 +128,17 @@ class ArmDynamics:
 
     # --- external wrench ---------------------------------------------------------------------
 
-    def set_external_wrench(self, q: np.ndarray, f_ext_W: np.ndarray | None) -> None:
-        """Wrench (force, torque) at the tool point in world axes -> ABA's per-joint ``fext``."""
+    def set_external_wrench(self, q: np.ndarray, f_ext_W: np.ndarray | None, kinematics_at_q: bool = False) -> None:
+        """Wrench (force, torque) at the tool point in world axes -> ABA's per-joint ``fext``.
+        ``kinematics_at_q``: :meth:`tool_pose_and_velocity` has just run at ``q`` (the joints'
+        and the tool's placements are current)."""
         j = self.tool_joint
         if f_ext_W is None or not np.any(f_ext_W):
             self.fext[j] = pin.Force.Zero()
             return
-        pin.forwardKinematics(self.model, self.data, q)
-        pin.updateFramePlacement(self.model, self.data, self.tool_frame)
+        if not kinematics_at_q:
+            pin.forwardKinematics(self.model, self.data, q)
+            pin.updateFramePlacement(self.model, self.data, self.tool_frame)
         p = self.data.oMf[self.tool_frame].translation
         f, tau = f_ext_W[:3], f_ext_W[3:]
         F_world = pin.Force(f, np.cross(p, f) + tau)  # about the world origin

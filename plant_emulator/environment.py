@@ -55,6 +55,16 @@ class ContactModel:
         self.points_T = ((r, 0.0, 0.0), (-r, 0.0, 0.0), (0.0, r, 0.0), (0.0, -r, 0.0)) if r > 0.0 else ()
         self.share = 0.25 if r > 0.0 else 1.0
 
+    def clearance_m(self, p_W: np.ndarray) -> float:
+        """A lower bound on how far every contact point (the tool point, or the face's points
+        within its radius of it) is above every plane: none touches while it is positive. Nothing
+        of a plane with a hole is solid above the plane (the chamfer, the walls and the bottom are
+        all below it), so the plane's height bounds the hole's contacts too."""
+        px, py, pz = p_W.tolist()
+        reach = max((math.sqrt(a * a + b * b + c * c) for a, b, c in self.points_T), default=0.0)
+        return min(((px * n[0] + py * n[1] + pz * n[2]) - offset for offset, n, *_ in self.planes),
+                   default=math.inf) - reach
+
     def wrench_W(self, p_W: np.ndarray, v_W: np.ndarray, R_WT: np.ndarray | None = None,
                  w_W: np.ndarray | None = None) -> np.ndarray:
         """The environment's wrench on the tool about the tool point ``p_W`` (velocity ``v_W``),

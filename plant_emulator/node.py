@@ -135,6 +135,8 @@ class PlantNode:
         self._consumer_trip_s = -math.inf
         self.f_ext_W = np.zeros(6)
         self.contact = ContactModel(cfg.contacts, cfg.tool_face_radius_m)
+        self._clearance_m = 0.0  # how far the tool is surely clear of every plane (0: evaluate)
+        self._reach_m = self.arm.chain_length_m + cfg.tool_face_radius_m  # any contact point from any joint axis
         self.wrench_S = np.zeros(6)
         self.tau_motor = np.zeros(n)
         self.ft_payload = cfg.payload_kg
@@ -209,9 +211,7 @@ class PlantNode:
                 if out.any():
                     self._watchdog(t)
             if self.cfg.contacts:
-                p, R, v, w = self.arm.tool_pose_and_velocity(st.q_rad, st.qd_rad_s)
-                self.f_ext_W = self.contact.wrench_W(p, v, R, w)
-                self.arm.set_external_wrench(st.q_rad, self.f_ext_W)
+                self._contact_step(dt)
             self.arm.step(st, tau, dt, inside_stops=inside)
         self._heartbeats(st.t_s)
         self._heartbeat_consumers(st.t_s)
@@ -223,6 +223,22 @@ class PlantNode:
                 changed |= dr.state != before
             if changed:
                 self.refresh_drives()
+
+    def _contact_step(self, dt: float) -> None:
+        """The environment's wrench at this step's start. While the tool is provably clear of
+        every plane - its clearance at the last evaluation, less a bound on how far any of its
+        points has moved since (the chain's length times sum |qd| per step, 1.5x, and 1 mm) - the
+        wrench is exactly zero and the kinematics are not evaluated: they were ~30 us a step, at
+        8 steps a SYNC at 500 Hz, in every scenario with a contact plane."""
+        st = self.state
+        if self._clearance_m > 0.0:
+            self._clearance_m -= 1.5 * dt * self._reach_m * float(np.abs(st.qd_rad_s).sum())
+            if self._clearance_m > 0.0:
+                return  # f_ext_W is already zero: it was when the clearance was taken
+        p, R, v, w = self.arm.tool_pose_and_velocity(st.q_rad, st.qd_rad_s)
+        self.f_ext_W = self.contact.wrench_W(p, v, R, w)
+        self.arm.set_external_wrench(st.q_rad, self.f_ext_W, kinematics_at_q=True)
+        self._clearance_m = self.contact.clearance_m(p) - 1e-3 if not self.f_ext_W.any() else 0.0
 
     def refresh_commands(self) -> None:
         """After a SYNC: the drives' new torque commands (states unchanged) into the step arrays."""

@@ -507,3 +507,45 @@ def test_acceptance_filters_pass_exactly_what_each_end_consumes():
     finally:
         for b in (bus, probe, master):
             b.shutdown()
+
+
+def test_contact_evaluation_skipped_only_while_provably_clear():
+    """The node skips the contact kinematics while the tool is provably clear of the plane; the
+    arm (drives off, the wrist set swinging at 2 rad/s) then moves, touches and presses exactly
+    as with the wrench evaluated at every step, bit for bit."""
+    import can
+    from plant_emulator.node import PlantNode
+    robot = load_robot()
+
+    def node_with(contacts, evaluate_always: bool):
+        bus = can.Bus(interface="virtual", channel=f"clear-{evaluate_always}-{len(contacts)}", receive_own_messages=False)
+        node = PlantNode(PlantConfig(contacts=contacts), robot, bus, BusTiming(1e6), 0.001, lockstep=True)
+        if evaluate_always:
+            node.contact.clearance_m = lambda p: 0.0
+        node.state.qd_rad_s[4] = 2.0  # joint 5 has no brake
+        calls = [0]
+        pose = node.arm.tool_pose_and_velocity
+        node.arm.tool_pose_and_velocity = lambda q, qd: (calls.__setitem__(0, calls[0] + 1), pose(q, qd))[1]
+        return bus, node, calls
+
+    bus, free, _ = node_with((), False)
+    p0 = free.arm.tool_pose_and_velocity(free.state.q_rad, free.state.qd_rad_s)[0]
+    free.advance(0.3)
+    d = free.arm.tool_pose_and_velocity(free.state.q_rad, free.state.qd_rad_s)[0] - p0
+    bus.shutdown()
+    assert np.linalg.norm(d) > 0.01  # the wrist swings
+    plane = PlaneContact(point_m=tuple(p0 + 0.3 * d), normal=tuple(-d / np.linalg.norm(d)), stiffness_N_m=2e4)
+    runs = []
+    for always in (False, True):
+        bus, node, calls = node_with((plane,), always)
+        states, wrenches = [], []
+        for k in range(1, 501):
+            node.advance(k * 0.001)
+            states.append(np.concatenate([node.state.q_rad, node.state.qd_rad_s]))
+            wrenches.append(node.f_ext_W.copy())
+        bus.shutdown()
+        runs.append((np.array(states), np.array(wrenches), calls[0]))
+    (s_skip, w_skip, n_skip), (s_all, w_all, n_all) = runs
+    assert np.abs(w_all[:, :3]).max() > 1.0  # it touched and pressed
+    assert np.array_equal(s_skip, s_all) and np.array_equal(w_skip, w_all)
+    assert n_all == 2000 and n_skip < n_all  # 4 steps a millisecond; skipped while clear
