@@ -98,6 +98,18 @@ def test_torque_path_cst_latch_saturation_and_lag():
     assert d.statusword & 0x0800 and d.counters["saturated_commands"] == 1
 
 
+def _enable(node, j: int) -> Drive:
+    """Drive ``j`` of ``node`` NMT operational, in CST, enabled over SYNCs 1 and 2 (t = 2 ms)."""
+    dr = node.drives[j]
+    dr.on_nmt(ids.NmtState.OPERATIONAL)
+    dr.set_mode(10)
+    for k, cw in enumerate((0x06, 0x0F), start=1):
+        dr.on_rpdo(cw, 0)
+        node.advance(k * 0.001)
+        node.on_sync(k * 0.001)
+    return dr
+
+
 def test_power_stage_current_loop_lag_in_the_node():
     """The node's power stage: torque rises as 1 - exp(-t/tau) after the SYNC that applies it."""
     import can
@@ -107,13 +119,7 @@ def test_power_stage_current_loop_lag_in_the_node():
     try:
         node = PlantNode(PlantConfig(), load_robot(), bus, BusTiming(1e6), 0.001, lockstep=True)
         node.boot()
-        dr = node.drives[5]
-        dr.on_nmt(ids.NmtState.OPERATIONAL)
-        dr.set_mode(10)
-        for k, cw in enumerate((0x06, 0x0F), start=1):
-            dr.on_rpdo(cw, 0)
-            node.advance(k * 0.001)
-            node.on_sync(k * 0.001)
+        dr = _enable(node, 5)
         dr.on_rpdo(0x0F, 400)
         node.advance(0.003)
         node.on_sync(0.003)  # applies the command
@@ -461,13 +467,7 @@ def test_the_position_limit_fault_comes_at_the_first_step_past_the_limit():
     from plant_emulator.config import DriveConfig
     bus, node = _node("limit", PlantConfig(drive=DriveConfig(position_limit_fault=True)))
     try:
-        dr = node.drives[3]  # joint 4: no brake, light
-        dr.on_nmt(ids.NmtState.OPERATIONAL)
-        dr.set_mode(10)
-        for k, cw in enumerate((0x06, 0x0F), start=1):
-            dr.on_rpdo(cw, 0)
-            node.advance(k * 0.001)
-            node.on_sync(k * 0.001)
+        dr = _enable(node, 3)  # joint 4: no brake, light
         lo, hi = sorted(dr.p.position_limit_inc)
         node.state.q_rad[3] = (hi - 3) / dr.p.increments_per_rad if dr.p.increments_per_rad > 0 else (lo + 3) / dr.p.increments_per_rad
         node.state.qd_rad_s[3] = 0.5 * np.sign(node.robot.q_max_rad[3] - node.robot.q_min_rad[3])
