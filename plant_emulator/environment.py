@@ -54,6 +54,7 @@ class ContactModel:
         # the face's points in the tool frame (+x, -x, +y, -y), or the tool point alone
         self.points_T = ((r, 0.0, 0.0), (-r, 0.0, 0.0), (0.0, r, 0.0), (0.0, -r, 0.0)) if r > 0.0 else ()
         self.share = 0.25 if r > 0.0 else 1.0
+        self.face_reach_m = r  # the contact points' farthest distance from the tool point
 
     def clearance_m(self, p_W: np.ndarray) -> float:
         """A lower bound on how far every contact point (the tool point, or the face's points
@@ -61,9 +62,8 @@ class ContactModel:
         of a plane with a hole is solid above the plane (the chamfer, the walls and the bottom are
         all below it), so the plane's height bounds the hole's contacts too."""
         px, py, pz = p_W.tolist()
-        reach = max((math.sqrt(a * a + b * b + c * c) for a, b, c in self.points_T), default=0.0)
         return min(((px * n[0] + py * n[1] + pz * n[2]) - offset for offset, n, *_ in self.planes),
-                   default=math.inf) - reach
+                   default=math.inf) - self.face_reach_m
 
     def wrench_W(self, p_W: np.ndarray, v_W: np.ndarray, R_WT: np.ndarray | None = None,
                  w_W: np.ndarray | None = None) -> np.ndarray:

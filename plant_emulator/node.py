@@ -136,7 +136,9 @@ class PlantNode:
         self.f_ext_W = np.zeros(6)
         self.contact = ContactModel(cfg.contacts, cfg.tool_face_radius_m)
         self._clearance_m = 0.0  # how far the tool is surely clear of every plane (0: evaluate)
-        self._reach_m = self.arm.chain_length_m + cfg.tool_face_radius_m  # any contact point from any joint axis
+        # a bound on any contact point's travel in one physics step per rad/s of sum |qd|: 1.5x the
+        # farthest it can be from a joint axis (the chain's length and the face's radius), times dt
+        self._travel_m_per_rad_s = 1.5 * self.dt * (self.arm.chain_length_m + cfg.tool_face_radius_m)
         self.wrench_S = np.zeros(6)
         self.tau_motor = np.zeros(n)
         self.ft_payload = cfg.payload_kg
@@ -211,7 +213,7 @@ class PlantNode:
                 if out.any():
                     self._watchdog(t)
             if self.cfg.contacts:
-                self._contact_step(dt)
+                self._contact_step()
             self.arm.step(st, tau, dt, inside_stops=inside)
         self._heartbeats(st.t_s)
         self._heartbeat_consumers(st.t_s)
@@ -224,7 +226,7 @@ class PlantNode:
             if changed:
                 self.refresh_drives()
 
-    def _contact_step(self, dt: float) -> None:
+    def _contact_step(self) -> None:
         """The environment's wrench at this step's start. While the tool is provably clear of
         every plane - its clearance at the last evaluation, less a bound on how far any of its
         points has moved since (the chain's length times sum |qd| per step, 1.5x, and 1 mm) - the
@@ -232,7 +234,7 @@ class PlantNode:
         8 steps a SYNC at 500 Hz, in every scenario with a contact plane."""
         st = self.state
         if self._clearance_m > 0.0:
-            self._clearance_m -= 1.5 * dt * self._reach_m * float(np.abs(st.qd_rad_s).sum())
+            self._clearance_m -= self._travel_m_per_rad_s * float(np.abs(st.qd_rad_s).sum())
             if self._clearance_m > 0.0:
                 return  # f_ext_W is already zero: it was when the clearance was taken
         p, R, v, w = self.arm.tool_pose_and_velocity(st.q_rad, st.qd_rad_s)

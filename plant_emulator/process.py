@@ -193,8 +193,8 @@ def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun,
     such wait (the telemetry worker sends then, see :class:`~bus.zenoh_session.AsyncPublisher`).
 
     Physics never runs to "now" past a frame still waiting in the socket: the clock is read
-    first, then the socket drained (each frame taken at its arrival), then the arm advanced to
-    that reading. Advanced first, a stall of this process (not scheduled, or stopped) anywhere
+    before each look at the socket, each frame is taken at its arrival, and the arm is advanced
+    to the last reading at which the socket was empty (see ``catch_up``). Advanced first, a stall of this process (not scheduled, or stopped) anywhere
     but inside its wait let the drives' SYNC watchdog fire on SYNCs that had all come on time
     and were still unread."""
     t0 = time.monotonic()
