@@ -31,6 +31,9 @@ class FaultEvent:
 class FaultInjector:
     def __init__(self, specs: tuple[FaultSpec, ...], seed: int, log: Callable[[FaultEvent], None]) -> None:
         self.specs = specs
+        # the specs each per-frame hook looks at (none, the usual case: it returns at once)
+        self._frame_specs = tuple(s for s in specs if s.kind in ("drop", "delay", "corrupt"))
+        self._glitch_specs = tuple((i, s) for i, s in enumerate(specs) if s.kind == "encoder_glitch")
         self.rng = random.Random(seed ^ 0x5EED)
         self.log = log
         self._fired: set[int] = set()
@@ -51,17 +54,21 @@ class FaultInjector:
 
     def outgoing(self, t: float, kind: str, node: int, data: bytes) -> tuple[bool, bytes, float]:
         """(send?, payload, extra latency) for a frame the emulator is about to put on the wire."""
+        if not self._frame_specs:
+            return True, data, 0.0
         return self._frame(t, kind, node, data, delay_ok=True)
 
     def incoming(self, t: float, kind: str, node: int, data: bytes) -> tuple[bool, bytes]:
         """(keep?, payload) for a frame the emulator has just received."""
+        if not self._frame_specs:
+            return True, data
         keep, data, _ = self._frame(t, kind, node, data, delay_ok=False)
         return keep, data
 
     def _frame(self, t: float, kind: str, node: int, data: bytes, delay_ok: bool) -> tuple[bool, bytes, float]:
         latency = 0.0
-        for spec in self.specs:
-            if spec.kind not in ("drop", "delay", "corrupt") or not self._window(spec, t) or not self._matches(spec, kind, node):
+        for spec in self._frame_specs:
+            if not self._window(spec, t) or not self._matches(spec, kind, node):
                 continue
             if spec.kind == "delay":
                 if delay_ok:
@@ -103,8 +110,8 @@ class FaultInjector:
 
     def encoder_offset(self, t: float, node: int) -> int:
         off = 0
-        for i, spec in enumerate(self.specs):
-            if spec.kind == "encoder_glitch" and spec.node in (0, node):
+        for i, spec in self._glitch_specs:
+            if spec.node in (0, node):
                 active = self._window(spec, t)
                 if active != self._active_end.get(i * 100 + node, False):
                     self._active_end[i * 100 + node] = active

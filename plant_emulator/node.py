@@ -52,6 +52,8 @@ from robots.description import FT_SENSOR_FRAME, RobotDescription
 
 _all = np.logical_and.reduce  # without ndarray.all's Python wrapper: ~1 us less, at every physics step
 _CONSUMED = ("NMT", "SYNC", "RPDO1", "FT_CMD", "SDO_RX", "MASTER_HEARTBEAT")
+_RX_COUNTER = {kind: f"rx_{kind}" for kind in _CONSUMED}
+_TX_KIND: dict[int, str] = {}  # COB-ID -> the fault injector's frame kind (PlantNode._tx_kind)
 
 
 @dataclass
@@ -82,6 +84,7 @@ class PlantNode:
         self.sync_period_s = sync_period_s
         self.sinks = sinks or Sinks()
         self.counters = Counters()
+        self._kinds: dict[int, str | None] = {}  # COB-ID -> what it is to this node (see _kind)
         n = robot.nq
         self.arm = ArmDynamics(robot, cfg.friction, cfg.brakes, cfg.hard_stops)
         q0 = robot.configuration(cfg.initial_q) if isinstance(cfg.initial_q, str) else np.array(cfg.initial_q, float)
@@ -363,9 +366,18 @@ class PlantNode:
                 self._reported_internal.add(kind)
                 traceback.print_exception(exc)
             return
-        c.inc(f"rx_{kind}")
+        c.inc(_RX_COUNTER[kind])
 
     def _kind(self, cid: int) -> str | None:
+        """What a received standard frame is to this node (None: not ours); looked up once per
+        COB-ID (it depends only on the nodes, which are fixed)."""
+        try:
+            return self._kinds[cid]
+        except KeyError:
+            kind = self._kinds[cid] = self._classify(cid)
+            return kind
+
+    def _classify(self, cid: int) -> str | None:
         if cid == ids.NMT_ID:
             return "NMT"
         if cid == ids.SYNC_ID:
@@ -611,11 +623,18 @@ class PlantNode:
 
     @staticmethod
     def _tx_kind(cid: int) -> str:
-        base, node = cid & ids.FUNCTION_MASK, cid & ids.NODE_MASK
-        if node == ids.FT_NODE and base in (ids.Function.TPDO1, ids.Function.TPDO2):
-            return "FT"
-        return {ids.Function.TPDO1: "TPDO1", ids.Function.TPDO2: "TPDO2", ids.Function.EMCY: "EMCY",
-                ids.Function.HEARTBEAT: "HEARTBEAT", ids.Function.SDO_TX: "SDO_TX"}.get(base, "OTHER")
+        """The fault injector's name for one of our frames (looked up once per COB-ID)."""
+        try:
+            return _TX_KIND[cid]
+        except KeyError:
+            base, node = cid & ids.FUNCTION_MASK, cid & ids.NODE_MASK
+            if node == ids.FT_NODE and base in (ids.Function.TPDO1, ids.Function.TPDO2):
+                kind = "FT"
+            else:
+                kind = {ids.Function.TPDO1: "TPDO1", ids.Function.TPDO2: "TPDO2", ids.Function.EMCY: "EMCY",
+                        ids.Function.HEARTBEAT: "HEARTBEAT", ids.Function.SDO_TX: "SDO_TX"}.get(base, "OTHER")
+            _TX_KIND[cid] = kind
+            return kind
 
     # --- reporting -------------------------------------------------------------------------------
 

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import can
 import numpy as np
@@ -110,6 +111,52 @@ def test_can_filters_are_applied_in_the_kernel(can_config):
         rx.send(can.Message(arbitration_id=0x183, data=b"own", is_extended_id=False))
         time.sleep(0.1)
         assert _raw_ids(rx) == [0x182, 0x7E0]
+    finally:
+        rx.shutdown()
+        tx.shutdown()
+
+
+def test_acceptance_table_is_python_cans_filter_rule():
+    """The bus's own filter (a burst's frames, and frames the kernel's program did not see) is
+    python-can's rule, ``BusABC._matches_filters``, for every standard id and a spread of
+    extended ones, under masks, the ``extended`` key, overlapping and no filters."""
+    from bus import ids
+    from bus.transport.udp_loopback import Acceptance
+    filter_sets = [None, ids.MASTER_ACCEPTANCE, ids.slave_acceptance([1, 2, 3, 4, 5, 6, 7]),
+                   [{"can_id": 0x181, "can_mask": 0x7FF}, {"can_id": 0x700, "can_mask": 0x780},
+                    {"can_id": 0x1ABCDE, "can_mask": 0x1FFFFFFF, "extended": True}],
+                   [{"can_id": 0x000, "can_mask": 0x000, "extended": False}],  # every standard id, no extended
+                   [{"can_id": 0x80000181, "can_mask": 0x7FF}]]  # bits above the 11 tested only by the mask
+    extended_ids = [0, 0x181, 0x7FF, 0x800, 0x1ABCDE, 0x1ABCDF, 0x1FFFFFFF]
+    for filters in filter_sets:
+        ref = SimpleNamespace(_filters=filters or None)  # the state python-can's rule reads
+        acc = Acceptance(filters)
+        for cid in range(0x800):
+            m = can.Message(arbitration_id=cid, is_extended_id=False)
+            assert acc.accepts(m) == can.BusABC._matches_filters(ref, m), (filters, hex(cid))
+        for cid in extended_ids:
+            m = can.Message(arbitration_id=cid, is_extended_id=True)
+            assert acc.accepts(m) == can.BusABC._matches_filters(ref, m), (filters, hex(cid), "extended")
+
+
+def test_frames_queued_before_the_filters_are_still_filtered(can_config):
+    """Datagrams queued before ``set_filters`` never met the kernel's program: until the queue
+    has been empty once they are checked in Python, so no frame of another id gets through
+    (python-can's own check is no longer run on frames the bus reports filtered)."""
+    if can_config.interface != "udp_loopback":
+        pytest.skip("udp_loopback specific")
+    rx = UdpLoopbackBus(channel=can_config.channel)
+    tx = UdpLoopbackBus(channel=can_config.channel)
+    try:
+        for cid in (0x181, 0x182, 0x701):
+            tx.send(can.Message(arbitration_id=cid, data=b"", is_extended_id=False))
+        time.sleep(0.1)
+        rx.set_filters([{"can_id": 0x181, "can_mask": 0x7FF}, {"can_id": 0x700, "can_mask": 0x780}])
+        assert rx.kernel_id_filter
+        for cid in (0x182, 0x702):  # after the program: the kernel drops 0x182
+            tx.send(can.Message(arbitration_id=cid, data=b"", is_extended_id=False))
+        tx.send_burst([can.Message(arbitration_id=cid, data=b"", is_extended_id=False) for cid in (0x183, 0x703)])
+        assert [m.arbitration_id for m in _recv_all(rx)] == [0x181, 0x701, 0x702, 0x703]
     finally:
         rx.shutdown()
         tx.shutdown()

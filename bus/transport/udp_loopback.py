@@ -32,7 +32,14 @@ be attached (``kernel_own_filter`` False), the same test runs in Python.
 
 Acceptance filters: python-can's ``can_filters`` (``set_filters``) are compiled into the same
 socket filter (:func:`acceptance_filter`), as socketcan applies them with ``CAN_RAW_FILTER``,
-so a frame for ids a node does not accept neither wakes it nor costs it a ``recvmsg``.
+so a frame for ids a node does not accept neither wakes it nor costs it a ``recvmsg``. The
+frames of a burst (which the kernel's program cannot walk) are filtered here, with the same
+rule from a table of the 2048 standard ids (:class:`Acceptance`), so python-can's own check
+does not run again on every frame.
+
+Receiving costs Python time per frame, at both ends of every cycle (~8 frames a cycle each
+way): ``recv`` hands out the rest of a burst already read without the generic loop's clock
+reads and filter pass, and a frame is checked against the filters once.
 
 ``Message.timestamp`` is the kernel's receive time (``SO_TIMESTAMPNS``, wall clock), as on a
 raw CAN socket: when the datagram was queued, not when it was read, so a reader can tell which
@@ -52,6 +59,7 @@ from __future__ import annotations
 import ctypes
 import errno
 import ipaddress
+import logging
 import select
 import socket
 import struct
@@ -61,6 +69,8 @@ from typing import Any
 
 import can
 from can import BusABC, CanProtocol, Message
+
+_CAN_LOG = logging.getLogger("can.bus")  # python-can's receive log (BusABC.recv), kept by our fast path
 
 DEFAULT_GROUP = "239.74.163.2"
 DEFAULT_PORT = 43113
@@ -167,6 +177,31 @@ def acceptance_filter(filters: can.typechecking.CanFilters | None,
         to_accept = 3 * (n - i - 1) + 1  # past the remaining tests and the drop
         prog += [(0x20, 0, 0, 8), (0x54, 0, 0, mask), (0x15, to_accept, 0, want)]  # ld; and #mask; jeq #want
     return prog + [(0x06, 0, 0, 0), (0x06, 0, 0, 0xFFFFFFFF)]
+
+
+class Acceptance:
+    """python-can's filter rule (``BusABC._matches_filters``: some filter with ``(can_id ^ id) &
+    can_mask == 0`` and, if it says, the same ``extended``) for one set of ``can_filters``, as a
+    table for standard ids; extended frames are checked filter by filter."""
+
+    def __init__(self, filters: can.typechecking.CanFilters | None) -> None:
+        self.filters = [dict(f) for f in filters] if filters else None
+        self._standard = bytes(self._check(cid, False) for cid in range(0x800)) if self.filters else b""
+
+    def _check(self, arbitration_id: int, extended: bool) -> bool:
+        for f in self.filters or ():
+            if "extended" in f and f["extended"] != extended:
+                continue
+            if (int(f["can_id"]) ^ arbitration_id) & int(f["can_mask"]) == 0:
+                return True
+        return False
+
+    def accepts(self, msg: Message) -> bool:
+        if self.filters is None:
+            return True
+        if not msg.is_extended_id and msg.arbitration_id < 0x800:
+            return bool(self._standard[msg.arbitration_id])
+        return self._check(msg.arbitration_id, msg.is_extended_id)
 
 
 def attach_filter(sock: socket.socket, program: list[tuple[int, int, int, int]]) -> bool:
@@ -300,12 +335,20 @@ class UdpLoopbackBus(BusABC):
         # True when the kernel drops our own echoes before they reach the receive queue
         self.kernel_own_filter = not self._receive_own and attach_filter(self._rx, own_echo_filter(self._own[1]))
         self.kernel_id_filter = False  # True while python-can's can_filters are applied in the kernel too
+        self._acceptance = Acceptance(None)
+        # the kernel's program has checked every single frame still queued: not until the queue
+        # has been found empty once since it was attached (what queued before was not checked)
+        self._kernel_checked = False
         super().__init__(channel=self._channel, **kwargs)
 
     def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
-        """python-can's ``can_filters`` in the kernel as well (python-can still checks every
-        frame): a node that sets acceptance filters, as a CAN controller does, is not woken by
-        the others' traffic. The own-echo drop stays."""
+        """python-can's ``can_filters`` in the kernel as well: a node that sets acceptance
+        filters, as a CAN controller does, is not woken by the others' traffic. Whatever the
+        kernel did not check (a burst's frames, or every frame when the program could not be
+        attached) is checked here, once (:meth:`_recv_internal` then tells python-can the frame
+        is filtered). The own-echo drop stays."""
+        self._acceptance = Acceptance(filters)
+        self._kernel_checked = False
         own = None if self._receive_own or not self.kernel_own_filter else self._own[1]
         program = acceptance_filter(filters, own)
         if program is None:  # too many filters, or none and our own echoes wanted
@@ -375,15 +418,29 @@ class UdpLoopbackBus(BusABC):
         except (OSError, struct.error) as exc:
             raise can.CanOperationError(f"udp_loopback {self._channel}: send failed: {exc}") from exc
 
-    def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
+    def recv(self, timeout: float | None = None) -> Message | None:
+        """As :meth:`can.BusABC.recv`; the rest of a burst already read is handed out at once
+        (read, filtered and stamped with the datagram: no syscall, no clock, no second filter
+        pass), which at 6-8 frames a cycle is the bulk of the frames a node reads."""
         if self._pending:
-            return self._pending.popleft(), False
+            msg = self._pending.popleft()
+            if _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+                _CAN_LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+            return msg
+        return super().recv(timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
+        """One frame that passed the acceptance filters (the kernel's program checks a single
+        frame; a burst's frames are checked here), so python-can is told it is filtered."""
+        if self._pending:
+            return self._pending.popleft(), True
         deadline = None if timeout is None else time.monotonic() + timeout
         rx = self._rx
         while True:
             try:
                 datagram, ancdata, _, source = rx.recvmsg(_MAX_DATAGRAM + 1, _CMSG_SPACE)
             except BlockingIOError:
+                self._kernel_checked = self.kernel_id_filter
                 remaining = None if deadline is None else deadline - time.monotonic()
                 if remaining is not None and remaining <= 0:
                     return None, False
@@ -416,10 +473,15 @@ class UdpLoopbackBus(BusABC):
                 continue
             if msgs[0].is_fd and self._can_protocol is not CanProtocol.CAN_FD:
                 continue
+            if len(msgs) > 1 or not self._kernel_checked:  # what the kernel's program did not check
+                accepts = self._acceptance.accepts
+                msgs = [m for m in msgs if accepts(m)]
+                if not msgs:
+                    continue
             for msg in msgs:
                 msg.is_rx = not own
             self._pending.extend(msgs[1:])
-            return msgs[0], False
+            return msgs[0], True
 
     def fileno(self) -> int:
         """The receive socket. Frames left over from a burst wait in the bus, not the socket: a
