@@ -16,9 +16,10 @@ Integer fields (sequence numbers, cycles, states) are carried as float64: exact 
 
 from __future__ import annotations
 
+import math
 import struct
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -69,15 +70,18 @@ class Schema:
     version: int
     fields: tuple[Field, ...]
     description: str = ""
+    # (n, records) -> the fields' shapes, sizes and total, worked out once (see _layout)
+    _layouts: dict = field(default_factory=dict, compare=False, hash=False, repr=False)
 
     def shapes(self, n: int, records: int = 1) -> list[tuple[int, ...]]:
         return [f.shape(n, records) for f in self.fields]
 
     def encode(self, values: Mapping[str, Any], n: int, records: int = 1) -> bytes:
-        """Pack ``values`` (one entry per field); raises :class:`EncodeError` on a missing,
-        mis-shaped or non-finite field, so a broken producer never publishes garbage."""
+        """Pack ``values`` (one entry per field); raises :class:`EncodeError` on a missing or
+        mis-shaped field (the first, in field order), else on a non-finite one, so a broken
+        producer never publishes garbage."""
         parts = []
-        for f, shape in zip(self.fields, self.shapes(n, records)):
+        for f, shape in zip(self.fields, self._layout(n, records)[0]):
             try:
                 arr = np.asarray(values[f.name], dtype="<f8")
             except KeyError:
@@ -87,10 +91,12 @@ class Schema:
                     arr = arr.reshape(shape)
                 except ValueError:
                     raise EncodeError(f"{self.tag.decode()}.{f.name}: shape {arr.shape}, expected {shape}") from None
-            if not f.nan_ok and not np.isfinite(arr).all():
-                raise EncodeError(f"{self.tag.decode()}.{f.name}: contains NaN or infinity")
             parts.append(arr.ravel())
         body = np.concatenate(parts) if parts else np.zeros(0)
+        if not np.isfinite(body).all():  # one pass over the whole body; field by field only to name it
+            for f, arr in zip(self.fields, parts):
+                if not f.nan_ok and not np.isfinite(arr).all():
+                    raise EncodeError(f"{self.tag.decode()}.{f.name}: contains NaN or infinity")
         return _HEADER.pack(self.tag, self.version, n, records) + body.tobytes()
 
     def decode(self, payload: bytes | bytearray | memoryview, expect_n: int | None = None) -> dict[str, Any]:
@@ -106,21 +112,33 @@ class Schema:
             raise DecodeError(name, f"schema version {version}, this build reads version {self.version}")
         if expect_n is not None and n != expect_n:
             raise DecodeError(name, f"carries {n} joints, expected {expect_n}")
-        shapes = self.shapes(n, records)
-        sizes = [int(np.prod(s)) for s in shapes]
-        expected = _HEADER.size + 8 * sum(sizes)
+        shapes, sizes, total = self._layout(n, records)
+        expected = _HEADER.size + 8 * total
         if len(buf) != expected:
             raise DecodeError(name, f"{len(buf)} bytes, expected {expected} for n={n}, records={records}")
         flat = np.frombuffer(buf, dtype="<f8", offset=_HEADER.size)
+        # one pass over the whole payload (the usual case: all finite), field by field only when
+        # something is not - to name the field, or to let NaN through where a field allows it
+        check_fields = not np.isfinite(flat).all()
         out: dict[str, Any] = {"n": n, "records": records}
         i = 0
         for f, shape, size in zip(self.fields, shapes, sizes):
             arr = flat[i:i + size]
             i += size
-            if not f.nan_ok and not np.isfinite(arr).all():
+            if check_fields and not f.nan_ok and not np.isfinite(arr).all():
                 raise DecodeError(f"{name}.{f.name}", "contains NaN or infinity")
             out[f.name] = float(arr[0]) if shape == () else arr.reshape(shape)
         return out
+
+    def _layout(self, n: int, records: int) -> tuple[list[tuple[int, ...]], list[int], int]:
+        """The fields' shapes and sizes for ``n`` joints and ``records`` records, and their total
+        (worked out once per pair: a servo decodes a coefficient set every few cycles)."""
+        layout = self._layouts.get((n, records))
+        if layout is None:
+            shapes = self.shapes(n, records)
+            sizes = [math.prod(s) for s in shapes]
+            layout = self._layouts[(n, records)] = (shapes, sizes, sum(sizes))
+        return layout
 
 
 # --- the messages ------------------------------------------------------------------------------

@@ -15,12 +15,12 @@ from controller.params.quantities import Coefficients, from_message
 class CoefficientInbox:
     """Coefficients arriving from zenoh (another thread), waiting for the loop.
 
-    The zenoh callback only stores the raw payload (decoding ~5 kB of float64 holds the GIL for
-    a noticeable time); the loop validates and decodes it in :meth:`process`, which the real-time
-    loop calls after the cycle's commands are sent, in the slack before the next deadline."""
+    The zenoh callback only stores the raw payload (decoding and validating ~7 kB of float64
+    holds the GIL for ~0.1 ms); the loop does it in :meth:`process`, which the real-time loop
+    calls after the cycle's commands are sent, in the slack before the next deadline."""
 
-    BACKLOG = 256  # payloads waiting at most (a flood beyond the rate the loop decodes)
-    PER_CYCLE = 2  # real time: payloads decoded per cycle (the parameter level sends one per 2-10)
+    BACKLOG = 256  # lockstep: payloads waiting at most (a flood beyond the rate the loop decodes)
+    PER_CYCLE = 2  # real time: payloads decoded per cycle at most (the newest, and one more if it is rejected)
 
     def __init__(self, n: int, need_derivatives: bool = False, lockstep: bool = False) -> None:
         self.n = n
@@ -34,6 +34,7 @@ class CoefficientInbox:
         self.rejected: dict[str, int] = {}
         self.received = 0
         self.dropped = 0
+        self.superseded = 0  # real time: payloads never decoded, a newer one having been taken
         # real time: seconds from the joint state's SYNC to this payload's arrival and to its use
         self.latency_s = {k: LatencyWindow() for k in ("arrived", "used")}
         self._raw: list[tuple[float, bytes]] = []
@@ -45,31 +46,50 @@ class CoefficientInbox:
             self._cv.notify_all()
 
     def process(self, limit: int | None = None) -> None:
-        """Decode and validate what arrived, oldest first; at most ``limit`` payloads per call
-        (real time: a burst, ~0.3 ms each, must not stall a cycle; the rest wait for the next).
-        A backlog beyond ``BACKLOG`` payloads drops its oldest, counted in ``dropped``."""
+        """Decode and validate what arrived. Lockstep: every payload, oldest first (:meth:`wait_for`
+        looks them up by cycle); a backlog beyond ``BACKLOG`` drops its oldest, counted in
+        ``dropped``. Real time, where only the newest set is used: the newest payload (if it is
+        rejected, the next newest, up to ``limit`` decodes); the older ones are ``superseded``
+        unread. A backlog of sets (after a stall of the servo, or its start-up) then costs one
+        decode instead of one per set, ``limit`` a cycle, each in a cycle's slack."""
         with self._cv:
-            if len(self._raw) > self.BACKLOG:
-                self.dropped += len(self._raw) - self.BACKLOG
-                del self._raw[: len(self._raw) - self.BACKLOG]
-            k = len(self._raw) if limit is None else min(limit, len(self._raw))
-            raw, self._raw = self._raw[:k], self._raw[k:]
-        for arrived, payload in raw:
-            try:
-                d = messages.COEFFICIENTS.decode(payload, expect_n=self.n)
-                c = from_message(d)
-                if self.need_derivatives and (c.dJ is None or c.dg is None):
-                    raise DecodeError("CFS1.dJ", "not evaluated (all zeros), but servo.estimator = 'second_order' "
-                                      "needs dJ/dq and dg/dq (params.derivatives)")
-            except DecodeError as exc:
-                self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
-                print(f"servo: rejected coefficients: {exc}", file=sys.stderr, flush=True)
-                continue
-            self.received += 1
-            self.latency_s["arrived"].append(arrived - d["t_eval_s"])
-            self.latest = (d["t_eval_s"], c)
-            if self.lockstep:
-                self.by_cycle[int(d["cycle"])] = c
+            raw, self._raw = self._raw, []
+        if self.lockstep:
+            if len(raw) > self.BACKLOG:
+                self.dropped += len(raw) - self.BACKLOG
+                del raw[: len(raw) - self.BACKLOG]
+            for arrived, payload in raw:
+                self._take(arrived, payload)
+            return
+        tries = 0
+        while raw and (limit is None or tries < limit):
+            arrived, payload = raw.pop()
+            tries += 1
+            if self._take(arrived, payload):
+                self.superseded += len(raw)
+                return
+        if raw:  # every one tried was rejected: the older ones wait for the next call
+            with self._cv:
+                self._raw[:0] = raw
+
+    def _take(self, arrived: float, payload: bytes) -> bool:
+        """Decode and validate one payload; False (counted in ``rejected``, said on stderr) if it fails."""
+        try:
+            d = messages.COEFFICIENTS.decode(payload, expect_n=self.n)
+            c = from_message(d)
+            if self.need_derivatives and (c.dJ is None or c.dg is None):
+                raise DecodeError("CFS1.dJ", "not evaluated (all zeros), but servo.estimator = 'second_order' "
+                                  "needs dJ/dq and dg/dq (params.derivatives)")
+        except DecodeError as exc:
+            self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
+            print(f"servo: rejected coefficients: {exc}", file=sys.stderr, flush=True)
+            return False
+        self.received += 1
+        self.latency_s["arrived"].append(arrived - d["t_eval_s"])
+        self.latest = (d["t_eval_s"], c)
+        if self.lockstep:
+            self.by_cycle[int(d["cycle"])] = c
+        return True
 
     def wait_for(self, cycle: int, timeout: float) -> Coefficients | None:
         deadline = time.monotonic() + timeout
