@@ -349,6 +349,42 @@ def test_observer_applies_late_frames_as_the_sample_of_their_own_sync():
     np.testing.assert_array_equal(twice.v, v)
 
 
+def test_observer_starts_from_frames_that_come_after_their_deadline():
+    """A pipelined servo whose drives always answer after its feedback deadline sees each
+    sample only as late frames, at the next cycle: the observer starts from such a whole sample
+    (and from one split between on time and late), and then tracks as if the frames had come in
+    time. It used to wait for a whole sample on time: the servo never published a joint state,
+    the parameter level never evaluated, and the servo waited for coefficients for ever."""
+    from controller.servo.estimator import JointObserver
+    dt, n = 1e-3, 3
+    t = np.arange(100) * dt
+    q = np.stack([0.2 + 0.0 * t, -0.4 + 0.0 * t, 0.7 + 0.0 * t], axis=1)  # at rest, as before enabling
+    none, all_in = np.zeros(n, dtype=bool), np.ones(n, dtype=bool)
+    late_only, ref = JointObserver(n, dt, 40.0), JointObserver(n, dt, 40.0)
+    late_only.update(q[0], none)  # nothing on time: not started
+    assert not late_only.initialised
+    late_only.correct_late(q[0], all_in)  # the cycle after: that sample's frames, late
+    assert late_only.initialised
+    np.testing.assert_array_equal(late_only.x, q[0])
+    ref.update(q[0], all_in)
+    for k in range(1, len(t)):
+        late_only.update(q[k], none)
+        late_only.correct_late(q[k], all_in)
+        ref.update(q[k], all_in)
+    np.testing.assert_allclose(late_only.x, ref.x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(late_only.v, ref.v, rtol=0, atol=1e-12)
+    # split: joint 1 on time, joints 2 and 3 late from the SYNC before
+    split = JointObserver(n, dt, 40.0)
+    split.update(q[1], np.array([True, False, False]), late_q=q[0], late_valid=np.array([False, True, True]))
+    assert split.initialised
+    np.testing.assert_array_equal(split.x, q[1])
+    # a partial late sample starts nothing
+    part = JointObserver(n, dt, 40.0)
+    part.update(q[0], none)
+    part.correct_late(q[0], np.array([True, True, False]))
+    assert not part.initialised
+
+
 def test_model_acceleration_is_the_dynamics_for_driven_joints_and_zero_for_held_ones():
     """The observer's acceleration input against pinocchio's ABA at the same state (an
     independent computation: qdd = A^-1 (tau - b - g)); a joint whose drive is not enabled (its

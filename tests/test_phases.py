@@ -42,20 +42,27 @@ def test_each_mark_books_the_time_since_the_last_and_a_phase_may_come_twice():
 
 
 def test_percentiles_cover_the_cycles_ended_and_the_slowest_are_kept_in_order():
-    clock = Clock()
-    ph = CyclePhases(window=64, clock=clock)
+    clock, cpu = Clock(), Clock()
+    ph = CyclePhases(window=64, clock=clock, cpu_clock=cpu)
     assert ph.percentiles_us() == {} and ph.slowest() == []
     for k in range(1, 101):  # more cycles than the window: the last 64 count
-        cycle(ph, clock, k, [("drain", 10e-6), ("law", k * 1e-6)])
+        ph.start()
+        cpu.t += 5e-6 if k == 100 else 100e-6  # the last: off the CPU for most of its 110 us
+        for phase, dt in (("drain", 10e-6), ("law", k * 1e-6)):
+            clock.t += dt
+            ph.mark(phase)
+        ph.end(k)
     pc = ph.percentiles_us()
-    assert set(pc) == set(PHASES)
+    assert set(pc) == {*PHASES, "cpu"}
     assert pc["drain"] == {"p50": 10.0, "p99": 10.0}
     assert pc["law"]["p50"] == pytest.approx(68.5)  # cycles 37..100
     assert pc["collect"] == {"p50": 0.0, "p99": 0.0}
+    assert pc["cpu"]["p50"] == pytest.approx(100.0)
     slow = ph.slowest()
     assert [s["cycle"] for s in slow] == list(range(100, 100 - SLOWEST, -1))
-    assert slow[0] == {"cycle": 100, "total_us": 110,
+    assert slow[0] == {"cycle": 100, "total_us": 110, "cpu_us": 5,
                        "phases_us": {**dict.fromkeys(PHASES, 0), "drain": 10, "law": 100}}
+    assert slow[1]["cpu_us"] == 100
 
 
 def test_a_new_cycle_starts_from_zero():

@@ -54,8 +54,15 @@ class JointObserver:
 
     def correct_late(self, late_q: np.ndarray | None, late_valid: np.ndarray | None) -> None:
         """Apply frames of the last sample that came after its deadline, to the state at that
-        sample, for the joints that were only predicted then."""
-        if late_q is None or late_valid is None or not self.initialised:
+        sample, for the joints that were only predicted then. Not initialised yet: a whole late
+        sample initialises it (at rest, as :meth:`update` does from a whole sample on time)."""
+        if late_q is None or late_valid is None:
+            return
+        if not self.initialised:
+            if late_valid.all():
+                self.x[:] = late_q
+                self.initialised = True
+                self.predicted[:] = False
             return
         use = late_valid & self.predicted
         if use.any():
@@ -87,6 +94,12 @@ class JointObserver:
         ``late_q``/``late_valid``: frames of the previous sample that arrived after its deadline;
         used for the joints that were predicted then, before this sample's prediction."""
         if not self.initialised:
+            # from a whole sample, at rest (before the drives are enabled); a joint whose frame
+            # came after the deadline of the last SYNC counts with it: a pipelined servo whose
+            # drives always answer after its feedback deadline would otherwise never start
+            if late_q is not None and late_valid is not None:
+                q_meas = np.where(valid, q_meas, late_q)
+                valid = valid | late_valid
             self.x[:] = q_meas
             self.initialised = bool(valid.all())
             return self.x.copy(), self.v.copy()
