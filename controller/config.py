@@ -30,6 +30,9 @@ class ServoConfig:
     feedback_loss_fault_s: float = 0.04
     # coefficients older than this put the servo in safe hold (real time); lockstep waits instead
     coefficient_max_age_s: float = 0.1
+    # real time: no coefficients this long after the loop started is a FAULT naming what is
+    # missing (lockstep: lockstep_stall_timeout_s per coefficient set)
+    start_timeout_s: float = 30.0
     lockstep_stall_timeout_s: float = 20.0
     velocity_filter_hz: float = 50.0  # tracking observer bandwidth for qd from encoder increments
     observer_model_acceleration: bool = True  # drive the observer with the model's acceleration
@@ -103,6 +106,8 @@ class ServoConfig:
                               "must be > 0")
         if not (self.max_comply_speed_m_s > 0 and 0 < self.max_comply_m <= 0.05):
             raise ConfigError("servo.max_comply_speed_m_s must be > 0, servo.max_comply_m above 0 and up to 0.05 m")
+        if not (math.isfinite(self.start_timeout_s) and self.start_timeout_s > 0):
+            raise ConfigError(f"servo.start_timeout_s: {self.start_timeout_s}; must be > 0 s")
         if not 0.0 <= self.pipelined_lead_fraction <= 0.5:
             raise ConfigError("servo.pipelined_lead_fraction: allowed 0 to 0.5 of the period")
         if self.pipelined_feedback_timeout_fraction + self.pipelined_lead_fraction > 0.95:

@@ -225,6 +225,24 @@ def test_params_hung_is_killed_and_restarted_while_the_servo_holds(can_config, t
     assert servo["counters"]["safe_hold_cycles"] > 0 and servo["ok"]
 
 
+def test_a_servo_without_coefficients_faults_at_its_start_timeout(can_config, tmp_path):
+    """The parameter level gone before its first evaluation (killed, and not restarted): the
+    servo publishes its joint state, no coefficients come, and at ``start_timeout_s`` it faults
+    saying which half is missing, with the drives never enabled. It used to wait for ever."""
+    stack = LiveStack(can_config, tmp_path, duration_s=60, policy={"params": "ignore"}, plant=PATIENT_DRIVES,
+                      servo={"start_timeout_s": 3.0})
+    stack.wait_for("params", "params ready")
+    os.kill(stack.child("params").proc.pid, signal.SIGKILL)  # before the servo has started
+    report, code = stack.finish()
+    assert code == 1 and not report["ok"]
+    servo = json.loads((stack.launch.out / "servo-result.json").read_text())
+    assert servo["mode"] == "FAULT"
+    assert servo["faults"][0]["reason"].startswith("no coefficients 3 s after the start: the joint state is published")
+    assert servo["counters"]["coefficients_used"] == 0
+    log = (stack.launch.out / "servo.log").read_text()
+    assert "servo: enabling" not in log  # the drives were never enabled
+
+
 def test_params_killed_is_restarted(can_config, tmp_path):
     stack = LiveStack(can_config, tmp_path, duration_s=8, plant=PATIENT_DRIVES)
     stack.wait_for("servo", "servo: enabled")

@@ -633,6 +633,11 @@ class ServoLoop:
             self.tau[:] = 0.0
             if self.stop_requested.is_set():
                 self.mode = Mode.DONE
+            elif c is None and not self.run.lockstep and time.monotonic() - self.t0 > cfg.start_timeout_s:
+                self._fault(f"no coefficients {cfg.start_timeout_s:g} s after the start: " + (
+                    "the joint state is published; is the parameter level running, on the same zenoh?"
+                    if self.observer.initialised else
+                    "no whole feedback sample from the drives yet, so no joint state was published"))
             elif c is not None and self.observer.initialised and self._planner_thread is None \
                     and np.abs(self.q - c.q).max() < START_COEFFICIENT_TOLERANCE_RAD:
                 # the estimator extrapolates from q_k: plan from coefficients evaluated where the
