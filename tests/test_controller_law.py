@@ -254,37 +254,30 @@ def test_derivatives_travel_only_when_evaluated_and_a_second_order_servo_rejects
 
 
 def test_the_real_time_inbox_keeps_only_the_latest_coefficients():
-    """Real time uses the latest coefficients only: of a backlog it decodes the newest and leaves
-    the rest unread (``superseded``), and holds one set (they piled up by cycle for the whole
-    run, ~5 kB each: 1.8 GB an hour at 100 Hz). A rejected newest payload falls back to the
-    next newest. Lockstep decodes every one and keeps them by the cycle of their q until
-    :meth:`wait_for` has passed that cycle."""
+    """Real time uses the latest coefficients only: it decodes a backlog newest first, two a
+    call, so the newest set is in use after the first call; the older ones are still checked
+    (a malformed one counted) but never replace it; and it holds one set (they piled up by
+    cycle for the whole run, ~5 kB each: 1.8 GB an hour at 100 Hz). Lockstep decodes oldest
+    first and keeps them by the cycle of their q until :meth:`wait_for` has passed that cycle."""
     from controller.servo.inbox import CoefficientInbox
     q = REGULAR[1]
     payloads = [messages.COEFFICIENTS.encode(to_message(MQ.evaluate(q, derivatives=False), k, k, float(k), 0), 6)
                 for k in range(1, 501)]
     live, lockstep = CoefficientInbox(6), CoefficientInbox(6, lockstep=True)
-    for inbox in (live, lockstep):
-        for i in range(0, 500, 100):  # (a lockstep backlog beyond BACKLOG drops its oldest)
-            inbox._raw.extend((0.0, b) for b in payloads[i:i + 100])
-            inbox.process(CoefficientInbox.PER_CYCLE if inbox is live else None)
-    assert (live.received, live.superseded, live.rejected) == (5, 495, {})
-    assert live.by_cycle == {} and live.latest[0] == 500.0  # (t_eval_s, coefficients) of the newest
-    assert lockstep.received == 500 and lockstep.superseded == 0
-    assert len(lockstep.by_cycle) == 500
+    for i in range(0, 500, 100):  # (a backlog beyond BACKLOG drops its oldest)
+        lockstep._raw.extend((0.0, b) for b in payloads[i:i + 100])
+        lockstep.process()
+    assert lockstep.received == 500 and len(lockstep.by_cycle) == 500
     assert lockstep.wait_for(400, 0.1) is not None and sorted(lockstep.by_cycle) == list(range(400, 501))
-    # the newest malformed: rejected (counted), the one before it taken, the older superseded
-    bad = bytearray(payloads[-1])
+    bad = bytearray(payloads[98])
     bad[-8:] = np.array([np.nan]).tobytes()
-    live._raw.extend([(0.0, payloads[0]), (0.0, payloads[1]), (0.0, bytes(bad))])
+    live._raw.extend((0.0, b) for b in payloads[:98] + [bytes(bad), payloads[99]])  # #99 malformed, #100 newest
     live.process(CoefficientInbox.PER_CYCLE)
-    assert live.latest[0] == 2.0 and live.superseded == 496 and sum(live.rejected.values()) == 1
-    # every one tried rejected: the rest waits for the next call
-    live._raw.extend([(0.0, payloads[2]), (0.0, bytes(bad)), (0.0, bytes(bad))])
-    live.process(CoefficientInbox.PER_CYCLE)
-    assert live.latest[0] == 2.0 and sum(live.rejected.values()) == 3 and len(live._raw) == 1
-    live.process(CoefficientInbox.PER_CYCLE)
-    assert live.latest[0] == 3.0 and live._raw == []
+    assert live.latest[0] == 100.0 and live.received == 1 and sum(live.rejected.values()) == 1
+    while live._raw:
+        live.process(CoefficientInbox.PER_CYCLE)
+    assert live.received == 99 and sum(live.rejected.values()) == 1  # every one checked
+    assert live.latest[0] == 100.0 and live.by_cycle == {}  # the older never replaced the newest
 
 
 @pytest.mark.parametrize("field, corrupt, reason", [

@@ -19,8 +19,8 @@ class CoefficientInbox:
     holds the GIL for ~0.1 ms); the loop does it in :meth:`process`, which the real-time loop
     calls after the cycle's commands are sent, in the slack before the next deadline."""
 
-    BACKLOG = 256  # lockstep: payloads waiting at most (a flood beyond the rate the loop decodes)
-    PER_CYCLE = 2  # real time: payloads decoded per cycle at most (the newest, and one more if it is rejected)
+    BACKLOG = 256  # payloads waiting at most (a flood beyond the rate the loop decodes)
+    PER_CYCLE = 2  # real time: payloads decoded per cycle (the parameter level sends one per 2-10)
 
     def __init__(self, n: int, need_derivatives: bool = False, lockstep: bool = False) -> None:
         self.n = n
@@ -34,7 +34,6 @@ class CoefficientInbox:
         self.rejected: dict[str, int] = {}
         self.received = 0
         self.dropped = 0
-        self.superseded = 0  # real time: payloads never decoded, a newer one having been taken
         # real time: seconds from the joint state's SYNC to this payload's arrival and to its use
         self.latency_s = {k: LatencyWindow() for k in ("arrived", "used")}
         self._raw: list[tuple[float, bytes]] = []
@@ -46,34 +45,28 @@ class CoefficientInbox:
             self._cv.notify_all()
 
     def process(self, limit: int | None = None) -> None:
-        """Decode and validate what arrived. Lockstep: every payload, oldest first (:meth:`wait_for`
-        looks them up by cycle); a backlog beyond ``BACKLOG`` drops its oldest, counted in
-        ``dropped``. Real time, where only the newest set is used: the newest payload (if it is
-        rejected, the next newest, up to ``limit`` decodes); the older ones are ``superseded``
-        unread. A backlog of sets (after a stall of the servo, or its start-up) then costs one
-        decode instead of one per set, ``limit`` a cycle, each in a cycle's slack."""
+        """Decode and validate what arrived, at most ``limit`` payloads a call (real time: each
+        ~0.1 ms, in a cycle's slack), every one of them in the end: a malformed one is always
+        counted and said. Lockstep: oldest first (:meth:`wait_for` looks them up by cycle).
+        Real time: newest first, since only the newest set is used - after a stall of the
+        servo, or at its start, the parameter level's latest set is used at the first call, not
+        after the backlog before it; the older ones are checked in the calls that follow, and
+        one accepted then does not replace a newer :attr:`latest`. A backlog beyond ``BACKLOG``
+        payloads drops its oldest, counted in ``dropped``."""
         with self._cv:
-            raw, self._raw = self._raw, []
-        if self.lockstep:
-            if len(raw) > self.BACKLOG:
-                self.dropped += len(raw) - self.BACKLOG
-                del raw[: len(raw) - self.BACKLOG]
-            for arrived, payload in raw:
-                self._take(arrived, payload)
-            return
-        tries = 0
-        while raw and (limit is None or tries < limit):
-            arrived, payload = raw.pop()
-            tries += 1
-            if self._take(arrived, payload):
-                self.superseded += len(raw)
-                return
-        if raw:  # every one tried was rejected: the older ones wait for the next call
-            with self._cv:
-                self._raw[:0] = raw
+            if len(self._raw) > self.BACKLOG:
+                self.dropped += len(self._raw) - self.BACKLOG
+                del self._raw[: len(self._raw) - self.BACKLOG]
+            k = len(self._raw) if limit is None else min(limit, len(self._raw))
+            if self.lockstep:
+                raw, self._raw = self._raw[:k], self._raw[k:]
+            else:
+                raw, self._raw = self._raw[len(self._raw) - k:][::-1], self._raw[:len(self._raw) - k]
+        for arrived, payload in raw:
+            self._take(arrived, payload)
 
-    def _take(self, arrived: float, payload: bytes) -> bool:
-        """Decode and validate one payload; False (counted in ``rejected``, said on stderr) if it fails."""
+    def _take(self, arrived: float, payload: bytes) -> None:
+        """Decode and validate one payload: accepted, or counted in ``rejected`` and said on stderr."""
         try:
             d = messages.COEFFICIENTS.decode(payload, expect_n=self.n)
             c = from_message(d)
@@ -83,13 +76,13 @@ class CoefficientInbox:
         except DecodeError as exc:
             self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
             print(f"servo: rejected coefficients: {exc}", file=sys.stderr, flush=True)
-            return False
+            return
         self.received += 1
         self.latency_s["arrived"].append(arrived - d["t_eval_s"])
-        self.latest = (d["t_eval_s"], c)
+        if self.latest is None or d["t_eval_s"] >= self.latest[0]:  # (real time checks newest first)
+            self.latest = (d["t_eval_s"], c)
         if self.lockstep:
             self.by_cycle[int(d["cycle"])] = c
-        return True
 
     def wait_for(self, cycle: int, timeout: float) -> Coefficients | None:
         deadline = time.monotonic() + timeout

@@ -991,7 +991,7 @@ class ServoLoop:
                    lead_s=self.lead_s,  # a cycle starts this long before its SYNC deadline (scheduled_s)
                    counters=dict(self.counters), master=dict(self.master.counters),
                    coefficients={"received": self.coeffs.received, "rejected": dict(self.coeffs.rejected),
-                                 "dropped": self.coeffs.dropped, "superseded": self.coeffs.superseded,
+                                 "dropped": self.coeffs.dropped,
                                  "latency_ms": None if self.run.lockstep else
                                  {k: v.summary_ms() for k, v in self.coeffs.latency_s.items()}},
                    slowest_cycles=self.phases.slowest(), phase_us=self.phases.percentiles_us(),
