@@ -133,15 +133,17 @@ class ArmDynamics:
         ``kinematics_at_q``: :meth:`tool_pose_and_velocity` has just run at ``q`` (the joints'
         and the tool's placements are current)."""
         j = self.tool_joint
-        if f_ext_W is None or not np.any(f_ext_W):
+        if f_ext_W is None or not f_ext_W.any():
             self.fext[j] = pin.Force.Zero()
             return
         if not kinematics_at_q:
             pin.forwardKinematics(self.model, self.data, q)
             pin.updateFramePlacement(self.model, self.data, self.tool_frame)
-        p = self.data.oMf[self.tool_frame].translation
-        f, tau = f_ext_W[:3], f_ext_W[3:]
-        F_world = pin.Force(f, np.cross(p, f) + tau)  # about the world origin
+        px, py, pz = self.data.oMf[self.tool_frame].translation.tolist()
+        fx, fy, fz, tx, ty, tz = f_ext_W.tolist()
+        # about the world origin: (f, p x f + tau), the cross product written out - np.cross took
+        # ~25 us a call, at every physics step in contact (8 a SYNC at 500 Hz), the same arithmetic
+        F_world = pin.Force(np.array([fx, fy, fz, (py * fz - pz * fy) + tx, (pz * fx - px * fz) + ty, (px * fy - py * fx) + tz]))
         self.fext[j] = self.data.oMi[j].actInv(F_world)
 
     # --- integration -------------------------------------------------------------------------

@@ -260,6 +260,16 @@ def test_external_wrench_enters_through_fext(robot):
     J = pin.getFrameJacobian(dyn.model, dyn.data, dyn.tool_frame, pin.LOCAL_WORLD_ALIGNED)
     a_jt = pin.aba(dyn.model, dyn.data, q, np.zeros(6), J.T @ f)
     np.testing.assert_allclose(a_fext, a_jt, atol=1e-9)
+    # the wrench about the world origin, written out, is np.cross's arithmetic to the bit (the
+    # lockstep traces of the contact scenarios depend on it)
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        q = robot.configuration("qn") + rng.uniform(-1.0, 1.0, 6)
+        f = rng.normal(0.0, 20.0, 6)
+        dyn.set_external_wrench(q, f)
+        p_W = dyn.data.oMf[dyn.tool_frame].translation
+        ref = dyn.data.oMi[dyn.tool_joint].actInv(pin.Force(f[:3], np.cross(p_W, f[:3]) + f[3:]))
+        np.testing.assert_array_equal(dyn.fext[dyn.tool_joint].vector, ref.vector)
 
 
 def test_ft_sensor_bias_saturation_and_counter():
