@@ -38,8 +38,7 @@ rule from a table of the 2048 standard ids (:class:`Acceptance`), so python-can'
 does not run again on every frame.
 
 Receiving costs Python time per frame, at both ends of every cycle (~8 frames a cycle each
-way): ``recv`` hands out the rest of a burst already read without the generic loop's clock
-reads and filter pass, and a frame is checked against the filters once.
+way): ``recv`` hands out the rest of a burst already read without python-can's generic loop.
 
 ``Message.timestamp`` is the kernel's receive time (``SO_TIMESTAMPNS``, wall clock), as on a
 raw CAN socket: when the datagram was queued, not when it was read, so a reader can tell which
@@ -473,7 +472,8 @@ class UdpLoopbackBus(BusABC):
                 continue
             if msgs[0].is_fd and self._can_protocol is not CanProtocol.CAN_FD:
                 continue
-            if len(msgs) > 1 or not self._kernel_checked:  # what the kernel's program did not check
+            if self._acceptance.filters is not None and (len(msgs) > 1 or not self._kernel_checked):
+                # what the kernel's program did not check
                 accepts = self._acceptance.accepts
                 msgs = [m for m in msgs if accepts(m)]
                 if not msgs:
