@@ -31,6 +31,7 @@ import numpy as np
 
 from bus import ids
 from bus.transport.udp_loopback import BURST_MAGIC, UdpLoopbackBus, bswap32
+from tools.node_bench import bench_node
 
 REPO = Path(__file__).resolve().parents[1]
 CANOPEN_SYNC_ID = 0x7E0  # not consumed by the emulated drives: counted as "not for us"
@@ -259,6 +260,7 @@ def bench_plant(rates: tuple[float, ...] = (250, 500, 1000, 1500, 2000), seconds
     # listed per rate in incomplete_at_sync, come in bursts when the machine stalls the process)
     sustained = [int(r) for r, v in out["rates"].items() if v["complete_fraction"] >= 0.99]
     out["highest_sustained_sync_rate_hz"] = max(sustained, default=0)
+    out["node_in_process"] = bench_node()  # the node logic alone: what the transport and the host add
     return out
 
 
@@ -687,6 +689,10 @@ def _print_plant(r: dict) -> None:
               f"complete feedback {100 * v['complete_fraction']:.2f} %, last frame p50 {v['last_feedback_us'].get('p50')} us, "
               f"steal {v['steal_percent']} %")
     print(f"  highest sustained SYNC rate: {r['highest_sustained_sync_rate_hz']} Hz")
+    print("  node logic in-process (no transport; tools/node_bench.py), CPU per SYNC:")
+    for rate, v in r["node_in_process"].items():
+        print(f"  {rate:>5} Hz: free {v['free']['cpu_us_per_sync']} us, pressing a plane {v['contact']['cpu_us_per_sync']} us "
+              f"({v['contact']['contact_force_N']} N)")
 
 
 def _print_stack(r: dict) -> None:
