@@ -6,7 +6,8 @@ the F/T sample after the SYNC) by a PD + gravity master holding the arm where it
 six drives enabled. ``contact``: a plane 0.5 mm inside the tool, so the tool presses it at every
 physics step (the contact wrench evaluated each step, as in a force task). The figure is the
 process's CPU time per SYNC less the master's own (measured alone); it leaves out sockets,
-wake-ups and the other processes' cache traffic, which in the running stack about double it.
+wake-ups and the other processes' cache traffic, which with the real transport make it two to three
+times as much (`opspace bench plant` prints both).
 """
 
 from __future__ import annotations
