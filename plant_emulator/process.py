@@ -194,9 +194,9 @@ def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun,
 
     Physics never runs to "now" past a frame still waiting in the socket: the clock is read
     before each look at the socket, each frame is taken at its arrival, and the arm is advanced
-    to the last reading at which the socket was empty (see ``catch_up``). Advanced first, a stall of this process (not scheduled, or stopped) anywhere
-    but inside its wait let the drives' SYNC watchdog fire on SYNCs that had all come on time
-    and were still unread."""
+    to the last reading at which the socket was empty (see ``catch_up``). Advanced first, a
+    stall of this process (not scheduled, or stopped) anywhere but inside its wait let the
+    drives' SYNC watchdog fire on SYNCs that had all come on time and were still unread."""
     t0 = time.monotonic()
     tick = min(r.sync_period_s, 0.001)
     slack = r.plant.release_resolution_s

@@ -24,7 +24,7 @@ from plant_emulator.node import PlantNode
 from plant_emulator.process import take
 from robots.description import load_robot
 
-SLACK_S = 50e-6  # the real-time loop's release resolution (PlantConfig.release_resolution_s)
+SLACK_S = PlantConfig().release_resolution_s  # the real-time loop's release resolution
 WARM_UP_SYNCS = 200
 
 
