@@ -16,6 +16,7 @@ import math
 import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import cantools
 
@@ -219,12 +220,14 @@ def decode_wrench_b(data: bytes, can_id: int = 0x287) -> tuple[int, int, int, in
     return WRENCH_B.packer.unpack(data)
 
 
-def wrench_counts(wrench_S: tuple[float, ...] | list[float]) -> tuple[tuple[int, ...], bool]:
-    """Quantize a wrench (Fx, Fy, Fz [N], Tx, Ty, Tz [N m]) to saturated 16-bit counts."""
+def wrench_counts(wrench_S: Sequence[float]) -> tuple[tuple[int, ...], bool]:
+    """Quantize a wrench (Fx, Fy, Fz [N], Tx, Ty, Tz [N m]) to saturated 16-bit counts.
+    An array is taken as floats first: rounding numpy scalars made this ~18 us a sample."""
+    values = wrench_S.tolist() if hasattr(wrench_S, "tolist") else wrench_S
+    lo, hi = _I16
     out, any_sat = [], False
-    for i, value in enumerate(wrench_S):
-        per_unit = FT_COUNTS_PER_N if i < 3 else FT_COUNTS_PER_NM
-        c, sat = saturate(value * per_unit, *_I16, what="wrench")
+    for i, value in enumerate(values):
+        c, sat = saturate(value * (FT_COUNTS_PER_N if i < 3 else FT_COUNTS_PER_NM), lo, hi, "wrench")
         out.append(c)
         any_sat |= sat
     return tuple(out), any_sat

@@ -518,6 +518,10 @@ class PlantNode:
         self._queue(t, ids.TPDO2_BASE + ids.FT_NODE, b)
 
     def _sensor_wrench(self, q: np.ndarray, f_ext_W: np.ndarray) -> np.ndarray:
+        if not self.ft_payload and not f_ext_W.any():
+            # nothing on the tool: zero, whatever the pose (the kinematics below cost ~20 us at
+            # every SYNC of every free-space motion); the sensor's offset and noise come on top
+            return np.zeros(6)
         data = self.arm.data
         pin.forwardKinematics(self.arm.model, data, q)
         pin.updateFramePlacement(self.arm.model, data, self.ft_frame)

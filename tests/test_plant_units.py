@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from bus import codec, ids
@@ -168,6 +169,38 @@ def test_a_backlog_of_syncs_gets_every_drive_answer_and_one_whole_ft_sample():
     finally:
         bus.shutdown()
         master.shutdown()
+
+
+def test_the_sensor_wrench_in_free_space_is_the_full_chains_zero_and_a_payload_still_weighs():
+    """With nothing on the tool the emulator skips the sensor's kinematics: the shortcut must
+    give what the chain gives (zero), and a payload or a contact must still go through it."""
+    import can
+    from plant_emulator.environment import sensor_wrench_S
+    from plant_emulator.node import PlantNode
+    robot = load_robot()
+    q = robot.configuration("qn") + np.array([0.1, -0.2, 0.3, 0.4, -0.5, 0.6])
+    bus = can.Bus(interface="virtual", channel="ft-free-test", receive_own_messages=False)
+    try:
+        node = PlantNode(PlantConfig(), robot, bus, BusTiming(1e6), 0.001, lockstep=True)
+        free = node._sensor_wrench(q, np.zeros(6))
+        np.testing.assert_array_equal(free, np.zeros(6))
+        # the chain itself, at this q (the shortcut did not evaluate the kinematics)
+        pin.forwardKinematics(node.arm.model, node.arm.data, q)
+        pin.updateFramePlacement(node.arm.model, node.arm.data, node.ft_frame)
+        pin.updateFramePlacement(node.arm.model, node.arm.data, node.arm.tool_frame)
+        X_WS, X_WT = node.arm.data.oMf[node.ft_frame], node.arm.data.oMf[node.arm.tool_frame]
+        np.testing.assert_array_equal(sensor_wrench_S(np.zeros(6), X_WS.rotation, X_WS.translation, X_WT.translation),
+                                      free)
+        push = np.array([0.0, 0.0, 5.0, 0.0, 0.0, 0.0])
+        np.testing.assert_allclose(np.linalg.norm(node._sensor_wrench(q, push)[:3]), 5.0, rtol=1e-12)
+    finally:
+        bus.shutdown()
+    bus = can.Bus(interface="virtual", channel="ft-payload-test", receive_own_messages=False)
+    try:
+        loaded = PlantNode(PlantConfig(payload_kg=2.0), robot, bus, BusTiming(1e6), 0.001, lockstep=True)
+        np.testing.assert_allclose(np.linalg.norm(loaded._sensor_wrench(q, np.zeros(6))[:3]), 2.0 * 9.81, rtol=1e-12)
+    finally:
+        bus.shutdown()
 
 
 def test_over_torque_fault_when_configured():
