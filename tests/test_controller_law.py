@@ -15,7 +15,10 @@ import pytest
 
 from bus import messages
 from bus.errors import DecodeError
-from controller.params.quantities import ModelQuantities, from_message, qd_products, to_message
+from controller.params.quantities import (
+    ModelQuantities, SingularityPolicy, from_message, inverse_with_singularities, largest_eigenvalue_sym3, qd_products,
+    to_message,
+)
 from controller.servo.law import (
     Gains, Reference, TaskMatrices, exp_so3, joint_computed_torque, log_so3, motion_command, orientation_error,
     unified_torque,
@@ -127,6 +130,44 @@ def test_precomputed_motion_law_is_eq32_term_for_term(q):
             f = rng.uniform(-5, 5, m)
             ref = unified_torque(J, Lam, c.A, B, C, c.g, qd, J @ qd, f, Gains(kvq=kvq), TaskMatrices.motion(m))
             np.testing.assert_allclose(law.torque(qd, J @ qd, f, kvq, qd_products(qd)), ref, rtol=1e-12, atol=1e-10)
+
+
+def test_closed_form_largest_eigenvalue_of_a_symmetric_3x3_is_lapacks():
+    rng = np.random.default_rng(7)
+    cases = [np.zeros((3, 3)), 2.5 * np.eye(3), np.diag([3.0, -1.0, 3.0]), np.diag([1e-9, 2e-9, 0.0])]
+    for k in range(3000):
+        X = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-8, 4)
+        cases.append(X @ X.T if k % 2 else X + X.T)  # positive semi-definite (a Lambda^-1 block) or indefinite
+    for M in cases:
+        lam = np.linalg.eigvalsh(M)
+        size = max(np.abs(lam).max(), 1e-300)
+        # the trigonometric solution loses half the digits where the largest root is a double one
+        # (acos near 1); elsewhere it is as exact as LAPACK. A threshold's scale needs neither.
+        tol = 1e-12 if lam[-1] - lam[-2] > 1e-3 * size else 1e-7
+        assert abs(largest_eigenvalue_sym3(M) - lam[-1]) <= tol * size
+
+
+@pytest.mark.parametrize("q5", [0.6, 0.01, 0.0])
+def test_singularity_thresholds_scale_with_the_largest_eigenvalue_of_each_block(q5):
+    """The blend's per-direction scale, written out with LAPACK's eigenvalues: the weight of each
+    eigenvector in each block times that block's largest eigenvalue."""
+    q = np.array([0.2, 0.8, -2.4, 0.3, q5, 0.1])
+    c = MQ.evaluate(q)
+    policy = SingularityPolicy()
+    for L_inv, blocks, (Lam, P) in (
+            (c.J6 @ c.A_inv @ c.J6.T, (slice(0, 3), slice(3, 6)), (c.Lambda6, c.P6)),
+            (c.J6[:3] @ c.A_inv @ c.J6[:3].T, (slice(0, 3),), (c.Lambda3, c.P3))):
+        L_inv = 0.5 * (L_inv + L_inv.T)
+        s, U = np.linalg.eigh(L_inv)
+        scale = np.array([sum(float(U[b, k] @ U[b, k]) * np.linalg.eigvalsh(L_inv[b, b]).max() for b in blocks)
+                          for k in range(s.size)])
+        u = np.clip((s - policy.s_lo * scale) / ((policy.s_hi - policy.s_lo) * scale), 0.0, 1.0)
+        w = u * u * (3.0 - 2.0 * u)
+        inv_s = np.where(w > 0, w / s, 0.0)
+        np.testing.assert_allclose(Lam, (U * inv_s) @ U.T, rtol=1e-9, atol=1e-9 * np.abs(Lam).max())
+        np.testing.assert_allclose(P, (U * w) @ U.T, atol=1e-9)
+        got = inverse_with_singularities(L_inv, policy, blocks)
+        assert got[3] == int((w < 1.0 - 1e-12).sum())
 
 
 def test_singular_configuration_gives_bounded_finite_torque():

@@ -29,6 +29,7 @@ the mixed units of the 6-D case do not matter.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -96,30 +97,59 @@ def qd_products(qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return qd[i] * qd[j], qd * qd
 
 
-def blend(s: np.ndarray, policy: SingularityPolicy, scale: float) -> np.ndarray:
+def blend(s: np.ndarray, policy: SingularityPolicy, scale: float | np.ndarray) -> np.ndarray:
     """w(s): 1 above s_hi*scale, 0 below s_lo*scale, a smooth (C1) step in between."""
     lo, hi = policy.s_lo * scale, policy.s_hi * scale
-    u = np.clip((s - lo) / (hi - lo), 0.0, 1.0)
+    u = np.minimum(np.maximum((s - lo) / (hi - lo), 0.0), 1.0)  # np.clip's wrapper costs 3x the two ufuncs
     return u * u * (3.0 - 2.0 * u)
+
+
+def largest_eigenvalue_sym3(M: np.ndarray) -> float:
+    """The largest eigenvalue of a symmetric 3x3 matrix, in closed form (the trigonometric
+    solution of the characteristic cubic): ~3 us against ~15 us for ``np.linalg.eigvalsh``,
+    twice per evaluation. Relative error ~1e-15, up to ~1e-8 where the largest eigenvalue is a
+    double one (acos near 1): it is used only as a threshold's scale."""
+    (a, b, c), (_, d, e), (_, _, f) = M.tolist()
+    off = b * b + c * c + e * e
+    tr3 = (a + d + f) / 3.0
+    da, dd, df = a - tr3, d - tr3, f - tr3
+    p2 = da * da + dd * dd + df * df + 2.0 * off
+    if p2 <= 1e-300:
+        return tr3  # a multiple of the identity
+    p = math.sqrt(p2 / 6.0)
+    # det((M - tr3 I) / p) / 2, clamped against rounding
+    det = da * (dd * df - e * e) - b * (b * df - e * c) + c * (b * e - dd * c)
+    r = min(1.0, max(-1.0, det / (2.0 * p * p * p)))
+    return tr3 + 2.0 * p * math.cos(math.acos(r) / 3.0)
+
+
+def _block_scale(L_inv: np.ndarray, b: slice) -> float:
+    block = L_inv[b, b]
+    lam = largest_eigenvalue_sym3(block) if block.shape == (3, 3) else float(np.linalg.eigvalsh(block)[-1])
+    return max(lam, 1e-12)
 
 
 def inverse_with_singularities(L_inv: np.ndarray, policy: SingularityPolicy, blocks: tuple[slice, ...]
                                ) -> tuple[np.ndarray, np.ndarray, float, int]:
     """(Lambda, P, s_min / s_max, number of attenuated directions) from Lambda^-1."""
     L_inv = 0.5 * (L_inv + L_inv.T)
-    s, U = np.linalg.eigh(L_inv)
+    s, U = np.linalg.eigh(L_inv)  # ascending
     if not policy.enabled:
         Lam = np.linalg.pinv(L_inv, rcond=1e-15, hermitian=True)  # unhandled: inertia blows up at the singularity
-        return 0.5 * (Lam + Lam.T), np.eye(s.size), float(s.min() / max(s.max(), 1e-300)), 0
-    # scale per block: an eigenvector's threshold is that of the block it mostly lives in
-    scales = np.array([max(np.linalg.eigvalsh(L_inv[b, b]).max(), 1e-12) for b in blocks])
-    weight_in_block = np.array([[float(U[b, k] @ U[b, k]) for b in blocks] for k in range(s.size)])
-    scale = weight_in_block @ scales
+        return 0.5 * (Lam + Lam.T), np.eye(s.size), float(s[0] / max(s[-1], 1e-300)), 0
+    # scale per block: an eigenvector's threshold is that of the block it mostly lives in (its
+    # weight in a block: the sum of its squared entries over the block's rows). One block that
+    # is the whole matrix: its largest eigenvalue, which eigh has just given.
+    if len(blocks) == 1 and range(*blocks[0].indices(s.size)) == range(s.size):
+        scale = max(float(s[-1]), 1e-12)
+    else:
+        U2 = U * U
+        scale = sum(_block_scale(L_inv, b) * U2[b].sum(axis=0) for b in blocks)
     w = blend(s, policy, scale)
     inv_s = np.where(w > 0.0, w / np.maximum(s, 1e-300), 0.0)
     Lam = (U * inv_s) @ U.T
     P = (U * w) @ U.T
-    return 0.5 * (Lam + Lam.T), P, float(s.min() / max(s.max(), 1e-300)), int(np.sum(w < 1.0 - 1e-12))
+    return 0.5 * (Lam + Lam.T), P, float(s[0] / max(s[-1], 1e-300)), int((w < 1.0 - 1e-12).sum())
 
 
 class ModelQuantities:
@@ -134,6 +164,8 @@ class ModelQuantities:
         self.policy = policy
         self.pairs = pair_index(self.n)
         self._eye = np.eye(self.n)
+        self._lower = np.tril_indices(self.n, -1)
+        self._diag = np.arange(self.n)
 
     # --- pieces ----------------------------------------------------------------------------------
 
@@ -146,8 +178,10 @@ class ModelQuantities:
         return X.translation.copy(), X.rotation.copy(), J.copy()
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        A = pin.crba(self.model, self.data, q)
-        return np.triu(A) + np.triu(A, 1).T
+        """crba fills the upper triangle; the lower one is copied from it."""
+        A = pin.crba(self.model, self.data, q).copy()
+        A[self._lower] = A.T[self._lower]
+        return A
 
     def b_and_h(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Joint-space Coriolis/centrifugal b(q, qd) (eq. 4) and h = Jdot qd of E (eq. 11)."""
@@ -168,16 +202,15 @@ class ModelQuantities:
         (C(q, e_k), Jdot(q, e_k)) give everything: ``b(e_i) = C_i[:, i]`` and the pair term
         ``b(e_i + e_j) - b(e_i) - b(e_j) = C_i[:, j] + C_j[:, i]`` (the same for h)."""
         m, d, n = self.model, self.data, self.n
-        Cs, Jds = [], []
+        Cs, Jds = np.empty((n, n, n)), np.empty((n, 6, n))  # [k]: C(q, e_k), Jdot(q, e_k)
         for k in range(n):
-            Cs.append(pin.computeCoriolisMatrix(m, d, q, self._eye[k]).copy())
+            Cs[k] = pin.computeCoriolisMatrix(m, d, q, self._eye[k])
             pin.computeJointJacobiansTimeVariation(m, d, q, self._eye[k])
-            Jds.append(pin.getFrameJacobianTimeVariation(m, d, self.frame, LWA).copy())
-        b_unit = np.column_stack([Cs[i][:, i] for i in range(n)])
-        h_unit = np.column_stack([Jds[i][:, i] for i in range(n)])
-        b_pair = np.column_stack([Cs[i][:, j] + Cs[j][:, i] for i, j in self.pairs])
-        h_pair = np.column_stack([Jds[i][:, j] + Jds[j][:, i] for i, j in self.pairs])
-        return b_unit, h_unit, b_pair, h_pair
+            Jds[k] = pin.getFrameJacobianTimeVariation(m, d, self.frame, LWA)
+        i, j = _pairs(n)
+        k = self._diag
+        # column i of b_unit is C_i[:, i]; the pair (i, j)'s column is C_i[:, j] + C_j[:, i]
+        return Cs[k, :, k].T, Jds[k, :, k].T, (Cs[i, :, j] + Cs[j, :, i]).T, (Jds[i, :, j] + Jds[j, :, i]).T
 
     def jacobian_derivatives(self, q: np.ndarray, eps: float = 1e-6) -> np.ndarray:
         """dJ6/dq_i by central differences (truncation error ~eps^2 ~ 1e-12)."""
