@@ -34,6 +34,7 @@ import numpy as np
 import pinocchio as pin
 
 from bus import codec, ids
+from bus.canmsg import data_frame
 from bus.cia402 import (
     EMCY_BUS_OFF_RECOVERED, EMCY_COMMUNICATION, EMCY_PDO_LENGTH, ERR_REG_COMMUNICATION, ERR_REG_GENERIC, State,
     emcy_manufacturer,
@@ -608,7 +609,7 @@ class PlantNode:
                 self.wire.submit(t_end + latency, cid, data)  # re-queued: it goes out later
                 self.counters.inc("tx_delayed_injected")
                 continue
-            out.append(can.Message(arbitration_id=cid, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd))
+            out.append(data_frame(cid, data, fd))
         if not out:
             return 0
         sent = 0

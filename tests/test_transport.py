@@ -313,6 +313,45 @@ def test_wire_layout_is_socketcan():
     assert unpack_frame(b"short", 0.0, None) is None
 
 
+def _fields(m: can.Message) -> tuple:
+    return (m.timestamp, m.arbitration_id, m.is_extended_id, m.is_remote_frame, m.is_error_frame, m.channel, m.dlc,
+            type(m.data), bytes(m.data), m.is_fd, m.is_rx, m.bitrate_switch, m.error_state_indicator)
+
+
+def test_positional_messages_are_python_cans_keyword_ones():
+    """bus.canmsg builds messages positionally (3x cheaper): the same fields as the keywords give,
+    so a python-can that reordered its constructor fails here rather than on the wire."""
+    from bus.canmsg import data_frame, received
+    for fd in (False, True):
+        assert _fields(data_frame(0x181, b"\x27\x06", fd)) == _fields(
+            can.Message(arbitration_id=0x181, data=b"\x27\x06", is_extended_id=False, is_fd=fd, bitrate_switch=fd))
+    for ext, remote, err, fd, brs, esi in [(e, r, x, f, b, s) for e in (0, 1) for r in (0, 1) for x in (0, 1)
+                                           for f in (0, 1) for b in (0, 1) for s in (0, 1)]:
+        got = received(12.5, 0x1ABCDE if ext else 0x1AB, bool(ext), bool(remote), bool(err), "ch", 3, b"abc", bool(fd),
+                       bool(brs), bool(esi))
+        want = can.Message(timestamp=12.5, arbitration_id=0x1ABCDE if ext else 0x1AB, is_extended_id=bool(ext),
+                           is_remote_frame=bool(remote), is_error_frame=bool(err), channel="ch", dlc=3,
+                           data=b"" if remote else b"abc", is_fd=bool(fd), bitrate_switch=bool(brs),
+                           error_state_indicator=bool(esi))
+        assert _fields(got) == _fields(want)
+
+
+def test_a_burst_unpacks_to_the_frames_one_by_one():
+    """Frames of a burst (read with one struct pass) equal the same frames read singly, flags included."""
+    from bus.transport.udp_loopback import pack_burst, unpack_datagram
+    for fd in (False, True):
+        frames = [can.Message(arbitration_id=cid, data=bytes(range(k)), is_extended_id=ext, is_fd=fd,
+                              bitrate_switch=fd and k % 2 == 0, error_state_indicator=fd and k == 3)
+                  for k, (cid, ext) in enumerate([(0x181, False), (0x1ABCDE, True), (0x7FF, False), (0x0, False)])]
+        singly = [unpack_frame(pack_frame(m), 3.0, "c") for m in frames]
+        assert [_fields(m) for m in unpack_datagram(pack_burst(frames), 3.0, "c")] == [_fields(m) for m in singly]
+        assert [(m.arbitration_id, bytes(m.data), m.bitrate_switch, m.error_state_indicator) for m in singly] == \
+            [(m.arbitration_id, bytes(m.data), m.bitrate_switch, m.error_state_indicator) for m in frames]
+    too_long = bytearray(pack_burst([can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=False)] * 2))
+    too_long[8 + 16 + 4] = 9  # the second frame's len field: 9 > 8
+    assert unpack_datagram(bytes(too_long), 0.0, None) is None
+
+
 def test_garbage_datagrams_are_counted_not_raised(can_config):
     if can_config.interface != "udp_loopback":
         pytest.skip("udp_loopback specific")

@@ -69,6 +69,8 @@ from typing import Any
 import can
 from can import BusABC, CanProtocol, Message
 
+from bus.canmsg import received
+
 _CAN_LOG = logging.getLogger("can.bus")  # python-can's receive log (BusABC.recv), kept by our fast path
 
 DEFAULT_GROUP = "239.74.163.2"
@@ -246,16 +248,14 @@ def unpack_datagram(datagram: bytes, timestamp: float, channel: str | None) -> l
         if len(datagram) < _BURST.size:
             return None
         _, count, kind, _ = _BURST.unpack_from(datagram)
-        size = _CANFD_FRAME.size if kind == 1 else _CAN_FRAME.size
-        if kind > 1 or not 1 <= count <= MAX_BURST or len(datagram) != _BURST.size + count * size:
+        layout, limit = (_CANFD_FRAME, 64) if kind == 1 else (_CAN_FRAME, 8)
+        if kind > 1 or not 1 <= count <= MAX_BURST or len(datagram) != _BURST.size + count * layout.size:
             return None
         out = []
-        for i in range(count):
-            start = _BURST.size + i * size
-            msg = unpack_frame(datagram[start:start + size], timestamp, channel)
-            if msg is None:
+        for can_id, length, flags, _, _, data in layout.iter_unpack(memoryview(datagram)[_BURST.size:]):
+            if length > limit:
                 return None
-            out.append(msg)
+            out.append(_message(can_id, length, flags if kind == 1 else 0, data, timestamp, channel, kind == 1))
         return out
     msg = unpack_frame(datagram, timestamp, channel)
     return None if msg is None else [msg]
@@ -268,30 +268,21 @@ def unpack_frame(datagram: bytes, timestamp: float, channel: str | None) -> Mess
         can_id, length, _, _, _, data = _CAN_FRAME.unpack(datagram)
         if length > 8:
             return None
-        is_fd, flags = False, 0
-    elif size == _CANFD_FRAME.size:
+        return _message(can_id, length, 0, data, timestamp, channel, False)
+    if size == _CANFD_FRAME.size:
         can_id, length, flags, _, _, data = _CANFD_FRAME.unpack(datagram)
         if length > 64:
             return None
-        is_fd = True
-    else:
-        return None
+        return _message(can_id, length, flags, data, timestamp, channel, True)
+    return None
+
+
+def _message(can_id: int, length: int, flags: int, data: bytes, timestamp: float, channel: str | None,
+             is_fd: bool) -> Message:
     extended = bool(can_id & CAN_EFF_FLAG)
-    remote = bool(can_id & CAN_RTR_FLAG)
-    return Message(
-        timestamp=timestamp,
-        arbitration_id=can_id & (CAN_EFF_MASK if extended else 0x7FF),
-        is_extended_id=extended,
-        is_remote_frame=remote,
-        is_error_frame=bool(can_id & CAN_ERR_FLAG),
-        is_fd=is_fd,
-        bitrate_switch=bool(flags & CANFD_BRS),
-        error_state_indicator=bool(flags & CANFD_ESI),
-        dlc=length,
-        data=b"" if remote else data[:length],
-        channel=channel,
-        check=False,
-    )
+    return received(timestamp, can_id & (CAN_EFF_MASK if extended else 0x7FF), extended, bool(can_id & CAN_RTR_FLAG),
+                    bool(can_id & CAN_ERR_FLAG), channel, length, data[:length], is_fd, bool(flags & CANFD_BRS),
+                    bool(flags & CANFD_ESI))
 
 
 class UdpLoopbackBus(BusABC):
@@ -420,13 +411,13 @@ class UdpLoopbackBus(BusABC):
     def recv(self, timeout: float | None = None) -> Message | None:
         """As :meth:`can.BusABC.recv`; the rest of a burst already read is handed out at once
         (read, filtered and stamped with the datagram: no syscall, no clock, no second filter
-        pass), which at 6-8 frames a cycle is the bulk of the frames a node reads."""
-        if self._pending:
-            msg = self._pending.popleft()
-            if _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
-                _CAN_LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
-            return msg
-        return super().recv(timeout)
+        pass), which at 6-8 frames a cycle is the bulk of the frames a node reads. python-can's
+        generic loop is not needed around :meth:`_recv_internal`, which keeps to ``timeout``
+        itself and returns only frames that passed the filters."""
+        msg = self._pending.popleft() if self._pending else self._recv_internal(timeout)[0]
+        if msg is not None and _CAN_LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+            _CAN_LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+        return msg
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         """One frame that passed the acceptance filters (the kernel's program checks a single
