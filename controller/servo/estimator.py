@@ -107,12 +107,13 @@ class JointObserver:
         dt = self.dt if dt is None else dt
         alpha, beta = self._gains(dt)
         x_pred, v_pred = self.predict(accel, dt)
-        e = np.where(valid, q_meas - x_pred, 0.0)
+        whole = bool(valid.all())  # the usual case: the same arithmetic without the masks
+        e = q_meas - x_pred if whole else np.where(valid, q_meas - x_pred, 0.0)
         self.x = x_pred + alpha * e
         self.v = v_pred + (beta / dt) * e
         self.predicted = ~valid
         self._last_dt = dt
-        q = np.where(valid, q_meas, x_pred)
+        q = q_meas.copy() if whole else np.where(valid, q_meas, x_pred)
         return q, self.v.copy()
 
 

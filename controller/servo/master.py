@@ -238,8 +238,8 @@ class Cia402Master:
         """Encode one RPDO1 per drive for the next :meth:`send_commands` (or
         ``send_sync(with_commands=True)``). The law has already limited the torques to the drives'
         limits, far inside the +-32767 per mille the codec saturates at."""
-        for j, msg in enumerate(self._rpdo):
-            msg.data = bytearray(codec.encode_drive_command(int(controlwords[j]), float(torque_permille[j]))[0])
+        for msg, cw, torque in zip(self._rpdo, controlwords.tolist(), torque_permille.tolist()):
+            msg.data = bytearray(codec.encode_drive_command(int(cw), torque)[0])
 
     def send_commands(self) -> None:
         """The staged RPDO1s, queued at once."""

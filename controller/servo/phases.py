@@ -35,12 +35,14 @@ class CyclePhases:
         self._cpu = np.zeros(window)  # the last cycles' CPU times (s), a ring beside the phases
         self._window = np.zeros((window, len(PHASES)))  # the last cycles' phase times (s), a ring
         self._cycles = 0  # cycles ended
-        self._now = np.zeros(len(PHASES))  # this cycle's phase times (s)
+        # this cycle's phase times (s): a list, as ~9 marks a cycle each cost a numpy scalar update
+        # (~0.4 us) on an array
+        self._now = [0.0] * len(PHASES)
         self._t_mark = 0.0
         self._slowest: list[tuple[float, int, list[int], int]] = []  # (total s, cycle, phase times in us, CPU us)
 
     def start(self) -> None:
-        self._now[:] = 0.0
+        self._now = [0.0] * len(PHASES)
         self._cpu_start = self._cpu_clock()
         self._t_mark = self._clock()
 
@@ -52,7 +54,7 @@ class CyclePhases:
 
     def __getitem__(self, phase: str) -> float:
         """This cycle's time in ``phase`` so far (s)."""
-        return float(self._now[self._index[phase]])
+        return self._now[self._index[phase]]
 
     def end(self, cycle: int) -> None:
         """Keep this cycle's breakdown (in the window, and among the slowest if it is)."""
@@ -62,10 +64,10 @@ class CyclePhases:
         self._window[i] = ph
         self._cpu[i] = cpu
         self._cycles += 1
-        total = float(ph.sum())
+        total = sum(ph)
         slow = self._slowest
         if len(slow) < SLOWEST or total > slow[-1][0]:
-            slow.append((total, cycle, [round(x * 1e6) for x in ph.tolist()], round(cpu * 1e6)))
+            slow.append((total, cycle, [round(x * 1e6) for x in ph], round(cpu * 1e6)))
             slow.sort(key=lambda x: -x[0])
             del slow[SLOWEST:]
 
