@@ -53,6 +53,8 @@ class CoefficientInbox:
         after the backlog before it; the older ones are checked in the calls that follow, and
         one accepted then does not replace a newer :attr:`latest`. A backlog beyond ``BACKLOG``
         payloads drops its oldest, counted in ``dropped``."""
+        if not self._raw:  # the usual cycle (one set in 10 at 1 kHz): no lock, no copies; a set
+            return  # appended meanwhile by the zenoh thread waits for the next call
         with self._cv:
             if len(self._raw) > self.BACKLOG:
                 self.dropped += len(self._raw) - self.BACKLOG

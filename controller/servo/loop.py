@@ -186,6 +186,8 @@ class ServoLoop:
         self.pipelined = self.cfg.pipelined == "on" or (self.cfg.pipelined == "auto" and not run.lockstep)
         self._unsampled = np.zeros(self.n, dtype=bool)  # pipelined: drives whose last TPDO1 was not in by the deadline
         self._late_taken = np.zeros(self.n, dtype=bool)  # late frames of this cycle already given to the observer
+        self._no_late = np.zeros(self.n, dtype=bool)  # what _take_late returns when none came (read-only)
+        self._no_late.setflags(write=False)
         self._statusword_key = b""
         self.loss_fault_cycles = max(1, math.ceil(self.cfg.feedback_loss_fault_s / run.period_s - 1e-9))
         self._states: list[State] = [state_of(0)] * self.n  # the drives' states, from the last statuswords
@@ -413,6 +415,8 @@ class ServoLoop:
         cycle: counted, their statuswords taken, and returned for the observer as (angles, or
         None when there were none; which drives)."""
         fb = self.fb
+        if not fb.late_frames:  # the usual case: none came
+            return None, self._no_late
         heard = fb.got_late & ~self._late_taken
         if not heard.any():
             return None, heard

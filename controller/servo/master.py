@@ -70,6 +70,7 @@ class Feedback:
     late_position_inc: np.ndarray = field(init=False)
     late_statusword: np.ndarray = field(init=False)
     got_late: np.ndarray = field(init=False)
+    late_frames: int = 0  # of them this cycle (a cheap "none yet" for the loop)
 
     def __post_init__(self) -> None:
         self.position_inc = np.zeros(self.n)
@@ -86,6 +87,7 @@ class Feedback:
         self.got_position[:] = False
         self.got_velocity[:] = False
         self.got_late[:] = False
+        self.late_frames = 0
         self.got_wrench = False
         self.answer_closed = False
         self.emcy.clear()
@@ -321,6 +323,7 @@ class Cia402Master:
                     fb.late_statusword[node - 1] = sw
                     fb.late_position_inc[node - 1] = pos
                     fb.got_late[node - 1] = True
+                    fb.late_frames += 1
                     return
                 fb.statusword[node - 1] = sw
                 fb.position_inc[node - 1] = pos
