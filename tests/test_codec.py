@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import random
 
+import numpy as np
 import pytest
 
 from bus import codec, frames, ids
@@ -44,6 +45,12 @@ def test_wrench_exact_bytes_and_saturation():
     assert b == bytes([0xF4, 0x01, 0x01, 0x00, 0x02, 0x00, 0x34, 0x12])  # Fz, Tz, status, sample
     counts, sat = codec.wrench_counts([1e4, 0, 0, 0, 0, -1e3])
     assert counts[0] == 32767 and counts[5] == -32768 and sat
+    # the emulator passes an array (taken as floats): the same counts, and garbage still refused
+    rng = np.random.default_rng(5)
+    for w in rng.normal(scale=300.0, size=(200, 6)):
+        assert codec.wrench_counts(w) == codec.wrench_counts([float(x) for x in w])
+    with pytest.raises(EncodeError, match="wrench"):
+        codec.wrench_counts(np.array([0.0, np.nan, 0.0, 0.0, 0.0, 0.0]))
     assert (codec.FT_COUNTS_PER_N, codec.FT_COUNTS_PER_NM) == (50, 1000)
     s = frames.WrenchSample.from_frames(frames.WrenchFrameA(50, 500, -100, -250), frames.WrenchFrameB(500, 1, 2, 7))
     assert s.F_S_N == (1.0, -2.0, 10.0) and s.T_S_Nm == (0.5, -0.25, 0.001)
