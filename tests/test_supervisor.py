@@ -111,6 +111,16 @@ class LiveStack:
             time.sleep(0.05)
         raise AssertionError(f"{name}: {text!r} not seen within {timeout} s")
 
+    def wait_started(self, name: str, timeout: float = 90.0) -> None:
+        """Until the supervisor has started ``name`` (so it is done waiting for the ones before)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not self.result:
+            procs = getattr(self.launch, "procs", None)
+            if procs is not None and name in procs.children:
+                return
+            time.sleep(0.01)
+        raise AssertionError(f"{name} not started within {timeout} s")
+
     def finish(self, timeout: float = 120.0) -> tuple[dict, int]:
         self.thread.join(timeout)
         assert self.result, "the supervised stack did not finish"
@@ -231,8 +241,11 @@ def test_a_servo_without_coefficients_faults_at_its_start_timeout(can_config, tm
     saying which half is missing, with the drives never enabled. It used to wait for ever."""
     stack = LiveStack(can_config, tmp_path, duration_s=60, policy={"params": "ignore"}, plant=PATIENT_DRIVES,
                       servo={"start_timeout_s": 3.0})
-    stack.wait_for("params", "params ready")
-    os.kill(stack.child("params").proc.pid, signal.SIGKILL)  # before the servo has started
+    # killed once the supervisor has taken params as ready (it then starts the servo), while the
+    # servo is still starting: killed as soon as its log said so, it was at times before the
+    # supervisor had read that line, and the launch failed on "params exited before it was ready"
+    stack.wait_started("servo")
+    os.kill(stack.child("params").proc.pid, signal.SIGKILL)  # before the servo publishes a joint state
     report, code = stack.finish()
     assert code == 1 and not report["ok"]
     servo = json.loads((stack.launch.out / "servo-result.json").read_text())
