@@ -24,6 +24,7 @@ without drift (see tests/test_plant_units.py); the stiff elements are sized so `
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 import pinocchio as pin
@@ -130,17 +131,25 @@ class ArmDynamics:
 
     def set_external_wrench(self, q: np.ndarray, f_ext_W: np.ndarray | None, kinematics_at_q: bool = False) -> None:
         """Wrench (force, torque) at the tool point in world axes -> ABA's per-joint ``fext``.
-        ``kinematics_at_q``: :meth:`tool_pose_and_velocity` has just run at ``q`` (the joints'
+        ``kinematics_at_q``: :meth:`tool_kinematics` has just run at ``q`` (the joints'
         and the tool's placements are current)."""
-        j = self.tool_joint
         if f_ext_W is None or not f_ext_W.any():
-            self.fext[j] = pin.Force.Zero()
+            self.fext[self.tool_joint] = pin.Force.Zero()
             return
         if not kinematics_at_q:
             pin.forwardKinematics(self.model, self.data, q)
             pin.updateFramePlacement(self.model, self.data, self.tool_frame)
-        px, py, pz = self.data.oMf[self.tool_frame].translation.tolist()
-        fx, fy, fz, tx, ty, tz = f_ext_W.tolist()
+        self.set_tool_wrench(self.data.oMf[self.tool_frame].translation.tolist(), f_ext_W.tolist())
+
+    def set_tool_wrench(self, p_W: Sequence[float], f_ext_W: Sequence[float]) -> None:
+        """:meth:`set_external_wrench` from floats, with the kinematics current and ``p_W`` the
+        tool point (the contact step has both from :meth:`tool_kinematics`, at every step)."""
+        j = self.tool_joint
+        fx, fy, fz, tx, ty, tz = f_ext_W
+        if not (fx or fy or fz or tx or ty or tz):
+            self.fext[j] = pin.Force.Zero()
+            return
+        px, py, pz = p_W
         # about the world origin: (f, p x f + tau), the cross product written out - np.cross took
         # ~25 us a call, at every physics step in contact (8 a SYNC at 500 Hz), the same arithmetic
         F_world = pin.Force(np.array([fx, fy, fz, (py * fz - pz * fy) + tx, (pz * fx - px * fz) + ty, (px * fy - py * fx) + tz]))
@@ -176,8 +185,16 @@ class ArmDynamics:
 
     def tool_pose_and_velocity(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(p_W tool, R_WT, v_W tool linear velocity, w_W angular velocity)."""
+        X, v = self._tool_motion(q, qd)
+        return X.translation.copy(), X.rotation.copy(), v.linear.copy(), v.angular.copy()
+
+    def tool_kinematics(self, q: np.ndarray, qd: np.ndarray) -> tuple[list[float], list[list[float]], list[float], list[float]]:
+        """:meth:`tool_pose_and_velocity` as Python floats: the contact model's input at every
+        physics step in contact (four array copies and their conversions saved)."""
+        X, v = self._tool_motion(q, qd)
+        return X.translation.tolist(), X.rotation.tolist(), v.linear.tolist(), v.angular.tolist()
+
+    def _tool_motion(self, q: np.ndarray, qd: np.ndarray) -> tuple[pin.SE3, pin.Motion]:
         pin.forwardKinematics(self.model, self.data, q, qd)
         pin.updateFramePlacement(self.model, self.data, self.tool_frame)
-        v = pin.getFrameVelocity(self.model, self.data, self.tool_frame, pin.LOCAL_WORLD_ALIGNED)
-        X = self.data.oMf[self.tool_frame]
-        return X.translation.copy(), X.rotation.copy(), v.linear.copy(), v.angular.copy()
+        return self.data.oMf[self.tool_frame], pin.getFrameVelocity(self.model, self.data, self.tool_frame, pin.LOCAL_WORLD_ALIGNED)

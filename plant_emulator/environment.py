@@ -26,6 +26,7 @@ With no planes configured the arm moves in free space.
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
 import numpy as np
 
@@ -61,7 +62,7 @@ class ContactModel:
         within its radius of it) is above every plane: none touches while it is positive. Nothing
         of a plane with a hole is solid above the plane (the chamfer, the walls and the bottom are
         all below it), so the plane's height bounds the hole's contacts too."""
-        px, py, pz = p_W.tolist()
+        px, py, pz = p_W.tolist() if isinstance(p_W, np.ndarray) else p_W
         return min(((px * n[0] + py * n[1] + pz * n[2]) - offset for offset, n, *_ in self.planes),
                    default=math.inf) - self.face_reach_m
 
@@ -69,11 +70,17 @@ class ContactModel:
                  w_W: np.ndarray | None = None) -> np.ndarray:
         """The environment's wrench on the tool about the tool point ``p_W`` (velocity ``v_W``),
         world axes; a face needs the tool's orientation ``R_WT`` and angular velocity ``w_W``."""
-        px, py, pz = p_W.tolist()
-        vx, vy, vz = v_W.tolist()
+        return np.array(self.wrench(p_W.tolist(), v_W.tolist(), None if R_WT is None else R_WT.tolist(),
+                                    None if w_W is None else w_W.tolist()))
+
+    def wrench(self, p_W: Sequence[float], v_W: Sequence[float], R_WT: Sequence[Sequence[float]] | None = None,
+               w_W: Sequence[float] | None = None) -> tuple[float, float, float, float, float, float]:
+        """:meth:`wrench_W` from and to floats (the emulator's contact step, at every physics step)."""
+        px, py, pz = p_W
+        vx, vy, vz = v_W
         if self.points_T:
-            R = R_WT.tolist()
-            wx, wy, wz = w_W.tolist()
+            R = R_WT
+            wx, wy, wz = w_W
             arms = [(R[0][0] * a + R[0][1] * b, R[1][0] * a + R[1][1] * b, R[2][0] * a + R[2][1] * b)
                     for a, b, _ in self.points_T]  # tool point -> contact point, world axes (z_T = 0)
         else:
@@ -103,7 +110,7 @@ class ContactModel:
                     gx, gy, gz = fn * nx - scale * tx, fn * ny - scale * ty, fn * nz - scale * tz
                     fx, fy, fz = fx + gx, fy + gy, fz + gz
                     mx, my, mz = mx + ay * gz - az * gy, my + az * gx - ax * gz, mz + ax * gy - ay * gx
-        return np.array([fx, fy, fz, mx, my, mz])
+        return fx, fy, fz, mx, my, mz
 
 
 _SQRT_HALF = math.sqrt(0.5)

@@ -241,10 +241,11 @@ class PlantNode:
             self._clearance_m -= self._travel_m_per_rad_s * float(np.abs(st.qd_rad_s).sum())
             if self._clearance_m > 0.0:
                 return  # f_ext_W is already zero: it was when the clearance was taken
-        p, R, v, w = self.arm.tool_pose_and_velocity(st.q_rad, st.qd_rad_s)
-        self.f_ext_W = self.contact.wrench_W(p, v, R, w)
-        self.arm.set_external_wrench(st.q_rad, self.f_ext_W, kinematics_at_q=True)
-        self._clearance_m = self.contact.clearance_m(p) - 1e-3 if not self.f_ext_W.any() else 0.0
+        p, R, v, w = self.arm.tool_kinematics(st.q_rad, st.qd_rad_s)  # floats: this runs at every step
+        f = self.contact.wrench(p, v, R, w)
+        self.f_ext_W = np.array(f)
+        self.arm.set_tool_wrench(p, f)
+        self._clearance_m = self.contact.clearance_m(p) - 1e-3 if not any(f) else 0.0
 
     def refresh_commands(self) -> None:
         """After a SYNC: the drives' new torque commands (states unchanged) into the step arrays."""

@@ -567,8 +567,8 @@ def test_contact_evaluation_skipped_only_while_provably_clear():
             node.contact.clearance_m = lambda p: 0.0
         node.state.qd_rad_s[4] = 2.0  # joint 5 has no brake
         calls = [0]
-        pose = node.arm.tool_pose_and_velocity
-        node.arm.tool_pose_and_velocity = lambda q, qd: (calls.__setitem__(0, calls[0] + 1), pose(q, qd))[1]
+        pose = node.arm.tool_kinematics
+        node.arm.tool_kinematics = lambda q, qd: (calls.__setitem__(0, calls[0] + 1), pose(q, qd))[1]
         return bus, node, calls
 
     bus, free, _ = node_with((), False)
