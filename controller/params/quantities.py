@@ -81,14 +81,10 @@ class Coefficients:
         return self.J6[:3]
 
 
-def pair_index(n: int) -> list[tuple[int, int]]:
-    """The (i, j), i < j, of eq. 13's [qd qd] in order."""
-    return [(i, j) for i in range(n) for j in range(i + 1, n)]
-
-
 @functools.cache
 def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    return np.triu_indices(n, 1)  # row-major i < j: the order of pair_index
+    """The (i, j), i < j, of eq. 13's [qd qd] in its order: (1,2), (1,3), ..., (n-1,n) (row-major)."""
+    return np.triu_indices(n, 1)
 
 
 def qd_products(qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -162,7 +158,6 @@ class ModelQuantities:
         self.frame = robot.frame_id(frame)
         self.n = robot.nq
         self.policy = policy
-        self.pairs = pair_index(self.n)
         self._eye = np.eye(self.n)
         self._lower = np.tril_indices(self.n, -1)
         self._diag = np.arange(self.n)
