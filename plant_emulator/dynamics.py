@@ -129,16 +129,13 @@ class ArmDynamics:
 
     # --- external wrench ---------------------------------------------------------------------
 
-    def set_external_wrench(self, q: np.ndarray, f_ext_W: np.ndarray | None, kinematics_at_q: bool = False) -> None:
-        """Wrench (force, torque) at the tool point in world axes -> ABA's per-joint ``fext``.
-        ``kinematics_at_q``: :meth:`tool_kinematics` has just run at ``q`` (the joints'
-        and the tool's placements are current)."""
+    def set_external_wrench(self, q: np.ndarray, f_ext_W: np.ndarray | None) -> None:
+        """Wrench (force, torque) at the tool point in world axes -> ABA's per-joint ``fext``."""
         if f_ext_W is None or not f_ext_W.any():
             self.fext[self.tool_joint] = pin.Force.Zero()
             return
-        if not kinematics_at_q:
-            pin.forwardKinematics(self.model, self.data, q)
-            pin.updateFramePlacement(self.model, self.data, self.tool_frame)
+        pin.forwardKinematics(self.model, self.data, q)
+        pin.updateFramePlacement(self.model, self.data, self.tool_frame)
         self.set_tool_wrench(self.data.oMf[self.tool_frame].translation.tolist(), f_ext_W.tolist())
 
     def set_tool_wrench(self, p_W: Sequence[float], f_ext_W: Sequence[float]) -> None:
