@@ -38,7 +38,8 @@ rule from a table of the 2048 standard ids (:class:`Acceptance`), so python-can'
 does not run again on every frame.
 
 Receiving costs Python time per frame, at both ends of every cycle (~8 frames a cycle each
-way): ``recv`` hands out the rest of a burst already read without python-can's generic loop.
+way): ``recv`` does without python-can's generic loop, hands out the rest of a burst already read
+at once, and the frames are built positionally (:mod:`bus.canmsg`).
 
 ``Message.timestamp`` is the kernel's receive time (``SO_TIMESTAMPNS``, wall clock), as on a
 raw CAN socket: when the datagram was queued, not when it was read, so a reader can tell which
