@@ -361,11 +361,15 @@ def test_bus_load_and_frame_timing_match_hand_computation(spawn, can_config, zen
 WATCHDOG_PERIOD_S = 0.005
 
 
-def sync_watchdog_faults(spawn, can_config, tmp_path, cycles: int, each_cycle=lambda k, plant: None) -> list[dict]:
+def sync_watchdog_faults(spawn, can_config, tmp_path, cycles: int,
+                         each_cycle=lambda k, plant: None) -> tuple[list[dict], list[float]]:
     """A real-time emulator whose drives' SYNC watchdog is 2.5 periods; a scripted master enables
     drive 1 and sends SYNC and RPDO every period for ``cycles`` (``each_cycle(k, plant)`` first),
-    then goes silent. Returns drive 1's SYNC-watchdog EMCY events."""
+    then goes silent. Returns drive 1's SYNC-watchdog EMCY events and when each SYNC was sent
+    (monotonic s: this process can be stalled too)."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
     period = WATCHDOG_PERIOD_S
+    sent: list[float] = []
     conf = write_config(tmp_path / "plant.toml", f"[plant.drive]\nsync_timeout_s = {2.5 * period}\n")
     out = tmp_path / "out"
     bus_cfg = fd(can_config)
@@ -378,18 +382,19 @@ def sync_watchdog_faults(spawn, can_config, tmp_path, cycles: int, each_cycle=la
             each_cycle(k, plant)
             m.rpdo(1, 0x06 if k < 3 else 0x0F, 0)
             m.send(ids.SYNC_ID, b"")
+            sent.append(time.monotonic())
             next_t += period
             time.sleep(max(0.0, next_t - time.monotonic()))
         time.sleep(0.5)  # silence
     plant.stop()
     events = [json.loads(l) for l in (out / "plant-events.jsonl").read_text().splitlines()]
-    return [e for e in events if e["type"] == "emcy" and e["source"] == "sync" and e["node"] == 1]
+    return [e for e in events if e["type"] == "emcy" and e["source"] == "sync" and e["node"] == 1], sent
 
 
 def test_realtime_sync_loss_takes_torque_off_within_three_periods(spawn, can_config, tmp_path):
     """The master goes silent (no SYNC, no RPDO): the drive's SYNC watchdog trips in emulator
     time within 3 SYNC periods of the last SYNC, with torque off and the brake closed."""
-    sync_faults = sync_watchdog_faults(spawn, can_config, tmp_path, 120)
+    sync_faults, _ = sync_watchdog_faults(spawn, can_config, tmp_path, 120)
     assert len(sync_faults) == 1, sync_faults
     e = sync_faults[0]
     assert e["code"] == 0x8100 and e["state"] == "FAULT" and e["torque_cmd_Nm"] == 0.0 and e["brake_engaged"]
@@ -404,16 +409,30 @@ def test_a_stall_of_the_emulator_is_not_blamed_on_the_master(spawn, can_config, 
     faulted with EMCY 0x8100.) The master's real silence still trips it. Two ways this failed:
     physics advanced to "now" before the socket was read, when the stop fell outside the loop's
     wait (fault at SYNC 100); and the SYNCs arriving during the backlog's handling (~15 ms here)
-    taken as at its start (fault at SYNC 111-112, the master's SYNCs 5 ms apart throughout)."""
+    taken as at its start (fault at SYNC 111-112, the master's SYNCs 5 ms apart throughout).
+
+    This test's own process is the master, and this machine stalls processes for tens of ms at
+    times: a fault after SYNC n with the master's next SYNC really more than 2.5 periods later is
+    the master's silence, rightly tripped. Such a run shows the stall handled if it came after
+    the stall had passed; one that came before is retried (at most three runs)."""
     def stall(k: int, plant) -> None:
         if k == 100:
             plant.signal(signal.SIGSTOP)
         elif k == 108:
             plant.signal(signal.SIGCONT)
 
-    sync_faults = sync_watchdog_faults(spawn, can_config, tmp_path, 200, stall)
-    assert len(sync_faults) == 1, sync_faults  # the silence at the end, not the stall
-    assert sync_faults[0]["sync_count"] == 200
+    for attempt in range(3):
+        sync_faults, sent = sync_watchdog_faults(spawn, can_config, tmp_path / f"run{attempt}", 200, stall)
+        assert len(sync_faults) == 1, sync_faults  # a drive in FAULT stays there
+        n = sync_faults[0]["sync_count"]
+        if n == 200:
+            return  # the silence at the end, not the stall
+        gap = sent[n] - sent[n - 1]
+        assert gap > 2.5 * WATCHDOG_PERIOD_S, (
+            f"the watchdog tripped after SYNC {n}, yet the master sent the next {gap * 1e3:.1f} ms later")
+        if n > 115:
+            return  # the master's own stall, after the emulator's had passed without a fault
+    raise AssertionError("three runs in a row in which this process stalled before the emulator's stall had passed")
 
 
 def test_an_emulator_slower_than_its_syncs_still_answers(spawn, can_config, tmp_path):
