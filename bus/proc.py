@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import resource
 import signal
 import threading
 import time
@@ -24,6 +25,24 @@ if TYPE_CHECKING:
     from bus.topics import ZenohConfig
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class SwitchCount:
+    """Context switches of the calling thread since this was made, per cycle: voluntary ones
+    are the loop's wake-ups (it blocked, then woke), involuntary ones its preemptions. A count,
+    not a time: it says how often a loop wakes whatever the host's speed."""
+
+    def __init__(self) -> None:
+        ru = resource.getrusage(resource.RUSAGE_THREAD)
+        self._start = (ru.ru_nvcsw, ru.ru_nivcsw)
+
+    def per_cycle(self, cycles: int) -> dict[str, float] | None:
+        """Call from the same thread."""
+        if cycles <= 0:
+            return None
+        ru = resource.getrusage(resource.RUSAGE_THREAD)
+        return {"voluntary": round((ru.ru_nvcsw - self._start[0]) / cycles, 3),
+                "involuntary": round((ru.ru_nivcsw - self._start[1]) / cycles, 3)}
 
 
 def stop_on_signals(on_stop: Callable[[], None]) -> Callable[[], None]:

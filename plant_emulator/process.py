@@ -31,7 +31,7 @@ import numpy as np
 from bus import ids, messages
 from bus.claim import claim_as_nodes
 from bus.factory import BusConfig
-from bus.proc import bus_and_session, helper_threads_below_the_loop, stop_on_signals
+from bus.proc import SwitchCount, bus_and_session, helper_threads_below_the_loop, stop_on_signals
 from bus.timing import BusTiming
 from bus.topics import Topics, ZenohConfig
 from plant_emulator.config import PlantConfig
@@ -128,6 +128,7 @@ def run(r: PlantRun, stop: threading.Event | None = None) -> int:
 
 def _serve(r: PlantRun, robot, bus: can.BusABC, session, stop: threading.Event) -> int:
     token = None
+    switches: SwitchCount | None = None
     sinks_z = _ZenohSinks(r, session) if session is not None else None
     events_file = open(r.out_dir / "plant-events.jsonl", "w") if r.out_dir else None
 
@@ -164,6 +165,7 @@ def _serve(r: PlantRun, robot, bus: can.BusABC, session, stop: threading.Event) 
             gc.freeze()
         sys.setswitchinterval(0.0002)  # the GIL comes back from a helper thread within 0.2 ms
         helper_threads_below_the_loop()
+        switches = SwitchCount()
         if r.lockstep:
             _lockstep_loop(node, bus, stop, r)
         else:
@@ -171,6 +173,8 @@ def _serve(r: PlantRun, robot, bus: can.BusABC, session, stop: threading.Event) 
             _realtime_loop(node, bus, stop, r, wake)
     finally:
         status = node.status()
+        if switches is not None:  # the loop's wake-ups and preemptions, per SYNC
+            status["switches_per_sync"] = switches.per_cycle(node.sync_count)
         if sinks_z:
             sinks_z.flush()
             sinks_z.flush_truth()

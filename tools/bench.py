@@ -562,6 +562,9 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         "in_window": _window_misses(out_dir / config, span, 1.0 / rate),
         # ... and how many of those fell in a stall of a CPU (its FIFO 99 stall probe late)
         "miss_attribution": _miss_attribution(out_dir / config, stall_files, span, 1.0 / rate),
+        # how often each loop blocked and woke, and was preempted, per cycle (a count: what a
+        # change in the loops' waits does, whatever the host's speed that day)
+        "switches_per_cycle": _switches(out_dir / config),
         **cpu,
     }
     if "abs_jitter_us" in ours and "abs_jitter_us" in theirs:
@@ -569,6 +572,17 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
                                                   for k in ("p50", "p99", "p999")}
     out["errors"] = {s["name"]: s["pos_err_mm"] for s in report["segments"] if not s.get("missing")}
     out["target"] = _target_verdict(out)
+    return out
+
+
+def _switches(run_dir: Path) -> dict[str, dict | None]:
+    """The servo's and the emulator's context switches per cycle (servo-result.json, plant-status.json)."""
+    out = {}
+    for name, file, key in (("servo", "servo-result.json", "switches_per_cycle"), ("plant", "plant-status.json", "switches_per_sync")):
+        try:
+            out[name] = json.loads((run_dir / file).read_text()).get(key)
+        except (OSError, ValueError):
+            out[name] = None
     return out
 
 
@@ -703,6 +717,7 @@ def _print_stack(r: dict) -> None:
           f"{p.get('p50')}/{p.get('p99')}/{p.get('p999')} us, lateness p99 {lat.get('p99')} us")
     print(f"  feedback latency {r['feedback_latency_us']}, coefficient age {r['coefficient_age_ms']} ms")
     print(f"  CPU {r.get('cpu_percent_of_one_core')}, steal {r.get('steal_percent')} %")
+    print(f"  context switches per cycle (voluntary: wake-ups; involuntary: preemptions) {r.get('switches_per_cycle')}")
     w = r.get("in_window") or {}
     if w:
         print(f"  in the measurement window ({w['cycles']} cycles): misses {w['deadline_misses']} ({w['miss_percent']} %), "

@@ -13,7 +13,7 @@ import time
 import can
 
 from bus.errors import InitError, OpspaceError
-from bus.proc import bus_and_session, helper_threads_below_the_loop, stop_on_signals
+from bus.proc import SwitchCount, bus_and_session, helper_threads_below_the_loop, stop_on_signals
 from controller.servo.loop import ServoLoop, ServoRun
 from controller.servo.modes import Mode
 
@@ -36,6 +36,7 @@ def _serve(r: ServoRun, bus: can.BusABC, session, stop: threading.Event) -> int:
     loop = ServoLoop(r, bus, session)
     token = None
     rc = 0
+    switches: SwitchCount | None = None
     try:
         try:
             loop.setup()
@@ -49,9 +50,12 @@ def _serve(r: ServoRun, bus: can.BusABC, session, stop: threading.Event) -> int:
         gc.freeze()
         sys.setswitchinterval(SWITCH_INTERVAL_S)  # another thread holding the GIL delays the loop by at most this
         helper_threads_below_the_loop()
+        switches = SwitchCount()
         (_lockstep if r.lockstep else _realtime)(loop, r, stop)
     finally:
         result = loop.finish()
+        if switches is not None:  # the loop's wake-ups and preemptions, per cycle
+            result["switches_per_cycle"] = switches.per_cycle(result["counters"]["cycles"])
         if not result["ok"]:
             rc = 3
         if r.out_dir:
