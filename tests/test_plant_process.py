@@ -366,10 +366,10 @@ def sync_watchdog_faults(spawn, can_config, tmp_path, cycles: int,
     """A real-time emulator whose drives' SYNC watchdog is 2.5 periods; a scripted master enables
     drive 1 and sends SYNC and RPDO every period for ``cycles`` (``each_cycle(k, plant)`` first),
     then goes silent. Returns drive 1's SYNC-watchdog EMCY events and when each SYNC was sent
-    (monotonic s: this process can be stalled too)."""
+    (monotonic s just before and just after the send: this process can be stalled too)."""
     tmp_path.mkdir(parents=True, exist_ok=True)
     period = WATCHDOG_PERIOD_S
-    sent: list[float] = []
+    sent: list[tuple[float, float]] = []  # (before, after) each SYNC's send
     conf = write_config(tmp_path / "plant.toml", f"[plant.drive]\nsync_timeout_s = {2.5 * period}\n")
     out = tmp_path / "out"
     bus_cfg = fd(can_config)
@@ -381,8 +381,9 @@ def sync_watchdog_faults(spawn, can_config, tmp_path, cycles: int,
         for k in range(cycles):
             each_cycle(k, plant)
             m.rpdo(1, 0x06 if k < 3 else 0x0F, 0)
+            before = time.monotonic()
             m.send(ids.SYNC_ID, b"")
-            sent.append(time.monotonic())
+            sent.append((before, time.monotonic()))
             next_t += period
             time.sleep(max(0.0, next_t - time.monotonic()))
         time.sleep(0.5)  # silence
@@ -427,9 +428,11 @@ def test_a_stall_of_the_emulator_is_not_blamed_on_the_master(spawn, can_config, 
         n = sync_faults[0]["sync_count"]
         if n == 200:
             return  # the silence at the end, not the stall
-        gap = sent[n] - sent[n - 1]
+        # the longest the master can have been silent after its n-th SYNC: from just before it
+        # was sent until just after the next one was
+        gap = sent[n][1] - sent[n - 1][0]
         assert gap > 2.5 * WATCHDOG_PERIOD_S, (
-            f"the watchdog tripped after SYNC {n}, yet the master sent the next {gap * 1e3:.1f} ms later")
+            f"the watchdog tripped after SYNC {n}, yet the master sent the next within {gap * 1e3:.1f} ms")
         if n > 115:
             return  # the master's own stall, after the emulator's had passed without a fault
     raise AssertionError("three runs in a row in which this process stalled before the emulator's stall had passed")
