@@ -293,25 +293,6 @@ class BusTiming:
     def duration_s(self, can_id: int, data: bytes, extended: bool = False) -> float:
         return self.frame_bits(can_id, data, extended).duration_s(self.bitrate, self.data_bitrate if self.fd else None)
 
-    def shortest_s(self, can_id: int, length: int, extended: bool = False) -> float:
-        """No frame with this id and payload length takes less time on this bus, whatever its
-        data. Only stuff bits depend on the data: classic, the frame less all of them; FD, the
-        arbitration phase and the fixed stuff bits do not depend on it, and the dynamic stuff
-        bits are taken off at the data rate (an arbitration one is not data-dependent: taking it
-        off too only makes the bound lower)."""
-        bits = self.frame_bits(can_id, bytes(length), extended)
-        if not self.fd:
-            return (bits.nominal_bits - bits.stuff_bits) / self.bitrate
-        fixed = 1 + (4 + (17 if length <= 16 else 21) - 1) // 4
-        return bits.nominal_bits / self.bitrate + (bits.data_bits - (bits.stuff_bits - fixed)) / self.data_bitrate
-
-    def earliest_answer_s(self, first_id: int, answers: Sequence[tuple[int, int]]) -> float:
-        """A lower bound on the time from the start of the frame ``first_id`` (no data: a SYNC)
-        until every frame of ``answers`` (``(can_id, length)`` pairs, sent in answer to it) has
-        left the wire: each holds the wire at least its shortest time, one after the other,
-        whatever wins arbitration and whatever else is on the bus."""
-        return self.shortest_s(first_id, 0) + sum(self.shortest_s(cid, n) for cid, n in answers)
-
 
 @dataclass(frozen=True)
 class Pending:

@@ -25,12 +25,6 @@ class ServoConfig:
     # law on the prediction to the deadline, then send SYNC and RPDOs together at it (the law's
     # ~0.25 ms off the path between the SYNC and its commands)
     pipelined_lead_fraction: float = 0.25
-    # real time: after a SYNC, sleep until the drives' TPDO1s can all have crossed the wire (their
-    # shortest time on it at the bus's bit rates, bus/timing.py) less this margin, then take them;
-    # woken by each frame as it came, the servo paid ~20 us a wake-up for six a cycle. The margin
-    # covers a peer that sends early: the emulator releases a frame up to its release_resolution_s
-    # (50 us) before its last bit would have left the wire. Negative: no such sleep
-    feedback_wire_margin_s: float = 5e-5
     # no frame at all from a drive for this long: FAULT (40 ms: 10 cycles at 250 Hz, 40 at 1 kHz;
     # under the drives' own 50 ms SYNC watchdog, above this VM's stalls of tens of ms)
     feedback_loss_fault_s: float = 0.04
@@ -114,9 +108,6 @@ class ServoConfig:
             raise ConfigError("servo.max_comply_speed_m_s must be > 0, servo.max_comply_m above 0 and up to 0.05 m")
         if not (math.isfinite(self.start_timeout_s) and self.start_timeout_s > 0):
             raise ConfigError(f"servo.start_timeout_s: {self.start_timeout_s}; must be > 0 s")
-        if not (math.isfinite(self.feedback_wire_margin_s) and self.feedback_wire_margin_s <= 0.01):
-            raise ConfigError(f"servo.feedback_wire_margin_s: {self.feedback_wire_margin_s}; allowed up to 0.01 s "
-                              "(negative: no sleep through the feedback's wire time)")
         if not 0.0 <= self.pipelined_lead_fraction <= 0.5:
             raise ConfigError("servo.pipelined_lead_fraction: allowed 0 to 0.5 of the period")
         if self.pipelined_feedback_timeout_fraction + self.pipelined_lead_fraction > 0.95:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import gc
 import json
-import select
 import sys
 import threading
 import time
@@ -206,8 +205,6 @@ def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun,
     tick = min(r.sync_period_s, 0.001)
     slack = r.plant.release_resolution_s
     wall = r.bus.host_clock_timestamps
-    fd = socket_of(bus)
-    drained = False  # the last catch_up read the socket until it was empty
 
     def catch_up(first: can.Message | None = None) -> float:
         """Take what waits in the socket, then advance to when it was last found empty. Each
@@ -217,18 +214,15 @@ def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun,
         first frame that came after it began, the arm advanced to that frame: an emulator
         slower than its SYNCs (a saturated CPU) would otherwise drain for ever and never send
         the answers waiting on the wire."""
-        nonlocal drained
         began = time.monotonic() - t0
         # this loop's clock from a frame's receive stamp (the host's wall clock), if it has one
         wall_to_loop = began - time.time() if wall else None
         if first is not None:
             take(node, first, began, wall_to_loop)
-        drained = False
         while True:
             now = time.monotonic() - t0  # the socket is looked at after this reading
             more = bus.recv(0.0)
             if more is None:
-                drained = True
                 break
             t = take(node, more, now, wall_to_loop)
             if t > began:
@@ -248,29 +242,12 @@ def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun,
             wake = min(wake, nxt - slack)
         if before_blocking is not None:
             before_blocking()
-        timeout = max(0.0, wake - (time.monotonic() - t0))
-        if drained and fd is not None:
-            # the socket was found empty: wait on it, and catch_up reads what woke us. A receive
-            # first (what recv does) fails at nearly every wake-up: ~8 a SYNC, each a syscall
-            select.select((fd,), (), (), timeout)
-            now = catch_up()
-        else:
-            now = catch_up(bus.recv(timeout))  # after a timeout too: the stop may fall between the wait and the clock
+        msg = bus.recv(max(0.0, wake - (time.monotonic() - t0)))
+        now = catch_up(msg)  # after a timeout too: the stop may fall between the wait and the clock
         node.release(now + slack)
         node.after_sync()
         node.release(time.monotonic() - t0 + slack)
         node.background()
-
-
-def socket_of(bus: can.BusABC) -> int | None:
-    """The bus's receive socket to wait on (socketcan, udp_loopback), or None (python-can's
-    virtual bus has none). Waiting on it is only right once :meth:`~can.BusABC.recv` has
-    returned None: udp_loopback keeps the rest of a burst it has read in the bus, not the socket."""
-    try:
-        fd = bus.fileno()
-    except (NotImplementedError, OSError):
-        return None
-    return fd if isinstance(fd, int) and fd >= 0 else None
 
 
 def arrival_s(msg: can.Message, now_s: float, physics_s: float, wall_to_loop_s: float | None) -> float:

@@ -100,7 +100,6 @@ def test_broken_config_files_are_reported_with_where(capsys, tmp_path: Path):
             ("[params]\nlookahead_s = 0.5\n", "params.lookahead_s: expected 0 to 0.1 s, got 0.5"),
             ("[servo]\npipelined_lead_fraction = 0.4\n", "servo.pipelined_feedback_timeout_fraction (0.65) + "
              "servo.pipelined_lead_fraction (0.4) > 0.95"),
-            ("[servo]\nfeedback_wire_margin_s = 0.5\n", "servo.feedback_wire_margin_s: 0.5; allowed up to 0.01 s"),
             ('[params]\nderivatives = "off"\n[servo]\nestimator = "second_order"\n',
              "params.derivatives = 'off', but servo.estimator = 'second_order' needs dJ/dq"))):
         bad, out = tmp_path / f"controller{i}.toml", tmp_path / f"out{i}"

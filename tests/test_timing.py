@@ -129,38 +129,3 @@ def test_table_driven_lengths_equal_the_bit_serial_ones():
         brs = rng.random() < 0.7
         ref = fd_frame_bits(cid, data, ext, brs) if fd else classic_frame_bits(cid, data, ext)
         assert fast_frame_bits(cid, data, ext, fd, brs) == ref, (fd, ext, hex(cid), data.hex(), brs)
-
-
-def test_shortest_frame_by_hand_and_below_every_payload():
-    """TPDO1 of drive 1 on CAN FD 1 / 5 Mbit/s (see the frame above): 30 nominal bits whatever the
-    data, and in the data phase ESI + DLC + 48 data bits + 21 stuff count and CRC + 6 fixed stuff
-    bits + CRC delimiter = 81 bits, less the arbitration's one stuff bit (taken off at the data
-    rate too, which only lowers the bound): 30 us + 80 / 5e6 = 46 us. Classic 1 Mbit/s: the
-    frame less every stuff bit, 34 + 48 + 13 = 95 bits. No payload, random or constant, is shorter."""
-    fd = BusTiming(1_000_000, fd=True, data_bitrate=5_000_000)
-    classic = BusTiming(1_000_000)
-    assert fd.shortest_s(0x181, 6) == pytest.approx(46e-6)
-    assert classic.shortest_s(0x181, 6) == pytest.approx(95e-6)
-    rng = random.Random(7)
-    for timing in (fd, classic, BusTiming(500_000, fd=True, data_bitrate=2_000_000)):
-        for can_id in (0x080, 0x181, 0x186, 0x287, 0x7FF):
-            for n in ((0, 1, 6, 8, 12, 64) if timing.fd else (0, 1, 6, 8)):
-                payloads = [bytes(rng.getrandbits(8) for _ in range(n)) for _ in range(200)]
-                payloads += [bytes([v]) * n for v in range(256)]
-                shortest = min(timing.duration_s(can_id, p) for p in payloads)
-                bound = timing.shortest_s(can_id, n)
-                # a lower bound, and a close one: within the stuff bits that depend on the id
-                # and length alone (a classic SYNC always has 4)
-                assert bound <= shortest + 1e-15
-                assert shortest - bound <= 5 / timing.bitrate
-
-
-def test_earliest_answer_is_the_frames_one_after_the_other():
-    """A SYNC and six TPDO1s: every frame holds the wire at least its shortest time, one at a time."""
-    fd = BusTiming(1_000_000, fd=True, data_bitrate=5_000_000)
-    answers = [(0x180 + n, 6) for n in range(1, 7)]
-    total = fd.earliest_answer_s(0x080, answers)
-    assert total == pytest.approx(fd.shortest_s(0x080, 0) + sum(fd.shortest_s(c, n) for c, n in answers))
-    assert total == pytest.approx(310e-6)  # SYNC 34 us + 6 x 46 us
-    # and below the wire time of the frames as the emulator sends them (arbitrated back to back)
-    assert total <= fd.duration_s(0x080, b"") + sum(fd.duration_s(c, bytes(n)) for c, n in answers)

@@ -430,36 +430,6 @@ def test_bus_overrides_pick_defaults_for_a_new_interface():
     assert bus_overrides(Args()) == {"interface": "virtual", "channel": "", "bitrate": 500_000}
 
 
-def test_master_sleeps_through_the_answers_wire_time_and_loses_nothing(bus_pair, can_config):
-    """``collect(not_before_s=...)``: the real master against frames from another bus member. It
-    does not return before then though the answer is complete, and every frame that came during
-    the sleep is taken (they waited in the socket); a ``not_before_s`` past the deadline waits only
-    to the deadline."""
-    from bus import codec
-    from controller.servo.master import Cia402Master, Feedback
-
-    master_bus, drive_bus = bus_pair
-    master = Cia402Master(master_bus, can_config.fd, 3, can_config.host_clock_timestamps)
-    kernel_timestamps_on(drive_bus, master_bus)
-    fb = Feedback(3)
-    fb.reset()
-    master.send_sync()
-    not_before = time.monotonic() + 0.05
-    for node in (1, 2, 3):
-        drive_bus.send(can.Message(arbitration_id=0x180 + node, data=codec.encode_drive_feedback(0x0237, 10 * node),
-                                   is_extended_id=False))
-    complete = master.collect(fb, not_before + 1.0, not_before_s=not_before)
-    assert time.monotonic() >= not_before
-    assert complete and fb.got_position.all() and not fb.got_late.any()
-    assert fb.position_inc.tolist() == [10, 20, 30]
-    fb.reset()
-    master.send_sync()
-    start = time.monotonic()
-    complete = master.collect(fb, start + 0.02, not_before_s=start + 60.0)
-    assert not complete and not fb.got_position.any()
-    assert time.monotonic() - start < 30.0  # the deadline ended it, not the minute
-
-
 def test_master_sorts_frames_stamped_before_its_sync_as_late(bus_pair, can_config):
     """The real master against frames from another bus member: TPDO1s queued before the SYNC
     are the previous cycle's (``got_late``), whenever read; those after it are this cycle's."""
@@ -664,18 +634,3 @@ def test_async_publisher_sends_only_once_woken_in_order_and_counts_what_it_drops
     finally:
         sub.undeclare()
         session.close()
-
-
-def test_the_emulator_waits_on_the_bus_socket_only_where_there_is_one(can_config):
-    """The emulator's real-time loop waits on the bus's socket once it has read it empty (one
-    receive less at every wake-up); a bus without one (python-can's virtual) is read by ``recv``."""
-    from plant_emulator.process import socket_of
-
-    with open_bus(can_config) as bus:
-        fd = socket_of(bus)
-        assert isinstance(fd, int) and fd == bus.fileno()
-    virtual = can.Bus(interface="virtual", channel="socket-of-test")
-    try:
-        assert socket_of(virtual) is None
-    finally:
-        virtual.shutdown()

@@ -52,7 +52,6 @@ from bus import codec, ids, messages
 from bus.cia402 import CW_ENABLE_OPERATION, CW_SHUTDOWN, LIVE, State, state_of
 from bus.claim import claim_as_master
 from bus.factory import BusConfig
-from bus.timing import BusTiming
 from bus.proc import DutyCycle, just_below_the_loop
 from bus.topics import Topics, ZenohConfig
 from bus.zenoh_session import AsyncPublisher, congestion
@@ -70,7 +69,7 @@ from controller.servo.law import (
     FrictionModel, Gains, MotionLaw, Reference, TaskMatrices, joint_computed_torque, joint_pd_gravity, log_so3,
     motion_command, orientation_error, saturate, unified_torque,
 )
-from controller.servo.master import Cia402Master, Feedback, answer_wire_s
+from controller.servo.master import Cia402Master, Feedback
 from controller.servo.modes import ACTING, ENDED, STOPPABLE, Mode
 from controller.servo.phases import CyclePhases
 from controller.servo.planning import Planner
@@ -199,10 +198,6 @@ class ServoLoop:
         self.law_dt = run.period_s  # since the law before (the task clock's step)
         # pipelined real time: the cycle starts this long before its SYNC deadline (the law runs then)
         self.lead_s = self.cfg.pipelined_lead_fraction * run.period_s if self.pipelined and not run.lockstep else 0.0
-        # real time: after a SYNC, the time its drives' answers cannot have crossed the wire in yet
-        margin = self.cfg.feedback_wire_margin_s
-        self.answer_sleep_s = (None if run.lockstep or margin < 0.0 else
-                               answer_wire_s(BusTiming(run.bus.bitrate, run.bus.fd, run.bus.data_bitrate), self.n) - margin)
         self.wrench_frames: tuple | None = None  # the F/T sensor's last whole sample (its two frames)
         self._wrench_decoded: tuple | None = None  # the frames wrench_S was decoded from
         self.products = (np.zeros(self.n * (self.n - 1) // 2), np.zeros(self.n))
@@ -378,10 +373,8 @@ class ServoLoop:
         # sensor sample to close the answer, each cycle would wait the stall timeout for it
         expect = (self.feedback_missing == 0) if self.run.lockstep and self.feedback_missing.any() else None
         self.before_blocking()
-        sleep = self.answer_sleep_s
         complete = self.master.collect(self.fb, deadline, self.cfg.lockstep_stall_timeout_s, grace,
-                                       sample_closes_answer=self.run.lockstep, expect=expect,
-                                       not_before_s=None if sleep is None else self.master.t_sync_start + sleep)
+                                       sample_closes_answer=self.run.lockstep, expect=expect)
         self.phases.mark("collect")
         return complete
 

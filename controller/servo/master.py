@@ -29,17 +29,9 @@ from bus import codec, ids
 from bus.cia402 import DEVICE_PROFILE, MODE_CST, SUPPORTED_MODES_CST_BIT
 from bus.codec import DBC_PATH
 from bus.errors import DecodeError, InitError, TimeoutError_
-from bus.timing import BusTiming
 
 DRIVE_EDS = DBC_PATH.parent / "eds" / "drive.eds"
 FTS_EDS = DBC_PATH.parent / "eds" / "ftsensor.eds"
-
-
-def answer_wire_s(timing: BusTiming, n_drives: int) -> float:
-    """The shortest time from the start of a SYNC until all ``n_drives`` TPDO1s can have left the
-    wire (bus/timing.py): no drive's answer can be complete sooner, on a real bus or the emulator's."""
-    return timing.earliest_answer_s(ids.SYNC_ID, [(ids.TPDO1_BASE + nid, codec.DRIVE_FEEDBACK.dlc)
-                                                  for nid in ids.DRIVE_NODES[:n_drives]])
 
 
 @dataclass(frozen=True)
@@ -115,7 +107,6 @@ class Cia402Master:
         self.fd = fd
         self.host_clock_timestamps = host_clock_timestamps
         self.t_sync_wall = math.inf  # wall-clock time just before the last SYNC was sent
-        self.t_sync_start = math.inf  # the same on the monotonic clock
         self._send_burst = getattr(bus, "send_burst", None)
         self.nodes = ids.DRIVE_NODES[:n_drives]
         self.n = n_drives
@@ -232,7 +223,6 @@ class Cia402Master:
         (on this VM each is ~35 us with two other members). The SYNC is first, as on a wire,
         where its COB-ID wins arbitration."""
         self.t_sync_wall = time.time()
-        self.t_sync_start = time.monotonic()
         if with_commands:
             self._send_all(self._sync_and_rpdo)
         else:
@@ -268,7 +258,7 @@ class Cia402Master:
 
     def collect(self, fb: Feedback, deadline_s: float | None, stall_s: float = 10.0,
                 ft_grace_s: float | None = None, sample_closes_answer: bool = False,
-                expect: np.ndarray | None = None, not_before_s: float | None = None) -> bool:
+                expect: np.ndarray | None = None) -> bool:
         """Receive until every drive's feedback of this cycle arrived, or ``deadline_s`` (monotonic;
         None = lockstep: wait, up to ``stall_s``). Returns True when complete.
 
@@ -285,14 +275,7 @@ class Cia402Master:
         (dropped): it returns incomplete at once, with ``fb.answer_closed``, instead of waiting
         ``stall_s`` (which in a run with a lost frame made every cycle wait that long).
         ``expect`` (lockstep): the drives waited for; the others' frames are taken if they come
-        with the rest, and the result says whether all drives answered.
-
-        ``not_before_s`` (real time): sleep until then first - when the answer cannot be complete
-        yet (see :func:`answer_wire_s`); frames that come meanwhile wait in the socket."""
-        if not_before_s is not None and deadline_s is not None:
-            wait = min(not_before_s, deadline_s) - time.monotonic()
-            if wait > 0.0:
-                time.sleep(wait)
+        with the rest, and the result says whether all drives answered."""
         need_vel = self.use_drive_velocity
         stall_end = time.monotonic() + stall_s
         while True:
