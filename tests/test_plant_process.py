@@ -362,7 +362,7 @@ WATCHDOG_PERIOD_S = 0.005
 
 
 def sync_watchdog_faults(spawn, can_config, tmp_path, cycles: int,
-                         each_cycle=lambda k, plant: None) -> tuple[list[dict], list[float]]:
+                         each_cycle=lambda k, plant: None) -> tuple[list[dict], list[tuple[float, float]]]:
     """A real-time emulator whose drives' SYNC watchdog is 2.5 periods; a scripted master enables
     drive 1 and sends SYNC and RPDO every period for ``cycles`` (``each_cycle(k, plant)`` first),
     then goes silent. Returns drive 1's SYNC-watchdog EMCY events and when each SYNC was sent

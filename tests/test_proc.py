@@ -78,8 +78,8 @@ def test_a_paced_helper_rests_after_each_stretch_of_work(monkeypatch):
 
 
 def test_a_loops_wake_ups_are_counted_per_cycle_in_its_own_thread():
-    """``SwitchCount``: each blocking sleep is a voluntary context switch of the thread that
-    slept (a wake-up); work without a wait is none. Another thread's sleeps are not counted."""
+    """``SwitchCount``: each blocking sleep is a context switch of the thread that slept (as a
+    rule a voluntary one: a wake-up). Another thread's sleeps are not counted."""
     import threading
     import time
 
