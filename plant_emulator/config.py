@@ -108,7 +108,8 @@ class FaultSpec:
     """One fault to inject. ``kind`` and the fields it uses:
 
     * ``drop``      - drop frames with ``probability`` (of ``frame`` kind / ``node``) in [at_s, at_s + duration_s)
-    * ``delay``     - hold matching outgoing frames back by ``latency_s``
+    * ``delay``     - matching frames queued in [at_s, at_s + duration_s) become ready ``latency_s``
+      later, once each, then arbitrate as usual (a late drive)
     * ``corrupt``   - flip a random payload bit of matching frames with ``probability``
     * ``drive_fault`` - drive ``node`` faults at ``at_s`` with EMCY ``code``
     * ``encoder_glitch`` - drive ``node`` reports ``offset_inc`` extra increments for ``duration_s``

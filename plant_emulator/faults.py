@@ -1,7 +1,8 @@
 """Fault injection from the ``[[plant.faults]]`` plan (pure logic, seeded).
 
-The node asks the injector about every frame it is about to send (:meth:`outgoing`) or has just
-received (:meth:`incoming`), and once per physics step about timed faults (:meth:`due`). Every
+The node asks the injector about every frame it queues (:meth:`delay_s`), is about to send
+(:meth:`outgoing`) or has just received (:meth:`incoming`), and once per physics step about timed
+faults (:meth:`due`). Every
 fault that actually happens is recorded as a :class:`FaultEvent` with its (physics) time and
 handed to the ``log`` callback, so a run's fault log lists exactly what was injected, when.
 
@@ -32,7 +33,9 @@ class FaultInjector:
     def __init__(self, specs: tuple[FaultSpec, ...], seed: int, log: Callable[[FaultEvent], None]) -> None:
         self.specs = specs
         # the specs each per-frame hook looks at (none, the usual case: it returns at once)
-        self._frame_specs = tuple(s for s in specs if s.kind in ("drop", "delay", "corrupt"))
+        self._frame_specs = tuple(s for s in specs if s.kind in ("drop", "corrupt"))
+        self._delay_specs = tuple(s for s in specs if s.kind == "delay")
+        self.delays = bool(self._delay_specs)  # the node asks :meth:`delay_s` only then
         self._glitch_specs = tuple((i, s) for i, s in enumerate(specs) if s.kind == "encoder_glitch")
         self.rng = random.Random(seed ^ 0x5EED)
         self.log = log
@@ -52,41 +55,46 @@ class FaultInjector:
         self.count += 1
         self.log(FaultEvent(t, kind, node, frame, detail))
 
-    def outgoing(self, t: float, kind: str, node: int, data: bytes) -> tuple[bool, bytes, float]:
-        """(send?, payload, extra latency) for a frame the emulator is about to put on the wire."""
-        if not self._frame_specs:
-            return True, data, 0.0
-        return self._frame(t, kind, node, data, delay_ok=True)
-
-    def incoming(self, t: float, kind: str, node: int, data: bytes) -> tuple[bool, bytes]:
-        """(keep?, payload) for a frame the emulator has just received."""
+    def outgoing(self, t: float, kind: str, node: int, data: bytes) -> tuple[bool, bytes]:
+        """(send?, payload) for a frame the emulator is about to put on the wire (drop, corrupt)."""
         if not self._frame_specs:
             return True, data
-        keep, data, _ = self._frame(t, kind, node, data, delay_ok=False)
-        return keep, data
+        return self._frame(t, kind, node, data)
 
-    def _frame(self, t: float, kind: str, node: int, data: bytes, delay_ok: bool) -> tuple[bool, bytes, float]:
+    def delay_s(self, t: float, kind: str, node: int) -> float:
+        """How long a frame the emulator queues at ``t`` is held back before it may take the wire.
+
+        Asked once per frame, when it is queued: a delayed frame is not delayed again when its
+        time comes (asked at each release, a frame in the window was held back for ever)."""
         latency = 0.0
+        for spec in self._delay_specs:
+            if self._window(spec, t) and self._matches(spec, kind, node):
+                latency += spec.latency_s
+                self._emit(t, "delay", node, kind, f"+{spec.latency_s * 1e3:.3f} ms")
+        return latency
+
+    def incoming(self, t: float, kind: str, node: int, data: bytes) -> tuple[bool, bytes]:
+        """(keep?, payload) for a frame the emulator has just received (drop, corrupt)."""
+        if not self._frame_specs:
+            return True, data
+        return self._frame(t, kind, node, data)
+
+    def _frame(self, t: float, kind: str, node: int, data: bytes) -> tuple[bool, bytes]:
         for spec in self._frame_specs:
             if not self._window(spec, t) or not self._matches(spec, kind, node):
-                continue
-            if spec.kind == "delay":
-                if delay_ok:
-                    latency += spec.latency_s
-                    self._emit(t, "delay", node, kind, f"+{spec.latency_s * 1e3:.3f} ms")
                 continue
             if self.rng.random() >= spec.probability:
                 continue
             if spec.kind == "drop":
                 self._emit(t, "drop", node, kind, "frame dropped")
-                return False, data, 0.0
+                return False, data
             if data:
                 bit = self.rng.randrange(8 * len(data))
                 buf = bytearray(data)
                 buf[bit // 8] ^= 1 << (bit % 8)
                 data = bytes(buf)
                 self._emit(t, "corrupt", node, kind, f"bit {bit} flipped")
-        return True, data, latency
+        return True, data
 
     def due(self, t: float) -> list[FaultSpec]:
         """One-shot faults whose time has come (drive_fault), each returned once."""

@@ -572,6 +572,12 @@ class PlantNode:
     # --- transmit --------------------------------------------------------------------------------
 
     def _queue(self, t: float, can_id: int, data: bytes) -> None:
+        """One of our frames, ready for the wire at ``t`` (later if a ``delay`` fault holds it back)."""
+        if self.faults.delays:
+            latency = self.faults.delay_s(t, self._tx_kind(can_id), can_id & ids.NODE_MASK)
+            if latency > 0.0:
+                t += latency
+                self.counters.inc("tx_delayed_injected")
         self.wire.submit(t, can_id, data)
 
     def _flush_adapter(self, t: float) -> None:
@@ -582,9 +588,11 @@ class PlantNode:
     def next_release_s(self) -> float | None:
         return self.wire.next_release_s()
 
-    def background(self) -> None:
-        """Work without a deadline, done when nothing is waiting for the wire: ground truth."""
-        if self.pending_truth is not None and self.wire.queued == 0:
+    def background(self, now_s: float) -> None:
+        """Work without a deadline, done when none of our frames is on the wire or ready for it at
+        ``now_s``: ground truth. (Not "when nothing is queued": a frame held back by a ``delay``
+        fault is queued for its whole window, and the truth went unpublished.)"""
+        if self.pending_truth is not None and self.wire.idle_at(now_s):
             truth, self.pending_truth = self.pending_truth, None
             self.sinks.truth(truth)
 
@@ -602,13 +610,9 @@ class PlantNode:
             if self.bus_off:
                 self.counters.inc("tx_lost_bus_off")
                 continue
-            ok, data, latency = self.faults.outgoing(t_end, kind, cid & ids.NODE_MASK, data)
+            ok, data = self.faults.outgoing(t_end, kind, cid & ids.NODE_MASK, data)
             if not ok:
                 self.counters.inc("tx_dropped_injected")
-                continue
-            if latency > 0.0:
-                self.wire.submit(t_end + latency, cid, data)  # re-queued: it goes out later
-                self.counters.inc("tx_delayed_injected")
                 continue
             out.append(data_frame(cid, data, fd))
         if not out:

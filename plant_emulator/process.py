@@ -246,8 +246,9 @@ def _realtime_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun,
         now = catch_up(msg)  # after a timeout too: the stop may fall between the wait and the clock
         node.release(now + slack)
         node.after_sync()
-        node.release(time.monotonic() - t0 + slack)
-        node.background()
+        now = time.monotonic() - t0
+        node.release(now + slack)
+        node.background(now)
 
 
 def arrival_s(msg: can.Message, now_s: float, physics_s: float, wall_to_loop_s: float | None) -> float:
@@ -283,6 +284,6 @@ def _lockstep_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun) -> 
             node.handle(msg, node.t)
         node.after_sync()
         node.release(float("inf"))
-        node.background()
+        node.background(node.t)
         if r.duration_s is not None and node.t >= r.duration_s:
             break

@@ -41,6 +41,7 @@ class _Slot:
     end_s: float
     can_id: int
     data: bytes
+    ready_s: float  # when it was ready for the wire: a slot displaced before it started waits for this again
 
 
 @dataclass
@@ -49,7 +50,7 @@ class Wire:
     feedback_ids: frozenset[int] = frozenset()
     busy_until_s: float = float("-inf")
     period: PeriodLoad = field(default_factory=lambda: PeriodLoad(0.0))
-    _ready: list[tuple[int, int, float, bytes]] = field(default_factory=list)  # heap of (id, seq, duration, data)
+    _ready: list[tuple[int, int, float, bytes, float]] = field(default_factory=list)  # heap of (id, seq, duration, data, ready)
     _later: list[tuple[float, int, int, float, bytes]] = field(default_factory=list)  # heap of (ready, seq, id, duration, data)
     _head: _Slot | None = None
     _seq: int = 0
@@ -73,10 +74,13 @@ class Wire:
             self._requeue_head()  # a higher-priority frame arrived before the head started
 
     def _requeue_head(self) -> None:
+        """The head, displaced before it started, back among the waiting frames - with its ready
+        time: a head chosen while the wire was idle may not be ready yet (a frame queued for
+        later, a ``delay`` fault), and taken as ready it would go out before its time."""
         h = self._head
         self._head = None
         self._seq += 1
-        heapq.heappush(self._ready, (h.can_id, self._seq, h.end_s - h.start_s, h.data))
+        heapq.heappush(self._later, (h.ready_s, self._seq, h.can_id, h.end_s - h.start_s, h.data))
 
     def _next(self) -> _Slot | None:
         """The next slot on the wire (computed lazily, kept until released or displaced)."""
@@ -88,11 +92,11 @@ class Wire:
         if not self._ready:
             t = max(t, self._later[0][0])
         while self._later and self._later[0][0] <= t:
-            _, seq, cid, d, data = heapq.heappop(self._later)
-            heapq.heappush(self._ready, (cid, seq, d, data))
-        cid, _, d, data = heapq.heappop(self._ready)
+            ready, seq, cid, d, data = heapq.heappop(self._later)
+            heapq.heappush(self._ready, (cid, seq, d, data, ready))
+        cid, _, d, data, ready = heapq.heappop(self._ready)
         start = max(t, self.busy_until_s)
-        self._head = _Slot(start, start + d, cid, data)
+        self._head = _Slot(start, start + d, cid, data, ready)
         return self._head
 
     def observe_foreign(self, t_end_s: float | None, can_id: int, data: bytes) -> float:
@@ -131,9 +135,10 @@ class Wire:
             out.append((slot.can_id, slot.data, slot.end_s))
         return out
 
-    @property
-    def queued(self) -> int:
-        return len(self._ready) + len(self._later) + (self._head is not None)
+    def idle_at(self, t_s: float) -> bool:
+        """None of our frames is on the wire or ready for it at ``t_s`` (the next, if any, starts later)."""
+        slot = self._next()
+        return slot is None or slot.start_s > t_s
 
     def new_period(self, t_sync_s: float) -> PeriodLoad:
         """Close the current SYNC period and open the next; returns the closed one."""

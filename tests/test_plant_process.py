@@ -439,10 +439,12 @@ def test_a_stall_of_the_emulator_is_not_blamed_on_the_master(spawn, can_config, 
 
 
 def test_an_emulator_slower_than_its_syncs_still_answers(spawn, can_config, tmp_path):
-    """SYNCs and RPDOs as fast as this process can send them (here ~11 000 a second), faster
-    than the emulator handles them: it falls behind and answers late, but it answers while the
-    flood lasts. (Its drain used to run until the socket was empty, which a master faster than
-    the emulator never lets happen: not one answer during the flood.)"""
+    """SYNCs and RPDOs as fast as this process can send them (here ~11 000 a second; two SYNC
+    periods to a datagram where the bus takes bursts: on a slow day one period a datagram came
+    to only 2 500-2 700 a second, not a flood), faster than the emulator handles them: it falls
+    behind and answers late, but it answers while the flood lasts. (Its drain used to run until
+    the socket was empty, which a master faster than the emulator never lets happen: not one
+    answer during the flood.)"""
     bus_cfg = fd(can_config)
     plant = start_plant(spawn, bus_cfg, "--servo-rate", "4000")  # its highest; the master goes faster
     flood_s = 1.5
@@ -458,11 +460,12 @@ def test_an_emulator_slower_than_its_syncs_still_answers(spawn, can_config, tmp_
         end = time.monotonic() + flood_s
         while time.monotonic() < end:
             if burst is not None:
-                burst(frames)
+                burst(frames + frames)  # 14 frames: one datagram
+                sent += 2
             else:
                 for f in frames:
                     bus.send(f)
-            sent += 1
+                sent += 1
             while (msg := bus.recv(0.0)) is not None:
                 answered += msg.arbitration_id == 0x181  # drive 1's TPDO1: one per SYNC handled
             time.sleep(0)  # (yield: the emulator may share this CPU)

@@ -416,6 +416,23 @@ def test_wire_releases_in_arbitration_order_at_modelled_times():
     assert ends == pytest.approx(np.cumsum(durations).tolist())
 
 
+def test_a_displaced_frame_still_waits_for_its_ready_time():
+    """A frame queued for later is the wire's next slot while the wire is idle; a master frame
+    that comes first displaces it. It must still wait for its own ready time, and a frame of a
+    higher id that is ready now goes before it (displaced, it used to be taken as ready at once
+    and went first)."""
+    timing = BusTiming(1_000_000, fd=False)
+    wire = Wire(timing)
+    wire.submit(0.005, 0x186, bytes(6))
+    d186, d187 = timing.duration_s(0x186, bytes(6)), timing.duration_s(0x187, bytes(8))
+    assert wire.next_release_s() == pytest.approx(0.005 + d186)
+    wire.observe_foreign(0.001, 0x080, b"")  # a SYNC: on the wire before our frame would start
+    wire.submit(0.001, 0x187, bytes(8))
+    out = wire.release(1.0)
+    assert [cid for cid, _, _ in out] == [0x187, 0x186]
+    assert [t for _, _, t in out] == pytest.approx([0.001 + d187, 0.005 + d186])
+
+
 def test_a_frame_is_handled_at_its_arrival_on_the_loops_clock():
     """The real-time loop's time of a received frame: its receive stamp (host wall clock)
     converted to the loop's clock, never before the physics nor after now; no stamp or a bus
@@ -429,6 +446,54 @@ def test_a_frame_is_handled_at_its_arrival_on_the_loops_clock():
     assert arrival_s(stamped, now_s=10.2, physics_s=10.0, wall_to_loop_s=wall_to_loop) == 10.2  # stamped "later"
     assert arrival_s(stamped, now_s=10.5, physics_s=10.0, wall_to_loop_s=None) == 10.5  # not the host's clock
     assert arrival_s(can.Message(arbitration_id=0x080, timestamp=0.0), 10.5, 10.0, wall_to_loop) == 10.5
+
+
+def test_a_delay_fault_holds_each_frame_back_once_by_its_latency():
+    """A ``delay`` fault on drive 6's TPDO1 (1.5 SYNC periods): each of its frames leaves the
+    wire once, 1.5 ms after the frames it was queued with would have let it, and the fault log
+    lists one delay per frame. (Asked again at each release, a delayed frame was delayed again
+    and never left while the window was open.) The other drives answer on time, and the ground
+    truth is published at every SYNC although a held-back frame is always queued."""
+    import can
+    from plant_emulator.config import FaultSpec
+    from plant_emulator.node import PlantNode, Sinks
+    cfg = PlantConfig(faults=(FaultSpec("delay", at_s=0.0, frame="TPDO1", node=6, latency_s=0.0015),))
+    bus = can.Bus(interface="virtual", channel="delay-test", receive_own_messages=False)
+    master = can.Bus(interface="virtual", channel="delay-test", receive_own_messages=False)
+    truth: list[dict] = []
+    try:
+        node = PlantNode(cfg, load_robot(), bus, BusTiming(1e6, True, 5e6), 0.001, lockstep=True,
+                         sinks=Sinks(truth=truth.append))
+        node.boot()
+        node.handle(can.Message(arbitration_id=ids.NMT_ID, data=bytes([0x01, 0]), is_extended_id=False), 0.0)
+        node.release(float("inf"))
+        while master.recv(0.0) is not None:  # boot-up and configuration traffic
+            pass
+        released: dict[int, list[float]] = {}
+        t = 0.0
+        for k in range(1, 11):
+            t_sync = k * 0.001
+            node.advance(t_sync)
+            node.on_sync(t_sync)
+            node.after_sync()
+            while (nxt := node.next_release_s()) is not None and nxt < t_sync + 0.001:
+                t = nxt
+                node.release(t)
+                while (m := master.recv(0.0)) is not None:
+                    released.setdefault(m.arbitration_id, []).append(t)
+                node.background(t)
+        delays = [e for e in node.fault_log if e.kind == "delay"]
+    finally:
+        bus.shutdown()
+        master.shutdown()
+    late, on_time = released.get(0x186, []), released[0x185]
+    assert len(on_time) == 10 and all(0.001 * k < t < 0.001 * k + 0.0005 for k, t in enumerate(on_time, 1))
+    # queued at SYNCs 1..10; the last ones still held back at the end of the run
+    assert len(late) == 9 and len(delays) == 10 and {e.node for e in delays} == {6}
+    for k, t_out in enumerate(late, 1):
+        assert 0.001 * k + 0.0015 < t_out < 0.001 * k + 0.0015 + 0.0001  # its own wire time after the hold
+    assert node.counters.values["tx_delayed_injected"] == 10
+    assert [v["sync_count"] for v in truth] == list(range(1, 11))
 
 
 def _node(channel: str, cfg: PlantConfig | None = None):

@@ -112,5 +112,5 @@ def _wake(node: PlantNode, now: float) -> None:
     node.release(now + SLACK_S)
     node.after_sync()
     node.release(now + SLACK_S)
-    node.background()
+    node.background(now)
 
