@@ -383,6 +383,39 @@ def test_observer_applies_late_frames_as_the_sample_of_their_own_sync():
     np.testing.assert_array_equal(twice.v, v)
 
 
+@pytest.mark.parametrize("every", [2, 3, 4, 6])
+@pytest.mark.parametrize("how", ["on_time", "late"])
+def test_observer_converges_on_a_joint_heard_only_every_few_cycles(every, how):
+    """250 Hz with a 50 Hz observer (the gains at their clamps, as in the supervisor tests): a
+    joint whose frames come only every ``every``-th cycle - on time, or after the deadline and
+    applied the cycle after - must still converge on the joint's true motion. Its error grows
+    over all the cycles it is predicted; corrected with the gains of one step, the velocity
+    over-corrected by that many times and the estimate swung with a growing amplitude (seen in
+    a stack on an overloaded host: a wrist at rest estimated at 1e13 rad/s). Joint 1, heard every
+    cycle, is the reference: its result is the usual one-step observer's, to the bit."""
+    from controller.servo.estimator import JointObserver
+    dt, n = 1 / 250, 2
+    t = np.arange(400) * dt
+    q = np.stack([0.3 + 0.5 * t, 0.78 - 0.2 * t], axis=1)  # constant velocities
+    obs, ref = JointObserver(n, dt, 50.0), JointObserver(n, dt, 50.0)
+    obs.update(q[0], np.ones(n, dtype=bool))
+    ref.update(q[0], np.ones(n, dtype=bool))
+    worst = 0.0
+    for k in range(1, len(t)):
+        heard = k % every == 0
+        if how == "on_time":
+            obs.update(q[k], np.array([True, heard]))
+        else:  # joint 2's sample of SYNC k - 1 arrives during cycle k
+            late = (k - 1) % every == 0 and k > 1
+            obs.update(q[k], np.array([True, False]), late_q=q[k - 1] if late else None,
+                       late_valid=np.array([False, True]) if late else None)
+        ref.update(q[k], np.ones(n, dtype=bool))
+        assert obs.x[0] == ref.x[0] and obs.v[0] == ref.v[0]
+        worst = max(worst, abs(obs.v[1] + 0.2))
+    assert worst < 1.0, f"the estimate swung to {worst:.3g} rad/s off"  # it starts 0.2 rad/s off
+    assert abs(obs.v[1] + 0.2) < 1e-6 and abs(obs.x[1] - q[-1, 1]) < 0.2 * every * dt
+
+
 def test_observer_starts_from_frames_that_come_after_their_deadline():
     """A pipelined servo whose drives always answer after its feedback deadline sees each
     sample only as late frames, at the next cycle: the observer starts from such a whole sample

@@ -13,7 +13,9 @@ Without the acceleration input this is a "type 2" loop, lag-free at constant vel
 by about ``2 zeta a / w`` under an acceleration ``a`` (which the velocity gain would turn into a
 tracking error); with it, only the model's error is left to the loop. ``tau_applied`` is the
 torque acting over the last period: in cyclic synchronous torque mode the command of cycle k-2.
-A frame that did not arrive leaves the observer predicting (``q = x_pred``), and is counted.
+A frame that did not arrive leaves the observer predicting (``q = x_pred``), and is counted; the
+joint's next correction takes the gains of the whole time since its last sample (``dt`` above),
+not of one step.
 A frame that arrives after the cycle's feedback deadline is not lost: it is the sample of the
 previous SYNC, so the next cycle first applies it to the state at that SYNC (the correction the
 observer would have made had it been on time, one cycle later) and then predicts on. Without
@@ -49,8 +51,15 @@ class JointObserver:
         self.x = np.zeros(n)
         self.v = np.zeros(n)
         self.initialised = False
-        self.predicted = np.zeros(n, dtype=bool)  # joints whose last sample was a prediction only
-        self._last_dt = dt
+        # per joint, the time from the last sample applied to the state's time (0: the state's own
+        # sample was applied; > 0: the joint was only predicted since, for this long)
+        self.since_s = np.zeros(n)
+        self._fresh = True  # every joint's last sample applied: ``since_s`` is all zero
+
+    @property
+    def predicted(self) -> np.ndarray:
+        """The joints whose last sample was a prediction only."""
+        return self.since_s > 0.0
 
     def correct_late(self, late_q: np.ndarray | None, late_valid: np.ndarray | None) -> None:
         """Apply frames of the last sample that came after its deadline, to the state at that
@@ -62,15 +71,18 @@ class JointObserver:
             if late_valid.all():
                 self.x[:] = late_q
                 self.initialised = True
-                self.predicted[:] = False
+                self.since_s[:] = 0.0
+                self._fresh = True
             return
-        use = late_valid & self.predicted
+        use = late_valid & (self.since_s > 0.0)
         if use.any():
-            alpha, beta = self._gains(self._last_dt)
+            T = np.where(use, self.since_s, 1.0)  # the time over which each joint's error grew
+            alpha, beta = self._gains_over(T)
             e = np.where(use, late_q - self.x, 0.0)
             self.x = self.x + alpha * e
-            self.v = self.v + (beta / self._last_dt) * e
-            self.predicted = self.predicted & ~use  # corrected once: as if the frame had been on time
+            self.v = self.v + (beta / T) * e
+            self.since_s = np.where(use, 0.0, self.since_s)  # corrected once: as if the frame had been on time
+            self._fresh = not self.since_s.any()
 
     def predict(self, accel: np.ndarray | None = None, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The state ``dt`` after the last sample, without committing it (pipelined servo: the law
@@ -85,6 +97,11 @@ class JointObserver:
         wdt = self.w * dt
         return min(0.95, 2.0 * wdt), min(0.9, wdt * wdt)
 
+    def _gains_over(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_gains` per joint, each over the time since its last applied sample."""
+        wT = self.w * T
+        return np.minimum(0.95, 2.0 * wT), np.minimum(0.9, wT * wT)
+
     def update(self, q_meas: np.ndarray, valid: np.ndarray, accel: np.ndarray | None = None,
                dt: float | None = None, late_q: np.ndarray | None = None,
                late_valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -92,7 +109,14 @@ class JointObserver:
         ``accel`` the model's joint acceleration over the last period, if known; ``dt`` the time
         since the last sample (real time: a skipped deadline makes it longer than the period).
         ``late_q``/``late_valid``: frames of the previous sample that arrived after its deadline;
-        used for the joints that were predicted then, before this sample's prediction."""
+        used for the joints that were predicted then, before this sample's prediction.
+
+        The gains of a joint are those of the time since its last applied sample, not of one
+        step: a joint heard only every few cycles (an overloaded emulator answering late) carries
+        the error of all the steps it was predicted over, and the one-step velocity gain
+        ``beta / dt`` applied to it over-corrects by that many times. At 250 Hz with the gains at
+        their clamps, a wrist joint heard every fourth cycle had its estimate swing with a growing
+        amplitude, x3 per sample, to 1e13 rad/s (the servo faulted on it at rest)."""
         if not self.initialised:
             # from a whole sample, at rest (before the drives are enabled); a joint whose frame
             # came after the deadline of the last SYNC counts with it: a pipelined servo whose
@@ -105,14 +129,27 @@ class JointObserver:
             return self.x.copy(), self.v.copy()
         self.correct_late(late_q, late_valid)
         dt = self.dt if dt is None else dt
-        alpha, beta = self._gains(dt)
         x_pred, v_pred = self.predict(accel, dt)
         whole = bool(valid.all())  # the usual case: the same arithmetic without the masks
         e = q_meas - x_pred if whole else np.where(valid, q_meas - x_pred, 0.0)
-        self.x = x_pred + alpha * e
-        self.v = v_pred + (beta / dt) * e
-        self.predicted = ~valid
-        self._last_dt = dt
+        if self._fresh:  # every joint's last sample applied: the gains of one step, for all
+            alpha, beta = self._gains(dt)
+            self.x = x_pred + alpha * e
+            self.v = v_pred + (beta / dt) * e
+            since = None if whole else np.where(valid, 0.0, dt)
+        else:
+            T = self.since_s + dt
+            alpha_j, beta_j = self._gains_over(T)
+            self.x = x_pred + alpha_j * e
+            self.v = v_pred + (beta_j / T) * e
+            since = None if whole else np.where(valid, 0.0, T)
+        if since is None:
+            if not self._fresh:
+                self.since_s[:] = 0.0
+                self._fresh = True
+        else:
+            self.since_s = since
+            self._fresh = not since.any()
         q = q_meas.copy() if whole else np.where(valid, q_meas, x_pred)
         return q, self.v.copy()
 
