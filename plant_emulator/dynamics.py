@@ -23,6 +23,7 @@ without drift (see tests/test_plant_units.py); the stiff elements are sized so `
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -61,6 +62,7 @@ class ArmDynamics:
         self.viscous = d.viscous_link_Nms.copy() if friction.enabled and friction.viscous else np.zeros(n)
         self.tc_pos = d.coulomb_pos_link_Nm.copy() if friction.enabled else np.zeros(n)
         self.tc_neg = np.abs(d.coulomb_neg_link_Nm) if friction.enabled else np.zeros(n)
+        self._viscous_l, self._tc_pos_l, self._tc_neg_l = self.viscous.tolist(), self.tc_pos.tolist(), self.tc_neg.tolist()
         self.v_eps = friction.coulomb_smoothing_rad_s
         self.q_min, self.q_max = robot.q_min_rad, robot.q_max_rad
         self.k_stop, self.c_stop = stops.stiffness_Nm_rad, stops.damping_Nms_rad
@@ -76,7 +78,6 @@ class ArmDynamics:
         self.fext = pin.StdVec_Force()
         for _ in range(self.model.njoints):
             self.fext.append(pin.Force.Zero())
-        self.tau_passive = np.zeros(n)
         self._engaged_idx = np.zeros(0, dtype=int)
         # every point of the tool lies within this of every joint axis (the chain's lengths, the
         # tool's offset): a point moves at most this times sum |qd| (m/s)
@@ -89,6 +90,17 @@ class ArmDynamics:
     def friction_torque(self, qd: np.ndarray) -> np.ndarray:
         s = np.tanh(qd / self.v_eps)
         return -(self.viscous * qd + np.where(s >= 0.0, self.tc_pos, self.tc_neg) * s)
+
+    def friction_floats(self, qd: list[float]) -> list[float]:
+        """:meth:`friction_torque` in Python floats, the same arithmetic joint by joint (the free
+        steps' form: eight numpy calls on six numbers cost ~7 us a physics step). ``math.tanh``
+        and numpy's may differ in the last bit."""
+        eps, tanh = self.v_eps, math.tanh
+        out = []
+        for c, p, m, w in zip(self._viscous_l, self._tc_pos_l, self._tc_neg_l, qd):
+            s = tanh(w / eps)
+            out.append(-(c * w + (p if s >= 0.0 else m) * s))
+        return out
 
     def stop_torque(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray | None:
         """Hard-stop torque, or None when every joint is inside its limits (the usual case)."""
@@ -118,6 +130,10 @@ class ArmDynamics:
         tau = np.zeros(self.n)
         tau[idx] = tb
         return tau
+
+    @property
+    def brakes_closed(self) -> bool:
+        return self._engaged_idx.size > 0
 
     def set_brakes(self, state: ArmState, engaged: np.ndarray) -> None:
         """Close/open brakes; a brake that closes anchors at the current angle."""
@@ -165,9 +181,12 @@ class ArmDynamics:
         brakes = self.brake_torque(state)
         if brakes is not None:
             passive += brakes
-        self.tau_passive = passive
-        tau = tau_motor_Nm + passive
-        qdd = pin.aba(self.model, self.data, q, qd, tau, self.fext)
+        self.integrate(state, tau_motor_Nm + passive, dt)
+
+    def integrate(self, state: ArmState, tau_Nm: np.ndarray | list[float], dt: float) -> None:
+        """One semi-implicit Euler step under the joint torques ``tau_Nm`` (every torque included)."""
+        q, qd = state.q_rad, state.qd_rad_s
+        qdd = pin.aba(self.model, self.data, q, qd, np.asarray(tau_Nm, dtype=float), self.fext)
         qd += dt * qdd
         q += dt * qd
         state.t_s += dt

@@ -139,6 +139,53 @@ def test_power_stage_current_loop_lag_in_the_node():
         bus.shutdown()
 
 
+def test_free_steps_in_floats_follow_the_general_step():
+    """The free-motion steps (Python floats) against the general numpy step on the same node and
+    commands, across a timed drive fault at 20.3 ms (the free steps stop for it; the drive's power
+    stage goes off and the general step takes over) and 40 ms of motion: the same state to the
+    last bits (``math.tanh`` and numpy's may differ there)."""
+    import can
+    from plant_emulator.config import FaultSpec
+    from plant_emulator.node import PlantNode
+    cfg = PlantConfig(faults=(FaultSpec("drive_fault", at_s=0.0203, node=5),))
+    states = []
+    for free in (True, False):
+        bus = can.Bus(interface="virtual", channel=f"free-steps-{free}", receive_own_messages=False)
+        try:
+            node = PlantNode(cfg, load_robot(), bus, BusTiming(1e6), 0.001, lockstep=True)
+            node.boot()
+            steps_free = []
+            if free:
+                free_steps = node._free_steps
+                node._free_steps = lambda t: steps_free.append(free_steps(t)) or steps_free[-1]
+            else:
+                node._free = lambda: False
+            for dr in node.drives:
+                dr.on_nmt(ids.NmtState.OPERATIONAL)
+                dr.set_mode(10)
+            for k, cw in enumerate((0x06, 0x0F), start=1):  # enabled over SYNCs 1 and 2
+                for dr in node.drives:
+                    dr.on_rpdo(cw, 0)
+                node.advance(k * 0.001)
+                node.on_sync(k * 0.001)
+            for k in range(3, 43):
+                for dr, permille in zip(node.drives, (300, -200, 150, 80, -60, 40)):
+                    dr.on_rpdo(0x0F, permille)  # every period: the drives' RPDO watchdog
+                node.advance(k * 0.001)
+                node.on_sync(k * 0.001)
+            states.append((node.state.q_rad.copy(), node.state.qd_rad_s.copy(), node.tau_motor.copy(),
+                           [dr.state for dr in node.drives], sum(steps_free)))
+        finally:
+            bus.shutdown()
+    (q_f, qd_f, tau_f, st_f, n_free), (q_g, qd_g, tau_g, st_g, _) = states
+    assert n_free > 50  # the free path did run
+    assert st_f == st_g and st_f[4] == State.FAULT
+    np.testing.assert_allclose(q_f, q_g, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(qd_f, qd_g, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(tau_f, tau_g, rtol=0, atol=1e-12)
+    assert np.abs(qd_f).max() > 0.01  # it moved
+
+
 def test_a_backlog_of_syncs_gets_every_drive_answer_and_one_whole_ft_sample():
     """After a stall the real-time loop handles several SYNCs before ``after_sync``: every drive
     answers each of them, the sensor only the last, with one whole sample (its two frames in
