@@ -416,6 +416,32 @@ def test_observer_converges_on_a_joint_heard_only_every_few_cycles(every, how):
     assert abs(obs.v[1] + 0.2) < 1e-6 and abs(obs.x[1] - q[-1, 1]) < 0.2 * every * dt
 
 
+def test_observer_keeps_one_steps_gains_where_they_are_stable():
+    """At 1 kHz (50 Hz bandwidth) one step's gains are stable for gaps of up to 9 cycles, and the
+    cap leaves them alone there: a joint heard every 5th cycle follows the textbook one-step
+    alpha-beta recursion written out here, to the bit. A gap of 12 cycles is capped."""
+    from controller.servo.estimator import JointObserver
+    dt, w = 1e-3, 2 * math.pi * 50.0
+    alpha, beta = min(0.95, 2 * w * dt), min(0.9, (w * dt) ** 2)
+    t = np.arange(300) * dt
+    q = 0.4 + 0.3 * t + 0.5 * np.sin(3 * t)
+    for every, capped in ((5, False), (12, True)):
+        obs = JointObserver(1, dt, 50.0)
+        obs.update(q[:1], np.ones(1, dtype=bool))
+        x, v = q[0], 0.0
+        for k in range(1, len(t)):
+            heard = k % every == 0
+            obs.update(q[k:k + 1], np.array([heard]))
+            x, v = x + dt * v, v  # predicted
+            if heard:
+                e = q[k] - x
+                x, v = x + alpha * e, v + (beta / dt) * e
+        if capped:
+            assert abs(obs.v[0] - v) > 1e-6
+        else:
+            assert obs.x[0] == x and obs.v[0] == v
+
+
 def test_observer_starts_from_frames_that_come_after_their_deadline():
     """A pipelined servo whose drives always answer after its feedback deadline sees each
     sample only as late frames, at the next cycle: the observer starts from such a whole sample

@@ -14,8 +14,8 @@ by about ``2 zeta a / w`` under an acceleration ``a`` (which the velocity gain w
 tracking error); with it, only the model's error is left to the loop. ``tau_applied`` is the
 torque acting over the last period: in cyclic synchronous torque mode the command of cycle k-2.
 A frame that did not arrive leaves the observer predicting (``q = x_pred``), and is counted; the
-joint's next correction takes the gains of the whole time since its last sample (``dt`` above),
-not of one step.
+joint's next velocity correction is capped at the gain the loop has for the whole time since its
+last sample (``beta / dt`` above, with that time for ``dt``).
 A frame that arrives after the cycle's feedback deadline is not lost: it is the sample of the
 previous SYNC, so the next cycle first applies it to the state at that SYNC (the correction the
 observer would have made had it been on time, one cycle later) and then predicts on. Without
@@ -55,6 +55,7 @@ class JointObserver:
         # sample was applied; > 0: the joint was only predicted since, for this long)
         self.since_s = np.zeros(n)
         self._fresh = True  # every joint's last sample applied: ``since_s`` is all zero
+        self._last_dt = dt
 
     @property
     def predicted(self) -> np.ndarray:
@@ -76,11 +77,11 @@ class JointObserver:
             return
         use = late_valid & (self.since_s > 0.0)
         if use.any():
-            T = np.where(use, self.since_s, 1.0)  # the time over which each joint's error grew
-            alpha, beta = self._gains_over(T)
+            dt = self._last_dt
+            alpha, beta = self._gains(dt)
             e = np.where(use, late_q - self.x, 0.0)
             self.x = self.x + alpha * e
-            self.v = self.v + (beta / T) * e
+            self.v = self.v + self._velocity_gain(beta / dt, self.since_s) * e
             self.since_s = np.where(use, 0.0, self.since_s)  # corrected once: as if the frame had been on time
             self._fresh = not self.since_s.any()
 
@@ -97,10 +98,15 @@ class JointObserver:
         wdt = self.w * dt
         return min(0.95, 2.0 * wdt), min(0.9, wdt * wdt)
 
-    def _gains_over(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`_gains` per joint, each over the time since its last applied sample."""
-        wT = self.w * T
-        return np.minimum(0.95, 2.0 * wT), np.minimum(0.9, wT * wT)
+    def _velocity_gain(self, one_step: float, T: np.ndarray) -> np.ndarray | float:
+        """The velocity gain for errors that grew over ``T`` (per joint, s): one step's
+        ``beta / dt``, but never above what the loop is designed for at that interval,
+        ``min(0.9, (w T)^2) / T``. A joint predicted over n steps carries n steps' error; one
+        step's gain turns it into n times the velocity correction, which past ``0.9 / T`` makes
+        the loop unstable. The cap binds only then: at 250 Hz with the gains at their clamps for
+        any gap, at 1 kHz (50 Hz bandwidth) for gaps over 9 cycles; elsewhere the gain is one
+        step's, as it always was."""
+        return np.minimum(one_step, np.minimum(0.9 / np.maximum(T, 1e-12), self.w * self.w * T))
 
     def update(self, q_meas: np.ndarray, valid: np.ndarray, accel: np.ndarray | None = None,
                dt: float | None = None, late_q: np.ndarray | None = None,
@@ -111,12 +117,11 @@ class JointObserver:
         ``late_q``/``late_valid``: frames of the previous sample that arrived after its deadline;
         used for the joints that were predicted then, before this sample's prediction.
 
-        The gains of a joint are those of the time since its last applied sample, not of one
-        step: a joint heard only every few cycles (an overloaded emulator answering late) carries
-        the error of all the steps it was predicted over, and the one-step velocity gain
-        ``beta / dt`` applied to it over-corrects by that many times. At 250 Hz with the gains at
-        their clamps, a wrist joint heard every fourth cycle had its estimate swing with a growing
-        amplitude, x3 per sample, to 1e13 rad/s (the servo faulted on it at rest)."""
+        A joint heard only every few cycles (an overloaded emulator answering late) carries the
+        error of all the steps it was predicted over: its velocity gain is capped for that
+        interval (:meth:`_velocity_gain`). Uncapped, at 250 Hz with the gains at their clamps, a
+        wrist joint heard every fourth cycle had its estimate swing with a growing amplitude, x3
+        a sample, to 1e13 rad/s (the servo faulted on it at rest)."""
         if not self.initialised:
             # from a whole sample, at rest (before the drives are enabled); a joint whose frame
             # came after the deadline of the last SYNC counts with it: a pipelined servo whose
@@ -129,19 +134,17 @@ class JointObserver:
             return self.x.copy(), self.v.copy()
         self.correct_late(late_q, late_valid)
         dt = self.dt if dt is None else dt
+        alpha, beta = self._gains(dt)
         x_pred, v_pred = self.predict(accel, dt)
         whole = bool(valid.all())  # the usual case: the same arithmetic without the masks
         e = q_meas - x_pred if whole else np.where(valid, q_meas - x_pred, 0.0)
-        if self._fresh:  # every joint's last sample applied: the gains of one step, for all
-            alpha, beta = self._gains(dt)
-            self.x = x_pred + alpha * e
+        self.x = x_pred + alpha * e
+        if self._fresh:  # every joint's last sample applied: one step's gain for all
             self.v = v_pred + (beta / dt) * e
             since = None if whole else np.where(valid, 0.0, dt)
         else:
             T = self.since_s + dt
-            alpha_j, beta_j = self._gains_over(T)
-            self.x = x_pred + alpha_j * e
-            self.v = v_pred + (beta_j / T) * e
+            self.v = v_pred + self._velocity_gain(beta / dt, T) * e
             since = None if whole else np.where(valid, 0.0, T)
         if since is None:
             if not self._fresh:
@@ -150,6 +153,7 @@ class JointObserver:
         else:
             self.since_s = since
             self._fresh = not since.any()
+        self._last_dt = dt
         q = q_meas.copy() if whole else np.where(valid, q_meas, x_pred)
         return q, self.v.copy()
 
