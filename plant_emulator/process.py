@@ -273,13 +273,18 @@ def take(node: PlantNode, msg: can.Message, now_s: float, wall_to_loop_s: float 
 
 
 def _lockstep_loop(node: PlantNode, bus, stop: threading.Event, r: PlantRun) -> None:
+    """Virtual time: SYNC k on the bus is at k periods. Counted here, from the wire: the node's
+    own count stops for a SYNC it does not take (injected bus-off, a dropped SYNC), and with it
+    the time - a bus-off window then never ended, and the drives never heard the master again."""
+    syncs = 0
     while not stop.is_set():
         msg = bus.recv(0.2)  # the wall clock only decides how often we look at the stop flag
         if msg is None:
             continue
         if msg.arbitration_id == ids.SYNC_ID and not msg.is_extended_id and not msg.is_remote_frame and len(msg.data) <= 1:
-            node.advance((node.sync_count + 1) * r.sync_period_s)
-            node.handle(msg, (node.sync_count + 1) * r.sync_period_s)
+            syncs += 1
+            node.advance(syncs * r.sync_period_s)
+            node.handle(msg, syncs * r.sync_period_s)
         else:
             node.handle(msg, node.t)
         node.after_sync()

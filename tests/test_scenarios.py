@@ -473,6 +473,20 @@ def test_without_a_sensor_a_lost_frame_is_a_lockstep_stall_once_not_every_cycle(
     assert r["counters"]["servo"]["cycles"] > 2000 + 100  # the fault's cycles ran after it
 
 
+def test_an_emulator_gone_bus_off_in_lockstep_is_a_declared_fault_and_its_drives_trip(run_lockstep):
+    """The emulator's CAN controller bus-off for 0.1 s from 2 s (it sends and hears nothing):
+    the servo faults on the silence (lockstep's rule, after its stall timeout), the drives trip
+    on their SYNC watchdog (EMCY 0x8100) while bus-off and say so once back (0x8140), and none is
+    left enabled. In lockstep the emulator's time followed only the SYNCs it took: bus-off, it
+    took none, the window never ended, and the run closed with all six drives enabled."""
+    faults = [{"kind": "bus_off", "at_s": 2.0, "duration_s": 0.1}]
+    r = run_lockstep(EXAMPLES / "goto.toml", plant={"faults": faults}, servo={"lockstep_stall_timeout_s": 1.0})
+    assert not r["ok"] and r["faults"][0]["reason"] == "lockstep: feedback did not arrive within the stall timeout"
+    emcys = {(f["node"], f["code"]) for f in r["faults"] if f.get("process") == "plant" and "code" in f}
+    assert emcys >= {(n, code) for n in range(1, 7) for code in ("0x8100", "0x8140")}, r["faults"]
+    assert set(r["drives_at_end"].values()) == {"FAULT"}  # torque off, brakes on
+
+
 def test_a_drive_whose_heartbeat_stops_faults_naming_it(run_lockstep):
     """The servo consumes the drives' heartbeats: drive 2's lost from 1 s on (its PDOs still
     flow) is a fault after three of its producer periods (0x1017 = 100 ms, read at start)."""
