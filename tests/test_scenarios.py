@@ -473,6 +473,18 @@ def test_without_a_sensor_a_lost_frame_is_a_lockstep_stall_once_not_every_cycle(
     assert r["counters"]["servo"]["cycles"] > 2000 + 100  # the fault's cycles ran after it
 
 
+def test_an_encoder_glitch_is_named_as_a_jump_in_the_cycle_it_comes(run_lockstep):
+    """Drive 4 reports 1000 increments too many (0.083 rad) from 2 s on: the servo faults in that
+    cycle on the sample's distance from its prediction, naming the joint, and stops every drive.
+    (It faulted a cycle later on "joint 4 velocity estimate 16 rad/s", which sent a user looking
+    at the law.)"""
+    faults = [{"kind": "encoder_glitch", "node": 4, "at_s": 2.0, "duration_s": 0.2, "offset_inc": 1000}]
+    r = run_lockstep(EXAMPLES / "goto.toml", plant={"faults": faults})
+    assert_faulted(r, "joint 4: its sample is +0.082")  # 1000 increments, less the joint's own motion
+    assert r["faults"][0]["cycle"] == 2000 and r["faults"][0]["reason"].endswith(
+        "from the prediction after 1.0 ms, beyond the 0.0220 rad that 10 rad/s allows (an encoder jump?)")
+
+
 def test_an_emulator_gone_bus_off_in_lockstep_is_a_declared_fault_and_its_drives_trip(run_lockstep):
     """The emulator's CAN controller bus-off for 0.1 s from 2 s (it sends and hears nothing):
     the servo faults on the silence (lockstep's rule, after its stall timeout), the drives trip

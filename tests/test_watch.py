@@ -22,6 +22,24 @@ def test_feedback_loss_counts_silence_and_any_answer_resets_it():
     assert list(watch.feedback_silence(missing, np.ones(6, dtype=bool))) == [0] * 6  # a late frame is an answer too
 
 
+def test_an_encoder_jump_is_a_sample_beyond_twice_the_top_speed_over_its_interval():
+    """Over T a joint moves at most v_max T, and the prediction at most as far: an error up to
+    2 v_max T + margin is motion (or a sample taken for its neighbour SYNC), past it a jump - per
+    joint, with each joint's own interval (one predicted over 4 periods may be 4 times farther)."""
+    e = np.zeros(6)
+    e[2] = 0.0219  # 2 * 10 rad/s * 1 ms + 2 mrad = 0.022: within
+    assert watch.encoder_jump(e, 0.001, 10.0, 0.002) is None
+    e[2] = -0.0221
+    assert watch.encoder_jump(e, 0.001, 10.0, 0.002) == (
+        "joint 3: its sample is -0.0221 rad from the prediction after 1.0 ms, beyond the 0.0220 rad that "
+        "10 rad/s allows (an encoder jump?)")
+    over = np.full(6, 0.001)
+    over[2] = 0.004  # joint 3 predicted over four periods: 0.082 allowed
+    assert watch.encoder_jump(e, over, 10.0, 0.002) is None
+    e[5] = 0.03  # joint 6 over one period: a jump, named even though joint 3's error is larger
+    assert watch.encoder_jump(e, over, 10.0, 0.002, late=True).startswith("joint 6: its late sample is +0.0300 rad")
+
+
 def test_a_drives_emcy_is_a_fault_named_by_code_and_source_and_code_0_is_none():
     sync_lost = (2, 0x8100, 0x11, emcy_manufacturer("sync", 1.5))
     assert watch.drive_emcy([(3, 0x0000, 0x00, bytes(5))], 6) is None  # "error reset / no error"

@@ -56,6 +56,12 @@ class JointObserver:
         self.since_s = np.zeros(n)
         self._fresh = True  # every joint's last sample applied: ``since_s`` is all zero
         self._last_dt = dt
+        # the corrections' errors, sample - prediction, with the interval each joint was predicted
+        # over (for the encoder-jump rule, controller/servo/watch.py): the last on-time sample's,
+        # and the late samples' applied since :meth:`take_late_errors`
+        self.error_rad = np.zeros(n)
+        self.error_over_s: np.ndarray | float = dt
+        self._late_errors: list[tuple[np.ndarray, np.ndarray]] = []
 
     @property
     def predicted(self) -> np.ndarray:
@@ -80,10 +86,16 @@ class JointObserver:
             dt = self._last_dt
             alpha, beta = self._gains(dt)
             e = np.where(use, late_q - self.x, 0.0)
+            self._late_errors.append((e, self.since_s))
             self.x = self.x + alpha * e
             self.v = self.v + self._velocity_gain(beta / dt, self.since_s) * e
             self.since_s = np.where(use, 0.0, self.since_s)  # corrected once: as if the frame had been on time
             self._fresh = not self.since_s.any()
+
+    def take_late_errors(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The late samples' (error, interval) applied since the last call (usually none)."""
+        out, self._late_errors = self._late_errors, []
+        return out
 
     def predict(self, accel: np.ndarray | None = None, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The state ``dt`` after the last sample, without committing it (pipelined servo: the law
@@ -138,14 +150,17 @@ class JointObserver:
         x_pred, v_pred = self.predict(accel, dt)
         whole = bool(valid.all())  # the usual case: the same arithmetic without the masks
         e = q_meas - x_pred if whole else np.where(valid, q_meas - x_pred, 0.0)
+        self.error_rad = e
         self.x = x_pred + alpha * e
         if self._fresh:  # every joint's last sample applied: one step's gain for all
             self.v = v_pred + (beta / dt) * e
             since = None if whole else np.where(valid, 0.0, dt)
+            self.error_over_s = dt
         else:
             T = self.since_s + dt
             self.v = v_pred + self._velocity_gain(beta / dt, T) * e
             since = None if whole else np.where(valid, 0.0, T)
+            self.error_over_s = T
         if since is None:
             if not self._fresh:
                 self.since_s[:] = 0.0

@@ -27,8 +27,9 @@ Declared behaviour (modes):
   counted, never silent); when it arrives late, the next cycle applies it to the observer as the
   sample of its own SYNC (``late_feedback_frames``); ``feedback_loss_fault_s`` in a row
   without any frame -> FAULT;
-* any drive in FAULT, an EMCY from a drive, an implausible joint speed estimate
-  (``max_joint_speed_rad_s``), a following error beyond ``max_following_error_m``, or a law that
+* any drive in FAULT, an EMCY from a drive, a sample farther from the observer's prediction than
+  twice ``max_joint_speed_rad_s`` over its interval allows (an encoder jump, ``watch.encoder_jump``),
+  an implausible joint speed estimate (``max_joint_speed_rad_s``), a following error beyond ``max_following_error_m``, or a law that
   fails (NaN, overflow): FAULT in that very cycle - quick stop to all drives while the arm moves
   (at most ``modes.FAULT_QUICK_STOP_S``), then disable voltage (brakes on); the run ends, with the fault
   reported, once the drives say so;
@@ -83,6 +84,9 @@ START_COEFFICIENT_TOLERANCE_RAD = 0.01  # first coefficients must be evaluated t
 # pipelined: a gap since the last SYNC longer than both computes on this SYNC's samples instead
 PIPELINE_MAX_GAP_PERIODS = 1.5
 PIPELINE_MAX_GAP_S = 0.010
+# the encoder-jump rule's allowance beyond 2 x max speed x interval: encoder quantization
+# (~1e-4 rad an increment on the PUMA's joints) and a sample taken for its neighbour SYNC
+ENCODER_JUMP_MARGIN_RAD = 0.002
 LOCKSTEP_FT_GRACE_S = 0.2  # lockstep: after the drives' frames, wait this long for the F/T sample of the SYNC
 
 
@@ -305,6 +309,7 @@ class ServoLoop:
                 self._pending_record = None
             late_q, late = self._take_late()
             self.observer.correct_late(late_q, late)
+            self._check_encoders(on_time=False)  # before the law runs on them
             x, v = self.observer.predict(self.next_accel, gap)
             self._set_state(x, v)
             self.law_dt = self._since(self.last_law_t, t_due)
@@ -407,6 +412,19 @@ class ServoLoop:
         self.phases.mark("sync")
         return t_sync
 
+    def _check_encoders(self, on_time: bool) -> None:
+        """The encoder-jump rule (watch.encoder_jump) on the observer's corrections: the late
+        samples applied since the last look, and (``on_time``) this SYNC's."""
+        obs, vmax = self.observer, self.cfg.max_joint_speed_rad_s
+        late = obs.take_late_errors()
+        if self.mode in ENDED or not obs.initialised:
+            return
+        why = watch.encoder_jump(obs.error_rad, obs.error_over_s, vmax, ENCODER_JUMP_MARGIN_RAD) if on_time else None
+        for e, over in late:
+            why = why or watch.encoder_jump(e, over, vmax, ENCODER_JUMP_MARGIN_RAD, late=True)
+        if why:
+            self._fault(why)
+
     def _acting(self) -> bool:
         return self.mode in ACTING
 
@@ -447,6 +465,7 @@ class ServoLoop:
             self._fault(why)
         q_meas = fb.position_inc / self.inc_per_rad
         q, qd_obs = self.observer.update(q_meas, fb.got_position, self.next_accel, self.dt, late_q, late)
+        self._check_encoders(on_time=True)
         qd = fb.velocity_inc_s / self.inc_per_rad if (cfg.use_drive_velocity and fb.got_velocity.all()) else qd_obs
         if for_next_cycle:
             self.q, self.qd = q, qd  # recorded and published; the next law predicts on from the observer

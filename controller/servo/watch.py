@@ -30,6 +30,26 @@ def feedback_loss(missing: np.ndarray, limit_cycles: int) -> str | None:
     return f"feedback lost from drive {j + 1} for {int(missing[j])} cycles"
 
 
+def encoder_jump(error_rad: np.ndarray, over_s: np.ndarray | float, max_speed_rad_s: float,
+                 margin_rad: float, late: bool = False) -> str | None:
+    """A sample farther from the observer's prediction than any real motion takes it: over an
+    interval T a joint moves at most ``max_speed * T`` and the prediction at most as far, so
+    ``|sample - prediction| > 2 max_speed T + margin`` is an encoder (or its frame) gone wrong -
+    named as such, not as the velocity estimate it becomes a cycle later. ``over_s``: the
+    interval each joint was predicted over (a scalar when one for all)."""
+    worst = np.abs(error_rad)
+    if worst.max() <= 2.0 * max_speed_rad_s * np.min(over_s) + margin_rad:  # the usual case
+        return None
+    T = np.broadcast_to(np.asarray(over_s, dtype=float), worst.shape)
+    limit = 2.0 * max_speed_rad_s * T + margin_rad
+    j = int(np.argmax(worst - limit))
+    if worst[j] <= limit[j]:
+        return None
+    return (f"joint {j + 1}: its {'late ' if late else ''}sample is {error_rad[j]:+.4f} rad from the prediction "
+            f"after {1e3 * T[j]:.1f} ms, beyond the {limit[j]:.4f} rad that {max_speed_rad_s:g} rad/s allows "
+            f"(an encoder jump?)")
+
+
 def drive_emcy(emcy: Iterable[tuple[int, int, int, bytes]], n_drives: int) -> str | None:
     """The first EMCY of a drive this cycle (code 0, "error reset / no error", is none)."""
     for node, code, register, manufacturer in emcy:
