@@ -2,9 +2,9 @@
 
 The node asks the injector about every frame it queues (:meth:`delay_s`), is about to send
 (:meth:`outgoing`) or has just received (:meth:`incoming`), and once per physics step about timed
-faults (:meth:`due`). Every
-fault that actually happens is recorded as a :class:`FaultEvent` with its (physics) time and
-handed to the ``log`` callback, so a run's fault log lists exactly what was injected, when.
+faults (:meth:`due`). Every fault that actually happens is recorded as a :class:`FaultEvent` with
+its (physics) time and handed to the ``log`` callback, so a run's fault log lists exactly what
+was injected, when.
 
 Frame kinds: the emulator sends TPDO1, TPDO2, EMCY, HEARTBEAT, SDO_TX and FT (the sensor's two
 frames); it receives SYNC, RPDO1, SDO_RX, NMT, FT_CMD and MASTER_HEARTBEAT. ``any`` matches all.

@@ -63,11 +63,6 @@ class JointObserver:
         self.error_over_s: np.ndarray | float = dt
         self._late_errors: list[tuple[np.ndarray, np.ndarray]] = []
 
-    @property
-    def predicted(self) -> np.ndarray:
-        """The joints whose last sample was a prediction only."""
-        return self.since_s > 0.0
-
     def correct_late(self, late_q: np.ndarray | None, late_valid: np.ndarray | None) -> None:
         """Apply frames of the last sample that came after its deadline, to the state at that
         sample, for the joints that were only predicted then. Not initialised yet: a whole late
