@@ -105,7 +105,7 @@ class JointObserver:
         wdt = self.w * dt
         return min(0.95, 2.0 * wdt), min(0.9, wdt * wdt)
 
-    def _velocity_gain(self, one_step: float, T: np.ndarray) -> np.ndarray | float:
+    def _velocity_gain(self, one_step: float, T: np.ndarray) -> np.ndarray:
         """The velocity gain for errors that grew over ``T`` (per joint, s): one step's
         ``beta / dt``, but never above what the loop is designed for at that interval,
         ``min(0.9, (w T)^2) / T``. A joint predicted over n steps carries n steps' error; one

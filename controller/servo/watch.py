@@ -38,7 +38,8 @@ def encoder_jump(error_rad: np.ndarray, over_s: np.ndarray | float, max_speed_ra
     named as such, not as the velocity estimate it becomes a cycle later. ``over_s``: the
     interval each joint was predicted over (a scalar when one for all)."""
     worst = np.abs(error_rad)
-    if worst.max() <= 2.0 * max_speed_rad_s * np.min(over_s) + margin_rad:  # the usual case
+    shortest = over_s if isinstance(over_s, float) else float(over_s.min())
+    if float(worst.max()) <= 2.0 * max_speed_rad_s * shortest + margin_rad:  # the usual case: ~2 us
         return None
     T = np.broadcast_to(np.asarray(over_s, dtype=float), worst.shape)
     limit = 2.0 * max_speed_rad_s * T + margin_rad
