@@ -238,6 +238,30 @@ def test_lockstep_reports_are_reproducible(session_can_config, tmp_path):
     assert not differing, differing
 
 
+def test_lockstep_with_a_late_drive_is_reproducible(session_can_config, tmp_path):
+    """Drive 6's TPDO1s held back 5 ms (1.25 periods at 250 Hz) from 1 s on: each arrives after
+    its SYNC's answer has closed and is taken, late, by the next cycle - the same in every run.
+    The previous SYNC's F/T sample, read late, used to close the new SYNC's answer before any of
+    its frames was read; which cycle then took the drives' frames depended on the host (one run
+    0.53 mm, the next a fault on joint 4's velocity estimate, other drives' frames taken late)."""
+    bus = {"interface": session_can_config.interface, "channel": session_can_config.channel}
+    faults = [{"kind": "delay", "frame": "TPDO1", "node": 6, "at_s": 1.0, "latency_s": 0.005}]
+    reports = []
+    for i in range(2):
+        report, _ = run_scenario(RunRequest(EXAMPLES / "goto.toml", None,
+                                            {"mode": "lockstep", "bus": bus, "servo_rate_hz": 250.0,
+                                             "plant": {"faults": faults}}, tmp_path / f"r{i}", echo=False))
+        report.pop("wallclock")
+        reports.append(report)
+    differing = _differences(reports[0], reports[1])
+    assert not differing, differing[:10]
+    r = reports[0]
+    assert r["ok"], (r["faults"], r["segments"])
+    c = r["counters"]["servo"]
+    # one late frame a cycle (drive 6's) once the delay runs, no other drive's
+    assert 0.6 * c["cycles"] < c["late_feedback_frames"] <= c["feedback_incomplete"] + 1, c
+
+
 def _differences(a, b, path: str = "") -> list[str]:
     if isinstance(a, dict) and isinstance(b, dict):
         return [d for k in sorted(set(a) | set(b)) for d in _differences(a.get(k), b.get(k), f"{path}/{k}")]

@@ -60,6 +60,10 @@ class Feedback:
     wrench: tuple[tuple[int, ...], tuple[int, ...]] | None = None
     wrench_a_pending: tuple[int, ...] | None = None
     got_wrench: bool = False
+    # whether one completed from frames of this cycle's SYNC (not the last one's, read late): only
+    # such a sample closes lockstep's answer (a late one closed it before any frame of this SYNC
+    # was read, and which cycle then took the drives' frames depended on the host's speed)
+    sample_after_sync: bool = False
     # lockstep: the sensor's sample came before some drive's frame, which is then not coming (the
     # emulator releases a SYNC's answer at once, in wire order, the sample last)
     answer_closed: bool = False
@@ -89,6 +93,7 @@ class Feedback:
         self.got_late[:] = False
         self.late_frames = 0
         self.got_wrench = False
+        self.sample_after_sync = False
         self.answer_closed = False
         self.emcy.clear()
         self.heartbeats.clear()
@@ -285,7 +290,7 @@ class Cia402Master:
             if expect is not None and have[expect].all():
                 fb.answer_closed = True  # what was expected is in; a silent drive stays silent
                 return False
-            if sample_closes_answer and self.ft_every_sync and fb.got_wrench:
+            if sample_closes_answer and self.ft_every_sync and fb.sample_after_sync:
                 fb.answer_closed = True
                 return False
             now = time.monotonic()
@@ -297,10 +302,10 @@ class Cia402Master:
                 self._on_frame(msg, fb, self.host_clock_timestamps and msg.timestamp < self.t_sync_wall)
         if ft_grace_s is not None and self.ft_every_sync:
             ft_end = time.monotonic() + ft_grace_s
-            while not fb.got_wrench and (timeout := ft_end - time.monotonic()) > 0:
+            while not fb.sample_after_sync and (timeout := ft_end - time.monotonic()) > 0:
                 msg = self.bus.recv(timeout)
                 if msg is not None:
-                    self._on_frame(msg, fb)
+                    self._on_frame(msg, fb, self.host_clock_timestamps and msg.timestamp < self.t_sync_wall)
         return True
 
     def drain(self, fb: Feedback) -> None:
@@ -342,6 +347,7 @@ class Cia402Master:
                 b = codec.decode_wrench_b(data, cid)
                 if fb.wrench_a_pending is not None:  # a 0x287 without its 0x187 (lost) completes nothing
                     fb.wrench, fb.wrench_a_pending, fb.got_wrench = (fb.wrench_a_pending, b), None, True
+                    fb.sample_after_sync = fb.sample_after_sync or not late
             elif base == ids.EMCY_BASE and node:
                 fb.emcy.append((node, *codec.decode_emergency(data, cid)))
                 self._count("emcy")
