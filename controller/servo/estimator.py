@@ -88,8 +88,11 @@ class JointObserver:
             self._fresh = not self.since_s.any()
 
     def take_late_errors(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """The late samples' (error, interval) applied since the last call (usually none)."""
-        out, self._late_errors = self._late_errors, []
+        """The late samples' (error, interval) applied since the last call (usually none: then
+        the same empty list, nothing allocated in the cycle)."""
+        out = self._late_errors
+        if out:
+            self._late_errors = []
         return out
 
     def predict(self, accel: np.ndarray | None = None, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
