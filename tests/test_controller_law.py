@@ -132,6 +132,23 @@ def test_precomputed_motion_law_is_eq32_term_for_term(q):
             np.testing.assert_allclose(law.torque(qd, J @ qd, f, kvq, qd_products(qd)), ref, rtol=1e-12, atol=1e-10)
 
 
+@pytest.mark.parametrize("q", REGULAR)
+def test_law_terms_of_a_set_are_its_motion_laws_and_a_dynamically_consistent_inverse(q):
+    """``LawTerms.of``: formed once per coefficient set (in real time after the SYNC that took it
+    in): the laws are eq. 32's for each task form, and ``qd_per_xd`` = A^-1 J^T Lambda is a right
+    inverse of J (J A^-1 J^T Lambda = Lambda^-1 Lambda = I away from singularities)."""
+    from controller.servo.law import LawTerms
+    c = MQ.evaluate(q)
+    t = LawTerms.of(c)
+    assert t.c is c
+    qd, rng = np.linspace(-0.5, 0.4, 6), np.random.default_rng(5)
+    for J, Lam, B, C, m in ((c.J6, c.Lambda6, c.B6, c.C6, 6), (c.J6[:3], c.Lambda3, c.B3, c.C3, 3)):
+        np.testing.assert_allclose(J @ t.qd_per_xd[m], np.eye(m), atol=1e-9)
+        f = rng.uniform(-5, 5, m)
+        ref = unified_torque(J, Lam, c.A, B, C, c.g, qd, J @ qd, f, Gains(kvq=9.0), TaskMatrices.motion(m))
+        np.testing.assert_allclose(t.laws[m].torque(qd, J @ qd, f, 9.0, qd_products(qd)), ref, rtol=1e-12, atol=1e-10)
+
+
 def test_closed_form_largest_eigenvalue_of_a_symmetric_3x3_is_lapacks():
     rng = np.random.default_rng(7)
     cases = [np.zeros((3, 3)), 2.5 * np.eye(3), np.diag([3.0, -1.0, 3.0]), np.diag([1e-9, 2e-9, 0.0])]
@@ -324,7 +341,10 @@ def test_the_real_time_inbox_keeps_only_the_latest_coefficients():
 @pytest.mark.parametrize("field, corrupt, reason", [
     ("R_WE", lambda m: m * 1.01, "not a rotation matrix"),
     ("R_WE", lambda m: -m, "not a rotation matrix"),
+    ("R_WE", lambda m: m[[1, 0, 2]], "not a rotation matrix"),  # orthonormal, a reflection
+    ("R_WE", lambda m: m + np.diag([0.0, 2e-6, 0.0]), "not a rotation matrix"),  # just past the tolerance
     ("A", lambda m: m + np.triu(np.ones_like(m), 1), "not symmetric"),
+    ("A", lambda m: m - np.triu(np.full_like(m, 1e-3), 1), "not symmetric"),  # the lower triangle the larger
     ("A", lambda m: m - 2 * np.diag(np.diag(m)), "non-positive diagonal"),
     ("A_inv", lambda m: 1.1 * m, "not the inverse of A"),
     ("Lambda6", lambda m: m + np.triu(np.full_like(m, 0.1), 1), "not symmetric"),

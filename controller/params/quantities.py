@@ -252,22 +252,46 @@ def to_message(c: Coefficients, seq: int, cycle: int, t_eval_s: float, eval_time
 
 
 def _symmetric(name: str, M: np.ndarray, rel: float = 1e-6) -> None:
-    if np.abs(M - M.T).max() > rel * max(1.0, np.abs(M).max()):
+    # M - M^T is antisymmetric to the bit (IEEE subtraction is sign-symmetric), so its largest
+    # entry is its largest magnitude: one reduction fewer than abs().max()
+    if (M - M.T).max() > rel * max(1.0, -M.min(), M.max()):
         raise DecodeError(f"CFS1.{name}", "is not symmetric")
+
+
+_EYE: dict[int, np.ndarray] = {}
+
+
+def _eye(n: int) -> np.ndarray:
+    eye = _EYE.get(n)
+    if eye is None:
+        eye = _EYE[n] = np.eye(n)
+    return eye
+
+
+def _is_rotation(R: np.ndarray, tol: float = 1e-6) -> bool:
+    """R^T R = I within ``tol`` and det R > 0, in floats: numpy's ``det`` and ``eye`` took ~35 us of
+    the ~100 us a servo spent on each coefficient set it took in (in the slack after a SYNC)."""
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    cols = ((a, d, g), (b, e, h), (c, f, i))
+    for j, u in enumerate(cols):
+        for k in range(j, 3):
+            v = cols[k]
+            if abs(u[0] * v[0] + u[1] * v[1] + u[2] * v[2] - (1.0 if j == k else 0.0)) > tol:
+                return False
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) >= 0.0
 
 
 def from_message(d: dict) -> Coefficients:
     """The coefficients of a decoded message, after the checks a finite-but-wrong message fails:
     ``R_WE`` a rotation, ``A`` and ``Lambda`` symmetric, ``A`` positive on its diagonal and
-    ``A_inv`` its inverse. Raises :class:`DecodeError` naming the field (cost: ~20 us)."""
-    R = d["R_WE"]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+    ``A_inv`` its inverse. Raises :class:`DecodeError` naming the field (cost: ~30 us)."""
+    if not _is_rotation(d["R_WE"]):
         raise DecodeError("CFS1.R_WE", "is not a rotation matrix")
     A = d["A"]
     _symmetric("A", A)
-    if (np.diag(A) <= 0).any():
+    if A.diagonal().min() <= 0:
         raise DecodeError("CFS1.A", "has a non-positive diagonal entry (not a kinetic energy matrix)")
-    if np.abs(A @ d["A_inv"] - np.eye(A.shape[0])).max() > 1e-6:
+    if np.abs(A @ d["A_inv"] - _eye(A.shape[0])).max() > 1e-6:
         raise DecodeError("CFS1.A_inv", "is not the inverse of A")
     _symmetric("Lambda6", d["Lambda6"])
     _symmetric("Lambda3", d["Lambda3"])

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.params.quantities import qd_products
+from controller.params.quantities import Coefficients, qd_products
 
 
 @dataclass(frozen=True)
@@ -206,6 +206,24 @@ class MotionLaw:
                products: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         qq, q2 = products
         return self.K @ (f_m + kvq * xdot) - kvq * (self.A @ qd) + self.B @ qq + self.C @ q2 + self.g
+
+
+@dataclass(frozen=True)
+class LawTerms:
+    """What the motion law forms from one coefficient set alone (functions of its q, not of the
+    servo's state), once per set: the two task forms' :class:`MotionLaw` and the joint velocity
+    a task velocity asks for, ``A^-1 J^T Lambda`` (the dynamically consistent inverse), which the
+    friction feedforward maps the reference's velocity with."""
+
+    c: Coefficients
+    laws: dict[int, MotionLaw]  # by task dimension: 6 (pose), 3 (position, redundant)
+    qd_per_xd: dict[int, np.ndarray]
+
+    @staticmethod
+    def of(c: Coefficients) -> "LawTerms":
+        return LawTerms(c, {6: MotionLaw(c.J6, c.Lambda6, c.A, c.B6, c.C6, c.g),
+                            3: MotionLaw(c.J6[:3], c.Lambda3, c.A, c.B3, c.C3, c.g)},
+                        {6: c.A_inv @ c.J6.T @ c.Lambda6, 3: c.A_inv @ c.J6[:3].T @ c.Lambda3})
 
 
 def joint_computed_torque(A: np.ndarray, Bj: np.ndarray, Cj: np.ndarray, g: np.ndarray, q: np.ndarray, qd: np.ndarray,

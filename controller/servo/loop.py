@@ -67,7 +67,7 @@ from controller.servo import modes, watch
 from controller.servo.inbox import CoefficientInbox
 from controller.servo.live import LiveTasks
 from controller.servo.law import (
-    FrictionModel, Gains, MotionLaw, Reference, TaskMatrices, joint_computed_torque, joint_pd_gravity, log_so3,
+    FrictionModel, Gains, LawTerms, Reference, TaskMatrices, joint_computed_torque, joint_pd_gravity, log_so3,
     motion_command, orientation_error, saturate, unified_torque,
 )
 from controller.servo.master import Cia402Master, Feedback
@@ -171,6 +171,8 @@ class ServoLoop:
         self._emcy_said: set[tuple[int, int]] = set()  # (node, code) of the other nodes' EMCYs evented
         self._heartbeat_ms: dict[int, int] = {}  # each drive's heartbeat producer time (0x1017), from setup
         self.current_coeffs: Coefficients | None = None
+        self.terms: LawTerms | None = None  # the law's terms of current_coeffs
+        self._ready: LawTerms | None = None  # those of the inbox's latest set, formed after a SYNC (background)
         self.coeff_cycle = -1
         self.coeff_t = math.nan
         self.q = np.zeros(self.n)
@@ -595,11 +597,9 @@ class ServoLoop:
         self.coeff_cycle = cycle
         self.coeff_t = t_eval
         self.op.set(c)
-        # joint velocity a task velocity asks for (dynamically consistent inverse), per task form
-        self.ff6 = c.A_inv @ c.J6.T @ c.Lambda6
-        self.ff3 = c.A_inv @ c.J6[:3].T @ c.Lambda3
-        self.laws = {6: MotionLaw(c.J6, c.Lambda6, c.A, c.B6, c.C6, c.g),
-                     3: MotionLaw(c.J6[:3], c.Lambda3, c.A, c.B3, c.C3, c.g)}
+        # real time: formed already, after the SYNC that took the set in (background), off the
+        # path from a cycle's start to its SYNC
+        self.terms = self._ready if self._ready is not None and self._ready.c is c else LawTerms.of(c)
         self.counters["coefficients_used"] += 1
 
     def estimated_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -899,7 +899,7 @@ class ServoLoop:
             xdot = v
             xd_des = ref.v_m_s
         if posture_kick is None and force is None and not self.op.second_order:
-            tau = self.laws[m].torque(self.qd, xdot, f_m, gains.kvq, self.products)
+            tau = self.terms.laws[m].torque(self.qd, xdot, f_m, gains.kvq, self.products)
         else:
             g = c.g + c.dg @ (self.q - c.q) if self.op.second_order and c.dg is not None else c.g
             tm = self._motion[m] if force is None else self.force.tm
@@ -909,7 +909,7 @@ class ServoLoop:
         # friction feedforward at the joint velocity the reference asks for
         if force is not None:  # and at the approach velocity of a guarded move
             xd_des = xd_des + force.xdot_f_des
-        qd_des = (self.ff6 if m == 6 else self.ff3) @ xd_des
+        qd_des = self.terms.qd_per_xd[m] @ xd_des
         return tau + self._friction(qd_des)
 
     def _enter_stopping(self) -> None:
@@ -999,6 +999,9 @@ class ServoLoop:
         """Work that has no deadline: decode new coefficients, ship full record batches (same-cycle:
         while the drives answer; pipelined: after the commands went out)."""
         self.coeffs.process(None if self.run.lockstep else CoefficientInbox.PER_CYCLE)
+        latest = self.coeffs.latest  # (lockstep uses the set of cycle k - d instead, see _select_coefficients)
+        if not self.run.lockstep and latest is not None and (self._ready is None or self._ready.c is not latest[1]):
+            self._ready = LawTerms.of(latest[1])  # for the cycle that will use the set
         self.records.ship(self._put_record if self._pubs else None)
 
     def _put_record(self, topic: str, payload: bytes) -> None:
