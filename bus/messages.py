@@ -174,9 +174,12 @@ TASK_STATE = Schema(b"TSK1", 2, (
     Field("f_des_W", lambda n, r: (r, 3)), Field("force_phase", per_record),
 ), "servo -> tools: a batch of per-cycle task records")
 
-TIMING = Schema(b"TIM1", 1, (
+TIMING = Schema(b"TIM1", 2, (
     Field("cycle", per_record), Field("scheduled_s", per_record), Field("woke_s", per_record),
     Field("period_s", per_record), Field("compute_s", per_record),
+    # v2: the loop thread's CPU time in the cycle (an evaluation's, for the parameter level) beside
+    # compute_s's wall time: a cycle that ran long on the same work tells the host's slowness from ours
+    Field("cpu_s", per_record, nan_ok=True),
     Field("feedback_latency_s", per_record, nan_ok=True), Field("command_latency_s", per_record, nan_ok=True),
     Field("coeff_age_s", per_record, nan_ok=True), Field("deadline_missed", per_record),
 ), "any loop -> tools: a batch of per-cycle timing records (NaN where a column does not apply)")

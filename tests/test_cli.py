@@ -268,6 +268,21 @@ def test_interval_overlap_finds_every_stall_that_touches_an_interval():
     assert overlapping(starts, ends, np.array([]), np.array([])).tolist() == [False] * 6
 
 
+def test_bench_lines_misses_up_with_cycles_that_ran_on_far_more_cpu_than_usual():
+    import numpy as np
+    from tools.bench import cpu_attribution
+    cpu = np.full(20, 400e-6)
+    cpu[[3, 11]] = [700e-6, 590e-6]  # 1.75x and 1.475x the median: only the first is slow at 1.5x
+    cpu[15] = np.nan  # a cycle without a CPU time is left out
+    missed = np.zeros(20, dtype=bool)
+    missed[[3, 4, 11, 17]] = True  # on the slow cycle, the one after it, beside a not-slow one, alone
+    a = cpu_attribution(cpu, missed)
+    assert a == {"median_cpu_us": 400.0, "factor": 1.5, "slow_cycles_percent": round(100 / 19, 2), "misses": 4,
+                 "misses_on_a_slow_cycle": 2, "cycles_on_a_slow_cycle_percent": round(100 * 2 / 19, 2)}
+    assert cpu_attribution(cpu, missed, factor=1.4)["misses_on_a_slow_cycle"] == 3
+    assert cpu_attribution(np.full(5, np.nan), missed[:5]) == {}  # an older servo: nothing to say
+
+
 def test_bench_attributes_a_miss_to_the_machine_only_when_a_stall_probe_stalled_in_its_span(tmp_path: Path):
     import numpy as np
     from tools.bench import _miss_attribution

@@ -52,6 +52,7 @@ def test_percentiles_cover_the_cycles_ended_and_the_slowest_are_kept_in_order():
             clock.t += dt
             ph.mark(phase)
         ph.end(k)
+    assert ph.last_cpu_s == pytest.approx(5e-6)  # the last cycle's, for its timing record (cpu_s)
     pc = ph.percentiles_us()
     assert set(pc) == {*PHASES, "cpu"}
     assert pc["drain"] == {"p50": 10.0, "p99": 10.0}

@@ -29,7 +29,7 @@ def test_malformed_batches_are_counted_and_valid_rows_all_arrive(spawn, zenoh_ro
     h = messages._HEADER.size
     nan_field[h:h + 8] = np.array([np.nan]).tobytes()  # the first record's cycle number (may not be NaN)
     bad = [good[:-3], b"TSK1", bytes(nan_field), messages.TIMING.encode(
-        {k: np.zeros(2) for k in ("cycle", "scheduled_s", "woke_s", "period_s", "compute_s", "feedback_latency_s",
+        {k: np.zeros(2) for k in ("cycle", "scheduled_s", "woke_s", "period_s", "compute_s", "cpu_s", "feedback_latency_s",
                                   "command_latency_s", "coeff_age_s", "deadline_missed")}, 6, 2)]  # wrong schema
     try:
         time.sleep(1.0)  # the recorder's subscribers reach the router

@@ -52,14 +52,20 @@ def test_up_records_a_run_that_reads_back_and_has_stats(can_config, tmp_path):
         assert rows[f"/arm/joints/joint{j}"] == cycles
         assert rows[f"/torque/joint{j}"] == cycles
         assert rows[f"/torque/limit{j}"] >= 1
-    for e in ("period_us", "lateness_us", "compute_us", "feedback_latency_us", "command_latency_us", "deadline_missed"):
+    for e in ("period_us", "lateness_us", "compute_us", "cpu_us", "feedback_latency_us", "command_latency_us",
+              "deadline_missed"):
         assert rows[f"/timing/servo/{e}"] == cycles, e
+    # each cycle's own CPU time (the loop thread's), beside its wall time: measured, in the wallclock section
+    cpu = report["wallclock"]["cycle_cpu_us"]
+    assert cpu["n"] == cycles and 0 < cpu["p50"] <= cpu["p99"] <= cpu["max"]
     for e in ("/wrench/Fx_N", "/wrench/Tz_Nm"):
         assert rows[e] == cycles
     running = rows["/paths/desired"]
     assert 0.9 * cycles < running <= cycles and rows["/paths/measured"] == running == rows["/error/position_mm"]
     assert abs(rows["/timing/bus/load"] - cycles) <= 1
     assert rows["/timing/params/eval_us"] >= cycles // 10 - 2
+    assert rows["/timing/params/eval_cpu_us"] == rows["/timing/params/eval_us"]
+    assert 0 < report["wallclock"]["params_eval_cpu_us"]["p50"]
     assert rows["/events"] >= 5 and rows["/timing/histogram"] >= 1
     assert any(k.startswith("/arm/puma560/visual_geometries/link6") for k in rows)
     memory = json.loads((out / "record-memory.json").read_text())

@@ -433,7 +433,7 @@ def _miss_attribution(run_dir: Path, probe_paths: list[Path], span: dict, period
         return {}
     if not all(p.get("fifo") for p in probes):  # at normal priority the stack itself delays them
         return {"skipped": "the stall probes could not run at SCHED_FIFO (not permitted)"}
-    t_in, missed_mask, lead = window
+    t_in, missed_mask, lead, _ = window
     missed = t_in[missed_mask]
     gap = np.flatnonzero(np.diff(t_in) > 1.5 * period_s)  # deadlines skipped after cycle i
     # every probe's wake-ups, one list: when each was due, and how late it woke
@@ -453,6 +453,30 @@ def _miss_attribution(run_dir: Path, probe_paths: list[Path], span: dict, period
             "cycles_in_a_stall_percent": round(100.0 * float(cycles_in.mean()), 2) if t_in.size else 0.0})
     return {"probes": len(probes), "cycles": int(t_in.size), "misses": int(missed.size), "skips": int(gap.size),
             "by_stall": by_stall}
+
+
+SLOW_CPU_FACTOR = 1.5  # a cycle on this much more CPU time than the run's median is "slow"
+
+
+def cpu_attribution(cpu_s: np.ndarray, missed: np.ndarray, factor: float = SLOW_CPU_FACTOR) -> dict:
+    """How the misses line up with the cycles that took more CPU time than usual.
+
+    The servo's cycle does about the same work every cycle in a run (a cycle taking in a
+    coefficient set ~1.3x the median, measured), so a cycle whose own CPU time - not its wall
+    time: preemption is not in it - is ``factor`` times the median ran the same code slower: the
+    host's contention for the core, its caches or its clock, which no stall probe sees. A miss
+    counts when its cycle or the one before was that slow (the one before makes this one start
+    late). Cycles without a CPU time (an older servo) are left out."""
+    ok = np.isfinite(cpu_s)
+    if not ok.any():
+        return {}
+    med = float(np.median(cpu_s[ok]))
+    slow = ok & (cpu_s > factor * med)
+    either = slow | np.concatenate([[False], slow[:-1]])
+    return {"median_cpu_us": round(med * 1e6, 1), "factor": factor,
+            "slow_cycles_percent": round(100.0 * float(slow.sum()) / int(ok.sum()), 2),
+            "misses": int(missed.sum()), "misses_on_a_slow_cycle": int((missed & either).sum()),
+            "cycles_on_a_slow_cycle_percent": round(100.0 * float(either[ok].mean()), 2)}
 
 
 def _jitter(times: list[float], period: float) -> dict:
@@ -562,6 +586,8 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         "in_window": _window_misses(out_dir / config, span, 1.0 / rate),
         # ... and how many of those fell in a stall of a CPU (its FIFO 99 stall probe late)
         "miss_attribution": _miss_attribution(out_dir / config, stall_files, span, 1.0 / rate),
+        # ... and on a cycle that ran on far more CPU time than the median (the host slower)
+        "miss_cpu_attribution": _window_cpu_attribution(out_dir / config, span),
         # how often each loop blocked and woke, and was preempted, per cycle (a count: what a
         # change in the loops' waits does, whatever the host's speed that day)
         "switches_per_cycle": _switches(out_dir / config),
@@ -599,10 +625,11 @@ def _target_verdict(r: dict) -> dict:
             "floor_over_target": {k: v is not None and v > TARGET_MISS_PERCENT for k, v in floors.items()}}
 
 
-def _window_cycles(run_dir: Path, span: dict) -> tuple[np.ndarray, np.ndarray, float] | None:
+def _window_cycles(run_dir: Path, span: dict) -> tuple[np.ndarray, np.ndarray, float, np.ndarray] | None:
     """The servo's cycles between ``span["start"]`` and ``span["end"]`` (``timing.npz``): their
-    scheduled wake-ups (monotonic s), whether each missed its deadline, and the servo's lead;
-    None without a window or a real-time servo result."""
+    scheduled wake-ups (monotonic s), whether each missed its deadline, the servo's lead, and
+    each cycle's CPU time (NaN from a servo that did not record it); None without a window or a
+    real-time servo result."""
     try:
         res = json.loads((run_dir / "servo-result.json").read_text())
         tim = np.load(run_dir / "timing.npz")
@@ -613,7 +640,8 @@ def _window_cycles(run_dir: Path, span: dict) -> tuple[np.ndarray, np.ndarray, f
         return None
     t = t0 + tim["scheduled_s"]
     inside = (t >= span["start"]) & (t <= span.get("end", math.inf))
-    return t[inside], tim["deadline_missed"][inside] > 0, res.get("lead_s", 0.0)
+    cpu = tim["cpu_s"][inside] if "cpu_s" in tim.files else np.full(int(inside.sum()), np.nan)
+    return t[inside], tim["deadline_missed"][inside] > 0, res.get("lead_s", 0.0), cpu
 
 
 def _window_misses(run_dir: Path, span: dict, period_s: float) -> dict:
@@ -622,12 +650,17 @@ def _window_misses(run_dir: Path, span: dict, period_s: float) -> dict:
     window = _window_cycles(run_dir, span)
     if window is None or window[0].size == 0:
         return {}
-    t_in, missed, _ = window
+    t_in, missed, _, _ = window
     cycles = int(t_in.size)
     late = int(missed.sum())
     gaps = np.round(np.diff(t_in) / period_s) - 1
     skipped = int(np.clip(gaps, 0, None).sum())
     return {"cycles": cycles, "deadline_misses": late, "skipped": skipped, **_miss_percents(late, skipped, cycles)}
+
+
+def _window_cpu_attribution(run_dir: Path, span: dict) -> dict:
+    window = _window_cycles(run_dir, span)
+    return {} if window is None else cpu_attribution(window[3], window[1])
 
 
 def _miss_percents(late: int, skipped: int, cycles: int) -> dict[str, float]:
@@ -730,6 +763,10 @@ def _print_stack(r: dict) -> None:
         for b in a["by_stall"]:
             print(f"    X = {b['stall_over_us']:6.1f} us ({b['probe_stalls']} such wake-ups): misses {b['misses_in_a_stall']}, "
                   f"skips {b['skips_in_a_stall']}; of all its cycles {b['cycles_in_a_stall_percent']} % in a stall")
+    if c := r.get("miss_cpu_attribution"):
+        print(f"  misses on a cycle (or after one) whose CPU time was over {c['factor']}x the median {c['median_cpu_us']} us: "
+              f"{c['misses_on_a_slow_cycle']} of {c['misses']}; such cycles {c['slow_cycles_percent']} % of all, "
+              f"{c['cycles_on_a_slow_cycle_percent']} % on or after one")
     for key, where in (("machine_floor_probe", "beside the stack"), ("machine_floor_alone", "with the stack not running")):
         if fl := r.get(key):  # an idle FIFO sleeper at the servo's rate
             print(f"  machine floor {where}: lateness {fl['lateness_us']} us, late > half a period "

@@ -200,6 +200,7 @@ class Recorder:
         self._scalars("timing/servo/period_us", t, d["period_s"] * 1e6)
         self._scalars("timing/servo/lateness_us", t, late)
         self._scalars("timing/servo/compute_us", t, d["compute_s"] * 1e6)
+        self._scalars("timing/servo/cpu_us", t, d["cpu_s"] * 1e6)
         self._scalars("timing/servo/feedback_latency_us", t, d["feedback_latency_s"] * 1e6)
         self._scalars("timing/servo/command_latency_us", t, d["command_latency_s"] * 1e6)
         self._scalars("timing/servo/deadline_missed", t, d["deadline_missed"])
@@ -210,6 +211,7 @@ class Recorder:
     def _log_loop_timing(self, process: str, d: dict) -> None:
         t = np.asarray(d["scheduled_s"])
         self._scalars(f"timing/{process}/eval_us", t, d["compute_s"] * 1e6)
+        self._scalars(f"timing/{process}/eval_cpu_us", t, d["cpu_s"] * 1e6)
         self._scalars(f"timing/{process}/period_us", t, d["period_s"] * 1e6)
 
     def on_bus_load(self, sample) -> None:

@@ -67,6 +67,7 @@ def _timing_batch(k0: int, r: int, rate_hz: float, rng: np.random.Generator, ser
     nan = np.full(r, np.nan)
     values = {"cycle": cycle, "scheduled_s": sched, "woke_s": sched + rng.exponential(60e-6, r),
               "period_s": np.full(r, 1.0 / rate_hz), "compute_s": rng.exponential(150e-6, r),
+              "cpu_s": rng.exponential(140e-6, r),
               "feedback_latency_s": rng.exponential(300e-6, r) if servo else nan,
               "command_latency_s": rng.exponential(400e-6, r) if servo else nan,
               "coeff_age_s": rng.uniform(0.005, 0.015, r) if servo else nan, "deadline_missed": np.zeros(r)}

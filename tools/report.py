@@ -267,11 +267,13 @@ def build_report(*, scenario: Scenario, mode: str, servo_rate_hz: float, params_
             timing["wakeup_lateness_us"] = pct(tim["woke_s"] - tim["scheduled_s"], 1e6)
         timing["coefficient_age_ms"] = pct(tim["coeff_age_s"], 1e3)
         wall["compute_us"] = pct(tim["compute_s"], 1e6)
+        wall["cycle_cpu_us"] = pct(tim["cpu_s"], 1e6)
         wall["feedback_latency_us"] = pct(tim["feedback_latency_s"], 1e6)
         wall["command_latency_us"] = pct(tim["command_latency_s"], 1e6)
     ptim = collector.timing_columns("params")
     if ptim:
         wall["params_eval_us"] = pct(ptim["compute_s"], 1e6)
+        wall["params_eval_cpu_us"] = pct(ptim["cpu_s"], 1e6)
     load = collector.load_columns()
     if load:
         timing["bus_load"] = {"mean": round(float(np.mean(load["load"])), 4), "max": round(float(np.max(load["load"])), 4)}

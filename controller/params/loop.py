@@ -108,19 +108,19 @@ def _serve(r: ParamsRun, model, mq: ModelQuantities, session: zenoh.Session, sto
 
     def evaluate(js: dict, scheduled: float, woke: float, period: float) -> None:
         nonlocal seq
-        t_start = time.perf_counter()
+        t_start, cpu_start = time.perf_counter(), time.thread_time()
         q = np.asarray(js["q_rad"])
         if r.cfg.lookahead_s:  # the message carries the q evaluated at: the servo's estimator expands about it
             q = q + np.asarray(js["qd_rad_s"]) * r.cfg.lookahead_s
         c = mq.evaluate(q, derivatives=r.derivatives)
-        eval_time = time.perf_counter() - t_start
+        eval_time, eval_cpu = time.perf_counter() - t_start, time.thread_time() - cpu_start
         seq += 1
         pub.put(messages.COEFFICIENTS.encode(to_message(c, seq, int(js["cycle"]), js["t_s"], eval_time), n))
         stats["evaluations"] += 1
         age = time.monotonic() - js["t_s"] if not r.lockstep else math.nan
         latency["evaluation"].append(eval_time)
         latency["published"].append(age)
-        records.append((js["cycle"], scheduled - t0, woke - t0, period, eval_time, math.nan, math.nan, age, 0.0))
+        records.append((js["cycle"], scheduled - t0, woke - t0, period, eval_time, eval_cpu, math.nan, math.nan, age, 0.0))
         if len(records) >= r.cfg.timing_batch:
             flush()
 
@@ -128,8 +128,8 @@ def _serve(r: ParamsRun, model, mq: ModelQuantities, session: zenoh.Session, sto
         if not records:
             return
         cols = list(zip(*records))
-        names = ("cycle", "scheduled_s", "woke_s", "period_s", "compute_s", "feedback_latency_s", "command_latency_s",
-                 "coeff_age_s", "deadline_missed")
+        names = ("cycle", "scheduled_s", "woke_s", "period_s", "compute_s", "cpu_s", "feedback_latency_s",
+                 "command_latency_s", "coeff_age_s", "deadline_missed")
         timing_pub.put(messages.TIMING.encode({k: np.array(v) for k, v in zip(names, cols)}, n, len(records)))
         records.clear()
 

@@ -363,7 +363,8 @@ class ServoLoop:
         self.counters["deadline_misses"] += int(missed)
         # the cycle's own work up to its commands, without the wait for the SYNC deadline
         compute = t_sent - t_sync if run.lockstep else t_sent - woke - self.phases["ahead"]
-        record = (k, t_sched - self.lead_s, woke, t_sync, fb.last_frame_s, t_cmd, compute, missed, self.coefficient_age_s())
+        record = (k, t_sched - self.lead_s, woke, t_sync, fb.last_frame_s, t_cmd, compute, self.phases.last_cpu_s, missed,
+                  self.coefficient_age_s())
         if pipelined:  # this cycle's state is final now: record it (off the deadline path)
             self._record(*record)
         else:  # recorded next cycle, while the drives answer
@@ -951,7 +952,7 @@ class ServoLoop:
 
     # --- records -------------------------------------------------------------------------------
 
-    def _record(self, k, t_sched, woke, t_sync, t_fb, t_cmd, compute, missed, age) -> None:
+    def _record(self, k, t_sched, woke, t_sync, t_fb, t_cmd, compute, cpu, missed, age) -> None:
         """Cycle ``k``'s timing and task record (written during the next cycle's feedback wait,
         from state that the next cycle has not touched yet)."""
         run = self.run
@@ -963,6 +964,7 @@ class ServoLoop:
         tm.cols["woke_s"][i] = woke - self.t0
         tm.cols["period_s"][i] = (woke - self.last_woke) if not math.isnan(self.last_woke) else run.period_s
         tm.cols["compute_s"][i] = compute
+        tm.cols["cpu_s"][i] = cpu
         tm.cols["feedback_latency_s"][i] = (t_fb - t_sync) if not math.isnan(t_fb) else math.nan
         tm.cols["command_latency_s"][i] = t_cmd - t_sync
         tm.cols["coeff_age_s"][i] = age

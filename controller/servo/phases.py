@@ -13,6 +13,7 @@ was off the CPU - preempted, or waiting for the GIL held by another of the proce
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Callable
 
@@ -40,6 +41,7 @@ class CyclePhases:
         self._now = [0.0] * len(PHASES)
         self._t_mark = 0.0
         self._slowest: list[tuple[float, int, list[int], int]] = []  # (total s, cycle, phase times in us, CPU us)
+        self.last_cpu_s = math.nan  # the CPU time of the cycle ended last
 
     def start(self) -> None:
         self._now = [0.0] * len(PHASES)
@@ -59,7 +61,7 @@ class CyclePhases:
     def end(self, cycle: int) -> None:
         """Keep this cycle's breakdown (in the window, and among the slowest if it is)."""
         ph = self._now
-        cpu = self._cpu_clock() - self._cpu_start
+        cpu = self.last_cpu_s = self._cpu_clock() - self._cpu_start
         i = self._cycles % len(self._window)
         self._window[i] = ph
         self._cpu[i] = cpu
