@@ -284,7 +284,7 @@ def _is_rotation(R: np.ndarray, tol: float = 1e-6) -> bool:
 def from_message(d: dict) -> Coefficients:
     """The coefficients of a decoded message, after the checks a finite-but-wrong message fails:
     ``R_WE`` a rotation, ``A`` and ``Lambda`` symmetric, ``A`` positive on its diagonal and
-    ``A_inv`` its inverse. Raises :class:`DecodeError` naming the field (cost: ~30 us)."""
+    ``A_inv`` its inverse. Raises :class:`DecodeError` naming the field (cost: ~45 us here)."""
     if not _is_rotation(d["R_WE"]):
         raise DecodeError("CFS1.R_WE", "is not a rotation matrix")
     A = d["A"]
