@@ -268,6 +268,28 @@ def test_interval_overlap_finds_every_stall_that_touches_an_interval():
     assert overlapping(starts, ends, np.array([]), np.array([])).tolist() == [False] * 6
 
 
+def test_cpu_sampler_reports_a_process_that_exits_early_over_the_part_it_lived():
+    """A stack that ends on a fault before the window's end still gets its CPU shares (they were
+    None): over the time each process was last seen alive."""
+    from tools.bench import CpuSampler
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    busy = subprocess.Popen([sys.executable, "-c", "import time\nt = time.process_time()\n"
+                             "while time.process_time() - t < 0.5: pass"])  # normal scheduling: not a FIFO spin
+    idle = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(2.5)"])
+    s = CpuSampler({"busy": busy.pid, "idle": idle.pid, "gone": gone.pid})
+    s.start()
+    while busy.poll() is None:
+        time.sleep(0.1)
+        s.sample()
+    time.sleep(1.0)  # the window goes on after it ended
+    cpu = s.stop()["cpu_percent_of_one_core"]
+    idle.wait()
+    assert cpu["gone"] is None  # never seen in the window
+    assert cpu["busy"] is not None and cpu["busy"] > 10.0  # ~0.5 s of CPU over its own life, not the window's
+    assert cpu["idle"] is not None and cpu["idle"] < cpu["busy"]
+
+
 def test_bench_lines_misses_up_with_cycles_that_ran_on_far_more_cpu_than_usual():
     import numpy as np
     from tools.bench import cpu_attribution

@@ -66,24 +66,37 @@ def _proc_ticks(pid: int) -> int | None:
 
 @dataclass
 class CpuSampler:
-    """CPU per named process and the machine's steal time over an interval."""
+    """CPU per named process and the machine's steal time over an interval. A process that
+    exits within it (a crash, or a stack ending on a fault) is reported over the part it lived,
+    up to the last :meth:`sample` that saw it (call that now and then); None if none did."""
 
     pids: dict[str, int] = field(default_factory=dict)
     _start: dict = field(default_factory=dict)
+    _last: dict[str, tuple[float, int]] = field(default_factory=dict)  # name -> (monotonic s, ticks) last seen
 
     def start(self) -> None:
-        self._start = {"t": time.monotonic(), "steal": _cpu_times(), "procs": {n: _proc_ticks(p) for n, p in self.pids.items()}}
+        now = time.monotonic()
+        self._start = {"t": now, "steal": _cpu_times(), "procs": {n: _proc_ticks(p) for n, p in self.pids.items()}}
+        self._last = {n: (now, t) for n, t in self._start["procs"].items() if t is not None}
+
+    def sample(self) -> None:
+        now = time.monotonic()
+        for n, p in self.pids.items():
+            if n in self._last and (ticks := _proc_ticks(p)) is not None:
+                self._last[n] = (now, ticks)
 
     def stop(self) -> dict:
-        dt = time.monotonic() - self._start["t"]
-        s0, t0 = self._start["steal"]
-        s1, t1 = _cpu_times()
+        self.sample()
+        t0 = self._start["t"]
+        s0, c0 = self._start["steal"]
+        s1, c1 = _cpu_times()
         hz = os.sysconf("SC_CLK_TCK")
-        cpu = {}
-        for n, p in self.pids.items():  # None: the process exited within the window (a crash or a fault)
-            a, b = self._start["procs"][n], _proc_ticks(p)
-            cpu[n] = None if a is None or b is None else round(100.0 * (b - a) / hz / dt, 1)
-        return {"steal_percent": round(100.0 * (s1 - s0) / max(1, t1 - t0), 2), "cpu_percent_of_one_core": cpu}
+        cpu: dict[str, float | None] = {}
+        for n in self.pids:
+            a = self._start["procs"][n]
+            seen_s, b = self._last.get(n, (t0, None))
+            cpu[n] = None if a is None or b is None or seen_s <= t0 else round(100.0 * (b - a) / hz / (seen_s - t0), 1)
+        return {"steal_percent": round(100.0 * (s1 - s0) / max(1, c1 - c0), 2), "cpu_percent_of_one_core": cpu}
 
 
 def find_stack_pids() -> dict[str, int]:
@@ -548,7 +561,10 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         sampler.pids = {**find_stack_pids(), "canopen_sync": producer.pid, "listener": helpers[0].pid,
                         "floor_probe": helpers[2].pid, "runner": os.getpid(), **stall_pids}
         sampler.start()
-        time.sleep(window)
+        end = span["start"] + window
+        while (left := end - time.monotonic()) > 0:  # a process that ends early keeps its share until then
+            time.sleep(min(0.5, left))
+            sampler.sample()
         span["end"] = time.monotonic()
         cpu.update(sampler.stop())
 
