@@ -16,8 +16,9 @@ class CoefficientInbox:
     """Coefficients arriving from zenoh (another thread), waiting for the loop.
 
     The zenoh callback only stores the raw payload (decoding and validating ~7 kB of float64
-    holds the GIL for ~0.1 ms); the loop does it in :meth:`process`, which the real-time loop
-    calls after the cycle's commands are sent, in the slack before the next deadline."""
+    holds the GIL for ~70 us, 0.2-0.3 ms on a slow host); the loop does it in :meth:`process`,
+    which the real-time loop calls after the cycle's commands are sent, in the slack before the
+    next deadline."""
 
     BACKLOG = 256  # payloads waiting at most (a flood beyond the rate the loop decodes)
     PER_CYCLE = 2  # real time: payloads decoded per cycle (the parameter level sends one per 2-10)
@@ -46,7 +47,7 @@ class CoefficientInbox:
 
     def process(self, limit: int | None = None) -> None:
         """Decode and validate what arrived, at most ``limit`` payloads a call (real time: each
-        ~0.1 ms, in a cycle's slack), every one of them in the end: a malformed one is always
+        ~70 us, in a cycle's slack), every one of them in the end: a malformed one is always
         counted and said. Lockstep: oldest first (:meth:`wait_for` looks them up by cycle).
         Real time: newest first, since only the newest set is used - after a stall of the
         servo, or at its start, the parameter level's latest set is used at the first call, not
