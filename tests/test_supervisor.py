@@ -140,6 +140,10 @@ class LiveStack:
 # once 0.3 s after its restart, a 52 ms cycle stalled in a receive). The tests after the first
 # are about the supervisor and the stack's inputs, so their drives allow a longer SYNC gap; the
 # watchdog itself is tested in the plant's tests and by the servo-killed test just below.
+# The tests below are about processes (killed, hung, restarted) and live tasks, not about the
+# watchdogs: drives and servo tolerate this machine's stalls of 40-60 ms (a new interpreter
+# starting beside the FIFO loops is when they are likeliest), which the defaults fault on. The
+# watchdogs have their own tests (test_plant_process.py, test_scenarios.py).
 PATIENT_DRIVES = {"drive": {"sync_timeout_s": 0.25}}
 PATIENT_SERVO = {"feedback_loss_fault_s": 0.25}
 
@@ -226,7 +230,10 @@ def test_run_hosts_its_router_where_zenoh_connect_says(can_config, tmp_path):
 
 
 def test_params_hung_is_killed_and_restarted_while_the_servo_holds(can_config, tmp_path):
-    stack = LiveStack(can_config, tmp_path, duration_s=12, plant=PATIENT_DRIVES)
+    # a restarted parameter level is a new interpreter loading the model beside the loops: on a
+    # fresh clone one of this machine's stalls faulted the servo here on "feedback lost from drive 2
+    # for 10 cycles" (40 ms at 250 Hz), after the restart, the hold and the resume had all worked
+    stack = LiveStack(can_config, tmp_path, duration_s=12, plant=PATIENT_DRIVES, servo=PATIENT_SERVO)
     stack.wait_for("servo", "servo: enabled")
     time.sleep(0.5)
     os.kill(stack.child("params").proc.pid, signal.SIGSTOP)  # hung: alive, silent
@@ -263,7 +270,7 @@ def test_a_servo_without_coefficients_faults_at_its_start_timeout(can_config, tm
 
 
 def test_params_killed_is_restarted(can_config, tmp_path):
-    stack = LiveStack(can_config, tmp_path, duration_s=8, plant=PATIENT_DRIVES)
+    stack = LiveStack(can_config, tmp_path, duration_s=8, plant=PATIENT_DRIVES, servo=PATIENT_SERVO)  # as above
     stack.wait_for("servo", "servo: enabled")
     os.kill(stack.child("params").proc.pid, signal.SIGKILL)
     stack.wait_for("params", "params ready", after=1)
