@@ -170,8 +170,7 @@ class ServoLoop:
                          "ft_stale_cycles": 0, "other_node_emcy": 0}
         self._emcy_said: set[tuple[int, int]] = set()  # (node, code) of the other nodes' EMCYs evented
         self._heartbeat_ms: dict[int, int] = {}  # each drive's heartbeat producer time (0x1017), from setup
-        self.current_coeffs: Coefficients | None = None
-        self.terms: LawTerms | None = None  # the law's terms of current_coeffs
+        self.terms: LawTerms | None = None  # the coefficient set in use (terms.c) and the law's terms of it
         self._ready: LawTerms | None = None  # those of the inbox's latest set, formed after a SYNC (background)
         self.coeff_cycle = -1
         self.coeff_t = math.nan
@@ -593,8 +592,11 @@ class ServoLoop:
             self._use(latest[1], -1, latest[0])
             self.coeffs.latency_s["used"].append(time.monotonic() - latest[0])
 
+    @property
+    def current_coeffs(self) -> Coefficients | None:
+        return None if self.terms is None else self.terms.c
+
     def _use(self, c: Coefficients, cycle: int, t_eval: float) -> None:
-        self.current_coeffs = c
         self.coeff_cycle = cycle
         self.coeff_t = t_eval
         self.op.set(c)
