@@ -164,7 +164,8 @@ def test_servo_killed_watchdog_takes_torque_off_and_policy_stops(can_config, tmp
 
 
 def test_servo_killed_and_restarted_resets_the_faults_and_holds(can_config, tmp_path):
-    stack = LiveStack(can_config, tmp_path, duration_s=6, policy={"servo": "restart"}, plant=PATIENT_DRIVES)
+    stack = LiveStack(can_config, tmp_path, duration_s=6, policy={"servo": "restart"}, plant=PATIENT_DRIVES,
+                      servo=PATIENT_SERVO)
     stack.wait_for("servo", "servo: enabled")
     time.sleep(0.5)
     os.kill(stack.child("servo").proc.pid, signal.SIGKILL)
@@ -253,7 +254,7 @@ def test_a_servo_without_coefficients_faults_at_its_start_timeout(can_config, tm
     servo publishes its joint state, no coefficients come, and at ``start_timeout_s`` it faults
     saying which half is missing, with the drives never enabled. It used to wait for ever."""
     stack = LiveStack(can_config, tmp_path, duration_s=60, policy={"params": "ignore"}, plant=PATIENT_DRIVES,
-                      servo={"start_timeout_s": 3.0})
+                      servo={**PATIENT_SERVO, "start_timeout_s": 3.0})
     # killed once the supervisor has taken params as ready (it then starts the servo), while the
     # servo is still starting: killed as soon as its log said so, it was at times before the
     # supervisor had read that line, and the launch failed on "params exited before it was ready"
@@ -287,7 +288,7 @@ def zenoh_endpoint(stack: LiveStack) -> str:
 
 
 def test_live_tasks_are_accepted_or_rejected_with_a_reason(can_config, tmp_path):
-    stack = LiveStack(can_config, tmp_path, duration_s=20, plant=PATIENT_DRIVES)
+    stack = LiveStack(can_config, tmp_path, duration_s=20, plant=PATIENT_DRIVES, servo=PATIENT_SERVO)
     stack.wait_for("servo", "servo: enabled")
     common = ["--zenoh-connect", zenoh_endpoint(stack), "--timeout", "10"]
     ok = opspace("task", "goto", "--json", '{"offset_m": [0.0, 0.03, 0.0]}', "--duration", "1.0", *common)
@@ -334,7 +335,7 @@ def test_malformed_coefficients_are_rejected_counted_and_never_used(can_config, 
     from controller.params.quantities import ModelQuantities, to_message
     from robots.description import load_robot
 
-    stack = LiveStack(can_config, tmp_path, duration_s=6, plant=PATIENT_DRIVES)
+    stack = LiveStack(can_config, tmp_path, duration_s=6, plant=PATIENT_DRIVES, servo=PATIENT_SERVO)
     stack.wait_for("servo", "servo: enabled")
     mq = ModelQuantities(load_robot())
     c = mq.evaluate(np.zeros(6))
