@@ -290,6 +290,24 @@ def test_cpu_sampler_reports_a_process_that_exits_early_over_the_part_it_lived()
     assert cpu["idle"] is not None and cpu["idle"] < cpu["busy"]
 
 
+def test_host_speed_times_the_same_fixed_workload_on_each_cpu():
+    """The bench's host-speed figure compares runs across days only while its workload stays the
+    same: its value is pinned here (a change to it needs a new ``WORKLOAD`` name). Each CPU's
+    figure comes from a process pinned to that CPU."""
+    import os
+    from tools.bench import host_speed
+    from tools.host_speed import WORKLOAD, _inputs, iteration
+    assert iteration(*_inputs()) == pytest.approx(195.48663738599458, rel=1e-12)
+    cpus = sorted(os.sched_getaffinity(0))
+    speed = host_speed(cpus, seconds=0.2)
+    assert set(speed) == {f"cpu{c}" for c in cpus}
+    for c in cpus:
+        r = speed[f"cpu{c}"]
+        assert r["workload"] == WORKLOAD and r["cpu"] == c and r["batches"] >= 1
+        us = r["us_per_iteration"]
+        assert 0.0 < us["min"] <= us["p50"] <= us["p90"]
+
+
 def test_bench_lines_misses_up_with_cycles_that_ran_on_far_more_cpu_than_usual():
     import numpy as np
     from tools.bench import cpu_attribution

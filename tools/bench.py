@@ -10,7 +10,9 @@
   canopen's own SYNC producer runs on the same bus in the same run (on an id the drives ignore)
   and one listener timestamps both SYNC streams, so their jitter is compared like for like.
 
-Machine noise is part of the result: each figure comes with the steal time of its run.
+Machine noise is part of the result: each stack figure comes with the steal time of its run, the
+machine floor (an idle FIFO sleeper beside the stack and alone) and the host's speed (a fixed
+workload's CPU time on each CPU, tools/host_speed.py): a stalling host and a slow one both show.
 """
 
 from __future__ import annotations
@@ -492,6 +494,21 @@ def cpu_attribution(cpu_s: np.ndarray, missed: np.ndarray, factor: float = SLOW_
             "cycles_on_a_slow_cycle_percent": round(100.0 * float(either[ok].mean()), 2)}
 
 
+HOST_SPEED_S = 1.0  # the fixed workload's time on each CPU
+
+
+def host_speed(cpus: list[int], seconds: float = HOST_SPEED_S) -> dict[str, dict | None]:
+    """tools/host_speed.py's fixed workload on each CPU in turn (a process of its own, pinned, at
+    normal priority, with nothing of the stack running): ``{"cpu0": figures, ...}``, None for a CPU
+    where it could not run."""
+    out: dict[str, dict | None] = {}
+    for c in cpus:
+        r = subprocess.run([sys.executable, "-m", "tools.host_speed", str(c), repr(seconds)], cwd=REPO,
+                           capture_output=True, text=True, check=False, timeout=seconds + 60)
+        out[f"cpu{c}"] = json.loads(r.stdout) if r.returncode == 0 else None
+    return out
+
+
 def _jitter(times: list[float], period: float) -> dict:
     t = np.asarray(times)
     if t.size < 3:
@@ -522,6 +539,7 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
     subprocess.run([sys.executable, "-c", _PROBE_CODE, repr(1.0 / rate), str(min(15.0, max(4.0, duration_s / 4))),
                     str(alone_file)], input="go\n", text=True, stdout=subprocess.DEVNULL, check=False,
                    timeout=duration_s + 60)
+    speed = host_speed(cpus)  # and how fast the host runs a fixed workload today, each CPU
     overrides = {"mode": "realtime", "servo_rate_hz": rate, "coefficient_delay_cycles": 8,
                  "bus": {"interface": "udp_loopback", "channel": channel, **bus}}
     sampler = CpuSampler()
@@ -597,6 +615,8 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         "machine_floor_probe": _probe_summary(probe_file, 1.0 / rate),
         # ... and with nothing of ours running (measured just before the stack started)
         "machine_floor_alone": _probe_summary(alone_file, 1.0 / rate),
+        # ... and the host's speed: a fixed workload's CPU time, just before the stack started
+        "host_speed": speed,
         "coefficient_latency_ms": _coefficient_chain(out_dir / config),
         # the deadlines of the measurement window alone (the floors, jitter and CPU are over it too)
         "in_window": _window_misses(out_dir / config, span, 1.0 / rate),
@@ -787,6 +807,8 @@ def _print_stack(r: dict) -> None:
         if fl := r.get(key):  # an idle FIFO sleeper at the servo's rate
             print(f"  machine floor {where}: lateness {fl['lateness_us']} us, late > half a period "
                   f"{fl['late_over_half_period_percent']} % of wake-ups, > 1 ms {fl['late_over_1ms_percent']} %")
+    if speed := {c: v["us_per_iteration"]["p50"] for c, v in (r.get("host_speed") or {}).items() if v}:
+        print(f"  host speed before the stack (tools/host_speed.py, us per iteration p50; higher is slower): {speed}")
     chain = r.get("coefficient_latency_ms") or {}
     if chain:
         print("  coefficient latency p50 / p99 ms: " + ", ".join(
