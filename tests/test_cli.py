@@ -291,21 +291,39 @@ def test_cpu_sampler_reports_a_process_that_exits_early_over_the_part_it_lived()
 
 
 def test_host_speed_times_the_same_fixed_workload_on_each_cpu():
-    """The bench's host-speed figure compares runs across days only while its workload stays the
-    same: its value is pinned here (a change to it needs a new ``WORKLOAD`` name). Each CPU's
-    figure comes from a process pinned to that CPU."""
+    """The host-speed figure compares runs across days only while its workload stays the same:
+    its value is pinned here (a change to it needs a new ``WORKLOAD`` name). Each CPU's figure
+    is taken pinned to that CPU, and the thread's affinity is given back afterwards."""
     import os
     from tools.bench import host_speed
-    from tools.host_speed import WORKLOAD, _inputs, iteration
+    from tools.host import WORKLOAD, _inputs, iteration
     assert iteration(*_inputs()) == pytest.approx(195.48663738599458, rel=1e-12)
-    cpus = sorted(os.sched_getaffinity(0))
+    allowed = os.sched_getaffinity(0)
+    cpus = sorted(allowed)
     speed = host_speed(cpus, seconds=0.2)
+    assert os.sched_getaffinity(0) == allowed
     assert set(speed) == {f"cpu{c}" for c in cpus}
     for c in cpus:
         r = speed[f"cpu{c}"]
         assert r["workload"] == WORKLOAD and r["cpu"] == c and r["batches"] >= 1
         us = r["us_per_iteration"]
         assert 0.0 < us["min"] <= us["p50"] <= us["p90"]
+
+
+def test_steal_time_is_the_share_of_all_cpu_time_between_two_readings():
+    from tools.host import cpu_ticks, steal_percent
+    assert steal_percent((10, 1000), (30, 2000)) == 2.0
+    assert steal_percent((10, 1000), (10, 1000)) is None  # no time between them: nothing to say
+    steal, total = cpu_ticks()
+    assert 0 <= steal <= total
+
+
+def test_a_real_time_summary_tells_how_slow_the_host_was():
+    from tools.host import describe
+    line = describe({"speed_p50_us": {"cpu0": 7.9, "cpu1": 9.52}, "fastest_p50_us_of_the_reference_machine": 4.76,
+                     "steal_percent": 12.5})
+    assert line == ("host: a fixed workload took 7.90 / 9.52 us on cpu0 / cpu1, 2.0x the reference machine's "
+                    "fastest (4.76 us); steal 12.5 % over the run (tools/host.py)")
 
 
 def test_bench_lines_misses_up_with_cycles_that_ran_on_far_more_cpu_than_usual():

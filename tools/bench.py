@@ -12,7 +12,7 @@
 
 Machine noise is part of the result: each stack figure comes with the steal time of its run, the
 machine floor (an idle FIFO sleeper beside the stack and alone) and the host's speed (a fixed
-workload's CPU time on each CPU, tools/host_speed.py): a stalling host and a slow one both show.
+workload's CPU time on each CPU, tools/host.py): a stalling host and a slow one both show.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ import numpy as np
 
 from bus import ids
 from bus.transport.udp_loopback import BURST_MAGIC, UdpLoopbackBus, bswap32
+from tools.host import cpu_ticks, measure, steal_percent
 from tools.node_bench import bench_node
 
 REPO = Path(__file__).resolve().parents[1]
@@ -50,12 +51,6 @@ def pct(values, scale: float = 1.0) -> dict[str, float]:
 
 
 # --- CPU and steal sampling -----------------------------------------------------------------------
-
-def _cpu_times() -> tuple[int, int]:
-    f = open("/proc/stat").readline().split()
-    v = [int(x) for x in f[1:9]]
-    return v[7], sum(v)
-
 
 def _proc_ticks(pid: int) -> int | None:
     """User + system clock ticks of a process; None once it has exited."""
@@ -78,7 +73,7 @@ class CpuSampler:
 
     def start(self) -> None:
         now = time.monotonic()
-        self._start = {"t": now, "steal": _cpu_times(), "procs": {n: _proc_ticks(p) for n, p in self.pids.items()}}
+        self._start = {"t": now, "steal": cpu_ticks(), "procs": {n: _proc_ticks(p) for n, p in self.pids.items()}}
         self._last = {n: (now, t) for n, t in self._start["procs"].items() if t is not None}
 
     def sample(self) -> None:
@@ -91,14 +86,14 @@ class CpuSampler:
         self.sample()
         t0 = self._start["t"]
         s0, c0 = self._start["steal"]
-        s1, c1 = _cpu_times()
+        s1, c1 = cpu_ticks()
         hz = os.sysconf("SC_CLK_TCK")
         cpu: dict[str, float | None] = {}
         for n in self.pids:
             a = self._start["procs"][n]
             seen_s, b = self._last.get(n, (t0, None))
             cpu[n] = None if a is None or b is None or seen_s <= t0 else round(100.0 * (b - a) / hz / (seen_s - t0), 1)
-        return {"steal_percent": round(100.0 * (s1 - s0) / max(1, c1 - c0), 2), "cpu_percent_of_one_core": cpu}
+        return {"steal_percent": steal_percent((s0, c0), (s1, c1)), "cpu_percent_of_one_core": cpu}
 
 
 def find_stack_pids() -> dict[str, int]:
@@ -497,16 +492,10 @@ def cpu_attribution(cpu_s: np.ndarray, missed: np.ndarray, factor: float = SLOW_
 HOST_SPEED_S = 1.0  # the fixed workload's time on each CPU
 
 
-def host_speed(cpus: list[int], seconds: float = HOST_SPEED_S) -> dict[str, dict | None]:
-    """tools/host_speed.py's fixed workload on each CPU in turn (a process of its own, pinned, at
-    normal priority, with nothing of the stack running): ``{"cpu0": figures, ...}``, None for a CPU
-    where it could not run."""
-    out: dict[str, dict | None] = {}
-    for c in cpus:
-        r = subprocess.run([sys.executable, "-m", "tools.host_speed", str(c), repr(seconds)], cwd=REPO,
-                           capture_output=True, text=True, check=False, timeout=seconds + 60)
-        out[f"cpu{c}"] = json.loads(r.stdout) if r.returncode == 0 else None
-    return out
+def host_speed(cpus: list[int], seconds: float = HOST_SPEED_S) -> dict[str, dict]:
+    """tools/host.py's fixed workload on each CPU in turn (pinned, at normal priority, with
+    nothing of the stack running): ``{"cpu0": figures, ...}``."""
+    return {f"cpu{c}": measure(seconds, c) for c in cpus}
 
 
 def _jitter(times: list[float], period: float) -> dict:
@@ -808,7 +797,7 @@ def _print_stack(r: dict) -> None:
             print(f"  machine floor {where}: lateness {fl['lateness_us']} us, late > half a period "
                   f"{fl['late_over_half_period_percent']} % of wake-ups, > 1 ms {fl['late_over_1ms_percent']} %")
     if speed := {c: v["us_per_iteration"]["p50"] for c, v in (r.get("host_speed") or {}).items() if v}:
-        print(f"  host speed before the stack (tools/host_speed.py, us per iteration p50; higher is slower): {speed}")
+        print(f"  host speed before the stack (tools/host.py, us per iteration p50; higher is slower): {speed}")
     chain = r.get("coefficient_latency_ms") or {}
     if chain:
         print("  coefficient latency p50 / p99 ms: " + ", ".join(

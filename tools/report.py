@@ -33,7 +33,8 @@
       "drives_at_end": {"1": "READY_TO_SWITCH_ON", ...},   # each drive's CiA 402 state when the
                                 # plant stopped; one left enabled is a fault and the run is not ok
       "wallclock": {...}      # measurements of the host (compute times, real latencies): never
-    }                         # reproducible, so kept apart from everything else
+    }                         # reproducible, so kept apart from everything else; in real time
+                              # "host" too: its speed before the run and steal (tools/host.py)
 
 Errors are measured against ground truth: the emulator's true joint angles (debug topic) at each
 SYNC, through the true model's forward kinematics, against the servo's desired pose of the same

@@ -45,6 +45,7 @@ from controller.servo.tasks import Scenario, load_scenario
 from robots.description import with_payload
 from tools.collector import Collector
 from tools.config import StackConfig, merged_data
+from tools.host import before_a_run, describe, over_the_run
 from tools.report import build_report, trace_arrays
 from tools.supervisor import ProcessSpec, Stack
 
@@ -167,6 +168,8 @@ class Launch:
         collector = Collector(session, stack.topics, robot.nq)
         procs = self.procs = Stack(stack.topics, self.out, session, echo=req.echo,
                                    on_event=lambda k, i: self.events.append({k: i}))
+        # real time: how fast the host is today, before anything of the stack runs (tools/host.py)
+        host = before_a_run() if stack.mode == "realtime" else None
         t_start = time.monotonic()
         out = str(self.out)
         try:
@@ -187,7 +190,7 @@ class Launch:
             finally:
                 codes = procs.stop(order=["servo", "params", "plant", "record"])
                 procs.close()
-            return self.report(collector, plant_robot, codes, t_start)
+            return self.report(collector, plant_robot, codes, t_start, host)
         finally:
             collector.close()
 
@@ -264,7 +267,8 @@ class Launch:
             return None
         return policy != "ignore"
 
-    def report(self, collector: Collector, plant_robot, codes: dict, t_start: float) -> dict:
+    def report(self, collector: Collector, plant_robot, codes: dict, t_start: float,
+               host: tuple[dict, tuple[int, int]] | None = None) -> dict:
         servo_result = _read_json(self.out / "servo-result.json")
         sc = self.scenario or Scenario("live", ())
         report = build_report(scenario=sc, mode=self.stack.mode, servo_rate_hz=self.stack.servo_rate_hz,
@@ -293,6 +297,8 @@ class Launch:
         if timing:  # every cycle's schedule, wake-up, latencies and miss flag (docs/controller.md)
             np.savez_compressed(self.out / "timing.npz", **timing)
         report["wallclock"]["run_s"] = round(time.monotonic() - t_start, 3)
+        if host is not None:
+            report["wallclock"]["host"] = over_the_run(*host)
         if collector.rejected:
             report["wallclock"]["rejected_messages"] = dict(collector.rejected)
         self.report_path.write_text(json.dumps(report, indent=1, default=_json_default))
@@ -362,6 +368,8 @@ def summary_lines(report: dict) -> list[str]:
     if report.get("servo_death"):
         lines.append(f"  servo died: torque off {report['servo_death'].get('torque_off_after_death_ms')} ms later "
                      f"({report['servo_death'].get('torque_off_codes')})")
+    if host := report.get("wallclock", {}).get("host"):
+        lines.append(f"  {describe(host)}")
     for f in report["faults"]:
         lines.append(f"  fault: {f}")
     return lines

@@ -1,0 +1,116 @@
+"""How the host is today: its hypervisor steal time, and how fast it runs a fixed workload.
+
+Why the speed: on a shared VM the same code runs at different speeds for hours. On 2026-12-20
+the stack's processes took 1.5x the CPU time of a calm hour (the servo's cycle 740 us p50 against
+434) while the steal time was under 1 % and an idle FIFO sleeper woke on time: neither shows
+that, and a 1 kHz loop that needs 1.5x its CPU misses deadlines whatever the code. The project's
+own code changes from one version to the next, so its CPU time cannot say whether the host or the
+code got slower; this workload never changes. It is a servo cycle's kind of work in miniature:
+6x6 numpy products, Python floats, a comprehension. It tracks the project's code: timed beside
+the emulator's node logic (tools/node_bench.py) as the host sped up 1.6x within seconds, the
+node logic sped up 1.45x.
+
+``bench stack`` times it on each CPU before each stack (``host_speed`` in the JSON), real-time
+``opspace run`` / ``opspace up`` before the stack starts (the report's ``wallclock.host``), with
+the steal time over the run. Run alone: ``python -m tools.host CPU SECONDS`` prints the figures
+as JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+WORKLOAD = "opspace.host_speed/1"  # a new name for any change to the workload: figures compare only within one
+BATCH = 100  # iterations per timing: ~1 ms, far above the thread clock's resolution
+# the fastest p50 this workload has had on the reference machine (docs/benchmarks.md: 2 vCPUs,
+# shared): the yardstick the figures of a run on that machine are told against
+FASTEST_P50_US = 4.76  # 2026-12-20, 03:35 UTC, CPU 0
+RUN_SPEED_S = 0.3  # a real-time run's look at the host's speed, on each CPU, before its stack starts
+
+
+def cpu_ticks() -> tuple[int, int]:
+    """The machine's (steal, total) clock ticks since boot, all CPUs (/proc/stat)."""
+    with open("/proc/stat") as f:
+        v = [int(x) for x in f.readline().split()[1:9]]
+    return v[7], sum(v)
+
+
+def steal_percent(before: tuple[int, int], after: tuple[int, int]) -> float | None:
+    """The steal time between two :func:`cpu_ticks` readings, in % of all CPU time."""
+    total = after[1] - before[1]
+    return round(100.0 * (after[0] - before[0]) / total, 2) if total > 0 else None
+
+
+def before_a_run(seconds: float = RUN_SPEED_S) -> tuple[dict, tuple[int, int]]:
+    """The host's speed on each CPU (``{"cpu0": p50 us, ...}``) and a :func:`cpu_ticks` reading,
+    for :func:`over_the_run` at the run's end."""
+    speed = {f"cpu{c}": measure(seconds, c)["us_per_iteration"]["p50"] for c in sorted(os.sched_getaffinity(0))}
+    return speed, cpu_ticks()
+
+
+def over_the_run(speed: dict, ticks: tuple[int, int]) -> dict:
+    """A real-time report's ``wallclock.host``: the speed before the run, the steal during it."""
+    return {"workload": WORKLOAD, "speed_p50_us": speed, "fastest_p50_us_of_the_reference_machine": FASTEST_P50_US,
+            "steal_percent": steal_percent(ticks, cpu_ticks())}
+
+
+def describe(host: dict) -> str:
+    """One line for a run's summary: how slow the host was, and its steal time."""
+    speed = host["speed_p50_us"]
+    slowest = max(speed.values()) / host["fastest_p50_us_of_the_reference_machine"] if speed else math.nan
+    return (f"host: a fixed workload took {' / '.join(f'{v:.2f}' for v in speed.values())} us on {' / '.join(speed)}, "
+            f"{slowest:.1f}x the reference machine's fastest ({host['fastest_p50_us_of_the_reference_machine']} us); "
+            f"steal {host['steal_percent']} % over the run (tools/host.py)")
+
+
+def _inputs() -> tuple[np.ndarray, np.ndarray, list[float]]:
+    rng = np.random.default_rng(0)
+    return rng.standard_normal((6, 6)), rng.standard_normal(6), [float(i) for i in range(6)]
+
+
+def iteration(A: np.ndarray, x: np.ndarray, vals: list[float]) -> float:
+    """One iteration of the workload; its value is fixed (see the tests), so the work is too."""
+    y = A @ x
+    z = A.T @ y + x
+    s = float(z @ z)
+    v = [a * 0.5 + b for a, b in zip(vals, z.tolist())]
+    return s + sum(math.sin(a) for a in v)
+
+
+def measure(seconds: float, cpu: int | None = None) -> dict:
+    """Time the workload for ``seconds`` (pinned to ``cpu`` if given, this thread only, and
+    unpinned again after): CPU time per iteration (``time.thread_time``, so a preemption does not
+    count), min / p50 / p90 over batches of :data:`BATCH`."""
+    if cpu is None:
+        return _measure(seconds, cpu)
+    allowed = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {cpu})
+    try:
+        return _measure(seconds, cpu)
+    finally:
+        os.sched_setaffinity(0, allowed)
+
+
+def _measure(seconds: float, cpu: int | None) -> dict:
+    A, x, vals = _inputs()
+    per_s = []
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end or not per_s:
+        c = time.thread_time()
+        for _ in range(BATCH):
+            iteration(A, x, vals)
+        per_s.append((time.thread_time() - c) / BATCH)
+    us = np.asarray(per_s) * 1e6
+    return {"workload": WORKLOAD, "cpu": cpu, "batches": len(per_s),
+            "us_per_iteration": {"min": round(float(us.min()), 3), "p50": round(float(np.median(us)), 3),
+                                 "p90": round(float(np.percentile(us, 90)), 3)}}
+
+
+if __name__ == "__main__":
+    print(json.dumps(measure(float(sys.argv[2]), int(sys.argv[1]))))
