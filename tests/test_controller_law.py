@@ -297,7 +297,7 @@ def test_derivatives_travel_only_when_evaluated_and_a_second_order_servo_rejects
     assert lean.dJ is None and lean.dg is None
     np.testing.assert_allclose(lean.Lambda6, full.Lambda6)
     # the same bytes: taken by a first-order servo, rejected (counted, named) by a second-order one
-    for need, received, rejected in ((False, 1, {}), (True, 0, {"not evaluated (all zeros), but servo.estimator = "
+    for need, received, rejected in ((False, 1, {}), (True, 0, {"CFS1.dJ: not evaluated (all zeros), but servo.estimator = "
                                                                   "'second_order' needs dJ/dq and dg/dq (params.derivatives)": 1})):
         inbox = CoefficientInbox(6, need_derivatives=need)
         inbox._raw.append((0.0, lean_payload))

@@ -85,7 +85,7 @@ def _serve(r: ParamsRun, model, mq: ModelQuantities, session: zenoh.Session, sto
         try:
             d = messages.JOINT_STATE.decode(sample.payload.to_bytes(), expect_n=n)
         except DecodeError as exc:
-            rejected[exc.reason] = rejected.get(exc.reason, 0) + 1
+            rejected[str(exc)] = rejected.get(str(exc), 0) + 1  # where (message, field) and why
             print(f"params: rejected joint state: {exc}", file=sys.stderr, flush=True)
             return
         latest["js"] = d

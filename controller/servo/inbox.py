@@ -77,7 +77,7 @@ class CoefficientInbox:
                 raise DecodeError("CFS1.dJ", "not evaluated (all zeros), but servo.estimator = 'second_order' "
                                   "needs dJ/dq and dg/dq (params.derivatives)")
         except DecodeError as exc:
-            self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
+            self.rejected[str(exc)] = self.rejected.get(str(exc), 0) + 1  # where (message, field) and why
             print(f"servo: rejected coefficients: {exc}", file=sys.stderr, flush=True)
             return
         self.received += 1
