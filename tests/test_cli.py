@@ -396,6 +396,12 @@ def test_bench_says_whether_the_target_was_met_and_whether_the_machine_allowed_i
     assert not v["met"] and v["floor_over_target"] == {"machine_floor_probe": False, "machine_floor_alone": True}
     v = _target_verdict({"ok": False, "miss_percent": 0.05, "machine_floor_probe": {}})  # a fault ended it early
     assert not v["met"] and not v["ran_to_the_end"] and not any(v["floor_over_target"].values())
+    assert v["host_slowdown"] is None  # no speed measured
+    from tools.host import FASTEST_P50_US
+    speed = {"cpu0": {"us_per_iteration": {"p50": 1.5 * FASTEST_P50_US}}, "cpu1": {"us_per_iteration": {"p50": FASTEST_P50_US}}}
+    v = _target_verdict({"ok": True, "miss_percent": 0.5, "machine_floor_probe": quiet, "machine_floor_alone": quiet,
+                         "host_speed": speed})
+    assert not v["met"] and v["host_slowdown"] == 1.5  # the slowest CPU: the loops use both
 
 
 def test_opspace_task_offers_every_task_kind():

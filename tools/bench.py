@@ -33,7 +33,7 @@ import numpy as np
 
 from bus import ids
 from bus.transport.udp_loopback import BURST_MAGIC, UdpLoopbackBus, bswap32
-from tools.host import cpu_ticks, measure, steal_percent
+from tools.host import FASTEST_P50_US, cpu_ticks, measure, steal_percent
 from tools.node_bench import bench_node
 
 REPO = Path(__file__).resolve().parents[1]
@@ -643,11 +643,15 @@ TARGET_MISS_PERCENT = 0.1  # issue 4: at most this many deadline misses, in both
 def _target_verdict(r: dict) -> dict:
     """The issue's target for this run, and whether the machine itself allowed it: an idle FIFO
     sleeper at the same rate late by more than half a period more often than the target (the
-    floor, beside the stack and alone) says the VM's stalls alone exceed it, whatever runs."""
+    floor, beside the stack and alone) says the VM's stalls alone exceed it, whatever runs; and
+    how much slower than the reference machine's fastest the host ran the fixed workload before
+    the stack (``host_slowdown``, its slowest CPU; a host can be slow without stalling)."""
     floors = {k: (r.get(k) or {}).get("late_over_half_period_percent") for k in ("machine_floor_probe", "machine_floor_alone")}
+    speeds = [v["us_per_iteration"]["p50"] for v in (r.get("host_speed") or {}).values() if v]
     return {"miss_percent_max": TARGET_MISS_PERCENT, "met": bool(r["ok"]) and r["miss_percent"] <= TARGET_MISS_PERCENT,
             "ran_to_the_end": bool(r["ok"]),
-            "floor_over_target": {k: v is not None and v > TARGET_MISS_PERCENT for k, v in floors.items()}}
+            "floor_over_target": {k: v is not None and v > TARGET_MISS_PERCENT for k, v in floors.items()},
+            "host_slowdown": round(max(speeds) / FASTEST_P50_US, 2) if speeds else None}
 
 
 def _window_cycles(run_dir: Path, span: dict) -> tuple[np.ndarray, np.ndarray, float, np.ndarray] | None:
@@ -807,7 +811,8 @@ def _print_stack(r: dict) -> None:
              if v["floor_over_target"][key]]
     print(f"  target <= {v['miss_percent_max']} % misses: {'met' if v['met'] else 'NOT met'}"
           + ("" if v["ran_to_the_end"] else " (the run ended in a fault)")
-          + (f"; the machine floor {' and '.join(floor)} is over the target itself" if floor else ""))
+          + (f"; the machine floor {' and '.join(floor)} is over the target itself" if floor else "")
+          + (f"; the host ran at {v['host_slowdown']}x the reference machine's fastest" if v.get("host_slowdown") else ""))
     print(f"  SYNC jitter at a listener: opspace {r['sync_jitter_listener']['opspace'].get('abs_jitter_us')}, "
           f"canopen {r['sync_jitter_listener']['canopen_sync_producer'].get('abs_jitter_us')}; "
           f"canopen/opspace {r.get('canopen_vs_opspace_jitter_ratio')}")
