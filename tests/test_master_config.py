@@ -163,3 +163,27 @@ def test_the_cyclic_path_takes_good_feedback_and_counts_bad_and_foreign_frames(b
     assert fb.position_inc[[0, 2]].tolist() == [1000, -5] and fb.statusword[[0, 2]].tolist() == [0x1237, 0x0637]
     assert not fb.emcy  # a malformed EMCY is no EMCY
     assert master.counters == {"rx_malformed": 2, "rx_ignored": 3}
+
+
+def test_on_a_host_stamped_bus_a_frame_from_before_the_sync_is_late_whenever_it_is_read(can_config, bus_pair):
+    """The pipelined servo reads the last SYNC's answers that came during its law in the same
+    collect as this SYNC's (no receive call of its own before the SYNC): on a bus that stamps
+    frames with the host's receive time (socketcan, udp_loopback) the stamps tell them apart."""
+    assert can_config.host_clock_timestamps
+    master_bus, drive_bus = bus_pair
+    master = Cia402Master(master_bus, fd=False, n_drives=2, host_clock_timestamps=True)
+    fb = Feedback(2)
+
+    def answer(node: int, position_inc: int) -> None:
+        drive_bus.send(can.Message(arbitration_id=ids.TPDO1_BASE + node, is_extended_id=False,
+                                   data=codec.encode_drive_feedback(0x1237, position_inc)))
+
+    answer(1, 111)
+    answer(2, 222)  # the last SYNC's answers, come late: still unread when the next SYNC goes out
+    time.sleep(0.05)
+    master.send_sync()
+    answer(1, 333)
+    answer(2, 444)
+    assert master.collect(fb, deadline_s=time.monotonic() + 1.0)
+    assert fb.got_late.tolist() == [True, True] and fb.late_position_inc.tolist() == [111, 222]
+    assert fb.got_position.tolist() == [True, True] and fb.position_inc.tolist() == [333, 444]

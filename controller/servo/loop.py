@@ -322,7 +322,11 @@ class ServoLoop:
             self._act(k)
             self._stage()
             self._sleep_until(t_sched)
-            master.drain(fb)  # frames of the last SYNC that came during the law: for the observer below
+            # frames of the last SYNC that came during the law, for the observer below: a bus that
+            # stamps frames on this host's clock has collect tell them by their stamps (one receive
+            # call less a cycle, and at 1 kHz none in two cycles of three)
+            if not master.host_clock_timestamps:
+                master.drain(fb)
             t_cmd = time.monotonic()
             t_sync = t_sent = self._sync(with_commands=True)  # SYNC and RPDOs at once
             self._written()
