@@ -295,19 +295,17 @@ def test_host_speed_times_the_same_fixed_workload_on_each_cpu():
     its value is pinned here (a change to it needs a new ``WORKLOAD`` name). Each CPU's figure
     is taken pinned to that CPU, and the thread's affinity is given back afterwards."""
     import os
-    from tools.bench import host_speed
-    from tools.host import WORKLOAD, _inputs, iteration
+    from tools.host import WORKLOAD, _inputs, iteration, measure, speeds
     assert iteration(*_inputs()) == pytest.approx(195.48663738599458, rel=1e-12)
     allowed = os.sched_getaffinity(0)
-    cpus = sorted(allowed)
-    speed = host_speed(cpus, seconds=0.2)
-    assert os.sched_getaffinity(0) == allowed
-    assert set(speed) == {f"cpu{c}" for c in cpus}
-    for c in cpus:
-        r = speed[f"cpu{c}"]
+    for c in sorted(allowed):
+        r = measure(0.1, c)
+        assert os.sched_getaffinity(0) == allowed
         assert r["workload"] == WORKLOAD and r["cpu"] == c and r["batches"] >= 1
         us = r["us_per_iteration"]
         assert 0.0 < us["min"] <= us["p50"] <= us["p90"]
+    sp = speeds(0.05)
+    assert set(sp) == {f"cpu{c}" for c in allowed} and all(v > 0 for v in sp.values())
 
 
 def test_steal_time_is_the_share_of_all_cpu_time_between_two_readings():
@@ -319,11 +317,13 @@ def test_steal_time_is_the_share_of_all_cpu_time_between_two_readings():
 
 
 def test_a_real_time_summary_tells_how_slow_the_host_was():
-    from tools.host import describe
-    line = describe({"speed_p50_us": {"cpu0": 7.9, "cpu1": 9.52}, "fastest_p50_us_of_the_reference_machine": 4.76,
-                     "steal_percent": 12.5})
-    assert line == ("host: a fixed workload took 7.90 / 9.52 us on cpu0 / cpu1, 2.0x the reference machine's "
-                    "fastest (4.76 us); steal 12.5 % over the run (tools/host.py)")
+    from tools.host import describe, slowdown
+    host = {"speed_p50_us": {"before": {"cpu0": 7.9, "cpu1": 9.52}, "after": {"cpu0": 4.76, "cpu1": 5.0}},
+            "fastest_p50_us_of_the_reference_machine": 4.76, "steal_percent": 12.5}
+    assert slowdown(host) == {"before": 2.0, "after": 1.05}  # the slowest CPU each time: the loops use both
+    assert describe(host) == ("host: a fixed workload took 7.90 / 9.52 us before and 4.76 / 5.00 us after the run on "
+                              "cpu0 / cpu1, up to 2.0x the reference machine's fastest (4.76 us); steal 12.5 % over "
+                              "the run (tools/host.py)")
 
 
 def test_bench_lines_misses_up_with_cycles_that_ran_on_far_more_cpu_than_usual():
@@ -396,12 +396,12 @@ def test_bench_says_whether_the_target_was_met_and_whether_the_machine_allowed_i
     assert not v["met"] and v["floor_over_target"] == {"machine_floor_probe": False, "machine_floor_alone": True}
     v = _target_verdict({"ok": False, "miss_percent": 0.05, "machine_floor_probe": {}})  # a fault ended it early
     assert not v["met"] and not v["ran_to_the_end"] and not any(v["floor_over_target"].values())
-    assert v["host_slowdown"] is None  # no speed measured
-    from tools.host import FASTEST_P50_US
-    speed = {"cpu0": {"us_per_iteration": {"p50": 1.5 * FASTEST_P50_US}}, "cpu1": {"us_per_iteration": {"p50": FASTEST_P50_US}}}
+    assert v["host_slowdown"] is None  # no host figures (a report from before they existed)
+    host = {"speed_p50_us": {"before": {"cpu0": 9.52, "cpu1": 4.76}, "after": {"cpu0": 4.76, "cpu1": 4.76}},
+            "fastest_p50_us_of_the_reference_machine": 4.76, "steal_percent": 0.1}
     v = _target_verdict({"ok": True, "miss_percent": 0.5, "machine_floor_probe": quiet, "machine_floor_alone": quiet,
-                         "host_speed": speed})
-    assert not v["met"] and v["host_slowdown"] == 1.5  # the slowest CPU: the loops use both
+                         "host": host})
+    assert not v["met"] and v["host_slowdown"] == {"before": 2.0, "after": 1.0}
 
 
 def test_opspace_task_offers_every_task_kind():

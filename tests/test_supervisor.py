@@ -308,9 +308,11 @@ def test_live_tasks_are_accepted_or_rejected_with_a_reason(can_config, tmp_path)
     assert len([f for f in report["faults"] if "rejection" in f]) == 3
     assert [s["kind"] for s in report["segments"]] == ["goto"]  # only the accepted task ran
     assert not report["segments"][0].get("missing") and report["segments"][0]["cycles"] > 0
-    host = report["wallclock"]["host"]  # real time: the host's speed before the run, its steal during it
-    assert set(host["speed_p50_us"]) == {f"cpu{c}" for c in os.sched_getaffinity(0)}
-    assert all(v > 0 for v in host["speed_p50_us"].values()) and 0 <= host["steal_percent"] <= 100
+    host = report["wallclock"]["host"]  # real time: the host's speed before and after the run, its steal during it
+    for when in ("before", "after"):
+        speed = host["speed_p50_us"][when]
+        assert set(speed) == {f"cpu{c}" for c in os.sched_getaffinity(0)} and all(v > 0 for v in speed.values())
+    assert 0 <= host["steal_percent"] <= 100
 
 
 def test_a_live_task_is_planned_off_the_loop(can_config, tmp_path):

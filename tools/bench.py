@@ -33,7 +33,7 @@ import numpy as np
 
 from bus import ids
 from bus.transport.udp_loopback import BURST_MAGIC, UdpLoopbackBus, bswap32
-from tools.host import FASTEST_P50_US, cpu_ticks, measure, steal_percent
+from tools.host import cpu_ticks, describe, slowdown, steal_percent
 from tools.node_bench import bench_node
 
 REPO = Path(__file__).resolve().parents[1]
@@ -489,15 +489,6 @@ def cpu_attribution(cpu_s: np.ndarray, missed: np.ndarray, factor: float = SLOW_
             "cycles_on_a_slow_cycle_percent": round(100.0 * float(either[ok].mean()), 2)}
 
 
-HOST_SPEED_S = 1.0  # the fixed workload's time on each CPU
-
-
-def host_speed(cpus: list[int], seconds: float = HOST_SPEED_S) -> dict[str, dict]:
-    """tools/host.py's fixed workload on each CPU in turn (pinned, at normal priority, with
-    nothing of the stack running): ``{"cpu0": figures, ...}``."""
-    return {f"cpu{c}": measure(seconds, c) for c in cpus}
-
-
 def _jitter(times: list[float], period: float) -> dict:
     t = np.asarray(times)
     if t.size < 3:
@@ -528,7 +519,6 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
     subprocess.run([sys.executable, "-c", _PROBE_CODE, repr(1.0 / rate), str(min(15.0, max(4.0, duration_s / 4))),
                     str(alone_file)], input="go\n", text=True, stdout=subprocess.DEVNULL, check=False,
                    timeout=duration_s + 60)
-    speed = host_speed(cpus)  # and how fast the host runs a fixed workload today, each CPU
     overrides = {"mode": "realtime", "servo_rate_hz": rate, "coefficient_delay_cycles": 8,
                  "bus": {"interface": "udp_loopback", "channel": channel, **bus}}
     sampler = CpuSampler()
@@ -604,8 +594,9 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
         "machine_floor_probe": _probe_summary(probe_file, 1.0 / rate),
         # ... and with nothing of ours running (measured just before the stack started)
         "machine_floor_alone": _probe_summary(alone_file, 1.0 / rate),
-        # ... and the host's speed: a fixed workload's CPU time, just before the stack started
-        "host_speed": speed,
+        # ... and the host's speed (a fixed workload's CPU time just before the stack started and
+        # just after it stopped, each CPU) and its steal over the run: the run's own look at it
+        "host": wall.get("host"),
         "coefficient_latency_ms": _coefficient_chain(out_dir / config),
         # the deadlines of the measurement window alone (the floors, jitter and CPU are over it too)
         "in_window": _window_misses(out_dir / config, span, 1.0 / rate),
@@ -645,13 +636,12 @@ def _target_verdict(r: dict) -> dict:
     sleeper at the same rate late by more than half a period more often than the target (the
     floor, beside the stack and alone) says the VM's stalls alone exceed it, whatever runs; and
     how much slower than the reference machine's fastest the host ran the fixed workload before
-    the stack (``host_slowdown``, its slowest CPU; a host can be slow without stalling)."""
+    and after the stack (``host_slowdown``; a host can be slow without stalling)."""
     floors = {k: (r.get(k) or {}).get("late_over_half_period_percent") for k in ("machine_floor_probe", "machine_floor_alone")}
-    speeds = [v["us_per_iteration"]["p50"] for v in (r.get("host_speed") or {}).values() if v]
     return {"miss_percent_max": TARGET_MISS_PERCENT, "met": bool(r["ok"]) and r["miss_percent"] <= TARGET_MISS_PERCENT,
             "ran_to_the_end": bool(r["ok"]),
             "floor_over_target": {k: v is not None and v > TARGET_MISS_PERCENT for k, v in floors.items()},
-            "host_slowdown": round(max(speeds) / FASTEST_P50_US, 2) if speeds else None}
+            "host_slowdown": slowdown(r["host"]) if r.get("host") else None}
 
 
 def _window_cycles(run_dir: Path, span: dict) -> tuple[np.ndarray, np.ndarray, float, np.ndarray] | None:
@@ -800,8 +790,8 @@ def _print_stack(r: dict) -> None:
         if fl := r.get(key):  # an idle FIFO sleeper at the servo's rate
             print(f"  machine floor {where}: lateness {fl['lateness_us']} us, late > half a period "
                   f"{fl['late_over_half_period_percent']} % of wake-ups, > 1 ms {fl['late_over_1ms_percent']} %")
-    if speed := {c: v["us_per_iteration"]["p50"] for c, v in (r.get("host_speed") or {}).items() if v}:
-        print(f"  host speed before the stack (tools/host.py, us per iteration p50; higher is slower): {speed}")
+    if r.get("host"):
+        print(f"  {describe(r['host'])}")
     chain = r.get("coefficient_latency_ms") or {}
     if chain:
         print("  coefficient latency p50 / p99 ms: " + ", ".join(
@@ -812,7 +802,8 @@ def _print_stack(r: dict) -> None:
     print(f"  target <= {v['miss_percent_max']} % misses: {'met' if v['met'] else 'NOT met'}"
           + ("" if v["ran_to_the_end"] else " (the run ended in a fault)")
           + (f"; the machine floor {' and '.join(floor)} is over the target itself" if floor else "")
-          + (f"; the host ran at {v['host_slowdown']}x the reference machine's fastest" if v.get("host_slowdown") else ""))
+          + (f"; the host ran at {' / '.join(str(x) for x in v['host_slowdown'].values())}x "
+             f"({' / '.join(v['host_slowdown'])}) the reference machine's fastest" if v.get("host_slowdown") else ""))
     print(f"  SYNC jitter at a listener: opspace {r['sync_jitter_listener']['opspace'].get('abs_jitter_us')}, "
           f"canopen {r['sync_jitter_listener']['canopen_sync_producer'].get('abs_jitter_us')}; "
           f"canopen/opspace {r.get('canopen_vs_opspace_jitter_ratio')}")

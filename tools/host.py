@@ -10,9 +10,10 @@ code got slower; this workload never changes. It is a servo cycle's kind of work
 the emulator's node logic (tools/node_bench.py) as the host sped up 1.6x within seconds, the
 node logic sped up 1.45x.
 
-``bench stack`` times it on each CPU before each stack (``host_speed`` in the JSON), real-time
-``opspace run`` / ``opspace up`` before the stack starts (the report's ``wallclock.host``), with
-the steal time over the run. Run alone: ``python -m tools.host CPU SECONDS`` prints the figures
+Real-time ``opspace run`` / ``opspace up`` (and so ``bench stack``) time it on each CPU just
+before the stack starts and just after it stopped - the host changes speed within seconds, so
+each look is a snapshot - and report both with the steal time over the run (``wallclock.host``;
+the summary's ``host:`` line). Run alone: ``python -m tools.host CPU SECONDS`` prints the figures
 as JSON.
 """
 
@@ -47,26 +48,40 @@ def steal_percent(before: tuple[int, int], after: tuple[int, int]) -> float | No
     return round(100.0 * (after[0] - before[0]) / total, 2) if total > 0 else None
 
 
-def before_a_run(seconds: float = RUN_SPEED_S) -> tuple[dict, tuple[int, int]]:
-    """The host's speed on each CPU (``{"cpu0": p50 us, ...}``) and a :func:`cpu_ticks` reading,
-    for :func:`over_the_run` at the run's end."""
-    speed = {f"cpu{c}": measure(seconds, c)["us_per_iteration"]["p50"] for c in sorted(os.sched_getaffinity(0))}
-    return speed, cpu_ticks()
+def speeds(seconds: float = RUN_SPEED_S) -> dict[str, float]:
+    """The workload's p50 (us per iteration) on each CPU this process may use, in turn."""
+    return {f"cpu{c}": measure(seconds, c)["us_per_iteration"]["p50"] for c in sorted(os.sched_getaffinity(0))}
 
 
-def over_the_run(speed: dict, ticks: tuple[int, int]) -> dict:
-    """A real-time report's ``wallclock.host``: the speed before the run, the steal during it."""
-    return {"workload": WORKLOAD, "speed_p50_us": speed, "fastest_p50_us_of_the_reference_machine": FASTEST_P50_US,
-            "steal_percent": steal_percent(ticks, cpu_ticks())}
+def before_a_run() -> tuple[dict[str, float], tuple[int, int]]:
+    """The host's speed on each CPU and a :func:`cpu_ticks` reading, for :func:`over_the_run`."""
+    return speeds(), cpu_ticks()
+
+
+def over_the_run(before: dict[str, float], ticks: tuple[int, int]) -> dict:
+    """A real-time run's ``wallclock.host``, at its end: the steal time over the run, and the
+    host's speed before it and now (it changes within seconds: one look is a snapshot)."""
+    steal = steal_percent(ticks, cpu_ticks())
+    return {"workload": WORKLOAD, "speed_p50_us": {"before": before, "after": speeds()},
+            "fastest_p50_us_of_the_reference_machine": FASTEST_P50_US, "steal_percent": steal}
+
+
+def slowdown(host: dict) -> dict[str, float]:
+    """How much slower than the reference machine's fastest the host ran the workload, before and
+    after the run: its slowest CPU's (the loops use every CPU)."""
+    ref = host["fastest_p50_us_of_the_reference_machine"]
+    return {when: round(max(cpus.values()) / ref, 2) for when, cpus in host["speed_p50_us"].items() if cpus}
 
 
 def describe(host: dict) -> str:
     """One line for a run's summary: how slow the host was, and its steal time."""
-    speed = host["speed_p50_us"]
-    slowest = max(speed.values()) / host["fastest_p50_us_of_the_reference_machine"] if speed else math.nan
-    return (f"host: a fixed workload took {' / '.join(f'{v:.2f}' for v in speed.values())} us on {' / '.join(speed)}, "
-            f"{slowest:.1f}x the reference machine's fastest ({host['fastest_p50_us_of_the_reference_machine']} us); "
-            f"steal {host['steal_percent']} % over the run (tools/host.py)")
+    sp = host["speed_p50_us"]
+    times = " and ".join(f"{' / '.join(f'{v:.2f}' for v in sp[when].values())} us {when}" for when in sp if sp[when])
+    cpus = " / ".join(next(iter(sp.values()), {}))
+    worst = max(slowdown(host).values(), default=math.nan)
+    return (f"host: a fixed workload took {times} the run on {cpus}, up to {worst:.1f}x the reference machine's "
+            f"fastest ({host['fastest_p50_us_of_the_reference_machine']} us); steal {host['steal_percent']} % over "
+            f"the run (tools/host.py)")
 
 
 def _inputs() -> tuple[np.ndarray, np.ndarray, list[float]]:

@@ -34,7 +34,7 @@
                                 # plant stopped; one left enabled is a fault and the run is not ok
       "wallclock": {...}      # measurements of the host (compute times, real latencies): never
     }                         # reproducible, so kept apart from everything else; in real time
-                              # "host" too: its speed before the run and steal (tools/host.py)
+                              # "host" too: its speed before and after, its steal (tools/host.py)
 
 Errors are measured against ground truth: the emulator's true joint angles (debug topic) at each
 SYNC, through the true model's forward kinematics, against the servo's desired pose of the same
