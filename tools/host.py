@@ -31,7 +31,7 @@ WORKLOAD = "opspace.host_speed/1"  # a new name for any change to the workload: 
 BATCH = 100  # iterations per timing: ~1 ms, far above the thread clock's resolution
 # the fastest p50 this workload has had on the reference machine (docs/benchmarks.md: 2 vCPUs,
 # shared): the yardstick the figures of a run on that machine are told against
-FASTEST_P50_US = 4.76  # 2026-12-20, 03:35 UTC, CPU 0
+FASTEST_P50_US = 4.51  # 2026-12-20, 03:58 UTC, CPU 1
 RUN_SPEED_S = 0.3  # a real-time run's look at the host's speed, on each CPU, before its stack starts
 
 
