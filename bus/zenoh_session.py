@@ -50,6 +50,14 @@ def open_session(cfg: ZenohConfig, retry_s: float = 10.0) -> zenoh.Session:
         time.sleep(0.2)
 
 
+def links(session: zenoh.Session) -> dict:
+    """This session's place in the network, for a process's result file: its id and the ids of
+    the routers and peers it is linked to directly (the supervisor's ``direct_links`` show here)."""
+    info = session.info
+    return {"zid": str(info.zid()), "routers": sorted(str(z) for z in info.routers_zid()),
+            "peers": sorted(str(z) for z in info.peers_zid())}
+
+
 class AsyncKey:
     """One key of an :class:`AsyncPublisher`: ``put`` queues for its worker thread."""
 

@@ -44,6 +44,10 @@ def test_up_records_a_run_that_reads_back_and_has_stats(can_config, tmp_path):
     report = json.loads((out / "report.json").read_text())
     assert report["schema"] == "opspace.report/1" and report["ok"]
     assert "host" not in report["wallclock"]  # lockstep measures no host: nothing of it depends on one
+    # the two levels linked to each other directly, not only through the launcher's router
+    servo_links = json.loads((out / "servo-result.json").read_text())["zenoh"]
+    params_zid = json.loads((out / "params-result.json").read_text())["zenoh"]["zid"]
+    assert params_zid in servo_links["peers"] and len(servo_links["routers"]) == 1, servo_links
     cycles = json.loads((out / "servo-result.json").read_text())["counters"]["cycles"]
     assert cycles > 2000
 
@@ -82,6 +86,31 @@ def test_up_records_a_run_that_reads_back_and_has_stats(can_config, tmp_path):
     assert sum(b["count"] for b in stats["lateness_histogram_us"]) == cycles
     text = opspace("stats", str(out / "recording.rrd"), timeout=120)
     assert text.returncode == 0 and "p99.9" in text.stdout and "lateness histogram" in text.stdout
+
+
+def test_the_two_levels_link_directly_only_where_the_launcher_can_tell_they_share_its_loopback(tmp_path):
+    """``supervisor.direct_links``: the servo and the parameter level as zenoh peers listening on a
+    free loopback port, so that the coefficients and joint states do not wait for the launcher's
+    router (a normal-priority process: on a loaded host its hop took 0.8-4 ms p50, 5-56 ms p99).
+    Not where they may live elsewhere: placed by a wrapper (a network namespace), given their
+    own endpoint, a router not on loopback or not ours, TLS, or a mode set in the stack."""
+    def spec_args(name: str, overrides: dict | None = None) -> tuple[str, ...]:
+        launch = Launch(RunRequest(EXAMPLES / "goto.toml", None, overrides or {}, tmp_path / "o", echo=False))
+        return launch.spec(name).args
+
+    peer = ("--zenoh-mode", "peer", "--zenoh-listen", "tcp/127.0.0.1:0")
+    def linked(args: tuple[str, ...]) -> bool:
+        return any(args[i:i + 4] == peer for i in range(len(args)))
+
+    assert linked(spec_args("servo")) and linked(spec_args("params"))
+    assert not linked(spec_args("plant")) and not linked(spec_args("record"))
+    for overrides in ({"supervisor": {"direct_links": False}},
+                      {"supervisor": {"processes": {"params": {"wrapper": ["ip", "netns", "exec", "ns1"]}}}},
+                      {"supervisor": {"processes": {"servo": {"zenoh_connect": ["tcp/10.0.0.2:7447"]}}}},
+                      {"supervisor": {"router_listen": ["tcp/0.0.0.0:7447"]}},
+                      {"supervisor": {"host_router": False}},
+                      {"zenoh": {"mode": "peer"}}):
+        assert not linked(spec_args("servo", overrides)) and not linked(spec_args("params", overrides)), overrides
 
 
 # --- killing processes -----------------------------------------------------------------------------

@@ -46,6 +46,8 @@ def add_stack_arguments(p: argparse.ArgumentParser, timing_mode: bool = True, sc
     g.add_argument("--robot-name", metavar="NAME", help="namespace of every zenoh key (default puma560)")
     g.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (repeatable)")
     g.add_argument("--zenoh-mode", choices=("client", "peer", "router"), help="zenoh session mode (default client)")
+    g.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT",
+                   help="where this process listens, e.g. tcp/127.0.0.1:0 (a free port; repeatable)")
     if timing_mode:
         m = g.add_mutually_exclusive_group()
         m.add_argument("--lockstep", dest="mode", action="store_const", const="lockstep", help="virtual time, reproducible")
@@ -80,6 +82,8 @@ def stack_overrides(args: argparse.Namespace) -> dict[str, Any]:
         z["connect"] = list(args.zenoh_connect)
     if getattr(args, "zenoh_mode", None):
         z["mode"] = args.zenoh_mode
+    if getattr(args, "zenoh_listen", None):
+        z["listen"] = list(args.zenoh_listen)
     if z:
         out["zenoh"] = z
     for arg, key in (("mode", "mode"), ("servo_rate", "servo_rate_hz"), ("params_rate", "params_rate_hz"),

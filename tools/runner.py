@@ -51,6 +51,7 @@ from tools.supervisor import ProcessSpec, Stack
 
 Policy = Literal["stop", "restart", "ignore"]
 DEFAULT_POLICY: dict[str, Policy] = {"plant": "stop", "servo": "stop", "params": "restart", "record": "restart"}
+DIRECT_LINKED = ("servo", "params")  # the two levels' own link (SupervisorConfig.direct_links)
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,11 @@ class SupervisorConfig:
     rt: dict = field(default_factory=dict)  # consumed by tools/rt.py in each process
     restart_limit: int = 3
     hung_after_s: float = 3.0
+    # the servo and the parameter level as zenoh peers, linked to each other directly (each
+    # listening on a free loopback port, found through the router): the coefficients and joint
+    # states do not wait for this launcher's router. Only where the router is ours, on loopback,
+    # and neither of them is placed elsewhere (a wrapper, its own endpoint, TLS)
+    direct_links: bool = True
 
 
 def free_port() -> int:
@@ -144,8 +150,18 @@ class Launch:
         # over the overrides: `opspace run S --servo-rate 1000` ran the servo at S's rate)
         if self.req.scenario_path and name == "servo":
             args += ["--tasks", str(self.req.scenario_path.resolve())]
+        if name in DIRECT_LINKED and self.direct_links():
+            args += ["--zenoh-mode", "peer", "--zenoh-listen", "tcp/127.0.0.1:0"]
         policy = self.sup.policy.get(name, DEFAULT_POLICY.get(name, "stop"))
         return ProcessSpec(name, (*args, *extra), ready_timeout_s=ready_timeout, policy=policy, wrapper=opts.wrapper)
+
+    def direct_links(self) -> bool:
+        """Whether the servo and the parameter level link to each other directly (``direct_links``):
+        all on this host's loopback, through a router of ours, in the stack's default client mode."""
+        z, sup = self.stack.zenoh, self.sup
+        placed = any(sup.processes.get(n, {}).get(k) for n in DIRECT_LINKED for k in ("wrapper", "zenoh_connect"))
+        return (sup.direct_links and sup.host_router and z.mode == "client" and z.tls is None and not placed
+                and all(ep.startswith("tcp/127.0.0.1:") for ep in self.listen))
 
     def run(self) -> tuple[dict, int]:
         stack = self.stack

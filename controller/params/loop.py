@@ -39,7 +39,7 @@ from bus import messages
 from bus.errors import DecodeError
 from bus.proc import stop_on_signals
 from bus.topics import Topics, ZenohConfig
-from bus.zenoh_session import congestion, open_session
+from bus.zenoh_session import congestion, links, open_session
 from controller.config import ParamsConfig
 from controller.latency import LatencyWindow
 from controller.params.quantities import ModelQuantities, to_message
@@ -167,7 +167,7 @@ def _serve(r: ParamsRun, model, mq: ModelQuantities, session: zenoh.Session, sto
                 last_eval = last_woke = now
     finally:
         flush()
-        summary = {**stats, "rejected": rejected, "host": _where(),
+        summary = {**stats, "rejected": rejected, "host": _where(), "zenoh": links(session),
                    "evaluation_ms": latency["evaluation"].summary_ms(),
                    "published_after_sync_ms": None if r.lockstep else latency["published"].summary_ms()}
         if r.out_dir:

@@ -55,7 +55,7 @@ from bus.claim import claim_as_master
 from bus.factory import BusConfig
 from bus.proc import DutyCycle, just_below_the_loop
 from bus.topics import Topics, ZenohConfig
-from bus.zenoh_session import AsyncPublisher, congestion
+from bus.zenoh_session import AsyncPublisher, congestion, links
 from controller.config import ServoConfig
 from controller.params.quantities import Coefficients, ModelQuantities, qd_products
 from controller.servo.estimator import JointObserver, OperationalEstimator, model_acceleration
@@ -1031,6 +1031,8 @@ class ServoLoop:
                    slowest_cycles=self.phases.slowest(), phase_us=self.phases.percentiles_us(),
                    mode=self.mode.name, segments=[{"index": s.index, "name": s.name, "kind": s.spec.kind,
                                                     "duration_s": s.duration} for s in self.seq.segments])
+        if self.session is not None:
+            out["zenoh"] = links(self.session)
         if self.seq.pending and self.mode != Mode.FAULT and self.run.scenario:
             out["ok"] = False
             out.setdefault("faults", []).append({"cycle": self.k, "reason": "stopped before the scenario ended"})
