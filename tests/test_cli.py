@@ -319,10 +319,10 @@ def test_steal_time_is_the_share_of_all_cpu_time_between_two_readings():
 def test_a_real_time_summary_tells_how_slow_the_host_was():
     from tools.host import describe, slowdown
     host = {"speed_p50_us": {"before": {"cpu0": 7.9, "cpu1": 9.52}, "after": {"cpu0": 4.76, "cpu1": 5.0}},
-            "fastest_p50_us_of_the_reference_machine": 4.76, "steal_percent": 12.5}
+            "fast_p50_us_of_the_reference_machine": 4.76, "steal_percent": 12.5}
     assert slowdown(host) == {"before": 2.0, "after": 1.05}  # the slowest CPU each time: the loops use both
     assert describe(host) == ("host: a fixed workload took 7.90 / 9.52 us before and 4.76 / 5.00 us after the run on "
-                              "cpu0 / cpu1, up to 2.0x the reference machine's fastest (4.76 us); steal 12.5 % over "
+                              "cpu0 / cpu1, up to 2.0x the reference machine's fast state (4.76 us); steal 12.5 % over "
                               "the run (tools/host.py)")
 
 
@@ -398,7 +398,7 @@ def test_bench_says_whether_the_target_was_met_and_whether_the_machine_allowed_i
     assert not v["met"] and not v["ran_to_the_end"] and not any(v["floor_over_target"].values())
     assert v["host_slowdown"] is None  # no host figures (a report from before they existed)
     host = {"speed_p50_us": {"before": {"cpu0": 9.52, "cpu1": 4.76}, "after": {"cpu0": 4.76, "cpu1": 4.76}},
-            "fastest_p50_us_of_the_reference_machine": 4.76, "steal_percent": 0.1}
+            "fast_p50_us_of_the_reference_machine": 4.76, "steal_percent": 0.1}
     v = _target_verdict({"ok": True, "miss_percent": 0.5, "machine_floor_probe": quiet, "machine_floor_alone": quiet,
                          "host": host})
     assert not v["met"] and v["host_slowdown"] == {"before": 2.0, "after": 1.0}

@@ -635,7 +635,7 @@ def _target_verdict(r: dict) -> dict:
     """The issue's target for this run, and whether the machine itself allowed it: an idle FIFO
     sleeper at the same rate late by more than half a period more often than the target (the
     floor, beside the stack and alone) says the VM's stalls alone exceed it, whatever runs; and
-    how much slower than the reference machine's fastest the host ran the fixed workload before
+    how much slower than the reference machine in its fast state the host ran the fixed workload before
     and after the stack (``host_slowdown``; a host can be slow without stalling)."""
     floors = {k: (r.get(k) or {}).get("late_over_half_period_percent") for k in ("machine_floor_probe", "machine_floor_alone")}
     return {"miss_percent_max": TARGET_MISS_PERCENT, "met": bool(r["ok"]) and r["miss_percent"] <= TARGET_MISS_PERCENT,
@@ -803,7 +803,7 @@ def _print_stack(r: dict) -> None:
           + ("" if v["ran_to_the_end"] else " (the run ended in a fault)")
           + (f"; the machine floor {' and '.join(floor)} is over the target itself" if floor else "")
           + (f"; the host ran at {' / '.join(str(x) for x in v['host_slowdown'].values())}x "
-             f"({' / '.join(v['host_slowdown'])}) the reference machine's fastest" if v.get("host_slowdown") else ""))
+             f"({' / '.join(v['host_slowdown'])}) the reference machine's fast state" if v.get("host_slowdown") else ""))
     print(f"  SYNC jitter at a listener: opspace {r['sync_jitter_listener']['opspace'].get('abs_jitter_us')}, "
           f"canopen {r['sync_jitter_listener']['canopen_sync_producer'].get('abs_jitter_us')}; "
           f"canopen/opspace {r.get('canopen_vs_opspace_jitter_ratio')}")

@@ -29,9 +29,10 @@ import numpy as np
 
 WORKLOAD = "opspace.host_speed/1"  # a new name for any change to the workload: figures compare only within one
 BATCH = 100  # iterations per timing: ~1 ms, far above the thread clock's resolution
-# the fastest p50 this workload has had on the reference machine (docs/benchmarks.md: 2 vCPUs,
-# shared): the yardstick the figures of a run on that machine are told against
-FASTEST_P50_US = 4.51  # 2026-12-20, 03:58 UTC, CPU 1
+# the workload's p50 on the reference machine (docs/benchmarks.md: 2 vCPUs, shared) in its fast
+# state - 4.43-4.76 us in the seven fast moments seen on 2026-12-20, 6.9-10 us in its slow one:
+# the yardstick the figures of a run on that machine are told against
+FAST_P50_US = 4.5
 RUN_SPEED_S = 0.3  # a real-time run's look at the host's speed, on each CPU, before its stack starts
 
 
@@ -63,13 +64,13 @@ def over_the_run(before: dict[str, float], ticks: tuple[int, int]) -> dict:
     host's speed before it and now (it changes within seconds: one look is a snapshot)."""
     steal = steal_percent(ticks, cpu_ticks())
     return {"workload": WORKLOAD, "speed_p50_us": {"before": before, "after": speeds()},
-            "fastest_p50_us_of_the_reference_machine": FASTEST_P50_US, "steal_percent": steal}
+            "fast_p50_us_of_the_reference_machine": FAST_P50_US, "steal_percent": steal}
 
 
 def slowdown(host: dict) -> dict[str, float]:
-    """How much slower than the reference machine's fastest the host ran the workload, before and
+    """How much slower than the reference machine in its fast state the host ran the workload, before and
     after the run: its slowest CPU's (the loops use every CPU)."""
-    ref = host["fastest_p50_us_of_the_reference_machine"]
+    ref = host["fast_p50_us_of_the_reference_machine"]
     return {when: round(max(cpus.values()) / ref, 2) for when, cpus in host["speed_p50_us"].items() if cpus}
 
 
@@ -80,7 +81,7 @@ def describe(host: dict) -> str:
     cpus = " / ".join(next(iter(sp.values()), {}))
     worst = max(slowdown(host).values(), default=math.nan)
     return (f"host: a fixed workload took {times} the run on {cpus}, up to {worst:.1f}x the reference machine's "
-            f"fastest ({host['fastest_p50_us_of_the_reference_machine']} us); steal {host['steal_percent']} % over "
+            f"fast state ({host['fast_p50_us_of_the_reference_machine']} us); steal {host['steal_percent']} % over "
             f"the run (tools/host.py)")
 
 
