@@ -6,7 +6,9 @@ line. The launcher hosts the stack's zenoh router itself (``opspace run``: a fre
 or the ``--zenoh-connect`` endpoint when one is given;
 ``opspace up``: ``[supervisor] router_listen``, default the stack's ``zenoh.connect`` endpoint
 ``tcp/127.0.0.1:7447``, so ``opspace task`` finds it; ``host_router = false``: it joins the network
-at ``zenoh.connect`` instead, so several arms share one router) and records what the report needs. The
+at ``zenoh.connect`` instead, so several arms share one router) and records what the report needs; the
+servo and the parameter level also link to each other directly where it can tell they share its
+loopback (``direct_links``, default true; docs/protocol.md). The
 processes start in order - emulator, parameter level, recorder, servo - each ready (liveliness
 token) before the next, and every one reads the same resolved ``DIR/stack.json`` (nothing else
 of the scenario: the servo gets its tasks with ``--tasks``, which does not apply ``[stack]``).
