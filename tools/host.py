@@ -6,9 +6,10 @@ the stack's processes took 1.5x the CPU time of a calm hour (the servo's cycle 7
 that, and a 1 kHz loop that needs 1.5x its CPU misses deadlines whatever the code. The project's
 own code changes from one version to the next, so its CPU time cannot say whether the host or the
 code got slower; this workload never changes. It is a servo cycle's kind of work in miniature:
-6x6 numpy products, Python floats, a comprehension. It tracks the project's code: timed beside
-the emulator's node logic (tools/node_bench.py) as the host sped up 1.6x within seconds, the
-node logic sped up 1.45x.
+6x6 numpy products, Python floats, a comprehension. It tells the host's state reliably and its
+size to within about 25 %: in 55 pairs with the emulator's node logic (tools/node_bench.py) the
+node logic took 29-46 times the workload's p50, and as the host went from its slow state to its
+fast one within seconds (the workload 7.7 -> 4.8 us) the node logic went 240 -> 166 us.
 
 Real-time ``opspace run`` / ``opspace up`` (and so ``bench stack``) time it on each CPU just
 before the stack starts and just after it stopped - the host changes speed within seconds, so
@@ -33,7 +34,7 @@ BATCH = 100  # iterations per timing: ~1 ms, far above the thread clock's resolu
 # state - 4.43-4.76 us in the seven fast moments seen on 2026-12-20, 6.9-10 us in its slow one:
 # the yardstick the figures of a run on that machine are told against
 FAST_P50_US = 4.5
-RUN_SPEED_S = 0.3  # a real-time run's look at the host's speed, on each CPU, before its stack starts
+RUN_SPEED_S = 0.3  # a real-time run's look at the host's speed on each CPU, before and after its stack
 
 
 def cpu_ticks() -> tuple[int, int]:
@@ -68,8 +69,8 @@ def over_the_run(before: dict[str, float], ticks: tuple[int, int]) -> dict:
 
 
 def slowdown(host: dict) -> dict[str, float]:
-    """How much slower than the reference machine in its fast state the host ran the workload, before and
-    after the run: its slowest CPU's (the loops use every CPU)."""
+    """How much slower than the reference machine in its fast state the host ran the workload,
+    before and after the run: its slowest CPU's (the loops use every CPU)."""
     ref = host["fast_p50_us_of_the_reference_machine"]
     return {when: round(max(cpus.values()) / ref, 2) for when, cpus in host["speed_p50_us"].items() if cpus}
 
