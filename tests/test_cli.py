@@ -189,13 +189,16 @@ def test_realtime_options_defaults_validation_and_nice_in_a_real_process(tmp_pat
 
 def test_the_node_bench_drives_an_enabled_arm_free_and_pressing_a_plane():
     """The in-process emulator benchmark measures what it says: six enabled drives holding the
-    arm, free (no contact wrench) or pressing its plane (a wrench at every step), and a CPU
-    figure (not bounded here: timing belongs in the benchmark's printout)."""
+    arm, free (no contact wrench) or pressing its plane (a wrench at every step), paced (asleep
+    between SYNCs, as in real time) or not, and a CPU figure (not bounded here: timing belongs in
+    the benchmark's printout)."""
     from tools.node_bench import node_cpu_per_sync
     free, pressing = node_cpu_per_sync(1000.0, False, syncs=50), node_cpu_per_sync(1000.0, True, syncs=50)
-    assert free["drives_enabled"] and pressing["drives_enabled"]
-    assert free["contact_force_N"] == 0.0 and pressing["contact_force_N"] > 0.1
-    assert free["cpu_us_per_sync"] > 0 and pressing["cpu_us_per_sync"] > 0
+    paced = node_cpu_per_sync(1000.0, False, syncs=50, paced=True)
+    assert free["drives_enabled"] and pressing["drives_enabled"] and paced["drives_enabled"]
+    assert free["contact_force_N"] == 0.0 == paced["contact_force_N"] and pressing["contact_force_N"] > 0.1
+    assert free["cpu_us_per_sync"] > 0 and pressing["cpu_us_per_sync"] > 0 and paced["cpu_us_per_sync"] > 0
+    assert paced["wall_s"] >= 50 * 1e-3  # each SYNC at its own period: it slept in between
 
 
 def test_bench_counts_late_and_skipped_deadlines_inside_its_window(tmp_path: Path):

@@ -538,3 +538,19 @@ def test_ten_thousand_random_frames_leave_the_emulator_running(spawn, can_config
     assert counters.get("rx_malformed", 0) == tally["malformed"]
     assert used == tally["used"]
     assert sent >= 10_000
+
+
+def test_the_emulator_bench_master_enables_the_drives_and_holds_the_arm(spawn, can_config, tmp_path):
+    """``opspace bench plant``'s master (the servo's own CiA 402 master and a gravity + PD hold)
+    against the real emulator process: it configures the drives by SDO, enables them from their
+    statuswords and holds the arm, so the figure is the emulator's free-motion path, the one it
+    runs under the servo. (Its old master sent zero controlwords: drives disabled, brakes closed,
+    another code path.) The counts only; the timing is the benchmark's printout."""
+    from tools.plant_bench import hold_master
+    bus_cfg = replace(can_config, fd=True)
+    start_plant(spawn, bus_cfg, "--servo-rate", "250")
+    r = hold_master(bus_cfg, 250.0, 1.2)
+    assert r["syncs"] == 300
+    assert r["drives_enabled_fraction"] >= 0.5  # enabled within a few SYNCs, and stays so
+    assert r["held_within_deg"] < 1.0  # held where it started (not falling under gravity)
+    assert r["complete"] == r["last_feedback_us"]["n"] > 0

@@ -3,7 +3,8 @@
 * ``transport``: udp_loopback's per-frame send cost and a two-process round trip, beside
   python-can's stock ``udp_multicast`` pinned the same way (loopback interface, TTL 0), in one run.
 * ``plant``: the emulator's CPU per SYNC period and the highest SYNC rate it sustains in real time
-  (every SYNC answered with all feedback frames before the next one, in >= 99.9 % of periods).
+  (every SYNC answered with all feedback frames before the next one, in >= 99 % of periods),
+  drives enabled and the arm held (tools/plant_bench.py).
 * ``stack``: the full stack in real time (classic CAN 1 Mbit/s at 500 Hz, CAN FD 1/5 Mbit/s at
   1 kHz, ``--duration`` each): deadline misses, SYNC period jitter, feedback latency, coefficient
   age, CPU per process and the hypervisor steal time during the run (from /proc/stat). Python
@@ -34,7 +35,6 @@ import numpy as np
 from bus import ids
 from bus.transport.udp_loopback import BURST_MAGIC, UdpLoopbackBus, bswap32
 from tools.host import cpu_ticks, describe, slowdown, steal_percent
-from tools.node_bench import bench_node
 
 REPO = Path(__file__).resolve().parents[1]
 CANOPEN_SYNC_ID = 0x7E0  # not consumed by the emulated drives: counted as "not for us"
@@ -201,76 +201,6 @@ def bench_transport(frames: int = 20000, pings: int = 3000) -> dict:
     out["ratios"] = {"send_cpu": round(b["send_cpu_us_per_frame"] / max(a["send_cpu_us_per_frame"], 1e-9), 2),
                      "recv_cpu": round(b["recv_cpu_us_per_frame"] / max(a["recv_cpu_us_per_frame"], 1e-9), 2),
                      "round_trip_p50": round(b["round_trip_us"]["p50"] / a["round_trip_us"]["p50"], 2)}
-    return out
-
-
-# --- plant ----------------------------------------------------------------------------------------
-
-def _sync_master(channel: str, rate_hz: float, seconds: float, fd: bool) -> dict:
-    """A minimal master at ``rate_hz``: SYNC, collect all feedback, RPDOs; answers counted."""
-    bus = UdpLoopbackBus(channel=channel, fd=fd)
-    bus.send(can.Message(arbitration_id=0, data=bytes([1, 0]), is_extended_id=False))
-    time.sleep(0.2)
-    while bus.recv(0.02) is not None:
-        pass
-    T = 1.0 / rate_hz
-    want = {0x181, 0x182, 0x183, 0x184, 0x185, 0x186, 0x187, 0x287}
-    rpdo = [can.Message(arbitration_id=0x200 + n, data=bytes(4), is_extended_id=False, is_fd=fd) for n in range(1, 7)]
-    sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False, is_fd=fd)
-    n = int(seconds * rate_hz)
-    complete, last, missed_at = 0, [], []
-    t0 = time.monotonic()
-    for k in range(n):
-        tk = t0 + k * T
-        d = tk - time.monotonic()
-        if d > 0:
-            time.sleep(d)
-        ts = time.monotonic()
-        bus.send(sync)
-        seen = set()
-        deadline = tk + T
-        while seen != want:
-            m = bus.recv(max(0.0, deadline - time.monotonic()))
-            if m is None:
-                break
-            if m.arbitration_id in want:
-                seen.add(m.arbitration_id)
-        if seen == want:
-            complete += 1
-            last.append(time.monotonic() - ts)
-        else:
-            missed_at.append(k)
-        for m in rpdo:
-            bus.send(m)
-    bus.shutdown()
-    return {"syncs": n, "complete": complete, "complete_fraction": round(complete / n, 5), "last_feedback_us": pct(last, 1e6),
-            "incomplete_at_sync": missed_at[:20]}
-
-
-def bench_plant(rates: tuple[float, ...] = (250, 500, 1000, 1500, 2000), seconds: float = 8.0) -> dict:
-    out = {"rates": {}}
-    for i, rate in enumerate(rates):
-        channel = f"239.74.241.{i + 1}:{43300 + i}"
-        plant = subprocess.Popen([sys.executable, "-m", "tools.cli", "plant", "--no-zenoh", "--can-channel", channel,
-                                  "--servo-rate", str(rate), "--duration", str(seconds + 30)], cwd=REPO,
-                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        while "plant ready" not in (plant.stdout.readline() or "plant ready"):
-            pass
-        sampler = CpuSampler({"plant": plant.pid})
-        sampler.start()
-        result = _sync_master(channel, rate, seconds, fd=True)
-        cpu = sampler.stop()
-        plant.terminate()
-        plant.wait(10)
-        share = cpu["cpu_percent_of_one_core"]["plant"]
-        result.update(cpu_percent=share, cpu_us_per_sync=None if share is None else round(share / 100.0 / rate * 1e6, 1),
-                      steal_percent=cpu["steal_percent"])
-        out["rates"][str(int(rate))] = result
-    # sustained: at least 99 % of the SYNCs answered completely within the period (the misses,
-    # listed per rate in incomplete_at_sync, come in bursts when the machine stalls the process)
-    sustained = [int(r) for r, v in out["rates"].items() if v["complete_fraction"] >= 0.99]
-    out["highest_sustained_sync_rate_hz"] = max(sustained, default=0)
-    out["node_in_process"] = bench_node()  # the node logic alone: what the transport and the host add
     return out
 
 
@@ -716,6 +646,7 @@ def run(which: list[str], out_dir: Path, duration_s: float, recorder_run_s: floa
         results["transport"] = bench_transport()
         _print_transport(results["transport"])
     if "plant" in which:
+        from tools.plant_bench import bench_plant
         results["plant"] = bench_plant()
         _print_plant(results["plant"])
     if "stack" in which:
@@ -749,16 +680,18 @@ def _print_transport(r: dict) -> None:
 
 
 def _print_plant(r: dict) -> None:
-    print("emulator (real time, CAN FD 1/5 Mbit/s, minimal master):")
+    print("emulator (real time, CAN FD 1/5 Mbit/s, the servo's master holding the arm):")
     for rate, v in r["rates"].items():
         print(f"  {rate:>5} Hz: {v['cpu_us_per_sync']} us CPU per SYNC ({v['cpu_percent']} % of a core), "
               f"complete feedback {100 * v['complete_fraction']:.2f} %, last frame p50 {v['last_feedback_us'].get('p50')} us, "
+              f"drives enabled {100 * v['drives_enabled_fraction']:.1f} %, held within {v['held_within_deg']} deg, "
               f"steal {v['steal_percent']} %")
     print(f"  highest sustained SYNC rate: {r['highest_sustained_sync_rate_hz']} Hz")
     print("  node logic in-process (no transport; tools/node_bench.py), CPU per SYNC:")
     for rate, v in r["node_in_process"].items():
         print(f"  {rate:>5} Hz: free {v['free']['cpu_us_per_sync']} us, pressing a plane {v['contact']['cpu_us_per_sync']} us "
-              f"({v['contact']['contact_force_N']} N)")
+              f"({v['contact']['contact_force_N']} N); free, paced at the rate (asleep between SYNCs, as in real time) "
+              f"{v['free_paced']['cpu_us_per_sync']} us")
 
 
 def _print_stack(r: dict) -> None:

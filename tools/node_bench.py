@@ -5,9 +5,11 @@ loop's call pattern (each frame taken at its arrival, the wire released at each 
 the F/T sample after the SYNC) by a PD + gravity master holding the arm where it starts, its
 six drives enabled. ``contact``: a plane 0.5 mm inside the tool, so the tool presses it at every
 physics step (the contact wrench evaluated each step, as in a force task). The figure is the
-process's CPU time per SYNC less the master's own (measured alone); it leaves out sockets,
-wake-ups and the other processes' cache traffic, which with the real transport make it two to three
-times as much (`opspace bench plant` prints both).
+process's CPU time per SYNC less the master's own (measured alone). It leaves out the sockets
+and the wake-ups; ``paced`` puts back the sleep between SYNCs. On this VM the emulator process
+in real time (tools/plant_bench.py, the same hold) costs about twice the unpaced figure or more,
+and the paced one falls in between: what sleeping between SYNCs costs on the host, told apart
+from what the sockets and the other processes cost (`opspace bench plant` prints all three).
 """
 
 from __future__ import annotations
@@ -28,8 +30,11 @@ SLACK_S = PlantConfig().release_resolution_s  # the real-time loop's release res
 WARM_UP_SYNCS = 200
 
 
-def node_cpu_per_sync(rate_hz: float, contact: bool, syncs: int = 1500) -> dict:
-    """CPU per SYNC of the node logic at ``rate_hz``, free or pressing a plane."""
+def node_cpu_per_sync(rate_hz: float, contact: bool, syncs: int = 1500, paced: bool = False) -> dict:
+    """CPU per SYNC of the node logic at ``rate_hz``, free or pressing a plane. ``paced``: each
+    SYNC's work starts at its own period on the monotonic clock, the process asleep in between,
+    as in real time (on this VM that alone makes the same work cost 1.3-2x the CPU: each period
+    begins on a vCPU back from idle, its caches cold)."""
     robot = load_robot()
     period = 1.0 / rate_hz
     timing = BusTiming(1e6, True, 5e6)
@@ -53,22 +58,25 @@ def node_cpu_per_sync(rate_hz: float, contact: bool, syncs: int = 1500) -> dict:
         master = _HoldMaster(node, robot)
         for k in range(1, WARM_UP_SYNCS):
             _sync(node, master.frames(k), k * period, period)
-        c0 = time.process_time()
-        for k in range(WARM_UP_SYNCS, WARM_UP_SYNCS + syncs):
+        c0, t0 = time.process_time(), time.monotonic()
+        for i, k in enumerate(range(WARM_UP_SYNCS, WARM_UP_SYNCS + syncs)):
             _sync(node, master.frames(k), k * period, period)
-        c1 = time.process_time()
+            if paced and (wait := t0 + (i + 1) * period - time.monotonic()) > 0:
+                time.sleep(wait)
+        c1, t1 = time.process_time(), time.monotonic()
         for k in range(syncs):  # the master's own share, to take away
             master.frames(WARM_UP_SYNCS + syncs)
         c2 = time.process_time()
     finally:
         bus.shutdown()
     enabled = all(dr.enabled for dr in node.drives)
-    return {"cpu_us_per_sync": round(((c1 - c0) - (c2 - c1)) / syncs * 1e6, 1), "syncs": syncs,
+    return {"cpu_us_per_sync": round(((c1 - c0) - (c2 - c1)) / syncs * 1e6, 1), "syncs": syncs, "wall_s": round(t1 - t0, 4),
             "drives_enabled": enabled, "contact_force_N": round(float(-node.f_ext_W[0]), 2) + 0.0}
 
 
 def bench_node(rates: tuple[float, ...] = (500.0, 1000.0)) -> dict:
-    return {str(int(rate)): {"free": node_cpu_per_sync(rate, False), "contact": node_cpu_per_sync(rate, True)}
+    return {str(int(rate)): {"free": node_cpu_per_sync(rate, False), "contact": node_cpu_per_sync(rate, True),
+                             "free_paced": node_cpu_per_sync(rate, False, paced=True)}
             for rate in rates}
 
 
