@@ -351,10 +351,10 @@ def overlapping(starts_s: np.ndarray, ends_s: np.ndarray, stall_starts_s: np.nda
 
 STALL_PROBE_PRIORITY = 99  # above everything of ours: what such a probe waits for is the kernel's or the VM's
 # every 5 ms, not at the servo's rate: at 1 kHz the two probes (FIFO 99, preempting the loops
-# every millisecond) put 7-10 points of a core on the servo's CPU share and raised its misses, in
-# eight interleaved pairs of 20 s runs on 2026-12-20 (docs/benchmarks.md). A stall longer than
-# the period always shows; a shorter one when a wake-up falls in it, which samples the misses
-# and the cycles "in a stall" alike
+# every millisecond) put 7-10 points of a core on the servo's CPU share and raised its misses
+# (interleaved 20 s runs on 2026-12-20, eight with them and twelve without: docs/benchmarks.md).
+# A stall longer than the period always shows; a shorter one when a wake-up falls in it, which
+# samples the misses and the cycles "in a stall" alike
 STALL_PROBE_PERIOD_S = 0.005
 STALL_FRACTIONS = (0.1, 0.2, 0.5)  # a probe this many periods late: a stall (0.5 as in the machine floor)
 
@@ -363,9 +363,9 @@ def _miss_attribution(run_dir: Path, probe_paths: list[Path], span: dict, period
     """How the missed and skipped deadlines of the window line up with the machine's own stalls.
 
     A stall probe (one per CPU, pinned, at FIFO 99, sleeping to absolute deadlines every
-    ``STALL_PROBE_PERIOD_S`` and doing nothing else) late by more than a threshold marks a stall: nothing of ours can
-    delay such a probe, so what it waits for is the kernel's or the VM's (a vCPU held by the
-    host). Either CPU's counts, since the servo waits for the emulator's answer. A cycle is in a
+    ``STALL_PROBE_PERIOD_S`` and doing nothing else) late by more than a threshold marks a
+    stall: nothing of ours can delay such a probe, so what it waits for is the kernel's or the
+    VM's (a vCPU held by the host). Either CPU's counts, since the servo waits for the emulator's answer. A cycle is in a
     stall when one overlaps its span (its scheduled wake-up to one period after its SYNC
     deadline; a skip's, the whole gap). Per threshold: the misses and skips in a stall, beside
     the share of all the window's cycles in one - misses far more often in a stall than cycles
