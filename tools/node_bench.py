@@ -28,6 +28,7 @@ from robots.description import load_robot
 
 SLACK_S = PlantConfig().release_resolution_s  # the real-time loop's release resolution
 WARM_UP_SYNCS = 200
+KP_NM_PER_RAD, KD_NM_S_PER_RAD = 200.0, 20.0  # the holding master's gains (here and tools/plant_bench.py)
 
 
 def node_cpu_per_sync(rate_hz: float, contact: bool, syncs: int = 1500, paced: bool = False) -> dict:
@@ -91,7 +92,7 @@ class _HoldMaster:
     def frames(self, k: int) -> list[can.Message]:
         st = self.node.state
         g = pin.computeGeneralizedGravity(self.robot.model, self.data, st.q_rad)
-        tau = g + 200.0 * (self.q0 - st.q_rad) - 20.0 * st.qd_rad_s
+        tau = g + KP_NM_PER_RAD * (self.q0 - st.q_rad) - KD_NM_S_PER_RAD * st.qd_rad_s
         cw = 0x06 if k < 3 else 0x07 if k < 5 else 0x0F
         return [_frame(ids.SYNC_ID)] + [
             _frame(ids.RPDO1_BASE + j + 1, codec.encode_drive_command(cw, tau[j] / dr.link_Nm_per_permille)[0])

@@ -33,11 +33,10 @@ from bus.factory import BusConfig, open_bus
 from controller.servo.master import Cia402Master, Feedback
 from robots.description import load_robot
 from tools.bench import CpuSampler, pct
-from tools.node_bench import bench_node
+from tools.node_bench import KD_NM_S_PER_RAD, KP_NM_PER_RAD, bench_node
 
 REPO = Path(__file__).resolve().parents[1]
 RATES_HZ = (250.0, 500.0, 1000.0, 1500.0, 2000.0)
-KP_NM_PER_RAD, KD_NM_S_PER_RAD = 200.0, 20.0  # the in-process bench's holding gains (tools/node_bench.py)
 
 
 def hold_master(bus_cfg: BusConfig, rate_hz: float, seconds: float) -> dict:
