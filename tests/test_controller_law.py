@@ -15,15 +15,14 @@ import pytest
 
 from bus import messages
 from bus.errors import DecodeError
-from controller.params.quantities import (
-    ModelQuantities, SingularityPolicy, from_message, inverse_with_singularities, largest_eigenvalue_sym3, qd_products,
-    to_message,
-)
+import opspace_core as core
+from controller.params.quantities import ModelQuantities, SingularityPolicy, from_message, qd_products, to_message
 from controller.servo.law import (
     Gains, Reference, TaskMatrices, exp_so3, joint_computed_torque, log_so3, motion_command, orientation_error,
     unified_torque,
 )
 from robots.description import load_robot
+from tests.oracles.quantities import PythonQuantities
 
 ROBOT = load_robot()
 MQ = ModelQuantities(ROBOT)
@@ -161,7 +160,7 @@ def test_closed_form_largest_eigenvalue_of_a_symmetric_3x3_is_lapacks():
         # the trigonometric solution loses half the digits where the largest root is a double one
         # (acos near 1); elsewhere it is as exact as LAPACK. A threshold's scale needs neither.
         tol = 1e-12 if lam[-1] - lam[-2] > 1e-3 * size else 1e-7
-        assert abs(largest_eigenvalue_sym3(M) - lam[-1]) <= tol * size
+        assert abs(core.largest_eigenvalue_sym3(M) - lam[-1]) <= tol * size
 
 
 @pytest.mark.parametrize("q5", [0.6, 0.01, 0.0])
@@ -183,7 +182,7 @@ def test_singularity_thresholds_scale_with_the_largest_eigenvalue_of_each_block(
         inv_s = np.where(w > 0, w / s, 0.0)
         np.testing.assert_allclose(Lam, (U * inv_s) @ U.T, rtol=1e-9, atol=1e-9 * np.abs(Lam).max())
         np.testing.assert_allclose(P, (U * w) @ U.T, atol=1e-9)
-        got = inverse_with_singularities(L_inv, policy, blocks)
+        got = core.inverse_with_singularities(L_inv, core.SingularityPolicy(policy.s_hi, policy.s_lo, policy.enabled))
         assert got[3] == int((w < 1.0 - 1e-12).sum())
 
 
@@ -290,7 +289,7 @@ def test_derivatives_travel_only_when_evaluated_and_a_second_order_servo_rejects
     from controller.servo.inbox import CoefficientInbox
     q = REGULAR[1]
     full = from_message(messages.COEFFICIENTS.decode(messages.COEFFICIENTS.encode(to_message(MQ.evaluate(q), 1, 1, 0, 0), 6)))
-    np.testing.assert_allclose(full.dJ, MQ.jacobian_derivatives(q))
+    np.testing.assert_allclose(full.dJ, PythonQuantities(ROBOT).jacobian_derivatives(q))
     assert full.dg is not None and full.dg.any()
     lean_payload = messages.COEFFICIENTS.encode(to_message(MQ.evaluate(q, derivatives=False), 2, 2, 0, 0), 6)
     lean = from_message(messages.COEFFICIENTS.decode(lean_payload))

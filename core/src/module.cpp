@@ -1,0 +1,11 @@
+// The opspace_core extension module: each part binds itself (bind_*.cpp, built in parallel).
+#include <nanobind/nanobind.h>
+
+namespace nb = nanobind;
+
+void bind_model(nb::module_& m);
+
+NB_MODULE(opspace_core, m) {
+  m.doc() = "opspace-hil's compiled core: the coefficient set, the emulator's SYNC path, the servo's cycle";
+  bind_model(m);
+}

@@ -1,0 +1,1 @@
+"""The Python implementations of the compiled core's equations: test oracles only."""
