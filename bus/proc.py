@@ -128,6 +128,31 @@ class DutyCycle:
             self._since = time.monotonic()
 
 
+def others_below(loop_tid: int) -> int:
+    """A compiled loop's thread (``loop_tid``, started by this thread and at its FIFO priority):
+    move every other thread of the process at that priority or above - this one, and zenoh's
+    runtime threads, which inherit the priority of the thread that opened the session - one below
+    it, so that none of them ever delays it. Returns how many threads were moved."""
+    try:
+        if os.sched_getscheduler(loop_tid) != os.SCHED_FIFO:
+            return 0
+        prio = os.sched_getparam(loop_tid).sched_priority
+        moved = 0
+        for name in os.listdir("/proc/self/task"):
+            tid = int(name)
+            if tid == loop_tid:
+                continue
+            try:
+                if os.sched_getscheduler(tid) == os.SCHED_FIFO and os.sched_getparam(tid).sched_priority >= prio:
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
+                    moved += 1
+            except OSError:
+                continue  # the thread has exited
+        return moved
+    except (OSError, AttributeError):
+        return 0
+
+
 def helper_threads_below_the_loop() -> int:
     """Call from a SCHED_FIFO loop's thread once its helpers exist (zenoh's runtime threads,
     which inherit the loop's priority when the session opens after it): move every other thread

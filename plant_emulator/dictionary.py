@@ -3,10 +3,11 @@
 Each drive (and the F/T sensor) is a ``canopen.LocalNode`` built from the shipped EDS
 (``bus/eds/drive.eds``, ``bus/eds/ftsensor.eds``), so SDO expedited, segmented and block transfers,
 abort codes and access rights are canopen's own, tested implementation. Reads of live objects
-(statusword, position, ...) come from the :class:`~plant_emulator.drive.Drive` through read
-callbacks; writes that configure the drive (mode, rated torque, heartbeat times, TPDO2 enable,
-controlword by SDO) are applied to it through write callbacks, and refused with the proper SDO
-abort when out of range.
+(statusword, position, ...) come from the drive through read callbacks; writes that configure it
+(mode, rated torque, heartbeat times, TPDO2 enable, controlword by SDO) are applied to it through
+write callbacks, and refused with the proper SDO abort when out of range. The drive is the
+compiled emulator's (:class:`CoreDrive`, a view of ``opspace_core.Plant``) or, in tests, the
+Python oracle's: both have the attributes read and written here.
 
 The canopen node never touches python-can: it is given :class:`WireAdapter` as its "network",
 which hands each SDO answer to the emulator's wire-timing queue. Heartbeats are produced by the
@@ -23,7 +24,6 @@ import canopen
 from canopen.sdo import SdoAbortedError
 
 from bus.codec import DBC_PATH
-from plant_emulator.drive import Drive
 
 EDS_DIR = DBC_PATH.parent / "eds"
 DRIVE_EDS = EDS_DIR / "drive.eds"
@@ -87,10 +87,44 @@ def _local_node(node_id: int, eds: Path, adapter: WireAdapter) -> canopen.LocalN
     return node
 
 
+class CoreDrive:
+    """Drive ``j`` of a compiled emulator as :class:`DriveDictionary` reads and writes it (called
+    with the emulator's loop locked: plant_emulator/process.py)."""
+
+    _READ = ("statusword", "position_inc", "velocity_inc_s", "torque_actual_permille", "mode_display", "mode",
+             "error_code", "error_register", "target_permille", "controlword", "heartbeat_producer_ms")
+    _WRITE = ("target_permille", "rated_torque_mNm", "max_torque_permille", "heartbeat_consumer_ms",
+              "heartbeat_producer_ms", "tpdo2_enabled")
+
+    def __init__(self, plant, j: int, params) -> None:
+        object.__setattr__(self, "_plant", plant)
+        object.__setattr__(self, "_j", j)
+        object.__setattr__(self, "p", params)  # DriveParams and the current-loop time constant
+
+    def __getattr__(self, name: str):
+        if name in self._READ:
+            v = self._plant.drive_get(self._j, name)
+            return v if name == "velocity_inc_s" or name == "torque_actual_permille" else int(v)
+        if name == "brake_engaged":
+            return bool(self._plant.drive_get(self._j, name))
+        raise AttributeError(name)
+
+    def __setattr__(self, name: str, value) -> None:
+        if name not in self._WRITE:
+            raise AttributeError(f"drive: {name} cannot be written")
+        self._plant.drive_set(self._j, name, float(value))
+
+    def set_mode(self, mode: int) -> bool:
+        return self._plant.drive_set(self._j, "mode", float(mode))
+
+    def write_controlword(self, cw: int, t_s: float = 0.0) -> None:
+        self._plant.drive_set(self._j, "controlword", float(cw))
+
+
 class DriveDictionary:
     """Object dictionary of one drive, wired to its :class:`Drive`."""
 
-    def __init__(self, drive: Drive, adapter: WireAdapter, limits_inc: tuple[int, int]) -> None:
+    def __init__(self, drive, adapter: WireAdapter, limits_inc: tuple[int, int]) -> None:
         self.drive = drive
         self.adapter = adapter
         p = drive.p
@@ -192,4 +226,4 @@ class SensorDictionary:
         return serve_sdo(self.node, self.adapter, can_id, data, t)
 
 
-__all__ = ["DriveDictionary", "SensorDictionary", "WireAdapter"]
+__all__ = ["CoreDrive", "DriveDictionary", "SensorDictionary", "WireAdapter"]

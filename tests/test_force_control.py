@@ -14,7 +14,7 @@ from controller.servo.force import (
 )
 from controller.servo.law import Gains, exp_so3, unified_torque
 from controller.servo.tasks import Limits, TaskRejected, TaskSpec, plan, plan_all
-from plant_emulator.environment import sensor_wrench_S
+from tests.oracles.plant.environment import sensor_wrench_S
 from robots.description import load_robot
 
 ROBOT = load_robot()

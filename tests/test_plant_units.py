@@ -13,11 +13,11 @@ from bus.cia402 import EMCY_COMMUNICATION, EMCY_RPDO_TIMEOUT, State, command_of
 from bus.errors import ConfigError
 from bus.timing import BusTiming
 from plant_emulator.config import BrakeConfig, FrictionConfig, FtSensorConfig, HardStopConfig, PlaneContact, PlantConfig
-from plant_emulator.drive import Drive, DriveParams
-from plant_emulator.dynamics import ArmDynamics, ArmState
-from plant_emulator.environment import ContactModel
-from plant_emulator.ft_sensor import FtSensor
-from plant_emulator.wire import Wire
+from tests.oracles.plant.drive import Drive, DriveParams
+from tests.oracles.plant.dynamics import ArmDynamics, ArmState
+from tests.oracles.plant.environment import ContactModel
+from tests.oracles.plant.ft_sensor import FtSensor
+from tests.oracles.plant.wire import Wire
 from robots.description import load_robot
 
 # canopen's own statusword masks (canopen.profiles.p402.State402.SW_MASK) as the reference
@@ -115,7 +115,7 @@ def test_power_stage_current_loop_lag_in_the_node():
     """The node's power stage: torque rises as 1 - exp(-t/tau) after the SYNC that applies it."""
     import can
     from plant_emulator.config import PlantConfig
-    from plant_emulator.node import PlantNode
+    from tests.oracles.plant.node import PlantNode
     bus = can.Bus(interface="virtual", channel="lag-test", receive_own_messages=False)
     try:
         node = PlantNode(PlantConfig(), load_robot(), bus, BusTiming(1e6), 0.001, lockstep=True)
@@ -146,7 +146,7 @@ def test_free_steps_in_floats_follow_the_general_step():
     last bits (``math.tanh`` and numpy's may differ there)."""
     import can
     from plant_emulator.config import FaultSpec
-    from plant_emulator.node import PlantNode
+    from tests.oracles.plant.node import PlantNode
     cfg = PlantConfig(faults=(FaultSpec("drive_fault", at_s=0.0203, node=5),))
     states = []
     for free in (True, False):
@@ -192,7 +192,7 @@ def test_a_backlog_of_syncs_gets_every_drive_answer_and_one_whole_ft_sample():
     order). Samples for all three, queued together, would arbitrate 0x187 0x187 0x187 0x287 ...
     and the master would pair one sample's forces with another's."""
     import can
-    from plant_emulator.node import PlantNode
+    from tests.oracles.plant.node import PlantNode
     bus = can.Bus(interface="virtual", channel="ft-backlog-test", receive_own_messages=False)
     master = can.Bus(interface="virtual", channel="ft-backlog-test", receive_own_messages=False)
     try:
@@ -222,8 +222,8 @@ def test_the_sensor_wrench_in_free_space_is_the_full_chains_zero_and_a_payload_s
     """With nothing on the tool the emulator skips the sensor's kinematics: the shortcut must
     give what the chain gives (zero), and a payload or a contact must still go through it."""
     import can
-    from plant_emulator.environment import sensor_wrench_S
-    from plant_emulator.node import PlantNode
+    from tests.oracles.plant.environment import sensor_wrench_S
+    from tests.oracles.plant.node import PlantNode
     robot = load_robot()
     q = robot.configuration("qn") + np.array([0.1, -0.2, 0.3, 0.4, -0.5, 0.6])
     bus = can.Bus(interface="virtual", channel="ft-free-test", receive_own_messages=False)
@@ -484,15 +484,13 @@ def test_a_frame_is_handled_at_its_arrival_on_the_loops_clock():
     """The real-time loop's time of a received frame: its receive stamp (host wall clock)
     converted to the loop's clock, never before the physics nor after now; no stamp or a bus
     with its own clock: now."""
-    import can
-    from plant_emulator.process import arrival_s
-    wall_to_loop = -1000.0  # loop time = wall time - 1000 s
-    stamped = can.Message(arbitration_id=0x080, data=b"", timestamp=1010.25)
-    assert arrival_s(stamped, now_s=10.5, physics_s=10.0, wall_to_loop_s=wall_to_loop) == pytest.approx(10.25)
-    assert arrival_s(stamped, now_s=10.5, physics_s=10.3, wall_to_loop_s=wall_to_loop) == 10.3  # physics is past it
-    assert arrival_s(stamped, now_s=10.2, physics_s=10.0, wall_to_loop_s=wall_to_loop) == 10.2  # stamped "later"
-    assert arrival_s(stamped, now_s=10.5, physics_s=10.0, wall_to_loop_s=None) == 10.5  # not the host's clock
-    assert arrival_s(can.Message(arbitration_id=0x080, timestamp=0.0), 10.5, 10.0, wall_to_loop) == 10.5
+    from opspace_core import arrival_s  # the compiled real-time loop's rule (core/include/opspace/plant_host.hpp)
+    w2l = -1000.0  # loop time = wall time - 1000 s
+    assert arrival_s(1010.25, now_s=10.5, physics_s=10.0, has_w2l=True, w2l=w2l) == pytest.approx(10.25)
+    assert arrival_s(1010.25, now_s=10.5, physics_s=10.3, has_w2l=True, w2l=w2l) == 10.3  # physics is past it
+    assert arrival_s(1010.25, now_s=10.2, physics_s=10.0, has_w2l=True, w2l=w2l) == 10.2  # stamped "later"
+    assert arrival_s(1010.25, now_s=10.5, physics_s=10.0, has_w2l=False, w2l=0.0) == 10.5  # not the host's clock
+    assert arrival_s(0.0, 10.5, 10.0, True, w2l) == 10.5
 
 
 def test_a_delay_fault_holds_each_frame_back_once_by_its_latency():
@@ -503,7 +501,7 @@ def test_a_delay_fault_holds_each_frame_back_once_by_its_latency():
     truth is published at every SYNC although a held-back frame is always queued."""
     import can
     from plant_emulator.config import FaultSpec
-    from plant_emulator.node import PlantNode, Sinks
+    from tests.oracles.plant.node import PlantNode, Sinks
     cfg = PlantConfig(faults=(FaultSpec("delay", at_s=0.0, frame="TPDO1", node=6, latency_s=0.0015),))
     bus = can.Bus(interface="virtual", channel="delay-test", receive_own_messages=False)
     master = can.Bus(interface="virtual", channel="delay-test", receive_own_messages=False)
@@ -545,7 +543,7 @@ def test_a_delay_fault_holds_each_frame_back_once_by_its_latency():
 
 def _node(channel: str, cfg: PlantConfig | None = None):
     import can
-    from plant_emulator.node import PlantNode
+    from tests.oracles.plant.node import PlantNode
     bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     node = PlantNode(cfg or PlantConfig(), load_robot(), bus, BusTiming(1e6), 0.001, lockstep=True)
     node.boot()
@@ -669,7 +667,7 @@ def test_contact_evaluation_skipped_only_while_provably_clear():
     arm (drives off, the wrist set swinging at 2 rad/s) then moves, touches and presses exactly
     as with the wrench evaluated at every step, bit for bit."""
     import can
-    from plant_emulator.node import PlantNode
+    from tests.oracles.plant.node import PlantNode
     robot = load_robot()
 
     def node_with(contacts, evaluate_always: bool):

@@ -4,8 +4,10 @@
 namespace nb = nanobind;
 
 void bind_model(nb::module_& m);
+void bind_plant(nb::module_& m);
 
 NB_MODULE(opspace_core, m) {
   m.doc() = "opspace-hil's compiled core: the coefficient set, the emulator's SYNC path, the servo's cycle";
   bind_model(m);
+  bind_plant(m);
 }

@@ -43,12 +43,12 @@ from bus.errors import DecodeError
 from bus.timing import BusTiming
 from plant_emulator.config import PlantConfig
 from plant_emulator.dictionary import DriveDictionary, SensorDictionary, WireAdapter
-from plant_emulator.drive import Drive, DriveParams, EmcyRecord
-from plant_emulator.dynamics import ArmDynamics, ArmState
-from plant_emulator.environment import ContactModel, sensor_wrench_S
-from plant_emulator.faults import FaultEvent, FaultInjector
-from plant_emulator.ft_sensor import FtSensor
-from plant_emulator.wire import PeriodLoad, Wire
+from tests.oracles.plant.drive import Drive, DriveParams, EmcyRecord
+from tests.oracles.plant.dynamics import ArmDynamics, ArmState
+from tests.oracles.plant.environment import ContactModel, sensor_wrench_S
+from tests.oracles.plant.faults import FaultEvent, FaultInjector
+from tests.oracles.plant.ft_sensor import FtSensor
+from tests.oracles.plant.wire import PeriodLoad, Wire
 from robots.description import FT_SENSOR_FRAME, RobotDescription
 
 _all = np.logical_and.reduce  # without ndarray.all's Python wrapper: ~1 us less, at every physics step

@@ -1,0 +1,64 @@
+// Frame I/O for the core's threads, on the file descriptors of a bus bus/factory.py opened (the
+// python-can bus keeps owning them: buses are opened in one place), and the wall/monotonic clocks.
+//
+// * socketcan: a raw CAN socket; struct can_frame / canfd_frame, one write per frame.
+// * udp_loopback (bus/transport/udp_loopback.py): the same layouts as datagrams to a loopback
+//   multicast group, several frames queued at one instant as one burst datagram; our own echo is
+//   dropped (in the kernel when the bus attached its filter, else here) and the bus's acceptance
+//   table applies to every frame (the kernel checks single frames only).
+// Both stamp received frames with the kernel's receive time on the wall clock (SO_TIMESTAMPNS).
+#pragma once
+
+#include <cstdint>
+#include <deque>
+#include <string>
+#include <vector>
+
+#include "opspace/can.hpp"
+
+namespace opspace {
+
+double monotonic_s();  // CLOCK_MONOTONIC, as Python's time.monotonic()
+double wall_s();       // CLOCK_REALTIME, as time.time()
+double thread_cpu_s();
+// sleep until the absolute monotonic time (clock_nanosleep, TIMER_ABSTIME); never spins
+void sleep_until(double t_monotonic_s);
+
+struct FdBusConfig {
+  enum Kind { SOCKETCAN = 0, UDP_LOOPBACK = 1 };
+  int kind = SOCKETCAN;
+  int rx_fd = -1, tx_fd = -1;  // socketcan: the same socket
+  std::string dest_group;      // udp_loopback
+  int dest_port = 0;
+  int own_port = 0;            // udp_loopback: our sender's port (its echoes are ours)
+  bool drop_own = false;       // udp_loopback: the kernel does not drop them
+  bool fd = false;             // CAN FD frames allowed (a classic bus drops them)
+  std::vector<uint8_t> accept; // 2048 standard ids (empty: every id)
+};
+
+class FdBus {
+ public:
+  explicit FdBus(const FdBusConfig& cfg);
+  ~FdBus();
+  FdBus(const FdBus&) = delete;
+  FdBus& operator=(const FdBus&) = delete;
+
+  // the next frame, waiting up to timeout_s (< 0: without limit); false on timeout or wake()
+  bool recv(CanFrame& out, double timeout_s);
+  // frames queued at one instant: one burst datagram where the bus has them
+  int send(const CanFrame* frames, int n);  // returns how many went out
+  void wake();  // interrupt a blocking recv (any thread)
+  int64_t send_errors = 0;
+  int64_t rx_invalid = 0;
+  int64_t rx_dropped = 0;  // the kernel's count (SO_RXQ_OVFL)
+
+ private:
+  FdBusConfig cfg_;
+  int event_fd_ = -1;
+  std::deque<CanFrame> pending_;
+  uint32_t dest_ip_ = 0;
+  bool read_one(double stamp_fallback);
+  bool accepted(const CanFrame& f) const;
+};
+
+}  // namespace opspace

@@ -1,0 +1,276 @@
+#include "opspace/io.hpp"
+
+#include <arpa/inet.h>
+#include <errno.h>
+#include <netinet/in.h>
+#include <poll.h>
+#include <sys/eventfd.h>
+#include <sys/socket.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <cmath>
+#include <cstring>
+#include <stdexcept>
+
+namespace opspace {
+
+namespace {
+
+constexpr uint32_t CAN_EFF_FLAG = 0x80000000u, CAN_RTR_FLAG = 0x40000000u, CAN_ERR_FLAG = 0x20000000u;
+constexpr uint32_t CAN_EFF_MASK = 0x1FFFFFFFu;
+constexpr uint8_t CANFD_BRS = 0x01, CANFD_FDF = 0x04;
+constexpr uint32_t BURST_MAGIC = 0xFFFFFFFFu;
+constexpr int MAX_BURST = 16;
+constexpr size_t CAN_MTU = 16, CANFD_MTU = 72, BURST_HEADER = 8;
+
+double to_s(const timespec& ts) { return static_cast<double>(ts.tv_sec) + static_cast<double>(ts.tv_nsec) * 1e-9; }
+
+// SocketCAN's can_frame / canfd_frame layout (the udp_loopback datagram of one frame)
+size_t pack(const CanFrame& f, uint8_t* out) {
+  uint32_t id = f.id & (f.extended ? CAN_EFF_MASK : 0x7FFu);
+  if (f.extended) id |= CAN_EFF_FLAG;
+  if (f.remote) id |= CAN_RTR_FLAG;
+  if (f.error) id |= CAN_ERR_FLAG;
+  const size_t size = f.fd ? CANFD_MTU : CAN_MTU;
+  std::memset(out, 0, size);
+  std::memcpy(out, &id, 4);  // little endian (x86-64, as SocketCAN's host order)
+  out[4] = f.len;
+  if (f.fd) out[5] = static_cast<uint8_t>(CANFD_FDF | (f.brs ? CANFD_BRS : 0));
+  std::memcpy(out + 8, f.data, f.len);
+  return size;
+}
+
+bool unpack(const uint8_t* p, bool fd, CanFrame& f) {
+  uint32_t id;
+  std::memcpy(&id, p, 4);
+  const uint8_t len = p[4];
+  if (len > (fd ? 64 : 8)) return false;
+  f = CanFrame{};
+  f.extended = id & CAN_EFF_FLAG;
+  f.remote = id & CAN_RTR_FLAG;
+  f.error = id & CAN_ERR_FLAG;
+  f.id = id & (f.extended ? CAN_EFF_MASK : 0x7FFu);
+  f.len = len;
+  f.fd = fd;
+  f.brs = fd && (p[5] & CANFD_BRS);
+  if (!f.remote) std::memcpy(f.data, p + 8, len);
+  return true;
+}
+
+}  // namespace
+
+double monotonic_s() {
+  timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return to_s(ts);
+}
+
+double wall_s() {
+  timespec ts;
+  clock_gettime(CLOCK_REALTIME, &ts);
+  return to_s(ts);
+}
+
+double thread_cpu_s() {
+  timespec ts;
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+  return to_s(ts);
+}
+
+void sleep_until(double t) {
+  timespec ts;
+  ts.tv_sec = static_cast<time_t>(std::floor(t));
+  ts.tv_nsec = static_cast<long>((t - std::floor(t)) * 1e9);
+  if (ts.tv_nsec >= 1000000000L) {
+    ts.tv_sec += 1;
+    ts.tv_nsec -= 1000000000L;
+  }
+  while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, nullptr) == EINTR) {
+  }
+}
+
+FdBus::FdBus(const FdBusConfig& cfg) : cfg_(cfg) {
+  event_fd_ = eventfd(0, EFD_NONBLOCK | EFD_CLOEXEC);
+  if (event_fd_ < 0) throw std::runtime_error(std::string("eventfd: ") + std::strerror(errno));
+  if (cfg_.kind == FdBusConfig::UDP_LOOPBACK) {
+    in_addr a{};
+    if (inet_pton(AF_INET, cfg_.dest_group.c_str(), &a) != 1)
+      throw std::invalid_argument("udp_loopback: bad group " + cfg_.dest_group);
+    dest_ip_ = a.s_addr;
+  }
+  if (!cfg_.accept.empty() && cfg_.accept.size() != 2048) throw std::invalid_argument("acceptance table: 2048 entries");
+}
+
+FdBus::~FdBus() {
+  if (event_fd_ >= 0) close(event_fd_);
+}
+
+void FdBus::wake() {
+  const uint64_t one = 1;
+  ssize_t r = write(event_fd_, &one, sizeof one);
+  (void)r;
+}
+
+bool FdBus::accepted(const CanFrame& f) const {
+  if (cfg_.accept.empty()) return true;
+  if (f.extended || f.id >= 0x800) return false;  // our nodes consume standard ids only
+  return cfg_.accept[f.id] != 0;
+}
+
+// one datagram or frame from the socket into pending_ (false: none was there)
+bool FdBus::read_one(double stamp_fallback) {
+  uint8_t buf[BURST_HEADER + MAX_BURST * CANFD_MTU + 1];
+  alignas(cmsghdr) uint8_t control[256];
+  sockaddr_in src{};
+  iovec iov{buf, sizeof buf};
+  msghdr msg{};
+  msg.msg_iov = &iov;
+  msg.msg_iovlen = 1;
+  msg.msg_control = control;
+  msg.msg_controllen = sizeof control;
+  if (cfg_.kind == FdBusConfig::UDP_LOOPBACK) {
+    msg.msg_name = &src;
+    msg.msg_namelen = sizeof src;
+  }
+  const ssize_t size = recvmsg(cfg_.rx_fd, &msg, MSG_DONTWAIT);
+  if (size < 0) return false;
+  double stamp = 0.0;
+  for (cmsghdr* c = CMSG_FIRSTHDR(&msg); c; c = CMSG_NXTHDR(&msg, c)) {
+    if (c->cmsg_level != SOL_SOCKET) continue;
+    if (c->cmsg_type == SO_TIMESTAMPNS) {
+      timespec ts;
+      std::memcpy(&ts, CMSG_DATA(c), sizeof ts);
+      stamp = to_s(ts);
+    } else if (c->cmsg_type == SO_RXQ_OVFL) {
+      uint32_t dropped;
+      std::memcpy(&dropped, CMSG_DATA(c), sizeof dropped);
+      rx_dropped = dropped;
+    }
+  }
+  if (stamp == 0.0) stamp = stamp_fallback;
+  const size_t n = static_cast<size_t>(size);
+  if (cfg_.kind == FdBusConfig::UDP_LOOPBACK && cfg_.drop_own && ntohs(src.sin_port) == cfg_.own_port)
+    return true;  // our own echo
+  uint32_t first = 0;
+  if (n >= 4) std::memcpy(&first, buf, 4);
+  std::vector<CanFrame> frames;
+  if (cfg_.kind == FdBusConfig::UDP_LOOPBACK && n >= 4 && first == BURST_MAGIC) {
+    if (n < BURST_HEADER) {
+      ++rx_invalid;
+      return true;
+    }
+    uint16_t count;
+    std::memcpy(&count, buf + 4, 2);
+    const uint8_t kind = buf[6];
+    const size_t layout = kind == 1 ? CANFD_MTU : CAN_MTU;
+    if (kind > 1 || count < 1 || count > MAX_BURST || n != BURST_HEADER + count * layout) {
+      ++rx_invalid;
+      return true;
+    }
+    for (int i = 0; i < count; ++i) {
+      CanFrame f;
+      if (!unpack(buf + BURST_HEADER + i * layout, kind == 1, f)) {
+        ++rx_invalid;
+        return true;
+      }
+      frames.push_back(f);
+    }
+  } else if (n == CAN_MTU || n == CANFD_MTU) {
+    CanFrame f;
+    if (!unpack(buf, n == CANFD_MTU, f)) {
+      ++rx_invalid;
+      return true;
+    }
+    frames.push_back(f);
+  } else {
+    ++rx_invalid;
+    return true;
+  }
+  if (frames[0].fd && !cfg_.fd) return true;  // a classic bus drops FD frames
+  for (auto& f : frames) {
+    if (!accepted(f)) continue;
+    f.t_wall = stamp;
+    pending_.push_back(f);
+  }
+  return true;
+}
+
+bool FdBus::recv(CanFrame& out, double timeout_s) {
+  const double deadline = timeout_s >= 0 ? monotonic_s() + timeout_s : 0.0;
+  for (;;) {
+    if (!pending_.empty()) {
+      out = pending_.front();
+      pending_.pop_front();
+      return true;
+    }
+    if (read_one(wall_s())) continue;  // what is there first (filtered datagrams included)
+    timespec ts{};
+    const timespec* tsp = nullptr;
+    if (timeout_s >= 0) {
+      const double left = deadline - monotonic_s();
+      if (left <= 0) return false;
+      ts.tv_sec = static_cast<time_t>(left);
+      ts.tv_nsec = static_cast<long>((left - static_cast<double>(ts.tv_sec)) * 1e9);
+      tsp = &ts;
+    }
+    pollfd fds[2] = {{cfg_.rx_fd, POLLIN, 0}, {event_fd_, POLLIN, 0}};
+    const int r = ppoll(fds, 2, tsp, nullptr);
+    if (r < 0 && errno != EINTR) throw std::runtime_error(std::string("poll: ") + std::strerror(errno));
+    if (r > 0 && (fds[1].revents & POLLIN)) {
+      uint64_t v;
+      ssize_t k = read(event_fd_, &v, sizeof v);
+      (void)k;
+      return false;
+    }
+  }
+}
+
+int FdBus::send(const CanFrame* frames, int n) {
+  int sent = 0;
+  if (cfg_.kind == FdBusConfig::SOCKETCAN) {
+    for (int i = 0; i < n; ++i) {
+      uint8_t buf[CANFD_MTU];
+      const size_t size = pack(frames[i], buf);
+      if (::send(cfg_.tx_fd, buf, size, MSG_DONTWAIT) == static_cast<ssize_t>(size)) {
+        ++sent;
+      } else {
+        ++send_errors;
+      }
+    }
+    return sent;
+  }
+  sockaddr_in dest{};
+  dest.sin_family = AF_INET;
+  dest.sin_port = htons(static_cast<uint16_t>(cfg_.dest_port));
+  dest.sin_addr.s_addr = dest_ip_;
+  int i = 0;
+  while (i < n) {
+    int j = i + 1;
+    while (j < n && j - i < MAX_BURST && frames[j].fd == frames[i].fd) ++j;
+    uint8_t buf[BURST_HEADER + MAX_BURST * CANFD_MTU];
+    size_t size = 0;
+    if (j - i > 1) {
+      const uint32_t magic = BURST_MAGIC;
+      const uint16_t count = static_cast<uint16_t>(j - i);
+      std::memcpy(buf, &magic, 4);
+      std::memcpy(buf + 4, &count, 2);
+      buf[6] = frames[i].fd ? 1 : 0;
+      buf[7] = 0;
+      size = BURST_HEADER;
+      for (int k = i; k < j; ++k) size += pack(frames[k], buf + size);
+    } else {
+      size = pack(frames[i], buf);
+    }
+    if (sendto(cfg_.tx_fd, buf, size, MSG_DONTWAIT, reinterpret_cast<const sockaddr*>(&dest), sizeof dest) ==
+        static_cast<ssize_t>(size)) {
+      sent += j - i;
+    } else {
+      send_errors += j - i;
+    }
+    i = j;
+  }
+  return sent;
+}
+
+}  // namespace opspace
