@@ -20,7 +20,9 @@ find_package(nanobind CONFIG REQUIRED)
 find_package(pinocchio REQUIRED)
 
 file(GLOB CORE_SOURCES CONFIGURE_DEPENDS core/src/*.cpp)
-nanobind_add_module(opspace_core NB_STATIC ${CORE_SOURCES})
+# NOMINSIZE: nanobind would add -Os after -O3 (pinocchio and Eigen then run ~3x slower); NOSTRIP:
+# the symbols stay, so that perf names the hot paths
+nanobind_add_module(opspace_core NB_STATIC NOMINSIZE NOSTRIP ${CORE_SOURCES})
 target_include_directories(opspace_core PRIVATE core/include)
 target_link_libraries(opspace_core PRIVATE pinocchio::pinocchio_default)
 # IEEE arithmetic as written: no FMA contraction, no -ffast-math (the Python oracles and the

@@ -17,7 +17,7 @@ from bus import messages
 from bus.errors import DecodeError
 import opspace_core as core
 from controller.params.quantities import ModelQuantities, SingularityPolicy, from_message, qd_products, to_message
-from controller.servo.law import (
+from tests.oracles.servo.law import (
     Gains, Reference, TaskMatrices, exp_so3, joint_computed_torque, log_so3, motion_command, orientation_error,
     unified_torque,
 )
@@ -119,7 +119,7 @@ def test_redundant_position_task_is_dynamically_consistent(q):
 def test_precomputed_motion_law_is_eq32_term_for_term(q):
     """The servo's per-coefficient-update form (K = J^T Lambda formed at the low rate) gives the
     same torque as eq. 32 evaluated in full, for the 6-D and the redundant 3-D task."""
-    from controller.servo.law import MotionLaw
+    from tests.oracles.servo.law import MotionLaw
     c = MQ.evaluate(q)
     rng = np.random.default_rng(21)
     for J, Lam, B, C, m in ((c.J6, c.Lambda6, c.B6, c.C6, 6), (c.J6[:3], c.Lambda3, c.B3, c.C3, 3)):
@@ -136,7 +136,7 @@ def test_law_terms_of_a_set_are_its_motion_laws_and_a_dynamically_consistent_inv
     """``LawTerms.of``: formed once per coefficient set (in real time after the SYNC that took it
     in): the laws are eq. 32's for each task form, and ``qd_per_xd`` = A^-1 J^T Lambda is a right
     inverse of J (J A^-1 J^T Lambda = Lambda^-1 Lambda = I away from singularities)."""
-    from controller.servo.law import LawTerms
+    from tests.oracles.servo.law import LawTerms
     c = MQ.evaluate(q)
     t = LawTerms.of(c)
     assert t.c is c
@@ -283,10 +283,25 @@ def test_coefficients_message_round_trip_and_rejections():
         messages.JOINT_STATE.decode(payload)
 
 
-def test_derivatives_travel_only_when_evaluated_and_a_second_order_servo_rejects_their_absence():
+def _servo_host(bus_cfg, lockstep: bool):
+    """A compiled servo on a real bus (its cycles never start: only its inbox is used here)."""
+    import opspace_core as core
+    from bus.core_bus import fd_bus_config
+    from bus.factory import open_bus
+    from controller.config import ServoConfig
+    from controller.servo.core_params import drive_info, servo_params
+    bus = open_bus(bus_cfg)
+    drives = [drive_info(j + 1, 1000.0, 0.1, 100.0, 100) for j in range(6)]
+    params = servo_params(ServoConfig(), ROBOT, period_s=1e-3, lockstep=lockstep, params_every=10, coefficient_delay=8,
+                          has_scenario=False, duration_s=None, drives=drives, ft_present=False, ft_every_sync=False,
+                          fd=bus_cfg.fd, host_clock_timestamps=True)
+    return bus, core.ServoHost(params, fd_bus_config(bus))
+
+
+def test_derivatives_travel_only_when_evaluated_and_a_second_order_servo_rejects_their_absence(can_config):
     from bus.errors import ConfigError
     from controller.config import ParamsConfig, ServoConfig, params_derivatives
-    from controller.servo.inbox import CoefficientInbox
+    from controller.servo.inbox import CoefficientFeed
     q = REGULAR[1]
     full = from_message(messages.COEFFICIENTS.decode(messages.COEFFICIENTS.encode(to_message(MQ.evaluate(q), 1, 1, 0, 0), 6)))
     np.testing.assert_allclose(full.dJ, PythonQuantities(ROBOT).jacobian_derivatives(q))
@@ -296,12 +311,19 @@ def test_derivatives_travel_only_when_evaluated_and_a_second_order_servo_rejects
     assert lean.dJ is None and lean.dg is None
     np.testing.assert_allclose(lean.Lambda6, full.Lambda6)
     # the same bytes: taken by a first-order servo, rejected (counted, named) by a second-order one
-    for need, received, rejected in ((False, 1, {}), (True, 0, {"CFS1.dJ: not evaluated (all zeros), but servo.estimator = "
-                                                                  "'second_order' needs dJ/dq and dg/dq (params.derivatives)": 1})):
-        inbox = CoefficientInbox(6, need_derivatives=need)
-        inbox._raw.append((0.0, lean_payload))
-        inbox.process()
-        assert (inbox.received, inbox.rejected) == (received, rejected)
+    bus, host = _servo_host(can_config, lockstep=True)
+    try:
+        for need, received, rejected, held in (
+                (True, 0, {"CFS1.dJ: not evaluated (all zeros), but servo.estimator = 'second_order' needs dJ/dq and "
+                           "dg/dq (params.derivatives)": 1}, []),
+                (False, 1, {}, [2])):
+            feed = CoefficientFeed(host, 6, need_derivatives=need, lockstep=True)
+            feed.take(0.0, lean_payload)
+            assert (feed.received, feed.rejected) == (received, rejected)
+            assert host.coefficients_held()[1] == held
+    finally:
+        del host
+        bus.shutdown()
     # resolved once, from the two tables
     first, second = ServoConfig(), ServoConfig(estimator="second_order")
     assert not params_derivatives(ParamsConfig(), first) and params_derivatives(ParamsConfig(), second)
@@ -310,31 +332,37 @@ def test_derivatives_travel_only_when_evaluated_and_a_second_order_servo_rejects
         params_derivatives(ParamsConfig(derivatives="off"), second)
 
 
-def test_the_real_time_inbox_keeps_only_the_latest_coefficients():
-    """Real time uses the latest coefficients only: it decodes a backlog newest first, two a
-    call, so the newest set is in use after the first call; the older ones are still checked
-    (a malformed one counted) but never replace it; and it holds one set (they piled up by
-    cycle for the whole run, ~5 kB each: 1.8 GB an hour at 100 Hz). Lockstep decodes oldest
-    first and keeps them by the cycle of their q until :meth:`wait_for` has passed that cycle."""
-    from controller.servo.inbox import CoefficientInbox
+def test_the_real_time_inbox_keeps_only_the_latest_coefficients(can_config):
+    """Real time uses the latest coefficients only: every set is checked where it arrives (a
+    malformed one counted, never handed over), an older one never replaces a newer, and the
+    inbox holds one set (kept by cycle for the whole run they were ~5 kB each: 1.8 GB an hour
+    at 100 Hz). Lockstep keeps them by the cycle of their q until the core has passed that cycle."""
+    from controller.servo.inbox import CoefficientFeed
     q = REGULAR[1]
     payloads = [messages.COEFFICIENTS.encode(to_message(MQ.evaluate(q, derivatives=False), k, k, float(k), 0), 6)
-                for k in range(1, 501)]
-    live, lockstep = CoefficientInbox(6), CoefficientInbox(6, lockstep=True)
-    for i in range(0, 500, 100):  # (a backlog beyond BACKLOG drops its oldest)
-        lockstep._raw.extend((0.0, b) for b in payloads[i:i + 100])
-        lockstep.process()
-    assert lockstep.received == 500 and len(lockstep.by_cycle) == 500
-    assert lockstep.wait_for(400, 0.1) is not None and sorted(lockstep.by_cycle) == list(range(400, 501))
-    bad = bytearray(payloads[98])
-    bad[-8:] = np.array([np.nan]).tobytes()
-    live._raw.extend((0.0, b) for b in payloads[:98] + [bytes(bad), payloads[99]])  # #99 malformed, #100 newest
-    live.process(CoefficientInbox.PER_CYCLE)
-    assert live.latest[0] == 100.0 and live.received == 1 and sum(live.rejected.values()) == 1
-    while live._raw:
-        live.process(CoefficientInbox.PER_CYCLE)
-    assert live.received == 99 and sum(live.rejected.values()) == 1  # every one checked
-    assert live.latest[0] == 100.0 and live.by_cycle == {}  # the older never replaced the newest
+                for k in range(1, 201)]
+    bus, host = _servo_host(can_config, lockstep=True)
+    try:
+        lockstep = CoefficientFeed(host, 6, lockstep=True)
+        for b in payloads:
+            lockstep.take(0.0, b)
+        assert lockstep.received == 200 and host.coefficients_held()[1] == list(range(1, 201))
+    finally:
+        del host
+        bus.shutdown()
+    bus, host = _servo_host(can_config, lockstep=False)
+    try:
+        live = CoefficientFeed(host, 6, lockstep=False)
+        bad = bytearray(payloads[98])
+        bad[-8:] = np.array([np.nan]).tobytes()
+        for b in [payloads[99], *payloads[:98], bytes(bad)]:  # #100 first (the newest), then the older, #99 malformed
+            live.take(0.0, b)
+        assert live.received == 99 and sum(live.rejected.values()) == 1  # every one checked
+        latest, cycles = host.coefficients_held()
+        assert latest == 100.0 and cycles == []  # the older never replaced the newest; none kept by cycle
+    finally:
+        del host
+        bus.shutdown()
 
 
 @pytest.mark.parametrize("field, corrupt, reason", [
@@ -361,7 +389,7 @@ def test_finite_but_wrong_coefficients_are_rejected_by_field(field, corrupt, rea
 def test_observer_applies_late_frames_as_the_sample_of_their_own_sync():
     """A frame past its deadline, applied in the next cycle, leaves the observer exactly where an
     on-time frame would have; dropping it instead leaves it predicting open loop."""
-    from controller.servo.estimator import JointObserver
+    from tests.oracles.servo.estimator import JointObserver
 
     dt, n = 1e-3, 2
     t = np.arange(200) * dt
@@ -412,7 +440,7 @@ def test_observer_converges_on_a_joint_heard_only_every_few_cycles(every, how):
     over-corrected by that many times and the estimate swung with a growing amplitude (seen in
     a stack on an overloaded host: a wrist at rest estimated at 1e13 rad/s). Joint 1, heard every
     cycle, is the reference: its result is the usual one-step observer's, to the bit."""
-    from controller.servo.estimator import JointObserver
+    from tests.oracles.servo.estimator import JointObserver
     dt, n = 1 / 250, 2
     t = np.arange(400) * dt
     q = np.stack([0.3 + 0.5 * t, 0.78 - 0.2 * t], axis=1)  # constant velocities
@@ -439,7 +467,7 @@ def test_observer_keeps_one_steps_gains_where_they_are_stable():
     """At 1 kHz (50 Hz bandwidth) one step's gains are stable for gaps of up to 9 cycles, and the
     cap leaves them alone there: a joint heard every 5th cycle follows the textbook one-step
     alpha-beta recursion written out here, to the bit. A gap of 12 cycles is capped."""
-    from controller.servo.estimator import JointObserver
+    from tests.oracles.servo.estimator import JointObserver
     dt, w = 1e-3, 2 * math.pi * 50.0
     alpha, beta = min(0.95, 2 * w * dt), min(0.9, (w * dt) ** 2)
     t = np.arange(300) * dt
@@ -467,7 +495,7 @@ def test_observer_starts_from_frames_that_come_after_their_deadline():
     (and from one split between on time and late), and then tracks as if the frames had come in
     time. It used to wait for a whole sample on time: the servo never published a joint state,
     the parameter level never evaluated, and the servo waited for coefficients for ever."""
-    from controller.servo.estimator import JointObserver
+    from tests.oracles.servo.estimator import JointObserver
     dt, n = 1e-3, 3
     t = np.arange(100) * dt
     q = np.stack([0.2 + 0.0 * t, -0.4 + 0.0 * t, 0.7 + 0.0 * t], axis=1)  # at rest, as before enabling
@@ -501,7 +529,7 @@ def test_model_acceleration_is_the_dynamics_for_driven_joints_and_zero_for_held_
     """The observer's acceleration input against pinocchio's ABA at the same state (an
     independent computation: qdd = A^-1 (tau - b - g)); a joint whose drive is not enabled (its
     brake closed) gets none, whatever the model's free fall says."""
-    from controller.servo.estimator import model_acceleration
+    from tests.oracles.servo.estimator import model_acceleration
     robot = load_robot()
     mq = ModelQuantities(robot)
     q = np.array([0.2, -0.7, 0.9, 0.3, 0.6, -0.4])
@@ -520,7 +548,7 @@ def test_model_acceleration_is_the_dynamics_for_driven_joints_and_zero_for_held_
 
 
 def test_pipelined_predicts_across_skipped_deadlines_but_not_across_a_stall():
-    from controller.servo.loop import predict_across
+    from opspace_core import predict_across  # the compiled schedule's rule (core/include/opspace/servo.hpp)
     assert predict_across(0.001, 0.001) and predict_across(0.002, 0.001)  # one skipped deadline at 1 kHz
     assert predict_across(0.010, 0.001) and not predict_across(0.0101, 0.001)
     assert predict_across(0.006, 0.004) and not predict_across(0.080, 0.004)  # the 80 ms stall at 250 Hz

@@ -9,10 +9,10 @@ import pinocchio as pin
 import pytest
 
 from controller.params.quantities import ModelQuantities
-from controller.servo.force import (
+from tests.oracles.servo.force import (
     ForceControl, ForceGains, ForcePhase, ForceSpec, applied_force_W, applied_moment_W, force_task_matrices,
 )
-from controller.servo.law import Gains, exp_so3, unified_torque
+from tests.oracles.servo.law import Gains, exp_so3, unified_torque
 from controller.servo.tasks import Limits, TaskRejected, TaskSpec, plan, plan_all
 from tests.oracles.plant.environment import sensor_wrench_S
 from robots.description import load_robot
@@ -327,7 +327,7 @@ def test_after_a_safe_hold_the_force_ramps_again_from_what_is_measured():
 def test_a_force_tasks_rules_name_what_went_wrong():
     """The servo's rules for a force task (pure; the scenarios trip them through the emulator)."""
     from bus import codec
-    from controller.servo.force import alignment_fault, compliance_fault, sensor_fault
+    from tests.oracles.servo.force import alignment_fault, compliance_fault, sensor_fault
     w = np.zeros(6)
     assert sensor_fault(20, 1e-3, 0.02, w, 0) is None  # silent exactly as long as allowed: the sample held
     assert sensor_fault(21, 1e-3, 0.02, w, 0) == ("force task: no F/T sample for 21 cycles "

@@ -10,8 +10,8 @@ import pytest
 
 from bus import ids
 from bus.cia402 import CW_DISABLE_VOLTAGE, CW_FAULT_RESET, CW_QUICK_STOP, CW_SHUTDOWN, State, state_of
-from controller.servo import modes
-from controller.servo.modes import FAULT_QUICK_STOP_S, FAULT_RESET_CYCLES, SHUTDOWN_ACK_CYCLES, Mode
+from tests.oracles.servo import modes
+from tests.oracles.servo.modes import FAULT_QUICK_STOP_S, FAULT_RESET_CYCLES, SHUTDOWN_ACK_CYCLES, Mode
 from tests.oracles.plant.drive import Drive, DriveParams
 
 T = 1e-3

@@ -6,7 +6,7 @@ import pytest
 
 from controller.servo.force import ForceSpec
 from controller.servo.law import exp_so3
-from controller.servo.sequence import TaskSequence, still
+from tests.oracles.servo.sequence import TaskSequence, still
 from controller.servo.tasks import Segment, TaskSpec
 
 P0 = np.array([0.5, 0.1, 0.3])

@@ -7,7 +7,7 @@ import numpy as np
 
 from bus.cia402 import FAULT_SOURCE, State, emcy_manufacturer
 from bus.ids import NmtState
-from controller.servo import watch
+from tests.oracles.servo import watch
 
 
 def test_feedback_loss_counts_silence_and_any_answer_resets_it():

@@ -75,7 +75,7 @@ def _servo_args(p: argparse.ArgumentParser) -> None:
 @command("servo", "the servo control level: CiA 402 master, estimator, operational space law", _servo_args)
 def _servo(args: argparse.Namespace) -> int:
     from controller.config import servo_config
-    from controller.servo.loop import ServoRun
+    from controller.servo.process import ServoRun
     from controller.servo.process import run
     from controller.servo.tasks import load_scenario
     from tools import rt
@@ -123,6 +123,9 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="do not echo the processes' output")
     p.add_argument("--timeout", type=positive, metavar="S", help="give up after S seconds")
     p.add_argument("--record", action="store_true", help="also record to DIR/recording.rrd")
+    p.add_argument("--in-process", action="store_true",
+                   help="lockstep: emulator, servo and parameter level in this process (the same cores and frames, "
+                        "the same report, no sockets: for test campaigns)")
 
 
 @command("run", "run a scenario: emulator, params and servo as separate processes; write a JSON report", _run_args)
@@ -132,7 +135,7 @@ def _run(args: argparse.Namespace) -> int:
     # the router on a free loopback port (runs side by side never meet), or where --zenoh-connect
     # says, so that other tools (opspace task, a recorder) can join the run
     req = RunRequest(args.scenario, args.config, stack_overrides(args), args.out, args.report, not args.quiet, args.timeout,
-                     record=args.record, fixed_router=bool(args.zenoh_connect))
+                     record=args.record, fixed_router=bool(args.zenoh_connect), in_process=args.in_process)
     report, code = run_scenario(req)
     for line in summary_lines(report):
         print(line)

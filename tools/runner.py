@@ -101,6 +101,7 @@ class RunRequest:
     supervise: bool = False
     fixed_router: bool = False  # True: listen on the configured endpoints (opspace up)
     duration_s: float | None = None  # live mode
+    in_process: bool = False  # lockstep: the cores in this process (tools/inprocess.py)
 
 
 def stack_data(scenario: Scenario | None, req: RunRequest) -> dict[str, Any]:
@@ -167,6 +168,8 @@ class Launch:
 
     def run(self) -> tuple[dict, int]:
         stack = self.stack
+        if self.req.in_process:
+            return self._run_in_process()
         restore_signals = stop_on_signals(self.interrupted.set)
         try:  # whatever fails from here, the session is closed (see open_session)
             with open_session(stack.zenoh.as_router(self.listen) if self.listen else stack.zenoh) as session:
@@ -177,6 +180,16 @@ class Launch:
             return report, 130
         if self.stopped_by_policy:
             return report, 3
+        return report, 0 if report["ok"] else 1
+
+    def _run_in_process(self) -> tuple[dict, int]:
+        from tools.inprocess import run_in_process
+        if self.stack.mode != "lockstep":
+            raise ConfigError("--in-process: a run in one process is a lockstep run (give --lockstep)")
+        if self.scenario is None or self.req.record:
+            raise ConfigError("--in-process: a scenario's run, without --record")
+        report = run_in_process(self.stack, self.scenario, self.out)
+        self.report_path.write_text(json.dumps(report, indent=1, default=_json_default))
         return report, 0 if report["ok"] else 1
 
     def _run(self, session) -> dict:

@@ -1,9 +1,15 @@
-"""The servo's inbox of coefficient messages from the parameter level (zenoh thread -> loop)."""
+"""The parameter level's coefficient messages into the compiled servo (a zenoh thread -> the core).
+
+Each message is decoded and validated where it arrives (``bus.messages.COEFFICIENTS``,
+``controller.params.quantities.from_message``): a malformed one is counted under where and why
+and said, never handed over. A valid one goes to the core's inbox - by the cycle of its q in
+lockstep (the core waits for the set of cycle k - d), as the newest set in real time (the core
+takes it at its next cycle). The loop thread never decodes, and never waits on the interpreter.
+"""
 
 from __future__ import annotations
 
 import sys
-import threading
 import time
 
 from bus import messages
@@ -12,64 +18,32 @@ from controller.latency import LatencyWindow
 from controller.params.quantities import Coefficients, from_message
 
 
-class CoefficientInbox:
-    """Coefficients arriving from zenoh (another thread), waiting for the loop.
+def core_coefficients(c: Coefficients) -> dict:
+    """The fields the core's ``offer_coefficients`` takes."""
+    return {"q": c.q, "p_WE": c.p_WE, "R_WE": c.R_WE, "J6": c.J6, "Lambda6": c.Lambda6, "P6": c.P6, "B6": c.B6,
+            "C6": c.C6, "Lambda3": c.Lambda3, "P3": c.P3, "B3": c.B3, "C3": c.C3, "Bj": c.Bj, "Cj": c.Cj, "g": c.g,
+            "A": c.A, "A_inv": c.A_inv, "sigma_min6": c.sigma_min6, "singular_dims6": c.singular_dims6,
+            "dJ": None if c.dJ is None else c.dJ.copy(order="C"), "dg": c.dg}
 
-    The zenoh callback only stores the raw payload (decoding and validating ~7 kB of float64
-    holds the GIL for ~70 us, 0.2-0.3 ms on a slow host); the loop does it in :meth:`process`,
-    which the real-time loop calls after the cycle's commands are sent, in the slack before the
-    next deadline."""
 
-    BACKLOG = 256  # payloads waiting at most (a flood beyond the rate the loop decodes)
-    PER_CYCLE = 2  # real time: payloads decoded per cycle (the parameter level sends one per 2-10)
+class CoefficientFeed:
+    """``host`` takes the sets (``opspace_core.ServoHost``)."""
 
-    def __init__(self, n: int, need_derivatives: bool = False, lockstep: bool = False) -> None:
+    def __init__(self, host, n: int, need_derivatives: bool = False, lockstep: bool = False) -> None:
+        self.host = host
         self.n = n
         self.need_derivatives = need_derivatives  # the second-order estimator: dJ/dq and dg/dq
-        self.latest: tuple[float, Coefficients] | None = None  # (t_eval_s, coefficients)
-        # lockstep: by the cycle of their q, for :meth:`wait_for` (which drops the older). Real
-        # time uses :attr:`latest` only; kept there too, they piled up for the whole run (100 a
-        # second, ~5 kB each: 1.8 GB an hour)
         self.lockstep = lockstep
-        self.by_cycle: dict[int, Coefficients] = {}
         self.rejected: dict[str, int] = {}
         self.received = 0
-        self.dropped = 0
-        # real time: seconds from the joint state's SYNC to this payload's arrival and to its use
-        self.latency_s = {k: LatencyWindow() for k in ("arrived", "used")}
-        self._raw: list[tuple[float, bytes]] = []
-        self._cv = threading.Condition()
+        # real time: seconds from the joint state's SYNC to this set's arrival
+        self.arrived_s = LatencyWindow()
 
     def on_sample(self, sample) -> None:
-        with self._cv:
-            self._raw.append((time.monotonic(), sample.payload.to_bytes()))
-            self._cv.notify_all()
+        """zenoh's callback."""
+        self.take(time.monotonic(), sample.payload.to_bytes())
 
-    def process(self, limit: int | None = None) -> None:
-        """Decode and validate what arrived, at most ``limit`` payloads a call (real time: each
-        ~70 us, in a cycle's slack), every one of them in the end: a malformed one is always
-        counted and said. Lockstep: oldest first (:meth:`wait_for` looks them up by cycle).
-        Real time: newest first, since only the newest set is used - after a stall of the
-        servo, or at its start, the parameter level's latest set is used at the first call, not
-        after the backlog before it; the older ones are checked in the calls that follow, and
-        one accepted then does not replace a newer :attr:`latest`. A backlog beyond ``BACKLOG``
-        payloads drops its oldest, counted in ``dropped``."""
-        if not self._raw:  # the usual cycle (one set in 10 at 1 kHz): no lock, no copies; a set
-            return  # appended meanwhile by the zenoh thread waits for the next call
-        with self._cv:
-            if len(self._raw) > self.BACKLOG:
-                self.dropped += len(self._raw) - self.BACKLOG
-                del self._raw[: len(self._raw) - self.BACKLOG]
-            k = len(self._raw) if limit is None else min(limit, len(self._raw))
-            if self.lockstep:
-                raw, self._raw = self._raw[:k], self._raw[k:]
-            else:
-                raw, self._raw = self._raw[len(self._raw) - k:][::-1], self._raw[:len(self._raw) - k]
-        for arrived, payload in raw:
-            self._take(arrived, payload)
-
-    def _take(self, arrived: float, payload: bytes) -> None:
-        """Decode and validate one payload: accepted, or counted in ``rejected`` and said on stderr."""
+    def take(self, arrived: float, payload: bytes) -> None:
         try:
             d = messages.COEFFICIENTS.decode(payload, expect_n=self.n)
             c = from_message(d)
@@ -81,25 +55,5 @@ class CoefficientInbox:
             print(f"servo: rejected coefficients: {exc}", file=sys.stderr, flush=True)
             return
         self.received += 1
-        self.latency_s["arrived"].append(arrived - d["t_eval_s"])
-        if self.latest is None or d["t_eval_s"] >= self.latest[0]:  # (real time checks newest first)
-            self.latest = (d["t_eval_s"], c)
-        if self.lockstep:
-            self.by_cycle[int(d["cycle"])] = c
-
-    def wait_for(self, cycle: int, timeout: float) -> Coefficients | None:
-        deadline = time.monotonic() + timeout
-        while True:
-            self.process()
-            if cycle in self.by_cycle:
-                break
-            left = deadline - time.monotonic()
-            if left <= 0:
-                break
-            with self._cv:
-                if not self._raw:
-                    self._cv.wait(min(left, 0.5))
-        c = self.by_cycle.get(cycle)
-        for old in [k for k in self.by_cycle if k < cycle]:
-            del self.by_cycle[old]
-        return c
+        self.arrived_s.append(arrived - d["t_eval_s"])
+        self.host.offer_coefficients(int(d["cycle"]), float(d["t_eval_s"]), core_coefficients(c), self.lockstep)

@@ -45,6 +45,19 @@ class DriveInfo:
     heartbeat_ms: int = 0  # its producer heartbeat time 0x1017 (0: it sends none)
 
 
+def drive_info_of(nid: int, rated_mNm: int, max_permille: int, cpr: float, ratio: float, polarity: int,
+                  heartbeat_ms: int) -> DriveInfo:
+    """What a drive's objects say in the control law's units: rated torque 0x6076, max torque
+    0x6072, encoder increments per motor revolution 0x608F, gear ratio 0x6091, polarity 0x607E and
+    its heartbeat producer time 0x1017."""
+    sign = -1.0 if polarity & 0x80 else 1.0
+    g = sign * ratio
+    if rated_mNm <= 0 or cpr <= 0 or ratio <= 0:
+        raise InitError(f"drive {nid}: unusable configuration rated={rated_mNm} cpr={cpr} ratio={ratio}")
+    return DriveInfo(nid, g * cpr / (2 * math.pi), rated_mNm * 1e-6 * g,
+                     abs(max_permille * rated_mNm * 1e-6 * ratio), int(heartbeat_ms))
+
+
 @dataclass
 class Feedback:
     """What arrived after one SYNC (buffers reused every cycle)."""
@@ -187,12 +200,7 @@ class Cia402Master:
             raise InitError(f"drive {nid}: SDO aborted: {exc}") from exc
         except canopen.SdoCommunicationError as exc:
             raise TimeoutError_(f"drive {nid}: SDO failed: {exc}") from exc
-        sign = -1.0 if polarity & 0x80 else 1.0
-        g = sign * ratio
-        if rated_mNm <= 0 or cpr <= 0 or ratio <= 0:
-            raise InitError(f"drive {nid}: unusable configuration rated={rated_mNm} cpr={cpr} ratio={ratio}")
-        return DriveInfo(nid, g * cpr / (2 * math.pi), rated_mNm * 1e-6 * g,
-                         abs(max_permille * rated_mNm * 1e-6 * ratio), int(heartbeat_ms))
+        return drive_info_of(nid, rated_mNm, max_permille, cpr, ratio, polarity, heartbeat_ms)
 
     def _configure_sensor(self, network, sdo_timeout_s: float) -> bool:
         node = canopen.RemoteNode(ids.FT_NODE, str(FTS_EDS))

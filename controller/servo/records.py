@@ -1,10 +1,11 @@
-"""The servo's per-cycle records (timing and task state): fixed-size rings whose columns are the
-fields of their wire schema (``bus/messages.py``: one definition), shipped as one batch when full
-by the loop's background work, never on its deadline path. Nothing is allocated per cycle."""
+"""The servo's per-cycle records (timing and task state) on their way to zenoh: the compiled
+cycle hands them out as columns (``opspace_core.ServoHost.take``), whose names are the fields of
+their wire schema (``bus/messages.py``: one definition); here they wait until a batch is full
+and go out as one message of that many records, the rest at the end of the run."""
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -13,51 +14,38 @@ from bus import messages
 Put = Callable[[str, bytes], None]  # (topic name, payload)
 
 
-class Ring:
-    """``size`` records of ``schema`` for ``n`` joints; write row :attr:`i` of :attr:`cols`, then
-    :meth:`advance`."""
+class RecordBatches:
+    """``sizes``: records per message, by topic (``timing``, ``task_state``)."""
 
-    def __init__(self, schema: messages.Schema, n: int, size: int) -> None:
-        self.schema = schema
+    SCHEMAS = {"timing": messages.TIMING, "task_state": messages.TASK_STATE}
+
+    def __init__(self, n: int, sizes: dict[str, int]) -> None:
         self.n = n
-        self.size = size
-        self.cols = {f.name: np.zeros(f.shape(n, size)) for f in schema.fields}
-        self.i = 0
+        self.sizes = sizes
+        self._held: dict[str, list[dict[str, np.ndarray]]] = {t: [] for t in sizes}
+        self._count: dict[str, int] = {t: 0 for t in sizes}
 
-    def advance(self) -> None:
-        self.i += 1
+    def add(self, topic: str, cols: dict[str, np.ndarray]) -> None:
+        if cols and cols["cycle"].size:
+            self._held[topic].append(cols)
+            self._count[topic] += int(cols["cycle"].size)
 
-    def full(self) -> bool:
-        return self.i >= self.size
-
-    def take(self) -> dict[str, np.ndarray]:
-        """The records held (copies), oldest first; the ring is empty afterwards."""
-        out = {c: v[: self.i].copy() for c, v in self.cols.items()}
-        self.i = 0
-        return out
-
-    def encode(self) -> bytes | None:
-        """The records held as one batch message (None when empty); the ring is empty afterwards."""
-        if not self.i:
-            return None
-        r = self.i
-        return self.schema.encode(self.take(), self.n, r)
-
-
-class CycleRecords:
-    """The timing ring (topic ``timing``) and the task ring (``task_state``) of one servo loop."""
-
-    def __init__(self, n: int, timing_batch: int, task_batch: int) -> None:
-        self.timing = Ring(messages.TIMING, n, timing_batch)
-        self.tasks = Ring(messages.TASK_STATE, n, task_batch)
-        self._rings = {"timing": self.timing, "task_state": self.tasks}
+    def held(self, topic: str) -> int:
+        return self._count[topic]
 
     def ship(self, put: Put | None, everything: bool = False) -> None:
-        """Hand the full rings (``everything``: all records held) to ``put`` as one batch each;
+        """The full batches (``everything``: all records held) to ``put``, one message each;
         without a publisher (``put`` None) they are dropped."""
-        for topic, ring in self._rings.items():
-            if ring.full() or (everything and ring.i):
-                payload = ring.encode() if put is not None else None
-                ring.i = 0
-                if payload is not None:
-                    put(topic, payload)
+        for topic, size in self.sizes.items():
+            held = self._count[topic]
+            if held < size and not (everything and held):
+                continue
+            cols = {k: np.concatenate([p[k] for p in self._held[topic]]) for k in self._held[topic][0]}
+            r = held if everything else held - held % size
+            if put is not None:
+                schema = self.SCHEMAS[topic]
+                for i in range(0, r, size):
+                    part = {k: v[i:min(i + size, r)] for k, v in cols.items()}
+                    put(topic, schema.encode(part, self.n, int(part["cycle"].size)))
+            self._held[topic] = [{k: v[r:] for k, v in cols.items()}] if held - r else []
+            self._count[topic] = held - r

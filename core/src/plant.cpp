@@ -75,7 +75,9 @@ Plant::Plant(const PlantParams& params, const RobotModel& arm)
   for (const auto& dp : p_.drives) {
     drives_.emplace_back(dp);
     drives_.back().heartbeat_producer_ms = p_.heartbeat_producer_ms;
+    node_ids_.push_back(dp.node);
   }
+  if (p_.ft_enabled) node_ids_.push_back(ids::FT_NODE);
   travel_m_per_rad_s_ = 1.5 * p_.dt * (arm_.chain_length_m(tool_frame_) + p_.face_radius_m);
   inc_per_rad_.resize(n_);
   qs_damping_.resize(n_);
@@ -108,10 +110,18 @@ Plant::Plant(const PlantParams& params, const RobotModel& arm)
   refresh_drives();
 }
 
-std::vector<int> Plant::node_ids() const {
-  std::vector<int> out;
-  for (const auto& d : drives_) out.push_back(d.p.node);
-  if (p_.ft_enabled) out.push_back(ids::FT_NODE);
+namespace {
+const char* kCounterNames[] = {"rx_frames", "rx_not_for_us", "rx_dropped_injected", "rx_malformed", "rx_NMT", "rx_SYNC",
+                               "rx_RPDO1", "rx_FT_CMD", "rx_SDO_RX", "rx_MASTER_HEARTBEAT", "sdo_protocol_errors",
+                               "ft_commands", "ft_commands_unknown", "emcy_sent", "faults_injected",
+                               "tx_delayed_injected", "tx_lost_bus_off", "tx_dropped_injected", "tx_frames",
+                               "tx_errors"};
+}  // namespace
+
+std::map<std::string, int64_t> Plant::counters() const {
+  std::map<std::string, int64_t> out;
+  for (int i = 0; i < N_COUNTERS; ++i)
+    if (counted_[i]) out[kCounterNames[i]] = counters_[i];
   return out;
 }
 
@@ -120,7 +130,7 @@ std::vector<int> Plant::node_ids() const {
 void Plant::boot() {
   uint8_t hb[1];
   heartbeat_payload(hb, nmt::BOOTUP);
-  for (int nid : node_ids()) {
+  for (int nid : node_ids_) {
     queue(t_, ids::HEARTBEAT + nid, hb, 1);
     next_heartbeat_s_[nid] = t_;
   }
@@ -440,7 +450,7 @@ void Plant::heartbeat_consumers(double t) {
 void Plant::heartbeats(double t) {
   if (t < heartbeat_due_s_) return;
   double due = kInf;
-  for (int nid : node_ids()) {
+  for (int nid : node_ids_) {
     const int period_ms = nid == ids::FT_NODE ? p_.heartbeat_producer_ms : drives_[nid - 1].heartbeat_producer_ms;
     auto it = next_heartbeat_s_.find(nid);
     if (period_ms <= 0 || it == next_heartbeat_s_.end()) continue;
@@ -491,19 +501,19 @@ FrameKind Plant::tx_kind(uint32_t id) {
 }
 
 void Plant::handle(const CanFrame& frame, double t) {
-  inc("rx_frames");
+  inc(RX_FRAMES);
   if (frame.error || frame.remote || frame.extended || (frame.fd && !wire_.timing().fd)) {
-    inc("rx_not_for_us");
+    inc(RX_NOT_FOR_US);
     return;
   }
   const FrameKind kind = classify(frame.id);
   if (kind == K_NONE) {
-    inc("rx_not_for_us");
+    inc(RX_NOT_FOR_US);
     return;
   }
   if (kind != K_SYNC) wire_.observe_foreign(!p_.lockstep, t, frame.id, frame.data, frame.len);
   if (bus_off_) {
-    inc("rx_dropped_injected");
+    inc(RX_DROPPED_INJECTED);
     return;
   }
   CanFrame f = frame;
@@ -511,16 +521,23 @@ void Plant::handle(const CanFrame& frame, double t) {
   const bool keep = faults_.incoming(t, kind, node, f.data, f.len);
   take_fault_events();
   if (!keep) {
-    inc("rx_dropped_injected");
+    inc(RX_DROPPED_INJECTED);
     return;
   }
   if (!dispatch(kind, f, t)) {
-    inc("rx_malformed");
+    inc(RX_MALFORMED);
     if (kind == K_RPDO1 || kind == K_FT_CMD)
       send_emcy(Drive::Emcy{true, node, t, EMCY_PDO_LENGTH, ERR_REG_GENERIC | ERR_REG_COMMUNICATION, SRC_PDO_LENGTH});
     return;
   }
-  inc(std::string("rx_") + kind_name(kind));
+  switch (kind) {
+    case K_NMT: inc(RX_NMT); break;
+    case K_SYNC: inc(RX_SYNC); break;
+    case K_RPDO1: inc(RX_RPDO1); break;
+    case K_FT_CMD: inc(RX_FT_CMD); break;
+    case K_SDO_RX: inc(RX_SDO_RX); break;
+    default: inc(RX_MASTER_HEARTBEAT); break;
+  }
 }
 
 bool Plant::dispatch(FrameKind kind, const CanFrame& f, double t) {
@@ -579,7 +596,7 @@ int Plant::nmt_state(int node) const { return node == ids::FT_NODE ? ft_nmt_ : d
 
 void Plant::nmt_command(int command, int node, double t) {
   std::vector<int> targets;
-  const auto all = node_ids();
+  const auto& all = node_ids_;
   if (node == 0) {
     targets = all;
   } else if (std::find(all.begin(), all.end(), node) != all.end()) {
@@ -714,7 +731,7 @@ Vec6 Plant::sensor_wrench(const VecN& q, const Vec6& f_ext_W) {
 bool Plant::ft_command(int cmd) {
   const bool ok = ft_.command(cmd);
   if (ok && cmd == ft::CMD_REQUEST_SAMPLE) ft_sample(t_, p_.sync_period_s, q_, f_ext_W_);
-  inc(ok ? "ft_commands" : "ft_commands_unknown");
+  inc(ok ? FT_COMMANDS : FT_COMMANDS_UNKNOWN);
   return ok;
 }
 
@@ -727,7 +744,7 @@ void Plant::fault_drive(int node, int code, cia402::Source source) {
 
 void Plant::send_emcy(const Drive::Emcy& rec) {
   ++emcy_sent_;
-  inc("emcy_sent");
+  inc(EMCY_SENT);
   uint8_t manufacturer[5], buf[8];
   emcy_manufacturer(rec.source, rec.t_s, manufacturer);
   encode_emergency(buf, rec.code, rec.reg, manufacturer);
@@ -750,7 +767,7 @@ void Plant::take_fault_events() {
   for (; fault_events_seen_ < log.size(); ++fault_events_seen_) {
     const auto& e = log[fault_events_seen_];
     ++faults_injected_;
-    inc("faults_injected");
+    inc(FAULTS_INJECTED);
     events.push_back("{\"type\": \"fault_injected\", \"t_s\": " + json_number(e.t_s) + ", \"kind\": " + quoted(e.kind) +
                      ", \"node\": " + std::to_string(e.node) + ", \"frame\": " + quoted(e.frame) +
                      ", \"detail\": " + quoted(e.detail) + "}");
@@ -765,7 +782,7 @@ void Plant::queue(double t, uint32_t id, const uint8_t* data, int len) {
     take_fault_events();
     if (latency > 0.0) {
       t += latency;
-      inc("tx_delayed_injected");
+      inc(TX_DELAYED_INJECTED);
     }
   }
   wire_.submit(t, id, data, len);
@@ -774,7 +791,7 @@ void Plant::queue(double t, uint32_t id, const uint8_t* data, int len) {
 void Plant::submit(double t, uint32_t id, const uint8_t* data, int len) { queue(t, id, data, len); }
 
 void Plant::after_sdo(bool ok) {
-  if (!ok) inc("sdo_protocol_errors");
+  if (!ok) inc(SDO_PROTOCOL_ERRORS);
   refresh_drives();  // an SDO write may have changed a drive (controlword, limits)
 }
 
@@ -785,13 +802,13 @@ void Plant::release(double now_s, std::vector<CanFrame>& out) {
   for (auto& w : released_) {
     const FrameKind kind = tx_kind(w.id);
     if (bus_off_) {
-      inc("tx_lost_bus_off");
+      inc(TX_LOST_BUS_OFF);
       continue;
     }
     const bool ok = faults_.outgoing(w.t_end, kind, static_cast<int>(w.id & ids::NODE_MASK), w.data, w.len);
     take_fault_events();
     if (!ok) {
-      inc("tx_dropped_injected");
+      inc(TX_DROPPED_INJECTED);
       continue;
     }
     out.push_back(make_frame(w.id, w.data, w.len, fd));

@@ -21,15 +21,7 @@ const char* kind_name(FrameKind k) {
 // wire. The master's frames occupy the wire too: one that arrives at t was on it during
 // [t - duration, t]. In lockstep the master's frames follow the last frame.
 
-double Wire::duration(uint32_t id, const uint8_t* data, int len) {
-  std::string key(reinterpret_cast<const char*>(&id), 4);
-  key.append(reinterpret_cast<const char*>(data), static_cast<size_t>(len));
-  auto it = durations_.find(key);
-  if (it != durations_.end()) return it->second;
-  const double d = timing_.duration_s(id, data, len);
-  if (durations_.size() < 50000) durations_.emplace(std::move(key), d);
-  return d;
-}
+double Wire::duration(uint32_t id, const uint8_t* data, int len) { return timing_.duration_s(id, data, len); }
 
 bool Wire::is_feedback(uint32_t id) const {
   const uint32_t base = id & ids::FUNCTION_MASK, node = id & ids::NODE_MASK;

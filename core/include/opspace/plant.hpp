@@ -12,6 +12,7 @@
 #pragma once
 
 #include <cstdint>
+#include <algorithm>
 #include <deque>
 #include <map>
 #include <queue>
@@ -246,7 +247,6 @@ class Wire {
   bool has_head_ = false;
   Slot head_{};
   uint64_t seq_ = 0;
-  std::unordered_map<std::string, double> durations_;
 
   bool next(Slot*& slot);
   void requeue_head();
@@ -326,8 +326,8 @@ class Plant {
   // work without a deadline: the ground truth, once none of our frames is on the wire at now_s
   void background(double now_s);
   void count_sent(int sent, int failed) {
-    inc("tx_frames", sent);
-    if (failed) inc("tx_errors", failed);
+    inc(TX_FRAMES, sent);
+    if (failed) inc(TX_ERRORS, failed);
   }
 
   // SDO: requests waiting for the Python object dictionaries, their answers, and what an SDO
@@ -355,8 +355,8 @@ class Plant {
   const VecN& tau_motor() const { return tau_; }
   const Vec6& f_ext_W() const { return f_ext_W_; }
   const Vec6& wrench_S() const { return wrench_S_; }
-  std::vector<int> node_ids() const;
-  const std::map<std::string, int64_t>& counters() const { return counters_; }
+  const std::vector<int>& node_ids() const { return node_ids_; }
+  std::map<std::string, int64_t> counters() const;  // the ones counted, by name
   int64_t faults_injected() const { return faults_injected_; }
   int64_t emcy_sent() const { return emcy_sent_; }
   Truth truth() const;
@@ -372,7 +372,15 @@ class Plant {
   int ft_nmt_ = nmt::PRE_OPERATIONAL;
   FaultInjector faults_;
   Wire wire_;
-  std::map<std::string, int64_t> counters_;
+  // every received frame in exactly one of rx_<kind>, rx_malformed, rx_not_for_us, rx_dropped_injected
+  enum Counter {
+    RX_FRAMES, RX_NOT_FOR_US, RX_DROPPED_INJECTED, RX_MALFORMED, RX_NMT, RX_SYNC, RX_RPDO1, RX_FT_CMD, RX_SDO_RX,
+    RX_MASTER_HEARTBEAT, SDO_PROTOCOL_ERRORS, FT_COMMANDS, FT_COMMANDS_UNKNOWN, EMCY_SENT, FAULTS_INJECTED,
+    TX_DELAYED_INJECTED, TX_LOST_BUS_OFF, TX_DROPPED_INJECTED, TX_FRAMES, TX_ERRORS, N_COUNTERS
+  };
+  int64_t counters_[N_COUNTERS] = {};
+  bool counted_[N_COUNTERS] = {};
+  std::vector<int> node_ids_;
   int64_t faults_injected_ = 0, emcy_sent_ = 0;
   size_t fault_events_seen_ = 0;
   // the arm's true state
@@ -405,7 +413,10 @@ class Plant {
   std::vector<Wire::Frame> released_;  // reused by release()
   std::vector<std::string> internal_reported_;
 
-  void inc(const std::string& key, int64_t by = 1) { counters_[key] += by; }
+  void inc(Counter c, int64_t by = 1) {
+    counters_[c] += by;
+    counted_[c] = true;
+  }
   FrameKind classify(uint32_t id) const;
   static FrameKind tx_kind(uint32_t id);
   bool dispatch(FrameKind kind, const CanFrame& f, double t);  // false: malformed

@@ -41,7 +41,7 @@ import math
 import numpy as np
 
 from controller.params.quantities import Coefficients, qd_products
-from controller.servo.law import exp_so3
+from tests.oracles.servo.law import exp_so3
 
 
 class JointObserver:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller.servo.law import Reference
+from tests.oracles.servo.law import Reference
 from controller.servo.tasks import Segment
 
 
