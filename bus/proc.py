@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import resource
 import signal
 import threading
 import time
@@ -25,24 +24,6 @@ if TYPE_CHECKING:
     from bus.topics import ZenohConfig
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-class SwitchCount:
-    """Context switches of the calling thread since this was made, per cycle: voluntary ones
-    are the loop's wake-ups (it blocked, then woke), involuntary ones its preemptions. A count,
-    not a time: it says how often a loop wakes whatever the host's speed."""
-
-    def __init__(self) -> None:
-        ru = resource.getrusage(resource.RUSAGE_THREAD)
-        self._start = (ru.ru_nvcsw, ru.ru_nivcsw)
-
-    def per_cycle(self, cycles: int) -> dict[str, float] | None:
-        """Call from the same thread."""
-        if cycles <= 0:
-            return None
-        ru = resource.getrusage(resource.RUSAGE_THREAD)
-        return {"voluntary": round((ru.ru_nvcsw - self._start[0]) / cycles, 3),
-                "involuntary": round((ru.ru_nivcsw - self._start[1]) / cycles, 3)}
 
 
 def stop_on_signals(on_stop: Callable[[], None]) -> Callable[[], None]:
@@ -141,33 +122,6 @@ def others_below(loop_tid: int) -> int:
         for name in os.listdir("/proc/self/task"):
             tid = int(name)
             if tid == loop_tid:
-                continue
-            try:
-                if os.sched_getscheduler(tid) == os.SCHED_FIFO and os.sched_getparam(tid).sched_priority >= prio:
-                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
-                    moved += 1
-            except OSError:
-                continue  # the thread has exited
-        return moved
-    except (OSError, AttributeError):
-        return 0
-
-
-def helper_threads_below_the_loop() -> int:
-    """Call from a SCHED_FIFO loop's thread once its helpers exist (zenoh's runtime threads,
-    which inherit the loop's priority when the session opens after it): move every other thread
-    of the process at that priority one below it. At equal FIFO priority a helper that wakes on
-    the loop's CPU keeps it until it blocks, and FIFO does not time-slice, so the loop would wait
-    behind it. Returns how many threads were moved."""
-    try:
-        if os.sched_getscheduler(0) != os.SCHED_FIFO:
-            return 0
-        prio = os.sched_getparam(0).sched_priority
-        me = threading.get_native_id()
-        moved = 0
-        for name in os.listdir("/proc/self/task"):
-            tid = int(name)
-            if tid == me:
                 continue
             try:
                 if os.sched_getscheduler(tid) == os.SCHED_FIFO and os.sched_getparam(tid).sched_priority >= prio:

@@ -75,26 +75,3 @@ def test_a_paced_helper_rests_after_each_stretch_of_work(monkeypatch):
         now[0] += 0.3e-3
         pace()
     assert slept == [0.5e-3] * 10 and pace.rests == 10  # the eleventh stretch is still under way
-
-
-def test_a_loops_wake_ups_are_counted_per_cycle_in_its_own_thread():
-    """``SwitchCount``: each blocking sleep is a context switch of the thread that slept (as a
-    rule a voluntary one: a wake-up). Another thread's sleeps are not counted."""
-    import threading
-    import time
-
-    from bus.proc import SwitchCount
-
-    count = SwitchCount()
-    for _ in range(20):
-        time.sleep(0.001)
-    slept = count.per_cycle(20)
-    # each sleep is a switch; a thread preempted on its way to sleep can find its timer already
-    # expired and not block (seen once in 20 here: 0.95 voluntary, 0.05 involuntary)
-    assert slept is not None and slept["voluntary"] + slept["involuntary"] >= 0.9 and slept["voluntary"] >= 0.5
-    mine = SwitchCount()
-    other = threading.Thread(target=lambda: [time.sleep(0.001) for _ in range(200)])
-    other.start()
-    other.join()  # this thread waits once or twice (and for the GIL at times)
-    assert mine.per_cycle(1)["voluntary"] < 50  # the other thread's 200 sleeps are not this one's
-    assert SwitchCount().per_cycle(0) is None

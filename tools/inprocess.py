@@ -11,7 +11,6 @@ the scenario is planned when the servo asks, as in the servo process.
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 
@@ -31,9 +30,10 @@ from controller.servo.tasks import Scenario, TaskRejected, plan_all
 from bus.errors import OpspaceError
 from plant_emulator.core_params import plant_params
 from robots.core_model import core_model
-from robots.description import RobotDescription, with_payload
+from robots.description import FT_SENSOR_FRAME, TOOL_FRAME, with_payload
 from tools.config import StackConfig
 from tools.report import build_report, trace_arrays
+from tools.runner import _json_default
 
 
 class MemoryCollector:
@@ -115,7 +115,6 @@ def run_in_process(stack: StackConfig, scenario: Scenario, out: Path | None, dur
     opts.heartbeat_consumer_ms = scfg.drive_heartbeat_consumer_ms
     opts.use_drive_velocity = scfg.use_drive_velocity
     opts.ft_bias_on_start = scfg.ft_bias_on_start
-    from robots.description import FT_SENSOR_FRAME, TOOL_FRAME
     force_sensing = ft.enabled and ft.trigger == "sync" and robot.model.existFrame(FT_SENSOR_FRAME) \
         and robot.model.existFrame(TOOL_FRAME)
     limits = limits_of(scfg, robot, force_sensing)
@@ -149,8 +148,8 @@ def run_in_process(stack: StackConfig, scenario: Scenario, out: Path | None, dur
     report["wallclock"]["realtime_factor"] = round(int(res["counters"]["cycles"]) * period / max(run_s, 1e-9), 1)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "servo-result.json").write_text(json.dumps(servo, indent=1, default=_default))
-        (out / "plant-status.json").write_text(json.dumps(plant_status, indent=1, default=_default))
+        (out / "servo-result.json").write_text(json.dumps(servo, indent=1, default=_json_default))
+        (out / "plant-status.json").write_text(json.dumps(plant_status, indent=1, default=_json_default))
         trace = trace_arrays(collector, plant_robot)
         if trace:
             np.savez_compressed(out / "trace.npz", **trace)
@@ -160,12 +159,3 @@ def run_in_process(stack: StackConfig, scenario: Scenario, out: Path | None, dur
     return report
 
 
-def _default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o) if not isinstance(o, float) or math.isfinite(o) else None
-
-
-__all__ = ["MemoryCollector", "run_in_process", "RobotDescription"]

@@ -13,6 +13,9 @@ namespace nb = nanobind;
 using namespace opspace;
 using namespace opspace::plant;
 
+nb::dict truths_dict(std::vector<Truth>& truths, int n);
+nb::dict loads_dict(std::vector<LoadRecord>& loads);
+
 namespace {
 
 CanFrame frame_of(uint32_t id, nb::bytes data, bool fd, bool extended, bool remote, bool error) {
@@ -35,6 +38,9 @@ nb::list frames_list(const std::vector<CanFrame>& frames) {
   return out;
 }
 
+}  // namespace
+
+// the ground truth and the bus load as columns (their zenoh messages' fields); the records taken
 nb::dict truths_dict(std::vector<Truth>& truths, int n) {
   const size_t r = truths.size();
   Eigen::MatrixXd q(r, n), qd(r, n), tau(r, n), f(r, 6), state(r, n), brake(r, n);
@@ -84,6 +90,8 @@ nb::dict loads_dict(std::vector<LoadRecord>& loads) {
   d["feedback_done_s"] = done;
   return d;
 }
+
+namespace {
 
 nb::list take_events(std::vector<std::string>& events) {
   nb::list out;

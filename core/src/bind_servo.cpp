@@ -17,7 +17,8 @@ namespace nb = nanobind;
 using namespace opspace;
 using namespace opspace::servo;
 
-nb::dict coefficients_dict(const Coefficients& c);  // bind_model.cpp
+nb::dict truths_dict(std::vector<plant::Truth>& truths, int n);  // bind_plant.cpp
+nb::dict loads_dict(std::vector<plant::LoadRecord>& loads);
 
 namespace {
 
@@ -424,51 +425,12 @@ void bind_servo(nb::module_& m) {
       .def_prop_ro("plant", [](InProcessLockstep& s) -> plant::Plant& { return s.plant; }, nb::rv_policy::reference_internal)
       .def("results", [](InProcessLockstep& s) { return results(*s.core); })
       .def("truths", [](InProcessLockstep& s) {
-        nb::dict d;
-        const size_t r = s.truths.size();
-        const int n = r ? static_cast<int>(s.truths[0].q.size()) : 0;
-        Eigen::MatrixXd q(r, n), qd(r, n), tau(r, n), f(r, 6), state(r, n), brake(r, n);
-        Eigen::VectorXd t(r), sync(r);
-        for (size_t i = 0; i < r; ++i) {
-          const auto& tr = s.truths[i];
-          t[i] = tr.t_s;
-          sync[i] = static_cast<double>(tr.sync_count);
-          q.row(i) = tr.q.transpose();
-          qd.row(i) = tr.qd.transpose();
-          tau.row(i) = tr.tau.transpose();
-          f.row(i) = tr.f_ext_W.transpose();
-          for (int j = 0; j < n; ++j) {
-            state(i, j) = tr.drive_state[j];
-            brake(i, j) = tr.brake_engaged[j];
-          }
-        }
-        d["t_s"] = t;
-        d["sync_count"] = sync;
-        d["q_rad"] = q;
-        d["qd_rad_s"] = qd;
-        d["tau_applied_Nm"] = tau;
-        d["f_ext_W"] = f;
-        d["drive_state"] = state;
-        d["brake_engaged"] = brake;
-        return d;
+        auto copy = s.truths;
+        return truths_dict(copy, static_cast<int>(s.plant.q().size()));
       })
       .def("loads", [](InProcessLockstep& s) {
-        const size_t r = s.loads.size();
-        Eigen::VectorXd sync(r), t(r), busy(r), frames(r), done(r);
-        for (size_t i = 0; i < r; ++i) {
-          sync[i] = static_cast<double>(s.loads[i].sync_count);
-          t[i] = s.loads[i].load.t_start_s;
-          busy[i] = s.loads[i].load.busy_s;
-          frames[i] = static_cast<double>(s.loads[i].load.frames);
-          done[i] = s.loads[i].load.feedback_done_s;
-        }
-        nb::dict d;
-        d["sync_count"] = sync;
-        d["t_s"] = t;
-        d["busy_s"] = busy;
-        d["frames"] = frames;
-        d["feedback_done_s"] = done;
-        return d;
+        auto copy = s.loads;
+        return loads_dict(copy);
       })
       .def_ro("plant_events", &InProcessLockstep::plant_events)
       .def("servo_events", [](InProcessLockstep& s) { return events_list(s.servo_events); })

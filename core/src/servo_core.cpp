@@ -714,35 +714,9 @@ void ServoCore::update() {
       has_hold_ref_ = true;
       planner_requested_ = true;
       link_->request_plan(p, R, q_);
-      if (cfg.lockstep) {
-        bool rejected;
-        std::string message;
-        std::vector<Segment> segs;
-        planner_done_ = link_->take_plan(true, rejected, message, segs);
-        if (planner_done_) {
-          take_segments(segs);
-          seq_.reset(&hold_ref_, rejected ? std::vector<Segment>{} : std::move(segs));
-          if (rejected) {
-            rejections.push_back(message);
-            event("task_rejected", "\"message\": " + quoted(message));
-          }
-        }
-      }
+      if (cfg.lockstep) planner_done_ = take_plan(true);
     } else if (planner_requested_) {
-      if (!planner_done_) {
-        bool rejected;
-        std::string message;
-        std::vector<Segment> segs;
-        planner_done_ = link_->take_plan(false, rejected, message, segs);
-        if (planner_done_) {
-          take_segments(segs);
-          seq_.reset(&hold_ref_, rejected ? std::vector<Segment>{} : std::move(segs));
-          if (rejected) {
-            rejections.push_back(message);
-            event("task_rejected", "\"message\": " + quoted(message));
-          }
-        }
-      }
+      if (!planner_done_) planner_done_ = take_plan(false);
       if (planner_done_) {
         if (!rejections.empty()) {
           fault("scenario rejected: " + rejections.front());
@@ -868,8 +842,18 @@ void ServoCore::update() {
   if (saturated_) ++counter(C_TORQUE_SATURATED);
 }
 
-void ServoCore::take_segments(std::vector<Segment>& segs) {
+bool ServoCore::take_plan(bool wait) {
+  bool rejected;
+  std::string message;
+  std::vector<Segment> segs;
+  if (!link_->take_plan(wait, rejected, message, segs)) return false;
   for (auto& seg : segs) seg.uid = next_uid_++;
+  seq_.reset(&hold_ref_, rejected ? std::vector<Segment>{} : std::move(segs));
+  if (rejected) {
+    rejections.push_back(message);
+    event("task_rejected", "\"message\": " + quoted(message));
+  }
+  return true;
 }
 
 void ServoCore::segment_started() {

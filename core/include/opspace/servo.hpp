@@ -370,7 +370,7 @@ class ServoCore {
   void record(const TimingRecord& t, int64_t k);
   void write_task_record(int64_t k, double t_sync, double age);
   std::string describe_emcy(int code, int reg, const uint8_t manufacturer[5]) const;
-  void take_segments(std::vector<Segment>& segs);
+  bool take_plan(bool wait);  // the scenario's plan, if the planner answered (lockstep: waits for it)
 };
 
 // pipelined: may the torque of a SYNC gap_s after the last one come from the observer's
