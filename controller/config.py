@@ -15,15 +15,14 @@ from controller.servo.law import Gains
 @dataclass(frozen=True)
 class ServoConfig:
     gains: Gains = field(default_factory=Gains)
-    # feedback: how long after SYNC we wait for the TPDOs (real time), and when loss is a fault.
-    # Same-cycle computes on them, so it waits long; pipelined only corrects its observer (a frame
-    # after the deadline is taken at the next wake-up, before the law, exactly as if on time), so
-    # it stops early: the cycle's tail ends before the next cycle's law starts
+    # feedback: how long after SYNC the same-cycle servo waits for the TPDOs (real time; it
+    # computes on them). Pipelined only corrects its observer with them, so its wait ends when the
+    # next cycle starts (pipelined_lead_fraction before the next SYNC): one wake-up then takes all
+    # that came, told on time or late by their receive stamps (docs/controller.md)
     feedback_timeout_fraction: float = 0.85
-    pipelined_feedback_timeout_fraction: float = 0.65
     # pipelined, real time: wake this fraction of a period before each SYNC deadline, compute the
-    # law on the prediction to the deadline, then send SYNC and RPDOs together at it (the law's
-    # ~0.25 ms off the path between the SYNC and its commands)
+    # law on the prediction to the deadline, then send SYNC and RPDOs together at it (the law off
+    # the path between the SYNC and its commands)
     pipelined_lead_fraction: float = 0.25
     # no frame at all from a drive for this long: FAULT (40 ms: 10 cycles at 250 Hz, 40 at 1 kHz;
     # under the drives' own 50 ms SYNC watchdog, above this VM's stalls of tens of ms)
@@ -94,9 +93,8 @@ class ServoConfig:
                               "allowed >= 0 (0 = off)")
         if not self.max_joint_speed_rad_s > 0 or not self.max_following_error_m > 0:
             raise ConfigError("servo.max_joint_speed_rad_s and servo.max_following_error_m must be > 0")
-        for name in ("feedback_timeout_fraction", "pipelined_feedback_timeout_fraction"):
-            if not 0.1 <= getattr(self, name) <= 0.95:
-                raise ConfigError(f"servo.{name}: allowed 0.1 to 0.95 of the period")
+        if not 0.1 <= self.feedback_timeout_fraction <= 0.95:
+            raise ConfigError("servo.feedback_timeout_fraction: allowed 0.1 to 0.95 of the period")
         if not (self.force_integral_limit_N >= 0 and self.moment_integral_limit_Nm >= 0 and self.contact_loss_s > 0
                 and self.ft_silence_fault_s > 0):
             raise ConfigError("servo.force_integral_limit_N and servo.moment_integral_limit_Nm must be >= 0, "
@@ -108,12 +106,9 @@ class ServoConfig:
             raise ConfigError("servo.max_comply_speed_m_s must be > 0, servo.max_comply_m above 0 and up to 0.05 m")
         if not (math.isfinite(self.start_timeout_s) and self.start_timeout_s > 0):
             raise ConfigError(f"servo.start_timeout_s: {self.start_timeout_s}; must be > 0 s")
-        if not 0.0 <= self.pipelined_lead_fraction <= 0.5:
-            raise ConfigError("servo.pipelined_lead_fraction: allowed 0 to 0.5 of the period")
-        if self.pipelined_feedback_timeout_fraction + self.pipelined_lead_fraction > 0.95:
-            raise ConfigError(f"servo.pipelined_feedback_timeout_fraction ({self.pipelined_feedback_timeout_fraction}) + "
-                              f"servo.pipelined_lead_fraction ({self.pipelined_lead_fraction}) > 0.95: the wait for "
-                              "one SYNC's feedback would run into the next cycle's law")
+        if not 0.05 <= self.pipelined_lead_fraction <= 0.5:
+            raise ConfigError(f"servo.pipelined_lead_fraction: {self.pipelined_lead_fraction}; allowed 0.05 to 0.5 of "
+                              "the period (the law and the feedback wait both need time before the next SYNC)")
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,7 @@ from robots.core_model import core_model
 from robots.description import RobotDescription, with_payload
 
 BUS_LOAD_BATCH = 100
-TRUTH_BATCH = 20  # real time: SYNCs of ground truth per message (lockstep: one, so tests can wait for a SYNC's)
+TRUTH_BATCH = 20  # SYNCs of ground truth per message (and fewer when the master pauses: core/src/plant_host.cpp)
 SERVICE_WAIT_S = 0.1  # the service looks at the stop flag at least this often
 
 
@@ -69,7 +69,7 @@ class _ZenohSinks:
         self.load_pub = session.declare_publisher(t.bus_load, congestion_control=cc)
         self.event_pub = session.declare_publisher(t.plant_events, congestion_control=cc)
         self.period = run.sync_period_s
-        self.truth_batch = 1 if run.lockstep else TRUTH_BATCH
+        self.truth_batch = TRUTH_BATCH
 
     def truths(self, cols: dict[str, np.ndarray]) -> None:
         """In batches of :attr:`truth_batch` SYNCs (at 1 kHz one message per SYNC cost an encode
@@ -143,7 +143,7 @@ def _serve(r: PlantRun, robot: RobotDescription, bus: can.BusABC, session, stop:
     plant = host.plant
     dictionaries = _Dictionaries(r, robot, params, plant)
     mode = "lockstep" if r.lockstep else "realtime"
-    switches = None
+    served = False
     try:
         claim_as_nodes(bus, plant.node_ids, r.bus.describe())  # before its first frame: the bus is not another's
         # then only what the nodes consume reaches the loop: every other frame (another master's SYNC
@@ -157,7 +157,7 @@ def _serve(r: PlantRun, robot: RobotDescription, bus: can.BusABC, session, stop:
         opts.release_resolution_s = r.plant.release_resolution_s
         opts.wall_stamps = r.bus.host_clock_timestamps
         opts.duration_s = r.duration_s if r.duration_s is not None else -1.0
-        opts.truth_batch = 1 if r.lockstep else TRUTH_BATCH
+        opts.truth_batch = TRUTH_BATCH
         opts.load_batch = BUS_LOAD_BATCH
         try:
             bus_cfg = fd_bus_config(bus)
@@ -171,7 +171,7 @@ def _serve(r: PlantRun, robot: RobotDescription, bus: can.BusABC, session, stop:
               f"{robot.nq} drives + F/T sensor", flush=True)
         others_below(host.native_id)  # the loop's thread alone at its FIFO priority
         _service(host, dictionaries, sinks, events_file, stop, r.lockstep)
-        switches = host.switches_per_sync
+        served = True
     finally:
         host.request_stop()
         host.join()
@@ -179,7 +179,8 @@ def _serve(r: PlantRun, robot: RobotDescription, bus: can.BusABC, session, stop:
         if host.error:
             print(f"plant: the loop failed: {host.error}", file=sys.stderr, flush=True)
         status = plant.status()
-        if switches is not None:
+        if served:  # the loop's own count, written when its thread ended
+            switches = host.switches_per_sync
             status["switches_per_sync"] = {"voluntary": round(switches[0], 3), "involuntary": round(switches[1], 3)}
         if r.out_dir:
             (r.out_dir / "plant-status.json").write_text(json.dumps(status, indent=1, default=str))

@@ -98,8 +98,7 @@ def test_broken_config_files_are_reported_with_where(capsys, tmp_path: Path):
     for i, (table, message) in enumerate((
             ('[servo]\npipelined = "maybe"\n', "servo.pipelined: 'maybe' is not allowed; allowed: 'auto', 'on', 'off'"),
             ("[params]\nlookahead_s = 0.5\n", "params.lookahead_s: expected 0 to 0.1 s, got 0.5"),
-            ("[servo]\npipelined_lead_fraction = 0.4\n", "servo.pipelined_feedback_timeout_fraction (0.65) + "
-             "servo.pipelined_lead_fraction (0.4) > 0.95"),
+            ("[servo]\npipelined_lead_fraction = 0.7\n", "servo.pipelined_lead_fraction: 0.7; allowed 0.05 to 0.5"),
             ('[params]\nderivatives = "off"\n[servo]\nestimator = "second_order"\n',
              "params.derivatives = 'off', but servo.estimator = 'second_order' needs dJ/dq"))):
         bad, out = tmp_path / f"controller{i}.toml", tmp_path / f"out{i}"
@@ -116,6 +115,9 @@ def test_bad_zenoh_and_timing_options(capsys):
     assert code == 2 and "preset: 'turbo' is not a preset; allowed: " in text
     code, text = run(capsys, "run", str(REPO / "examples" / "goto.toml"), "--servo-rate", "-1")
     assert code == 2 and "servo_rate_hz" in text
+    # a rate whose frames the bus cannot carry in a period (bus/budget.py), before anything runs
+    code, text = run(capsys, "run", str(REPO / "examples" / "goto.toml"), "--lockstep", "--servo-rate", "2000")
+    assert code == 2 and "servo_rate_hz 2000: one cycle's 15 frames take" in text and "at most 14" in text
 
 
 def test_bad_task_fields_are_a_usage_error(capsys):
@@ -165,7 +167,7 @@ def test_bench_without_arguments_selects_every_benchmark(capsys):
     list against ``choices`` as one value and refuses it), and refuse an unknown name."""
     from tools.commands import BENCHMARKS
     args = build_parser().parse_args(["bench"])
-    assert args.which == [] and BENCHMARKS == ("transport", "plant", "stack", "analysis", "recorder")
+    assert args.which == [] and BENCHMARKS == ("core", "transport", "plant", "stack", "analysis", "recorder")
     assert build_parser().parse_args(["bench", "analysis", "recorder"]).which == ["analysis", "recorder"]
     code, text = run(capsys, "bench", "nonsense")
     assert code == 2 and "nonsense" in text and "transport" in text

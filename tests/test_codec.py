@@ -8,7 +8,7 @@ import random
 import numpy as np
 import pytest
 
-from bus import codec, frames, ids
+from bus import codec, ids
 from bus.errors import DecodeError, EncodeError
 
 
@@ -52,8 +52,6 @@ def test_wrench_exact_bytes_and_saturation():
     with pytest.raises(EncodeError, match="wrench"):
         codec.wrench_counts(np.array([0.0, np.nan, 0.0, 0.0, 0.0, 0.0]))
     assert (codec.FT_COUNTS_PER_N, codec.FT_COUNTS_PER_NM) == (50, 1000)
-    s = frames.WrenchSample.from_frames(frames.WrenchFrameA(50, 500, -100, -250), frames.WrenchFrameB(500, 1, 2, 7))
-    assert s.F_S_N == (1.0, -2.0, 10.0) and s.T_S_Nm == (0.5, -0.25, 0.001)
 
 
 def test_emergency_heartbeat_nmt_bytes():
@@ -101,35 +99,6 @@ def test_every_drive_has_the_same_layout():
                              ("TPDO2", codec.DRIVE_FEEDBACK2)):
             assert codec.compile_layout(f"DRIVE{n}_{kind}", f"DRIVE{n}_").packer.format == layout.packer.format
             assert codec.DATABASE.get_message_by_name(f"DRIVE{n}_{kind}").frame_id == getattr(ids.Function, kind) + n
-
-
-def test_decode_frame_dispatch_and_errors():
-    assert frames.decode_frame(0x080, b"") == frames.SyncFrame(None)
-    assert frames.decode_frame(0x183, codec.encode_drive_feedback(0x27, 5)) == frames.DriveFeedback(3, 0x27, 5)
-    assert frames.decode_frame(0x703, b"\x05") == frames.Heartbeat(3, 5)
-    assert frames.decode_frame(0x207, b"\x04") == frames.FtCommand(4)
-    with pytest.raises(DecodeError, match="unknown identifier"):
-        frames.decode_frame(0x7F0 + 0x10, b"")
-    with pytest.raises(DecodeError, match="not defined on this bus"):
-        frames.decode_frame(0x190, bytes(6))  # TPDO1 of node 16: nobody
-    with pytest.raises(DecodeError, match="extended"):
-        frames.decode_frame(0x80, b"", is_extended=True)
-    with pytest.raises(DecodeError, match="expected 0 or 1"):
-        frames.decode_frame(0x080, b"\x01\x02")
-
-
-def test_decode_frame_never_raises_anything_but_decode_error():
-    rng = random.Random(3)
-    decoded = rejected = 0
-    for _ in range(5000):
-        cid = rng.choice([rng.randint(0, 0x7FF), 0x180 + rng.randint(1, 7), 0x200 + rng.randint(1, 7)])
-        data = bytes(rng.randint(0, 255) for _ in range(rng.randint(0, 8)))
-        try:
-            frames.decode_frame(cid, data)
-            decoded += 1
-        except DecodeError:
-            rejected += 1
-    assert decoded > 100 and rejected > 1000 and decoded + rejected == 5000
 
 
 def test_cob_id_bases_and_masks_split_every_id_of_the_predefined_set():

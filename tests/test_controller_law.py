@@ -289,7 +289,8 @@ def _servo_host(bus_cfg, lockstep: bool):
     from bus.core_bus import fd_bus_config
     from bus.factory import open_bus
     from controller.config import ServoConfig
-    from controller.servo.core_params import drive_info, servo_params
+    from controller.servo.core_params import servo_params
+    from controller.servo.master import drive_info
     bus = open_bus(bus_cfg)
     drives = [drive_info(j + 1, 1000.0, 0.1, 100.0, 100) for j in range(6)]
     params = servo_params(ServoConfig(), ROBOT, period_s=1e-3, lockstep=lockstep, params_every=10, coefficient_delay=8,

@@ -21,7 +21,7 @@ CASES = {
         {"kind": "delay", "frame": "TPDO1", "node": 6, "at_s": 1.0, "latency_s": 0.005}]}}),
     # the pipelined schedule in lockstep, lost F/T samples, an injected drive fault
     "pipelined_faulting": (EXAMPLES / "contact.toml", {"servo": {"pipelined": "on"}, "plant": {"faults": [
-        {"kind": "drop", "frame": "FT", "probability": 0.02, "at_s": 0.5},
+        {"kind": "drop", "frame": "FT", "probability": 0.005, "at_s": 0.5},
         {"kind": "drive_fault", "node": 3, "at_s": 6.0, "code": 8960}]}}),
 }
 

@@ -11,7 +11,6 @@ master's path through the emulator's own dictionary is exercised by every scenar
 from __future__ import annotations
 
 import math
-import time
 from contextlib import contextmanager
 from typing import Iterator
 
@@ -24,7 +23,7 @@ from canopen.sdo.exceptions import SdoAbortedError
 from bus import codec, ids
 from bus.cia402 import MODE_CST
 from bus.errors import InitError, TimeoutError_
-from controller.servo.master import DRIVE_EDS, FTS_EDS, Cia402Master, Feedback
+from controller.servo.master import DRIVE_EDS, FTS_EDS, Cia402Master
 
 NODE = 1
 
@@ -134,56 +133,3 @@ def test_a_sensor_whose_calibration_is_not_the_dbcs_is_refused(bus_pair):
             configure(master_bus)
     assert str(exc.value) == (f"F/T sensor calibration {codec.FT_COUNTS_PER_N * 2} counts/N, {codec.FT_COUNTS_PER_NM} "
                               f"counts/Nm differs from the DBC ({codec.FT_COUNTS_PER_N}, {codec.FT_COUNTS_PER_NM})")
-
-
-def test_the_cyclic_path_takes_good_feedback_and_counts_bad_and_foreign_frames(bus_pair):
-    """A SYNC's answer through the emulator's own encoders (``bus.codec``) against the master's
-    real ``collect``: a TPDO1 of the wrong length and a short EMCY are counted (``rx_malformed``)
-    and never used - that drive's sample stays missing, the cycle incomplete; an extended-id
-    frame, a remote frame and an id no node of ours sends are counted as ignored; the good
-    samples are taken as they were sent."""
-    master_bus, drive_bus = bus_pair
-    master = Cia402Master(master_bus, fd=False, n_drives=3)
-    fb = Feedback(3)
-    master.send_sync()
-    good1, good3 = codec.encode_drive_feedback(0x1237, 1000), codec.encode_drive_feedback(0x0637, -5)
-    for frame in (
-        can.Message(arbitration_id=ids.TPDO1_BASE + 1, data=good1, is_extended_id=False),
-        can.Message(arbitration_id=ids.TPDO1_BASE + 2, data=good1[:5], is_extended_id=False),  # 5 bytes of 6
-        can.Message(arbitration_id=ids.TPDO1_BASE + 2, data=good1, is_extended_id=True),  # not a CANopen id
-        can.Message(arbitration_id=ids.TPDO1_BASE + 2, is_remote_frame=True, dlc=6, is_extended_id=False),
-        can.Message(arbitration_id=ids.EMCY_BASE + 3, data=b"\x10\x81\x11", is_extended_id=False),  # 3 of 8
-        can.Message(arbitration_id=0x7E0, data=b"\x00", is_extended_id=False),  # nobody's
-        can.Message(arbitration_id=ids.TPDO1_BASE + 3, data=good3, is_extended_id=False),
-    ):
-        drive_bus.send(frame)
-    complete = master.collect(fb, deadline_s=time.monotonic() + 1.0)
-    assert not complete  # drive 2's sample never came whole
-    assert fb.got_position.tolist() == [True, False, True]
-    assert fb.position_inc[[0, 2]].tolist() == [1000, -5] and fb.statusword[[0, 2]].tolist() == [0x1237, 0x0637]
-    assert not fb.emcy  # a malformed EMCY is no EMCY
-    assert master.counters == {"rx_malformed": 2, "rx_ignored": 3}
-
-
-def test_on_a_host_stamped_bus_a_frame_from_before_the_sync_is_late_whenever_it_is_read(can_config, bus_pair):
-    """The pipelined servo reads the last SYNC's answers that came during its law in the same
-    collect as this SYNC's (no receive call of its own before the SYNC): on a bus that stamps
-    frames with the host's receive time (socketcan, udp_loopback) the stamps tell them apart."""
-    assert can_config.host_clock_timestamps
-    master_bus, drive_bus = bus_pair
-    master = Cia402Master(master_bus, fd=False, n_drives=2, host_clock_timestamps=True)
-    fb = Feedback(2)
-
-    def answer(node: int, position_inc: int) -> None:
-        drive_bus.send(can.Message(arbitration_id=ids.TPDO1_BASE + node, is_extended_id=False,
-                                   data=codec.encode_drive_feedback(0x1237, position_inc)))
-
-    answer(1, 111)
-    answer(2, 222)  # the last SYNC's answers, come late: still unread when the next SYNC goes out
-    time.sleep(0.05)
-    master.send_sync()
-    answer(1, 333)
-    answer(2, 444)
-    assert master.collect(fb, deadline_s=time.monotonic() + 1.0)
-    assert fb.got_late.tolist() == [True, True] and fb.late_position_inc.tolist() == [111, 222]
-    assert fb.got_position.tolist() == [True, True] and fb.position_inc.tolist() == [333, 444]

@@ -1,6 +1,10 @@
-"""Every example scenario, run with real processes in lockstep, and the controller's targets.
+"""Every example scenario in lockstep, and the controller's targets.
 
-Each scenario runs once per session (cached); several tests read the same report.
+The scenario runs (``run_lockstep``) are lockstep runs in one process: the same compiled cores and
+the same frames as the three processes, so the same report (tests/test_lockstep.py checks that,
+example by example kind); what concerns the processes themselves - reproducibility across them,
+frames from another member of the bus, overrides reaching every process - runs them. Each
+scenario runs once per session (cached); several tests read the same report.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ def run_lockstep(session_can_config, tmp_path_factory):
             bus = {"interface": session_can_config.interface, "channel": session_can_config.channel}
             overrides = {"mode": "lockstep", **stack, "bus": {**bus, **stack.get("bus", {})}}
             out = tmp_path_factory.mktemp(path.stem)
-            report, _ = run_scenario(RunRequest(path, None, overrides, out, echo=False))
+            report, _ = run_scenario(RunRequest(path, None, overrides, out, echo=False, in_process=True))
             _CACHE[key], _OUT[key] = report, out
         return _CACHE[key]
     return run

@@ -89,6 +89,27 @@ def test_the_motion_law_is_eq_32_as_the_oracle_computes_it(m):
         np.testing.assert_allclose(got, expected, rtol=0, atol=1e-11 * max(1.0, np.abs(expected).max()) * np.linalg.cond(c.A))
 
 
+def test_the_joint_space_laws_and_friction_feedforward_are_the_oracles():
+    """Joint-space computed torque (joint goto segments), the joint PD + gravity baseline (a
+    task's ``controller = "joint_pd"``) and the modelled friction's cancelling torque."""
+    gains = Gains()
+    for _ in range(30):
+        q = RNG.uniform(ROBOT.q_min_rad, ROBOT.q_max_rad)
+        c, cc = _coefficients(q)
+        qd, q_d, qd_d, qdd_d = RNG.normal(size=(4, 6))
+        expected = oracle_law.joint_computed_torque(c.A, c.Bj, c.Cj, c.g, q, qd, q_d, qd_d, qdd_d, gains)
+        np.testing.assert_allclose(core.joint_computed_torque(cc, q, qd, q_d, qd_d, qdd_d, core_gains(gains)), expected,
+                                   rtol=0, atol=1e-12 * max(1.0, np.abs(expected).max()))
+        kp, kd = RNG.uniform(10, 500, size=6), RNG.uniform(1, 50, size=6)
+        expected = oracle_law.joint_pd_gravity(c.g, q, qd, q_d, qd_d, kp, kd)
+        np.testing.assert_allclose(core.joint_pd_gravity(c.g, q, qd, q_d, qd_d, kp, kd), expected, rtol=0,
+                                   atol=1e-12 * max(1.0, np.abs(expected).max()))
+    viscous, pos, neg = RNG.uniform(0, 5, size=6), RNG.uniform(0, 3, size=6), RNG.uniform(0, 3, size=6)
+    model = oracle_law.FrictionModel(viscous, pos, neg, 0.01)
+    for qd in (*RNG.normal(scale=0.05, size=(20, 6)), np.zeros(6)):
+        np.testing.assert_allclose(core.friction_torque(viscous, pos, neg, 0.01, qd), model.torque(qd), rtol=0, atol=1e-14)
+
+
 def test_the_force_law_with_selection_matrices_is_the_oracles():
     gains = Gains()
     for align, comply in ((False, False), (True, False), (False, True), (True, True)):

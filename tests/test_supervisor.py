@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -28,6 +29,12 @@ from tests.harness import REPO, bus_args, free_tcp_port
 EXAMPLES = REPO / "examples"
 
 
+def stack_bus_args(can_config) -> list[str]:
+    """The test's bus for a whole stack at 1 kHz: CAN FD, as the stack's default (a cycle's frames
+    do not fit 1 ms on classic CAN at 1 Mbit/s, bus/budget.py)."""
+    return bus_args(replace(can_config, fd=True))
+
+
 def opspace(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "tools.cli", *args], cwd=REPO, capture_output=True, text=True,
                           timeout=timeout)
@@ -38,7 +45,7 @@ def opspace(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
 def test_up_records_a_run_that_reads_back_and_has_stats(can_config, tmp_path):
     out = tmp_path / "up"
     r = opspace("up", "--scenario", str(EXAMPLES / "goto.toml"), "--lockstep", "--out", str(out), "--quiet",
-                "--zenoh-connect", f"tcp/127.0.0.1:{free_tcp_port()}", *bus_args(can_config))
+                "--zenoh-connect", f"tcp/127.0.0.1:{free_tcp_port()}", *stack_bus_args(can_config))
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "scenario goto (lockstep" in r.stdout and "deadline misses: servo" in r.stdout
     report = json.loads((out / "report.json").read_text())
@@ -243,7 +250,7 @@ def test_run_hosts_its_router_where_zenoh_connect_says(can_config, tmp_path):
     from bus.zenoh_session import open_session
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", str(EXAMPLES / "goto.toml"), "--lockstep",
-                             "--out", str(tmp_path / "run"), "--quiet", "--zenoh-connect", endpoint, *bus_args(can_config)],
+                             "--out", str(tmp_path / "run"), "--quiet", "--zenoh-connect", endpoint, *stack_bus_args(can_config)],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     events: list[dict] = []
     try:
@@ -318,7 +325,7 @@ def zenoh_endpoint(stack: LiveStack) -> str:
 
 
 def test_live_tasks_are_accepted_or_rejected_with_a_reason(can_config, tmp_path):
-    stack = LiveStack(can_config, tmp_path, duration_s=20, plant=PATIENT_DRIVES, servo=PATIENT_SERVO)
+    stack = LiveStack(can_config, tmp_path, duration_s=14, plant=PATIENT_DRIVES, servo=PATIENT_SERVO)
     stack.wait_for("servo", "servo: enabled")
     common = ["--zenoh-connect", zenoh_endpoint(stack), "--timeout", "10"]
     ok = opspace("task", "goto", "--json", '{"offset_m": [0.0, 0.03, 0.0]}', "--duration", "1.0", *common)
@@ -349,8 +356,9 @@ def test_a_live_task_is_planned_off_the_loop(can_config, tmp_path):
     planned inside a cycle, this 20 s line (~400 ms) held the SYNC past even patient drives'
     watchdog (0.25 s). Planned by a worker, the loop runs on and the reply comes when it is done.
     The servo is as patient with silent feedback (0.25 s): the subject is where the plan is made,
-    not this machine's 40-50 ms stalls."""
-    stack = LiveStack(can_config, tmp_path, duration_s=28, plant=PATIENT_DRIVES, servo=PATIENT_SERVO)
+    not this machine's 40-50 ms stalls. The run ends while the line is under way: its plan, not its
+    end, is the subject."""
+    stack = LiveStack(can_config, tmp_path, duration_s=10, plant=PATIENT_DRIVES, servo=PATIENT_SERVO)
     stack.wait_for("servo", "servo: enabled")
     common = ["--zenoh-connect", zenoh_endpoint(stack), "--timeout", "20"]
     line = opspace("task", "line", "--json", '{"offset_m": [0.0, 0.04, 0.0], "controller": "joint_pd"}',

@@ -1,4 +1,5 @@
-"""Frame-length arithmetic against hand-computed frames and an independent bit-string model."""
+"""Frame-length arithmetic against hand-computed frames and an independent bit-string model; a
+servo cycle's frames against its period (bus/budget.py)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import re
 
 import pytest
 
+from bus.budget import check_cycle_fits, cycle_frames, cycle_wire_s
+from bus.errors import ConfigError
 from bus.timing import BusTiming, Pending, arbitrate, classic_frame_bits, crc15, fd_frame_bits
 
 
@@ -103,16 +106,29 @@ def test_arbitration_respects_busy_wire():
     assert slots[0].start_s == pytest.approx(30e-6)
 
 
-def test_cycle_load_at_1khz_overloads_classic_1mbit():
-    """The default cycle (SYNC, 6 feedback, 2 F/T, 6 commands) does not fit 1 ms at 1 Mbit/s."""
+def test_a_cycles_frames_fit_1khz_on_can_fd_but_not_on_classic_can():
+    """The default cycle (SYNC, 6 commands, 6 feedback, 2 F/T), as the codecs fill it: it does
+    not fit 1 ms at 1 Mbit/s, it does on CAN FD 1/5 Mbit/s, and 2 kHz does not fit either; a rate
+    the bus cannot carry is a configuration error naming the highest it can."""
+    frames = [(0x080, b"")] + [(0x200 + n, bytes(4)) for n in range(1, 7)] \
+        + [(0x180 + n, bytes(6)) for n in range(1, 7)] + [(0x187, bytes(8)), (0x287, bytes(8))]
+    assert [(i, len(d)) for i, d in cycle_frames(6)] == [(i, len(d)) for i, d in frames]
     classic = BusTiming(1_000_000)
     fd = BusTiming(1_000_000, fd=True, data_bitrate=5_000_000)
-    frames = [(0x080, b"")] + [(0x180 + n, bytes(6)) for n in range(1, 7)] + [(0x187, bytes(8)), (0x287, bytes(8))] \
-        + [(0x200 + n, bytes(4)) for n in range(1, 7)]
-    t_classic = sum(classic.duration_s(i, d) for i, d in frames)
-    t_fd = sum(fd.duration_s(i, d) for i, d in frames)
+    t_classic, t_fd = cycle_wire_s(classic, 6), cycle_wire_s(fd, 6)
+    assert t_classic == sum(classic.duration_s(i, d) for i, d in frames)
     assert 1.2e-3 < t_classic < 1.6e-3  # -> classic CAN runs this cycle at 500 Hz (2 ms)
-    assert t_fd < 0.8e-3  # -> CAN FD 1/5 Mbit/s fits it in 1 ms
+    assert 0.5e-3 < t_fd < 0.8e-3  # -> CAN FD 1/5 Mbit/s fits it in 1 ms, not in 0.5
+    assert check_cycle_fits(fd, 1e-3, 6, False, True, "fd") == pytest.approx(t_fd / 1e-3)
+    with pytest.raises(ConfigError) as exc:
+        check_cycle_fits(fd, 0.5e-3, 6, False, True, "CAN FD 1000k/5000k")
+    assert str(exc.value) == (f"servo_rate_hz 2000: one cycle's 15 frames take {t_fd * 1e6:.0f} us on CAN FD "
+                              f"1000k/5000k, longer than the 500 us period; this bus carries at most "
+                              f"{int(1 / t_fd)} Hz (lower the rate or raise the bit rates)")
+    with pytest.raises(ConfigError, match="or use CAN FD"):
+        check_cycle_fits(classic, 1e-3, 6, False, True, "CAN 1000k")
+    # the drives' velocity TPDO2s: six frames more; no sensor: two fewer
+    assert len(cycle_frames(6, drive_velocity=True)) == 21 and len(cycle_frames(6, ft_sensor=False)) == 13
 
 
 def test_table_driven_lengths_equal_the_bit_serial_ones():

@@ -12,7 +12,6 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import can
-import numpy as np
 import pytest
 
 from bus.errors import ConfigError
@@ -428,105 +427,6 @@ def test_bus_overrides_pick_defaults_for_a_new_interface():
     class Args:
         can_interface, can_channel, bitrate, fd, data_bitrate = "virtual", None, 500_000, None, None
     assert bus_overrides(Args()) == {"interface": "virtual", "channel": "", "bitrate": 500_000}
-
-
-def test_master_sorts_frames_stamped_before_its_sync_as_late(bus_pair, can_config):
-    """The real master against frames from another bus member: TPDO1s queued before the SYNC
-    are the previous cycle's (``got_late``), whenever read; those after it are this cycle's."""
-    from bus import codec
-    from controller.servo.master import Cia402Master, Feedback
-
-    master_bus, drive_bus = bus_pair
-    master = Cia402Master(master_bus, can_config.fd, 3, can_config.host_clock_timestamps)
-    assert master.host_clock_timestamps
-
-    def tpdo(node: int, pos: int) -> None:
-        drive_bus.send(can.Message(arbitration_id=0x180 + node, data=codec.encode_drive_feedback(0x0237, pos),
-                                   is_extended_id=False))
-
-    kernel_timestamps_on(drive_bus, master_bus)
-    tpdo(1, 100)
-    tpdo(2, 200)
-    time.sleep(0.05)
-    master.send_sync()
-    tpdo(1, 101)
-    tpdo(3, 301)
-    fb = Feedback(3)
-    fb.reset()
-    complete = master.collect(fb, time.monotonic() + 0.5)
-    assert not complete  # drive 2 did not answer this SYNC
-    assert fb.got_late.tolist() == [True, True, False] and fb.late_position_inc[:2].tolist() == [100, 200]
-    assert fb.got_position.tolist() == [True, False, True]
-    assert fb.position_inc[[0, 2]].tolist() == [101, 301]
-    # an adapter stamping on its own clock: the master drains the queue before its SYNC instead
-    other = Cia402Master(master_bus, can_config.fd, 3, host_clock_timestamps=False)
-    tpdo(2, 202)
-    time.sleep(0.05)
-    fb.reset()
-    other.drain(fb)
-    other.send_sync()
-    assert fb.got_late.tolist() == [False, True, False] and fb.late_position_inc[1] == 202
-    assert not fb.got_position.any()
-
-
-def test_master_sends_sync_and_staged_commands_at_once(bus_pair, can_config):
-    """The pipelined servo's deadline path: the SYNC and the staged RPDO1s leave together, SYNC
-    first (as arbitration orders them on a wire); over udp_loopback as one datagram (one kernel
-    timestamp for all seven)."""
-    from bus import codec
-    from controller.servo.master import Cia402Master
-
-    master_bus, drive_bus = bus_pair
-    master = Cia402Master(master_bus, can_config.fd, 6, can_config.host_clock_timestamps)
-    kernel_timestamps_on(drive_bus, master_bus)
-    torque = np.array([100.0, -200.0, 0.0, 40000.0, -40000.0, 1.5])
-    master.stage_commands(np.full(6, 0x000F), torque)
-    master.send_sync(with_commands=True)
-    got = _recv_all(drive_bus)
-    assert [m.arbitration_id for m in got] == [0x080, 0x201, 0x202, 0x203, 0x204, 0x205, 0x206]
-    assert len(got[0].data) == 0
-    assert [codec.decode_drive_command(bytes(m.data)) for m in got[1:]] == [
-        (0x000F, 100), (0x000F, -200), (0x000F, 0), (0x000F, 32767), (0x000F, -32768), (0x000F, 2)]
-    if can_config.interface == "udp_loopback":
-        assert len({m.timestamp for m in got}) == 1
-    # without commands, the SYNC alone; the staged frames go on their own when asked
-    master.send_sync()
-    master.send_commands()
-    assert [m.arbitration_id for m in _recv_all(drive_bus)] == [0x080, 0x201, 0x202, 0x203, 0x204, 0x205, 0x206]
-
-
-def test_master_takes_an_ft_sample_only_whole(bus_pair, can_config):
-    """The sensor's 0x187 and 0x287 make one sample only in that order: a 0x187 waiting for its
-    0x287 leaves the last whole sample in place (never Fx..Ty of one sample with Fz, Tz of the one
-    before), and a 0x287 whose 0x187 was lost completes nothing."""
-    from bus import codec
-    from controller.servo.master import Cia402Master, Feedback
-
-    master_bus, sensor_bus = bus_pair
-    master = Cia402Master(master_bus, can_config.fd, 1, can_config.host_clock_timestamps)
-
-    def send(sample: int, which: str = "ab") -> None:
-        a, b = codec.encode_wrench((sample, 2, 3, 4, 5, 6), 0, sample)
-        for cid, data in ((0x187, a), (0x287, b)):
-            if ("a" if cid == 0x187 else "b") in which:
-                sensor_bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
-        time.sleep(0.05)
-
-    fb = Feedback(1)
-    send(1)
-    master.drain(fb)
-    assert fb.got_wrench and fb.wrench == ((1, 4, 2, 5), (3, 6, 0, 1))
-    fb.reset()
-    send(2, "a")
-    master.drain(fb)
-    assert not fb.got_wrench and fb.wrench == ((1, 4, 2, 5), (3, 6, 0, 1))
-    send(2, "b")
-    master.drain(fb)
-    assert fb.got_wrench and fb.wrench == ((2, 4, 2, 5), (3, 6, 0, 2))
-    fb.reset()
-    send(3, "b")  # its 0x187 lost
-    master.drain(fb)
-    assert not fb.got_wrench and fb.wrench[1][3] == 2
 
 
 def test_burst_is_one_datagram_and_arrives_frame_by_frame_in_order(bus_pair, can_config):

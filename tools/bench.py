@@ -1,5 +1,8 @@
 """``opspace bench``: real-time figures, printed and written to JSON (never asserted in tests).
 
+* ``core``: the compiled core against what it replaced, in one run - the coefficient set in C++
+  and in the numpy oracle, lockstep in one process and as processes (and, given ``--baseline``,
+  another checkout's), one cycle's frames against the period (tools/core_bench.py).
 * ``transport``: udp_loopback's per-frame send cost and a two-process round trip, beside
   python-can's stock ``udp_multicast`` pinned the same way (loopback interface, TTL 0), in one run.
 * ``plant``: the emulator's CPU per SYNC period and the highest SYNC rate it sustains in real time
@@ -433,11 +436,31 @@ def _jitter(times: list[float], period: float) -> dict:
     return {"period_us": pct(d, 1e6), "abs_jitter_us": pct(np.abs(d - period), 1e6), "n": int(t.size)}
 
 
+# a CPU-bound Python thread in the servo process, started as its interpreter starts (the servo's
+# own Python - planning, zenoh, records - is never this busy): the cycle runs in the core's thread,
+# which never takes the GIL, so its wake-ups should not notice
+_BUSY_PYTHON = """import threading
+
+def _busy():
+    x = 0
+    while True:
+        for i in range(10000):
+            x += i * i
+        x = 0
+
+if b"servo" in open("/proc/self/cmdline", "rb").read().split(b"\\0"):
+    threading.Thread(target=_busy, daemon=True, name="busy-python").start()
+"""
+STACK_CONFIGS = {"classic-500": (500.0, {"fd": False, "bitrate": 1_000_000}),
+                 "fd-1000": (1000.0, {"fd": True, "bitrate": 1_000_000, "data_bitrate": 5_000_000}),
+                 "fd-1000-busy-python": (1000.0, {"fd": True, "bitrate": 1_000_000, "data_bitrate": 5_000_000})}
+
+
 def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
-    """One real-time run of benchmarks/stack.toml with the named bus configuration."""
+    """One real-time run of benchmarks/stack.toml with the named bus configuration (and, for
+    ``*-busy-python``, a CPU-bound Python thread in the servo process)."""
     from tools.runner import RunRequest, run_scenario
-    rate, bus = {"classic-500": (500.0, {"fd": False, "bitrate": 1_000_000}),
-                 "fd-1000": (1000.0, {"fd": True, "bitrate": 1_000_000, "data_bitrate": 5_000_000})}[config]
+    rate, bus = STACK_CONFIGS[config]
     channel = f"239.74.242.{1 if config.startswith('classic') else 2}:{43400 + (0 if config.startswith('classic') else 1)}"
     group, port = channel.split(":")
     times_file = out_dir / f"sync-times-{config}.json"
@@ -503,8 +526,20 @@ def bench_stack(config: str, duration_s: float, out_dir: Path) -> dict:
 
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
-    report, _ = run_scenario(RunRequest(scenario, None, overrides, out_dir / config, echo=False,
-                                        timeout_s=duration_s * 4 + 120))
+    saved_path = os.environ.get("PYTHONPATH")
+    if config.endswith("-busy-python"):  # the stack's processes inherit it; only the servo starts the thread
+        site = out_dir / "busy-python"
+        site.mkdir(parents=True, exist_ok=True)
+        (site / "sitecustomize.py").write_text(_BUSY_PYTHON)
+        os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(site), saved_path) if p)
+    try:
+        report, _ = run_scenario(RunRequest(scenario, None, overrides, out_dir / config, echo=False,
+                                            timeout_s=duration_s * 4 + 120))
+    finally:
+        if saved_path is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = saved_path
     watcher.join(window + 30)
     for h in helpers:  # EOF: the stack has stopped, write (or, still waiting for "go", exit)
         h.stdin.close()
@@ -645,9 +680,14 @@ def machine() -> dict:
             "sched_rt_runtime_us": Path("/proc/sys/kernel/sched_rt_runtime_us").read_text().strip()}
 
 
-def run(which: list[str], out_dir: Path, duration_s: float, recorder_run_s: float = 600.0) -> dict:
+def run(which: list[str], out_dir: Path, duration_s: float, recorder_run_s: float = 600.0,
+        baseline: Path | None = None) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     results: dict = {"schema": "opspace.bench/1", "machine": machine(), "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    if "core" in which:
+        from tools.core_bench import bench_core, print_core
+        results["core"] = bench_core(out_dir, baseline)
+        print_core(results["core"])
     if "transport" in which:
         results["transport"] = bench_transport()
         _print_transport(results["transport"])
@@ -657,9 +697,10 @@ def run(which: list[str], out_dir: Path, duration_s: float, recorder_run_s: floa
         _print_plant(results["plant"])
     if "stack" in which:
         results["stack"] = {}
-        for config in ("classic-500", "fd-1000"):
+        for config in STACK_CONFIGS:
             results["stack"][config] = r = bench_stack(config, duration_s, out_dir)
             _print_stack(r)
+        _print_busy_python(results["stack"]["fd-1000"], results["stack"]["fd-1000-busy-python"])
     if "analysis" in which:
         from tools.analysis.bench import bench_analysis
         results["analysis"] = bench_analysis()
@@ -698,6 +739,17 @@ def _print_plant(r: dict) -> None:
         print(f"  {rate:>5} Hz: free {v['free']['cpu_us_per_sync']} us, pressing a plane {v['contact']['cpu_us_per_sync']} us "
               f"({v['contact']['contact_force_N']} N); free, paced at the rate (asleep between SYNCs, as in real time) "
               f"{v['free_paced']['cpu_us_per_sync']} us")
+
+
+def _print_busy_python(quiet: dict, busy: dict) -> None:
+    def row(r: dict) -> str:
+        lat, age = r["wakeup_lateness_us"] or {}, r["coefficient_age_ms"] or {}
+        return (f"lateness p50/p99/p99.9 {lat.get('p50')}/{lat.get('p99')}/{lat.get('p999')} us, misses "
+                f"{r['miss_percent']} %, coefficient age p99 {age.get('p99')} ms, servo CPU "
+                f"{(r.get('cpu_percent_of_one_core') or {}).get('servo')} %")
+    print("a CPU-bound Python thread in the servo process (1 kHz, CAN FD):")
+    print(f"  without: {row(quiet)}")
+    print(f"  with:    {row(busy)}")
 
 
 def _print_stack(r: dict) -> None:

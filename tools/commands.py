@@ -281,7 +281,7 @@ def _task(args: argparse.Namespace) -> int:
 
 # --- bench ---------------------------------------------------------------------------------------
 
-BENCHMARKS = ("transport", "plant", "stack", "analysis", "recorder")
+BENCHMARKS = ("core", "transport", "plant", "stack", "analysis", "recorder")
 
 
 def _benchmark(name: str) -> str:
@@ -299,13 +299,16 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=positive, default=60.0, metavar="S", help="length of each real-time stack run")
     p.add_argument("--recorder-run", type=positive, default=600.0, metavar="S",
                    help="servo time of the recorder-memory run at 1 kHz, fed 10x faster than real time (default 600)")
+    p.add_argument("--baseline", type=Path, default=None, metavar="DIR",
+                   help="core: also time a checkout of other code (with its own .venv) in the same run, e.g. a "
+                        "worktree of an older commit")
 
 
-@command("bench", "real-time figures (transport, emulator, full stack, analysis, recorder memory) printed and written "
-                  "to JSON", _bench_args)
+@command("bench", "figures (compiled core, transport, emulator, full stack, analysis, recorder memory) printed and "
+                  "written to JSON", _bench_args)
 def _bench(args: argparse.Namespace) -> int:
     from tools.bench import run
-    run(list(dict.fromkeys(args.which or BENCHMARKS)), args.out, args.duration, args.recorder_run)
+    run(list(dict.fromkeys(args.which or BENCHMARKS)), args.out, args.duration, args.recorder_run, args.baseline)
     return 0
 
 

@@ -20,7 +20,7 @@ import opspace_core as core
 from bus.timing import BusTiming
 from controller.config import params_config, params_derivatives, servo_config
 from controller.params.loop import controller_model
-from controller.servo.core_params import core_segment, drive_info, servo_params
+from controller.servo.core_params import core_segment, servo_params
 from controller.servo.master import drive_info_of
 from controller.servo.planning import Planner
 from controller.params.quantities import ModelQuantities
@@ -83,10 +83,8 @@ def drive_infos(params: core.PlantParams) -> list[core.DriveInfo]:
     out = []
     for p in params.drives:
         ratio = round(abs(p.gear_ratio) * 10000) / 10000
-        info = drive_info_of(p.node, p.rated_torque_mNm, p.max_torque_permille, p.encoder_cpr / 1, ratio,
-                             0x80 if p.gear_ratio < 0 else 0x00, params.heartbeat_producer_ms)
-        out.append(drive_info(info.node, info.inc_per_rad, info.Nm_per_permille, info.torque_limit_Nm,
-                              info.heartbeat_ms))
+        out.append(drive_info_of(p.node, p.rated_torque_mNm, p.max_torque_permille, p.encoder_cpr / 1, ratio,
+                                 0x80 if p.gear_ratio < 0 else 0x00, params.heartbeat_producer_ms))
     return out
 
 
@@ -128,9 +126,7 @@ def run_in_process(stack: StackConfig, scenario: Scenario, out: Path | None, dur
         return False, "", [core_segment(s) for s in segments]
 
     sim = core.InProcessLockstep(pp, core_model(plant_robot), sp, params_model, opts, plan)
-    t_run = time.monotonic()
     sim.run()
-    run_s = time.monotonic() - t_run
     res = sim.results()
     servo = servo_result(res, lockstep=True, scenario=True,
                          coefficients={"received": int(sim.evaluations), "rejected": {}})
@@ -144,8 +140,6 @@ def run_in_process(stack: StackConfig, scenario: Scenario, out: Path | None, dur
                           params_result=params_result, robot=plant_robot)
     report["supervisor"] = {"restarts": {}, "dead": [], "hung": [], "exit_codes": {}, "in_process": True}
     report["wallclock"]["run_s"] = round(time.monotonic() - t_start, 3)
-    report["wallclock"]["cycles_s"] = round(run_s, 3)
-    report["wallclock"]["realtime_factor"] = round(int(res["counters"]["cycles"]) * period / max(run_s, 1e-9), 1)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "servo-result.json").write_text(json.dumps(servo, indent=1, default=_json_default))

@@ -3,8 +3,9 @@ rate at which it answers every SYNC in full within the period.
 
 The real emulator process (``opspace plant --no-zenoh``) on udp_loopback, against a master built
 from the servo's own parts: :class:`~controller.servo.master.Cia402Master` configures the drives
-by SDO, NMT-starts them, and takes each drive through the CiA 402 enable sequence from its
-statusword; a gravity + PD law (the master's own model) holds the arm where it starts. So the
+by SDO and NMT-starts them, the compiled cyclic master (``opspace_core.CyclicMaster``) takes each
+drive through the CiA 402 enable sequence from its statusword; a gravity + PD law (pinocchio's,
+in Python) holds the arm where it starts. So the
 emulator runs the path it runs under the servo: drives enabled, brakes open, free motion.
 
 (The master here used to send only SYNCs and zero controlwords: the drives stayed disabled with
@@ -28,9 +29,11 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+import opspace_core as core
 from bus.cia402 import NEXT_CONTROLWORD, State, state_of
+from bus.core_bus import fd_bus_config
 from bus.factory import BusConfig, open_bus
-from controller.servo.master import Cia402Master, Feedback
+from controller.servo.master import Cia402Master
 from robots.description import load_robot
 from tools.bench import CpuSampler, pct
 from tools.node_bench import KD_NM_S_PER_RAD, KP_NM_PER_RAD, bench_node
@@ -47,36 +50,37 @@ def hold_master(bus_cfg: BusConfig, rate_hz: float, seconds: float) -> dict:
     data = robot.model.createData()
     bus = open_bus(bus_cfg)
     try:
-        master = Cia402Master(bus, bus_cfg.fd, robot.nq, bus_cfg.host_clock_timestamps)
-        drives = master.configure(use_drive_velocity=False, heartbeat_consumer_ms=0)
+        config = Cia402Master(bus, bus_cfg.fd, robot.nq)
+        drives = config.configure(use_drive_velocity=False, heartbeat_consumer_ms=0)
+        master = core.CyclicMaster(fd_bus_config(bus), drives, bus_cfg.host_clock_timestamps,
+                                   ft_every_sync=config.ft_every_sync)
         inc_per_rad = np.array([d.inc_per_rad for d in drives])
         nm_per_permille = np.array([d.Nm_per_permille for d in drives])
-        fb = Feedback(master.n)
         T = 1.0 / rate_hz
         n = int(seconds * rate_hz)
         q0 = q_last = None
         complete, enabled_syncs, last, missed_at, strayed = 0, 0, [], [], 0.0
-        controlwords = np.zeros(master.n, dtype=np.int64)
+        controlwords = np.zeros(robot.nq, dtype=np.int64)
         t0 = time.monotonic() + 0.05
         for k in range(n):
             tk = t0 + k * T
             if (wait := tk - time.monotonic()) > 0:
                 time.sleep(wait)
-            fb.reset()
-            master.drain(fb)  # the last period's stragglers: never counted as this one's answer
+            master.reset()
+            master.drain()  # the last period's stragglers: never counted as this one's answer
             ts = master.send_sync()
             deadline = tk + T
-            drives_in = master.collect(fb, deadline, ft_grace_s=max(0.0, deadline - time.monotonic()))
+            drives_in = master.collect(deadline, ft_grace_s=max(0.0, deadline - time.monotonic()))
             done = time.monotonic()
-            if drives_in and fb.sample_after_sync and done <= deadline:
+            if drives_in and master.sample_after_sync and done <= deadline:
                 complete += 1
                 last.append(done - ts)
             else:
                 missed_at.append(k)
-            states = [state_of(int(sw)) for sw in fb.statusword]
+            states = [state_of(int(sw)) for sw in master.statusword]
             enabled = all(s == State.OPERATION_ENABLED for s in states)
             enabled_syncs += enabled
-            q = fb.position_inc / inc_per_rad
+            q = master.position_inc / inc_per_rad
             if q0 is None and drives_in:
                 q0 = q_last = q.copy()
             if q0 is None:

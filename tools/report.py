@@ -263,6 +263,10 @@ def build_report(*, scenario: Scenario, mode: str, servo_rate_hz: float, params_
                                          "max": period * 1e6, "virtual": True}
             timing["wakeup_lateness_us"] = {"p50": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0, "virtual": True}
             wall["servo_cycle_us"] = pct(tim["period_s"][1:], 1e6)
+            if loop_s := (servo_result or {}).get("loop_s"):
+                # the servo loop's wall time, first cycle to last (not the processes' start-up)
+                wall["cycles_s"] = round(loop_s, 3)
+                wall["realtime_factor"] = round(int(counters.get("cycles", 0)) * period / loop_s, 1)
         else:
             timing["servo_period_us"] = pct(tim["period_s"][1:], 1e6)
             timing["wakeup_lateness_us"] = pct(tim["woke_s"] - tim["scheduled_s"], 1e6)

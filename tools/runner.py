@@ -38,9 +38,11 @@ from typing import Any, Literal
 
 import numpy as np
 
+from bus.budget import check_cycle_fits
 from bus.errors import ConfigError
 from bus.proc import stop_on_signals
 from bus.settings import from_mapping, merge
+from bus.timing import BusTiming
 from bus.zenoh_session import open_session
 from controller.config import params_config, params_derivatives, servo_config
 from controller.servo.tasks import Scenario, load_scenario
@@ -122,7 +124,12 @@ class Launch:
         self.sup = from_mapping(SupervisorConfig, self.stack.supervisor, "supervisor")
         # the controller's tables are resolved by its processes; check them here too, so a broken
         # one is an error before anything starts (not a child dying while the others wait)
-        params_derivatives(params_config(self.stack.params), servo_config(self.stack.servo))
+        servo = servo_config(self.stack.servo)
+        params_derivatives(params_config(self.stack.params), servo)
+        b = self.stack.bus
+        check_cycle_fits(BusTiming(float(b.bitrate), b.fd, float(b.data_bitrate)), self.stack.servo_period_s,
+                         self.stack.load_robot().nq, servo.use_drive_velocity, self.stack.plant.ft_sensor.enabled,
+                         b.describe())
         name = self.scenario.name if self.scenario else "live"
         self.out = req.out_dir or Path("out") / name
         self.report_path = req.report_path or self.out / "report.json"
@@ -205,15 +212,17 @@ class Launch:
         out = str(self.out)
         try:
             try:
-                procs.start(self.spec("plant", "--out", out))
-                procs.start(self.spec("params", "--out", out))
+                # the emulator, the parameter level and the recorder need nothing of each other; the
+                # servo configures the drives by SDO as it starts, so it comes once they are up
+                first = [self.spec("plant", "--out", out), self.spec("params", "--out", out)]
                 if req.record:
                     rec = ["--out", str(self.out / "recording.rrd"), "--memory-report", str(self.out / "record-memory.json")]
                     if req.record_connect:
                         rec = ["--connect", req.record_connect]
                     elif req.record_serve:
                         rec = ["--serve"]
-                    procs.start(self.spec("record", *rec))
+                    first.append(self.spec("record", *rec))
+                procs.start_together(first)
                 servo_extra = ["--out", out] + (["--duration", str(req.duration_s)] if req.duration_s else [])
                 procs.start(self.spec("servo", *servo_extra, ready_timeout=120.0))
                 self.stopped_by_policy = self.watch(procs)

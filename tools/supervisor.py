@@ -1,6 +1,7 @@
 """Launch and watch the stack's OS processes.
 
-:class:`Stack` starts processes in order, each ready before the next: a process is ready when
+:class:`Stack` starts processes in order, each ready before the next (or a group that needs nothing
+of each other at once, then each waited for): a process is ready when
 its zenoh liveliness token ``opspace/<robot>/alive/<name>`` appears (the emulator, the parameter
 level, the servo and the recorder all declare one), or, for a process without zenoh, when it
 prints its ``<name> ready`` line. Every process's output goes to one stream, each line prefixed
@@ -102,6 +103,19 @@ class Stack:
     # --- start ---------------------------------------------------------------------------------
 
     def start(self, spec: ProcessSpec) -> Child:
+        child = self._spawn(spec)
+        self._wait_ready(child)
+        return child
+
+    def start_together(self, specs: list[ProcessSpec]) -> list[Child]:
+        """Processes that need nothing of each other: all started at once (their interpreters
+        and imports overlap), then each waited for in order."""
+        children = [self._spawn(spec) for spec in specs]
+        for child in children:
+            self._wait_ready(child)
+        return children
+
+    def _spawn(self, spec: ProcessSpec) -> Child:
         log = open(self.out_dir / f"{spec.name}.log", "a" if spec.name in self.children else "w")
         env = dict(os.environ, PYTHONUNBUFFERED="1", **dict(spec.env))
         cmd = [*spec.wrapper, sys.executable, "-m", "tools.cli", *spec.args]
@@ -116,7 +130,6 @@ class Stack:
         if spec.name not in self.order:
             self.order.append(spec.name)
         threading.Thread(target=self._pump, args=(child,), daemon=True, name=f"log-{spec.name}").start()
-        self._wait_ready(child)
         return child
 
     def _pump(self, child: Child) -> None:

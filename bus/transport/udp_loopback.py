@@ -376,6 +376,9 @@ class UdpLoopbackBus(BusABC):
         sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
         sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
         sock.bind((LOOPBACK, 0))
+        # connected to the group: the kernel keeps the route, so a send (the compiled loops' own,
+        # without an address) skips the lookup each sendto with one makes
+        sock.connect(self._dest)
         return sock
 
     def _close_sockets(self) -> None:

@@ -38,14 +38,6 @@ def core_gains(g: Gains) -> core.Gains:
     return out
 
 
-def drive_info(node: int, inc_per_rad: float, nm_per_permille: float, torque_limit_Nm: float,
-               heartbeat_ms: int) -> core.DriveInfo:
-    d = core.DriveInfo()
-    d.node, d.inc_per_rad, d.Nm_per_permille = node, float(inc_per_rad), float(nm_per_permille)
-    d.torque_limit_Nm, d.heartbeat_ms = float(torque_limit_Nm), int(heartbeat_ms)
-    return d
-
-
 def servo_params(cfg: ServoConfig, robot: RobotDescription, *, period_s: float, lockstep: bool, params_every: int,
                  coefficient_delay: int, has_scenario: bool, duration_s: float | None, drives: list[core.DriveInfo],
                  ft_present: bool, ft_every_sync: bool, fd: bool, host_clock_timestamps: bool) -> core.ServoParams:
@@ -54,7 +46,7 @@ def servo_params(cfg: ServoConfig, robot: RobotDescription, *, period_s: float, 
     p.params_every, p.coefficient_delay = params_every, coefficient_delay
     p.has_scenario, p.duration_s = has_scenario, -1.0 if duration_s is None else float(duration_s)
     p.gains = core_gains(cfg.gains)
-    for name in ("feedback_timeout_fraction", "pipelined_feedback_timeout_fraction", "pipelined_lead_fraction",
+    for name in ("feedback_timeout_fraction", "pipelined_lead_fraction",
                  "feedback_loss_fault_s", "coefficient_max_age_s", "start_timeout_s", "lockstep_stall_timeout_s",
                  "velocity_filter_hz", "observer_model_acceleration", "use_drive_velocity", "heartbeat_period_ms",
                  "drive_heartbeat_timeout_periods", "safe_hold_kp", "safe_hold_kv", "stop_timeout_s",

@@ -64,7 +64,7 @@ class LiveTasks:
         if raw is None:
             self.host.deliver_live("null", False, None, "no task waiting")
             return
-        reply_id, replace, error = None, False, ""
+        reply_id, replace = None, False
         try:
             msg = json.loads(raw)
             reply_id = msg.get("id") if isinstance(msg, dict) else None

@@ -32,7 +32,7 @@ from bus.topics import Topics, ZenohConfig
 from bus.zenoh_session import congestion, links
 from controller.config import ServoConfig
 from controller.params.quantities import ModelQuantities
-from controller.servo.core_params import core_segment, drive_info, sensor_placement, servo_params
+from controller.servo.core_params import core_segment, sensor_placement, servo_params
 from controller.servo.inbox import CoefficientFeed
 from controller.servo.live import LiveTasks
 from controller.servo.master import Cia402Master
@@ -99,10 +99,8 @@ class _Servo:
         r, cfg = self.r, self.r.cfg
         claim_as_master(self.bus, r.bus.describe())  # before its first frame: no other master here
         self.bus.set_filters(ids.MASTER_ACCEPTANCE)  # then what a master consumes: no other master's SYNCs
-        master = Cia402Master(self.bus, r.bus.fd, self.n, r.bus.host_clock_timestamps)
-        master.configure(cfg.use_drive_velocity, cfg.drive_heartbeat_consumer_ms)
-        drives = [drive_info(d.node, d.inc_per_rad, d.Nm_per_permille, d.torque_limit_Nm, d.heartbeat_ms)
-                  for d in master.drives]
+        master = Cia402Master(self.bus, r.bus.fd, self.n)
+        drives = master.configure(cfg.use_drive_velocity, cfg.drive_heartbeat_consumer_ms)
         placement = sensor_placement(r.robot)
         self.limits = limits_of(cfg, r.robot, master.ft_every_sync and placement is not None)
         params = servo_params(cfg, r.robot, period_s=r.period_s, lockstep=r.lockstep, params_every=r.params_every,

@@ -28,6 +28,7 @@ def servo_result(res: dict, *, lockstep: bool, scenario: bool, coefficients: dic
     out = {"ok": res["ok"], "faults": list(res["faults"]), "rejections": list(res["rejections"]),
            "t0_monotonic_s": None if lockstep else res["t0"],  # timing.npz times are from here
            "lead_s": res["lead_s"],  # a cycle starts this long before its SYNC deadline (scheduled_s)
+           "loop_s": round(res["loop_s"], 6),  # the loop's wall time, first cycle to last
            "counters": dict(res["counters"]), "master": dict(res["master"]), "coefficients": coeffs,
            "slowest_cycles": slowest_summary(res["slowest"]), "phase_us": phase_summary(res["phase_window_s"]),
            "mode": res["mode"], "segments": res["segments"]}

@@ -169,6 +169,7 @@ nb::dict results(const ServoCore& c) {
   out["mode"] = mode_name(c.mode);
   out["lead_s"] = c.lead_s;
   out["t0"] = c.t0;
+  out["loop_s"] = c.t_end - c.t0;
   out["pending"] = c.sequence().pending();
   nb::list segments;
   static const char* kinds[] = {"hold", "goto", "line", "circle", "joint_goto", "force"};
@@ -272,7 +273,6 @@ void bind_servo(nb::module_& m) {
       .def_rw("has_scenario", &ServoParams::has_scenario).def_rw("duration_s", &ServoParams::duration_s)
       .def_rw("gains", &ServoParams::gains)
       .def_rw("feedback_timeout_fraction", &ServoParams::feedback_timeout_fraction)
-      .def_rw("pipelined_feedback_timeout_fraction", &ServoParams::pipelined_feedback_timeout_fraction)
       .def_rw("pipelined_lead_fraction", &ServoParams::pipelined_lead_fraction)
       .def_rw("feedback_loss_fault_s", &ServoParams::feedback_loss_fault_s)
       .def_rw("coefficient_max_age_s", &ServoParams::coefficient_max_age_s)
@@ -496,6 +496,19 @@ void bind_servo(nb::module_& m) {
      nb::arg("gains"), nb::arg("omega").none(), nb::arg("f_a").none(), nb::arg("posture").none(),
      nb::arg("xdot_f").none());
   m.def("predict_across", &predict_across, nb::arg("gap_s"), nb::arg("period_s"));
+  m.def("joint_computed_torque", [](nb::dict coeffs, const VecN& q, const VecN& qd, const VecN& q_d, const VecN& qd_d,
+                                    const VecN& qdd_d, const Gains& g) {
+    return Eigen::VectorXd(joint_computed_torque(*coefficients_of(coeffs), q, qd, q_d, qd_d, qdd_d, g));
+  });
+  m.def("joint_pd_gravity", [](const VecN& g, const VecN& q, const VecN& qd, const VecN& q_d, const VecN& qd_d,
+                               const VecN& kp, const VecN& kd) {
+    return Eigen::VectorXd(joint_pd_gravity(g, q, qd, q_d, qd_d, kp, kd));
+  });
+  m.def("friction_torque", [](const VecN& viscous, const VecN& coulomb_pos, const VecN& coulomb_neg, double v_eps,
+                              const VecN& qd) {
+    FrictionModel f{viscous, coulomb_pos, coulomb_neg, v_eps};
+    return Eigen::VectorXd(f.torque(qd));
+  });
 
   nb::class_<JointObserver>(m, "JointObserver")
       .def(nb::init<int, double, double>())

@@ -100,6 +100,20 @@ FdBus::FdBus(const FdBusConfig& cfg) : cfg_(cfg) {
     dest_ip_ = a.s_addr;
   }
   if (!cfg_.accept.empty() && cfg_.accept.size() != 2048) throw std::invalid_argument("acceptance table: 2048 entries");
+  for (int i = 0; i < READ_BATCH; ++i) {
+    iov_[i] = iovec{bufs_[i], sizeof bufs_[i]};
+    msgs_[i] = mmsghdr{};
+    msgs_[i].msg_hdr.msg_iov = &iov_[i];
+    msgs_[i].msg_hdr.msg_iovlen = 1;
+    msgs_[i].msg_hdr.msg_control = control_[i];
+    if (cfg_.kind == FdBusConfig::UDP_LOOPBACK) msgs_[i].msg_hdr.msg_name = &src_[i];
+  }
+  if (cfg_.kind == FdBusConfig::UDP_LOOPBACK) {  // a sender connected to the group needs no address
+    sockaddr_in peer{};
+    socklen_t len = sizeof peer;
+    tx_connected_ = getpeername(cfg_.tx_fd, reinterpret_cast<sockaddr*>(&peer), &len) == 0 &&
+                    peer.sin_addr.s_addr == dest_ip_ && ntohs(peer.sin_port) == cfg_.dest_port;
+  }
 }
 
 FdBus::~FdBus() {
@@ -118,93 +132,86 @@ bool FdBus::accepted(const CanFrame& f) const {
   return cfg_.accept[f.id] != 0;
 }
 
-// one datagram or frame from the socket into pending_ (false: none was there)
-bool FdBus::read_one(double stamp_fallback) {
-  uint8_t buf[BURST_HEADER + MAX_BURST * CANFD_MTU + 1];
-  alignas(cmsghdr) uint8_t control[256];
-  sockaddr_in src{};
-  iovec iov{buf, sizeof buf};
-  msghdr msg{};
-  msg.msg_iov = &iov;
-  msg.msg_iovlen = 1;
-  msg.msg_control = control;
-  msg.msg_controllen = sizeof control;
-  if (cfg_.kind == FdBusConfig::UDP_LOOPBACK) {
-    msg.msg_name = &src;
-    msg.msg_namelen = sizeof src;
+// what waits in the socket (up to READ_BATCH datagrams or frames, one system call) into pending_;
+// false: nothing was there
+bool FdBus::read_some(double stamp_fallback) {
+  const bool udp = cfg_.kind == FdBusConfig::UDP_LOOPBACK;
+  for (int i = 0; i < READ_BATCH; ++i) {  // what the last call changed
+    msgs_[i].msg_hdr.msg_controllen = sizeof control_[i];
+    msgs_[i].msg_hdr.msg_namelen = udp ? sizeof src_[i] : 0;
   }
-  const ssize_t size = recvmsg(cfg_.rx_fd, &msg, MSG_DONTWAIT);
-  if (size < 0) return false;
-  double stamp = 0.0;
-  for (cmsghdr* c = CMSG_FIRSTHDR(&msg); c; c = CMSG_NXTHDR(&msg, c)) {
-    if (c->cmsg_level != SOL_SOCKET) continue;
-    if (c->cmsg_type == SO_TIMESTAMPNS) {
-      timespec ts;
-      std::memcpy(&ts, CMSG_DATA(c), sizeof ts);
-      stamp = to_s(ts);
-    } else if (c->cmsg_type == SO_RXQ_OVFL) {
-      uint32_t dropped;
-      std::memcpy(&dropped, CMSG_DATA(c), sizeof dropped);
-      rx_dropped = dropped;
-    }
-  }
-  if (stamp == 0.0) stamp = stamp_fallback;
-  const size_t n = static_cast<size_t>(size);
-  if (cfg_.kind == FdBusConfig::UDP_LOOPBACK && cfg_.drop_own && ntohs(src.sin_port) == cfg_.own_port)
-    return true;  // our own echo
-  uint32_t first = 0;
-  if (n >= 4) std::memcpy(&first, buf, 4);
-  std::vector<CanFrame> frames;
-  if (cfg_.kind == FdBusConfig::UDP_LOOPBACK && n >= 4 && first == BURST_MAGIC) {
-    if (n < BURST_HEADER) {
-      ++rx_invalid;
-      return true;
-    }
-    uint16_t count;
-    std::memcpy(&count, buf + 4, 2);
-    const uint8_t kind = buf[6];
-    const size_t layout = kind == 1 ? CANFD_MTU : CAN_MTU;
-    if (kind > 1 || count < 1 || count > MAX_BURST || n != BURST_HEADER + count * layout) {
-      ++rx_invalid;
-      return true;
-    }
-    for (int i = 0; i < count; ++i) {
-      CanFrame f;
-      if (!unpack(buf + BURST_HEADER + i * layout, kind == 1, f)) {
-        ++rx_invalid;
-        return true;
+  const int got = recvmmsg(cfg_.rx_fd, msgs_, READ_BATCH, MSG_DONTWAIT, nullptr);
+  if (got <= 0) return false;
+  for (int i = 0; i < got; ++i) {
+    msghdr& msg = msgs_[i].msg_hdr;
+    double stamp = 0.0;
+    for (cmsghdr* c = CMSG_FIRSTHDR(&msg); c; c = CMSG_NXTHDR(&msg, c)) {
+      if (c->cmsg_level != SOL_SOCKET) continue;
+      if (c->cmsg_type == SO_TIMESTAMPNS) {
+        timespec ts;
+        std::memcpy(&ts, CMSG_DATA(c), sizeof ts);
+        stamp = to_s(ts);
+      } else if (c->cmsg_type == SO_RXQ_OVFL) {
+        uint32_t dropped;
+        std::memcpy(&dropped, CMSG_DATA(c), sizeof dropped);
+        rx_dropped = dropped;
       }
-      frames.push_back(f);
     }
-  } else if (n == CAN_MTU || n == CANFD_MTU) {
-    CanFrame f;
-    if (!unpack(buf, n == CANFD_MTU, f)) {
-      ++rx_invalid;
-      return true;
-    }
-    frames.push_back(f);
-  } else {
-    ++rx_invalid;
-    return true;
-  }
-  if (frames[0].fd && !cfg_.fd) return true;  // a classic bus drops FD frames
-  for (auto& f : frames) {
-    if (!accepted(f)) continue;
-    f.t_wall = stamp;
-    pending_.push_back(f);
+    if (udp && cfg_.drop_own && ntohs(src_[i].sin_port) == cfg_.own_port) continue;  // our own echo
+    take_datagram(bufs_[i], msgs_[i].msg_len, stamp == 0.0 ? stamp_fallback : stamp);
   }
   return true;
 }
 
+void FdBus::take_datagram(const uint8_t* buf, size_t n, double stamp) {
+  uint32_t first = 0;
+  if (n >= 4) std::memcpy(&first, buf, 4);
+  CanFrame frames[MAX_BURST];
+  int count = 0;
+  if (cfg_.kind == FdBusConfig::UDP_LOOPBACK && n >= 4 && first == BURST_MAGIC) {
+    if (n < BURST_HEADER) {
+      ++rx_invalid;
+      return;
+    }
+    uint16_t declared;
+    std::memcpy(&declared, buf + 4, 2);
+    const uint8_t kind = buf[6];
+    const size_t layout = kind == 1 ? CANFD_MTU : CAN_MTU;
+    if (kind > 1 || declared < 1 || declared > MAX_BURST || n != BURST_HEADER + declared * layout) {
+      ++rx_invalid;
+      return;
+    }
+    for (int i = 0; i < declared; ++i) {
+      if (!unpack(buf + BURST_HEADER + i * layout, kind == 1, frames[i])) {
+        ++rx_invalid;
+        return;
+      }
+    }
+    count = declared;
+  } else if (n == CAN_MTU || n == CANFD_MTU) {
+    if (!unpack(buf, n == CANFD_MTU, frames[0])) {
+      ++rx_invalid;
+      return;
+    }
+    count = 1;
+  } else {
+    ++rx_invalid;
+    return;
+  }
+  if (frames[0].fd && !cfg_.fd) return;  // a classic bus drops FD frames
+  for (int i = 0; i < count; ++i) {
+    if (!accepted(frames[i])) continue;
+    frames[i].t_wall = stamp;
+    pending_.push_back(frames[i]);
+  }
+}
+
 bool FdBus::recv(CanFrame& out, double timeout_s) {
+  if (!pending_.empty() || read_some(wall_s())) {  // what is there first (filtered datagrams included)
+    if (take_pending(out)) return true;
+  }
   const double deadline = timeout_s >= 0 ? monotonic_s() + timeout_s : 0.0;
   for (;;) {
-    if (!pending_.empty()) {
-      out = pending_.front();
-      pending_.pop_front();
-      return true;
-    }
-    if (read_one(wall_s())) continue;  // what is there first (filtered datagrams included)
     timespec ts{};
     const timespec* tsp = nullptr;
     if (timeout_s >= 0) {
@@ -217,13 +224,25 @@ bool FdBus::recv(CanFrame& out, double timeout_s) {
     pollfd fds[2] = {{cfg_.rx_fd, POLLIN, 0}, {event_fd_, POLLIN, 0}};
     const int r = ppoll(fds, 2, tsp, nullptr);
     if (r < 0 && errno != EINTR) throw std::runtime_error(std::string("poll: ") + std::strerror(errno));
+    if (r == 0) return false;  // the timeout: nothing came
     if (r > 0 && (fds[1].revents & POLLIN)) {
       uint64_t v;
       ssize_t k = read(event_fd_, &v, sizeof v);
       (void)k;
       return false;
     }
+    if (read_some(wall_s()) && take_pending(out)) return true;
   }
+}
+
+bool FdBus::take_pending(CanFrame& out) {
+  // a datagram may bring nothing for us (our own echo, filtered ids): then pending_ stays empty
+  while (pending_.empty()) {
+    if (!read_some(wall_s())) return false;
+  }
+  out = pending_.front();
+  pending_.pop_front();
+  return true;
 }
 
 int FdBus::send(const CanFrame* frames, int n) {
@@ -262,8 +281,10 @@ int FdBus::send(const CanFrame* frames, int n) {
     } else {
       size = pack(frames[i], buf);
     }
-    if (sendto(cfg_.tx_fd, buf, size, MSG_DONTWAIT, reinterpret_cast<const sockaddr*>(&dest), sizeof dest) ==
-        static_cast<ssize_t>(size)) {
+    const ssize_t wrote = tx_connected_ ? ::send(cfg_.tx_fd, buf, size, MSG_DONTWAIT)
+                                        : sendto(cfg_.tx_fd, buf, size, MSG_DONTWAIT,
+                                                 reinterpret_cast<const sockaddr*>(&dest), sizeof dest);
+    if (wrote == static_cast<ssize_t>(size)) {
       sent += j - i;
     } else {
       send_errors += j - i;

@@ -6,6 +6,7 @@ namespace nb = nanobind;
 void bind_model(nb::module_& m);
 void bind_plant(nb::module_& m);
 void bind_servo(nb::module_& m);
+void bind_master(nb::module_& m);
 
 NB_MODULE(opspace_core, m) {
   nb::set_leak_warnings(false);  // objects alive at exit (gc.freeze keeps them) are not leaks
@@ -13,4 +14,5 @@ NB_MODULE(opspace_core, m) {
   bind_model(m);
   bind_plant(m);
   bind_servo(m);
+  bind_master(m);
 }

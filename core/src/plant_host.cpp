@@ -9,6 +9,13 @@
 
 namespace opspace {
 
+namespace {
+// lockstep: no frame for this long and the telemetry waiting is handed over (a master stepping
+// the emulator SYNC by SYNC, waiting for each one's ground truth, gets it; a servo never pauses
+// this long, so its run publishes in whole batches)
+constexpr double LOCKSTEP_QUIET_S = 0.002;
+}  // namespace
+
 PiMutex::PiMutex() {
   pthread_mutexattr_t a;
   pthread_mutexattr_init(&a);
@@ -129,7 +136,7 @@ void PlantHost::release_and_send(double now) {
 void PlantHost::check_telemetry() {
   // real time: each event carries the host's monotonic time (the supervisor times a servo's
   // death to the drives' torque off across processes)
-  if (!opt_.lockstep) {
+  if (!opt_.lockstep && events_stamped_ < plant.events.size()) {
     const std::string stamp = ", \"t_mono_s\": " + plant::json_number(monotonic_s()) + "}";
     for (; events_stamped_ < plant.events.size(); ++events_stamped_) {
       auto& e = plant.events[events_stamped_];
@@ -174,7 +181,14 @@ void PlantHost::lockstep_loop() {
   }
   CanFrame f;
   while (!stop_) {
-    if (!bus_->recv(f, 0.2)) continue;  // the wall clock only decides how often we look at the stop flag
+    if (!bus_->recv(f, LOCKSTEP_QUIET_S)) {
+      {  // the master went quiet: what telemetry there is goes out now, not at a full batch
+        std::lock_guard<PiMutex> g(mutex);
+        if (!plant.truths.empty() || !plant.loads.empty()) notify(TELEMETRY);
+      }
+      // the wall clock only decides how often we look at the stop flag
+      if (!bus_->recv(f, 0.2)) continue;
+    }
     std::lock_guard<PiMutex> g(mutex);
     if (f.id == ids::SYNC && !f.extended && !f.remote && f.len <= 1) {
       // counted here, from the wire: the node's own count stops for a SYNC it does not take

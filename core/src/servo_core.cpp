@@ -230,9 +230,10 @@ Mode ServoCore::step(double t_sched, double woke) {
   const double t_due = p_.lockstep ? t_sched : std::max(t_sched, monotonic_s());
   const double gap = since(last_sync_, t_due);
   const bool pipelined = pipelined_ && predict_across(gap, T);
-  const double fraction = pipelined ? p_.pipelined_feedback_timeout_fraction : p_.feedback_timeout_fraction;
   const bool has_deadline = !p_.lockstep;
-  const double deadline = t_sched + fraction * T;
+  // pipelined: this SYNC's answer is wanted by the next cycle's law, so the wait for it ends as
+  // that cycle starts (lead_s before the next SYNC); same-cycle computes on it, so it waits long
+  const double deadline = pipelined ? t_sched + T - lead_s : t_sched + p_.feedback_timeout_fraction * T;
   if (pipelined_ && !pipelined) ++counter(C_SAME_CYCLE_AFTER_GAP);
   double t_sync = 0, t_sent = 0, t_cmd = 0;
   if (pipelined) {
@@ -266,7 +267,7 @@ Mode ServoCore::step(double t_sched, double woke) {
     t_sent = t_sync;
     written();
     mark(OVERLAPPED);
-    const bool complete = collect(has_deadline, deadline);
+    const bool complete = has_deadline && master.host_clock_timestamps ? collect_at(deadline) : collect(has_deadline, deadline);
     VecN lq;
     BoolN lv = BoolN::Constant(n_, false);
     const bool hl = take_late(lq, lv);
@@ -327,6 +328,7 @@ Mode ServoCore::step(double t_sched, double woke) {
 }
 
 void ServoCore::finish() {
+  t_end = monotonic_s();
   if (has_pending_record_) {
     record(pending_timing_, pending_cycle_);
     has_pending_record_ = false;
@@ -347,6 +349,13 @@ bool ServoCore::collect(bool has_deadline, double deadline) {
   link_->before_blocking();
   const bool complete = master_.collect(fb_, has_deadline, deadline, p_.lockstep_stall_timeout_s, grace,
                                         LOCKSTEP_FT_GRACE_S, p_.lockstep, p_.lockstep && any_missing ? &expect : nullptr);
+  mark(COLLECT);
+  return complete;
+}
+
+bool ServoCore::collect_at(double deadline) {
+  link_->before_blocking();
+  const bool complete = master_.collect_at(fb_, deadline, deadline_woke_s);
   mark(COLLECT);
   return complete;
 }

@@ -284,8 +284,14 @@ void ServoHost::realtime_loop() {
   int64_t k = 0;
   while (c.mode != Mode::DONE) {
     const double t_sched = t0 + static_cast<double>(k) * T;  // the SYNC deadline; the cycle starts lead before it
-    if (monotonic_s() < t_sched - lead) sleep_until(t_sched - lead);
-    const double woke = monotonic_s();
+    double woke;
+    if (monotonic_s() < t_sched - lead) {
+      sleep_until(t_sched - lead);
+      woke = monotonic_s();
+    } else {  // the last cycle's feedback wait ended at this cycle's start: that was its wake-up
+      woke = std::isnan(c.deadline_woke_s) ? monotonic_s() : c.deadline_woke_s;
+    }
+    c.deadline_woke_s = std::nan("");
     c.step(t_sched, woke);
     if (c.mode == Mode::FAULT && (c.drives_safe() || c.fault_cycles * T >= opt_.fault_exit_s)) break;
     if (params_.duration_s >= 0 && woke - t0 >= params_.duration_s) c.stop_requested = true;

@@ -53,6 +53,7 @@ void Master::count(const char* key) {
 
 double Master::send_sync(bool with_commands) {
   t_sync_wall_ = bus_->wall_now();
+  t_sync_mono_ = monotonic_s();
   if (with_commands) {
     bus_->send(sync_and_rpdo_.data(), static_cast<int>(sync_and_rpdo_.size()));
   } else {
@@ -75,18 +76,24 @@ void Master::stage_commands(const IntN& controlwords, const VecN& torque_permill
 
 void Master::send_commands() { bus_->send(sync_and_rpdo_.data() + 1, n_); }
 
+bool Master::all_in(const Feedback& fb, const BoolN* expect, bool& expected_in) const {
+  bool all = true;
+  expected_in = true;
+  for (int j = 0; j < n_; ++j) {
+    const bool have = use_drive_velocity_ ? (fb.got_position[j] && fb.got_velocity[j]) : fb.got_position[j];
+    all = all && have;
+    if (expect && (*expect)[j]) expected_in = expected_in && have;
+  }
+  return all;
+}
+
 bool Master::collect(Feedback& fb, bool has_deadline, double deadline_s, double stall_s, bool has_grace,
                      double ft_grace_s, bool sample_closes_answer, const BoolN* expect) {
   const double stall_end = monotonic_s() + stall_s;
   CanFrame f;
   for (;;) {
-    bool all = true, expected_in = true;
-    for (int j = 0; j < n_; ++j) {
-      const bool have = use_drive_velocity_ ? (fb.got_position[j] && fb.got_velocity[j]) : fb.got_position[j];
-      all = all && have;
-      if (expect && (*expect)[j]) expected_in = expected_in && have;
-    }
-    if (all) break;
+    bool expected_in;
+    if (all_in(fb, expect, expected_in)) break;
     if (expect && expected_in) {
       fb.answer_closed = true;  // what was expected is in; a silent drive stays silent
       return false;
@@ -98,7 +105,7 @@ bool Master::collect(Feedback& fb, bool has_deadline, double deadline_s, double 
     const double timeout = (has_deadline ? deadline_s : stall_end) - monotonic_s();
     if (timeout <= 0) return false;
     if (bus_->recv(f, timeout)) {
-      on_frame(f, fb, host_clock_timestamps && f.t_wall < t_sync_wall_);
+      on_frame(f, fb, host_clock_timestamps && f.t_wall < t_sync_wall_, monotonic_s());
     } else if (bus_->instant()) {
       return false;  // nothing more is coming: as at the stall timeout, at once
     }
@@ -108,7 +115,7 @@ bool Master::collect(Feedback& fb, bool has_deadline, double deadline_s, double 
     double timeout;
     while (!fb.sample_after_sync && (timeout = ft_end - monotonic_s()) > 0) {
       if (bus_->recv(f, timeout)) {
-        on_frame(f, fb, host_clock_timestamps && f.t_wall < t_sync_wall_);
+        on_frame(f, fb, host_clock_timestamps && f.t_wall < t_sync_wall_, monotonic_s());
       } else if (bus_->instant()) {
         break;
       }
@@ -117,12 +124,30 @@ bool Master::collect(Feedback& fb, bool has_deadline, double deadline_s, double 
   return true;
 }
 
-void Master::drain(Feedback& fb) {
+bool Master::collect_at(Feedback& fb, double deadline_s, double& woke_s) {
+  sleep_until(deadline_s);
+  woke_s = monotonic_s();
+  const double deadline_wall = t_sync_wall_ + (deadline_s - t_sync_mono_);
   CanFrame f;
-  while (bus_->recv(f, 0.0)) on_frame(f, fb, true);
+  while (bus_->recv(f, 0.0)) {
+    if (f.t_wall > deadline_wall) {
+      carried_.push_back(f);
+    } else {
+      on_frame(f, fb, f.t_wall < t_sync_wall_, t_sync_mono_ + (f.t_wall - t_sync_wall_));
+    }
+  }
+  bool expected_in;
+  return all_in(fb, nullptr, expected_in);
 }
 
-void Master::on_frame(const CanFrame& f, Feedback& fb, bool late) {
+void Master::drain(Feedback& fb) {
+  for (const CanFrame& c : carried_) on_frame(c, fb, true, monotonic_s());
+  carried_.clear();
+  CanFrame f;
+  while (bus_->recv(f, 0.0)) on_frame(f, fb, true, monotonic_s());
+}
+
+void Master::on_frame(const CanFrame& f, Feedback& fb, bool late, double arrival_s) {
   if (f.extended || f.remote || f.error) {
     count("rx_ignored");
     return;
@@ -144,7 +169,7 @@ void Master::on_frame(const CanFrame& f, Feedback& fb, bool late) {
     fb.statusword[j] = sw;
     fb.position_inc[j] = pos;
     fb.got_position[j] = true;
-    fb.last_frame_s = monotonic_s();
+    fb.last_frame_s = arrival_s;
   } else if (base == ids::TPDO2 && node >= 1 && node <= n_) {
     if (late) return;  // a late velocity is of no use: the observer's own estimate has moved on
     int32_t vel;
@@ -152,7 +177,7 @@ void Master::on_frame(const CanFrame& f, Feedback& fb, bool late) {
     if (!decode_drive_feedback2(f, vel, torque)) return count("rx_malformed");
     fb.velocity_inc_s[node - 1] = vel;
     fb.got_velocity[node - 1] = true;
-    fb.last_frame_s = monotonic_s();
+    fb.last_frame_s = arrival_s;
   } else if (cid == ids::TPDO1 + ids::FT_NODE) {
     int a[4];
     if (!decode_wrench_a(f, a)) return count("rx_malformed");

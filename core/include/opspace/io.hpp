@@ -9,6 +9,9 @@
 // Both stamp received frames with the kernel's receive time on the wall clock (SO_TIMESTAMPNS).
 #pragma once
 
+#include <netinet/in.h>
+#include <sys/socket.h>
+
 #include <cstdint>
 #include <deque>
 #include <string>
@@ -53,11 +56,21 @@ class FdBus {
   int64_t rx_dropped = 0;  // the kernel's count (SO_RXQ_OVFL)
 
  private:
+  static constexpr int READ_BATCH = 16;                    // datagrams per system call
+  static constexpr size_t DATAGRAM_MAX = 8 + 16 * 72 + 1;  // a burst of 16 FD frames, and one byte to tell longer ones
   FdBusConfig cfg_;
   int event_fd_ = -1;
   std::deque<CanFrame> pending_;
   uint32_t dest_ip_ = 0;
-  bool read_one(double stamp_fallback);
+  bool tx_connected_ = false;
+  uint8_t bufs_[READ_BATCH][DATAGRAM_MAX];
+  alignas(cmsghdr) uint8_t control_[READ_BATCH][128];
+  sockaddr_in src_[READ_BATCH];
+  iovec iov_[READ_BATCH];
+  mmsghdr msgs_[READ_BATCH];
+  bool take_pending(CanFrame& out);
+  bool read_some(double stamp_fallback);
+  void take_datagram(const uint8_t* buf, size_t n, double stamp);
   bool accepted(const CanFrame& f) const;
 };
 

@@ -92,6 +92,12 @@ class Master {
   void send_commands();
   bool collect(Feedback& fb, bool has_deadline, double deadline_s, double stall_s, bool has_grace, double ft_grace_s,
                bool sample_closes_answer, const BoolN* expect);
+  // real time on a bus that stamps frames on this host's clock, when the answer is needed only by
+  // the next cycle (pipelined): one wake-up at the deadline takes every frame that came, each told
+  // by its stamp - before this SYNC: the last one's (late); after the deadline: carried to the
+  // next drain as late, as if still in the socket. Returns whether every drive's sample is in;
+  // woke_s: when the wait ended.
+  bool collect_at(Feedback& fb, double deadline_s, double& woke_s);
   void drain(Feedback& fb);
   bool host_clock_timestamps = false;
   bool ft_every_sync = false;
@@ -103,9 +109,12 @@ class Master {
   FrameBus* bus_ = nullptr;
   bool fd_ = false, use_drive_velocity_ = false;
   int n_ = 0;
-  double t_sync_wall_ = 1e300;
+  double t_sync_wall_ = 1e300, t_sync_mono_ = 0.0;  // one reading of both clocks as the SYNC went out
   std::vector<CanFrame> sync_and_rpdo_;  // SYNC first, as on a wire where its COB-ID wins
-  void on_frame(const CanFrame& f, Feedback& fb, bool late);
+  std::vector<CanFrame> carried_;        // stamped after collect_at's deadline: the next drain's
+  bool all_in(const Feedback& fb, const BoolN* expect, bool& expected_in) const;
+  // arrival_s: when the frame came, on the monotonic clock (the feedback latency's end)
+  void on_frame(const CanFrame& f, Feedback& fb, bool late, double arrival_s);
   void count(const char* key);
 };
 
@@ -120,7 +129,7 @@ struct ServoParams {
   bool has_scenario = false;
   double duration_s = -1.0;    // live mode: stop after this long (< 0: until a stop request)
   Gains gains;
-  double feedback_timeout_fraction = 0.85, pipelined_feedback_timeout_fraction = 0.65, pipelined_lead_fraction = 0.25;
+  double feedback_timeout_fraction = 0.85, pipelined_lead_fraction = 0.25;
   double feedback_loss_fault_s = 0.04, coefficient_max_age_s = 0.1, start_timeout_s = 30.0,
          lockstep_stall_timeout_s = 20.0;
   double velocity_filter_hz = 50.0;
@@ -227,8 +236,12 @@ class ServoCore {
   std::atomic<bool> stop_requested{false};
   Mode mode = Mode::WAIT_COEFFS;
   int64_t k = 0;
-  double t0 = 0.0;
+  double t0 = 0.0;     // when the loop began (monotonic)
+  double t_end = 0.0;  // when it ended (finish())
   double lead_s = 0.0;
+  // when the last collect_at's wait for its deadline ended (NaN: none since taken): the next
+  // pipelined cycle starts at that deadline, so the schedule's wake-up for it is this one
+  double deadline_woke_s = std::nan("");
   int fault_cycles = 0;
   bool drives_safe() const;
 
@@ -340,6 +353,7 @@ class ServoCore {
   double since(double t_last, double t) const;
   void sync(bool with_commands, double& t_sync);
   bool collect(bool has_deadline, double deadline);
+  bool collect_at(double deadline);  // pipelined, real time, frames stamped on this host: Master::collect_at
   void sleep_until(double t_sync_due);
   void check_encoders(bool on_time);
   bool acting() const;
