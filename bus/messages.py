@@ -92,12 +92,36 @@ class Schema:
                 except ValueError:
                     raise EncodeError(f"{self.tag.decode()}.{f.name}: shape {arr.shape}, expected {shape}") from None
             parts.append(arr.ravel())
-        body = np.concatenate(parts) if parts else np.zeros(0)
+        return self.encode_body(np.concatenate(parts) if parts else np.zeros(0), n, records)
+
+    def body(self, n: int, records: int = 1) -> np.ndarray:
+        """A body to fill in place (every field, in order, row-major): for producers that write
+        the values themselves (the compiled coefficient set), then :meth:`encode_body`."""
+        return np.zeros(self._layout(n, records)[2])
+
+    def offset(self, name: str, n: int, records: int = 1) -> int:
+        """Where field ``name`` starts in a body."""
+        sizes = self._layout(n, records)[1]
+        return sum(sizes[:[f.name for f in self.fields].index(name)])
+
+    @staticmethod
+    def body_of(payload: bytes) -> np.ndarray:
+        """The body of a message :meth:`decode` took (a view, float64, every field in order)."""
+        return np.frombuffer(payload, dtype="<f8", offset=_HEADER.size)
+
+    def encode_body(self, body: np.ndarray, n: int, records: int = 1) -> bytes:
+        """The message of a whole body; :class:`EncodeError` for one of the wrong size or (where
+        a field does not allow it) not finite, naming the field."""
+        shapes, sizes, total = self._layout(n, records)
+        if body.shape != (total,):
+            raise EncodeError(f"{self.tag.decode()}: a body of {body.size} values, expected {total}")
         if not np.isfinite(body).all():  # one pass over the whole body; field by field only to name it
-            for f, arr in zip(self.fields, parts):
-                if not f.nan_ok and not np.isfinite(arr).all():
+            i = 0
+            for f, size in zip(self.fields, sizes):
+                if not f.nan_ok and not np.isfinite(body[i:i + size]).all():
                     raise EncodeError(f"{self.tag.decode()}.{f.name}: contains NaN or infinity")
-        return _HEADER.pack(self.tag, self.version, n, records) + body.tobytes()
+                i += size
+        return _HEADER.pack(self.tag, self.version, n, records) + body.astype("<f8", copy=False).tobytes()
 
     def decode(self, payload: bytes | bytearray | memoryview, expect_n: int | None = None) -> dict[str, Any]:
         """Unpack and validate; returns ``{field: ndarray | float}`` plus ``n`` and ``records``."""

@@ -13,8 +13,10 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+import opspace_core as core
+from bus import messages
 from bus.errors import ConfigError
-from controller.params.quantities import ModelQuantities, SingularityPolicy
+from controller.params.quantities import ModelQuantities, SingularityPolicy, to_message
 from robots.core_model import core_model, model_spec
 from robots.description import TOOL_FRAME, load_robot, with_mass_scale, with_payload
 from tests.oracles.quantities import PythonQuantities
@@ -50,6 +52,56 @@ def test_coefficients_equal_the_python_oracle_on_random_configurations(name):
 def test_coefficients_without_derivatives_leave_them_out():
     c = ModelQuantities(ROBOTS["puma560"]).evaluate(np.full(6, 0.3), derivatives=False)
     assert c.dJ is None and c.dg is None
+
+
+def test_the_message_written_in_the_core_is_the_encoded_sets_to_the_byte():
+    """``ModelQuantities.message`` (the set written into the message body by the core) against
+    ``to_message`` + ``COEFFICIENTS.encode`` of the same set, with and without the derivatives
+    (sent as zeros then); a body that does not fit its fields, or a field the core does not know,
+    is refused by name."""
+    robot = ROBOTS["puma560"]
+    mq = ModelQuantities(robot)
+    for i, q in enumerate(_configurations(robot, 10, seed=7)):
+        for derivatives in (True, False):
+            payload, wall_s, cpu_s = mq.message(q, i + 1, 10 * i, 0.01 * i, derivatives=derivatives)
+            d = messages.COEFFICIENTS.decode(payload, expect_n=6)
+            assert d["eval_time_s"] == wall_s > 0 and cpu_s >= 0
+            expected = messages.COEFFICIENTS.encode(to_message(mq.evaluate(q, derivatives), i + 1, 10 * i, 0.01 * i,
+                                                               wall_s), 6)
+            assert payload == expected, (i, derivatives)
+    fields = [f.name for f in messages.COEFFICIENTS.fields]
+    with pytest.raises(ValueError, match="too short"):
+        mq.core.evaluate_into(np.zeros(6), mq.frame, mq._policy, False, fields, np.zeros(10))
+    with pytest.raises(ValueError, match="longer than its fields"):
+        mq.core.evaluate_into(np.zeros(6), mq.frame, mq._policy, False, fields, np.zeros(10_000))
+    with pytest.raises(ValueError, match="no field torque_Nm"):
+        mq.core.evaluate_into(np.zeros(6), mq.frame, mq._policy, False, ["torque_Nm"], np.zeros(6))
+
+
+def test_the_servo_reads_of_a_message_what_the_parameter_level_evaluated():
+    """A body written by the core, read back as the servo's inbox reads it: every field to the bit,
+    the derivatives there when evaluated and absent when sent as zeros; a body of the wrong size
+    or a field the core does not know is refused by name."""
+    robot = ROBOTS["puma560"]
+    mq = ModelQuantities(robot)
+    fields = [f.name for f in messages.COEFFICIENTS.fields]
+    for derivatives in (True, False):
+        q = _configurations(robot, 1, seed=11)[0]
+        payload, _, _ = mq.message(q, 1, 1, 0.0, derivatives=derivatives)
+        got = core.read_coefficient_body(messages.COEFFICIENTS.body_of(payload), 6, fields)
+        expected = mq.core.evaluate(q, mq.frame, mq._policy, derivatives)
+        assert got.keys() == expected.keys()
+        for k, v in expected.items():
+            if v is None:
+                assert got[k] is None, k
+            else:
+                np.testing.assert_array_equal(got[k], v, err_msg=k)
+    with pytest.raises(ValueError, match="too short"):
+        core.read_coefficient_body(np.zeros(10), 6, fields)
+    with pytest.raises(ValueError, match="1 to 8 joints"):
+        core.read_coefficient_body(np.zeros(10), 9, fields)
+    with pytest.raises(ValueError, match="no field torque_Nm"):
+        core.read_coefficient_body(np.zeros(10), 6, ["torque_Nm"])
 
 
 def test_the_unhandled_inverse_equals_the_oracles_near_the_singularity():

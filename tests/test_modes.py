@@ -1,5 +1,5 @@
-"""The servo's mode rules (controller/servo/modes.py), each on its own; where a drive answers,
-the emulator's real CiA 402 state machine does (plant_emulator/drive.py), as on the bus."""
+"""The servo's mode rules (tests/oracles/servo/modes.py, the oracle of the core's), each on its own; where a drive answers,
+the emulator's real CiA 402 state machine does (tests/oracles/plant/drive.py), as on the bus."""
 
 from __future__ import annotations
 

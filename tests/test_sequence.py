@@ -1,4 +1,4 @@
-"""The servo's task sequence (controller/servo/sequence.py) on its own: the segment clock, the hold
+"""The servo's task sequence (tests/oracles/servo/sequence.py, the oracle of the core's) on its own: the segment clock, the hold
 reference between and after segments, live tasks, and the shift that force tasks leave behind."""
 
 import numpy as np

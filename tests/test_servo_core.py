@@ -15,7 +15,6 @@ import opspace_core as core
 from controller.params.quantities import ModelQuantities
 from controller.servo.core_params import core_gains, core_segment
 from controller.servo.force import ForceSpec
-from controller.servo.inbox import core_coefficients
 from controller.servo.law import Gains, Reference, exp_so3, log_so3
 from controller.servo.planning import Planner
 from controller.servo.tasks import Limits, TaskSpec, plan
@@ -45,8 +44,8 @@ def test_the_rotation_maps_are_the_planners():
 
 
 def _coefficients(q: np.ndarray):
-    c = MQ.evaluate(q, derivatives=True)
-    return c, core_coefficients(c)
+    """The set at q, as the Python API gives it and as the core's laws take it (its own fields)."""
+    return MQ.evaluate(q, derivatives=True), MQ.core.evaluate(q, MQ.frame, MQ._policy, True)
 
 
 def _reference() -> Reference:

@@ -1,4 +1,4 @@
-"""controller/servo/watch.py: the servo's rules for what the nodes say, each on its own (pure
+"""tests/oracles/servo/watch.py (the oracle of the core's): the servo's rules for what the nodes say, each on its own (pure
 functions; the scenarios in test_scenarios.py trip them through the real emulator)."""
 
 from __future__ import annotations

@@ -5,8 +5,8 @@
   its arrays), and the numpy / pinocchio-binding implementation that is now the test oracle
   (tests/oracles/quantities.py), on the same random configurations;
 * lockstep ``examples/circle.toml``: in one process (``--in-process``) and as the three processes,
-  the simulated time over the servo loop's wall time (``wallclock.realtime_factor``) and the whole
-  command's; with ``--baseline DIR`` (a checkout of other code with its own ``.venv``, e.g. a
+  the simulated time over the servo loop's wall time (its first cycle's start to its last's, from
+  ``timing.npz``; ``wallclock.realtime_factor`` in the report) and the whole command's; with ``--baseline DIR`` (a checkout of other code with its own ``.venv``, e.g. a
   worktree of the commit before the core) the same multi-process run of that code, and the ratio;
 * the wire: one cycle's frames (bus/budget.py) against the period at 1 and 2 kHz on CAN FD 1/5
   Mbit/s - what a rate can be before any CPU is spent.
@@ -71,10 +71,14 @@ def _lockstep_run(python: str, cwd: Path, out: Path, in_process: bool) -> dict:
     if proc.returncode != 0 or not report_file.exists():
         return {"error": f"exit {proc.returncode}: {(proc.stdout + proc.stderr)[-400:]}"}
     report = json.loads(report_file.read_text())
-    w = report["wallclock"]
     simulated_s = report["counters"]["servo"]["cycles"] / report["servo_rate_hz"]
+    # the servo loop's wall time from its records, the same quantity for any version of the code:
+    # in lockstep each cycle's woke_s is the host's monotonic time as the cycle began
+    with np.load(out / "timing.npz") as t:
+        cycles_s = float(t["woke_s"][-1] - t["woke_s"][0])
     return {"ok": report["ok"], "simulated_s": round(simulated_s, 3), "command_s": round(wall_s, 3),
-            "run_s": w.get("run_s"), "cycles_s": w.get("cycles_s"), "realtime_factor": w.get("realtime_factor")}
+            "run_s": report["wallclock"].get("run_s"), "cycles_s": round(cycles_s, 3),
+            "realtime_factor": round(simulated_s / cycles_s, 1)}
 
 
 def _median_of(runs: list[dict]) -> dict:
@@ -107,8 +111,11 @@ def bench_lockstep(out_dir: Path, baseline: Path | None, repeats: int = 3) -> di
                                             text=True).stdout.strip()
             out["baseline"] = base
             if "error" not in base:
-                out["baseline_command_over_processes"] = round(base["command_s"] / out["processes"]["command_s"], 2)
-                out["baseline_command_over_in_process"] = round(base["command_s"] / out["in_process"]["command_s"], 2)
+                out["baseline_over_this"] = {
+                    "cycles_processes": round(base["cycles_s"] / out["processes"]["cycles_s"], 1),
+                    "cycles_in_process": round(base["cycles_s"] / out["in_process"]["cycles_s"], 1),
+                    "command_processes": round(base["command_s"] / out["processes"]["command_s"], 2),
+                    "command_in_process": round(base["command_s"] / out["in_process"]["command_s"], 2)}
     return out
 
 
@@ -144,12 +151,11 @@ def print_core(r: dict) -> None:
             print(f"  lockstep circle {name}: {v['error']}")
             continue
         label = f"{name} ({v['commit']})" if key == "baseline" else name
-        loop = (f"{v['cycles_s']} s of cycles, {v['realtime_factor']}x real time; "
-                if v.get("realtime_factor") is not None else "")
-        print(f"  lockstep circle {label}: {v['simulated_s']} s simulated, {loop}the whole command {v['command_s']} s "
-              f"(median of {v['runs']})")
-    if "baseline_command_over_processes" in ls:
-        print(f"  the baseline's command over this code's: {ls['baseline_command_over_processes']}x (processes), "
-              f"{ls['baseline_command_over_in_process']}x (in one process)")
+        print(f"  lockstep circle {label}: {v['simulated_s']} s simulated in {v['cycles_s']} s of cycles, "
+              f"{v['realtime_factor']}x real time; the whole command {v['command_s']} s (median of {v['runs']})")
+    if r_ := ls.get("baseline_over_this"):
+        print(f"  the baseline's time over this code's: cycles {r_['cycles_processes']}x (processes), "
+              f"{r_['cycles_in_process']}x (in one process); the whole command {r_['command_processes']}x / "
+              f"{r_['command_in_process']}x")
     print(f"  wire: one cycle's {w['frames']} frames take {w['cycle_wire_us']} us on {w['bus']}: load "
           f"{w['load']['1000']} at 1 kHz, {w['load']['2000']} at 2 kHz; at most {w['highest_rate_hz']} Hz on this bus")

@@ -42,7 +42,7 @@ from bus.topics import Topics, ZenohConfig
 from bus.zenoh_session import congestion, links, open_session
 from controller.config import ParamsConfig
 from controller.latency import LatencyWindow
-from controller.params.quantities import ModelQuantities, to_message
+from controller.params.quantities import ModelQuantities
 from robots.description import RobotDescription, with_mass_scale, with_payload
 
 
@@ -108,14 +108,12 @@ def _serve(r: ParamsRun, model, mq: ModelQuantities, session: zenoh.Session, sto
 
     def evaluate(js: dict, scheduled: float, woke: float, period: float) -> None:
         nonlocal seq
-        t_start, cpu_start = time.perf_counter(), time.thread_time()
         q = np.asarray(js["q_rad"])
         if r.cfg.lookahead_s:  # the message carries the q evaluated at: the servo's estimator expands about it
             q = q + np.asarray(js["qd_rad_s"]) * r.cfg.lookahead_s
-        c = mq.evaluate(q, derivatives=r.derivatives)
-        eval_time, eval_cpu = time.perf_counter() - t_start, time.thread_time() - cpu_start
         seq += 1
-        pub.put(messages.COEFFICIENTS.encode(to_message(c, seq, int(js["cycle"]), js["t_s"], eval_time), n))
+        payload, eval_time, eval_cpu = mq.message(q, seq, int(js["cycle"]), js["t_s"], derivatives=r.derivatives)
+        pub.put(payload)
         stats["evaluations"] += 1
         age = time.monotonic() - js["t_s"] if not r.lockstep else math.nan
         latency["evaluation"].append(eval_time)

@@ -29,11 +29,13 @@ the mixed units of the 6-D case do not matter.
 from __future__ import annotations
 
 import functools
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
 import opspace_core as core
+from bus import messages
 from bus.errors import DecodeError
 from robots.core_model import core_model
 from robots.description import TOOL_FRAME, RobotDescription
@@ -91,6 +93,9 @@ def qd_products(qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return qd[i] * qd[j], qd * qd
 
 
+FIELDS = [f.name for f in messages.COEFFICIENTS.fields]  # a message body's, in order (the core reads and writes them)
+
+
 class ModelQuantities:
     """Evaluates :class:`Coefficients` for a robot model (the controller's own, possibly wrong) in
     the compiled core (``opspace_core``: pinocchio's C++, ~10x the numpy path's speed). The same
@@ -105,6 +110,8 @@ class ModelQuantities:
         self.core = core_model(robot)
         self.frame = self.core.frame(frame)
         self._policy = core.SingularityPolicy(policy.s_hi, policy.s_lo, policy.enabled)
+        self._body: np.ndarray | None = None  # message(): the body it fills, and where its scalars go
+        self._scalars: list[int] = []
 
     def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(p_WE, R_WE, J6)`` at ``q``."""
@@ -112,6 +119,22 @@ class ModelQuantities:
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         return self.core.mass_matrix(np.asarray(q, dtype=float))
+
+    def message(self, q: np.ndarray, seq: int, cycle: int, t_eval_s: float, derivatives: bool = True
+                ) -> tuple[bytes, float, float]:
+        """The COEFFICIENTS message (bus/messages.py) of the set at ``q``, evaluated and written
+        into the message in the core - the bytes ``COEFFICIENTS.encode(to_message(evaluate(q), ...))``
+        makes, without the arrays in between - and the evaluation's wall and CPU time (s)."""
+        if self._body is None:
+            self._body = messages.COEFFICIENTS.body(self.n)
+            self._scalars = [messages.COEFFICIENTS.offset(k, self.n) for k in ("seq", "cycle", "t_eval_s", "eval_time_s")]
+        body = self._body
+        t, cpu = time.perf_counter(), time.thread_time()
+        self.core.evaluate_into(np.asarray(q, dtype=float), self.frame, self._policy, derivatives, FIELDS, body)
+        wall, cpu = time.perf_counter() - t, time.thread_time() - cpu
+        for at, value in zip(self._scalars, (seq, cycle, t_eval_s, wall)):
+            body[at] = value
+        return messages.COEFFICIENTS.encode_body(body, self.n), wall, cpu
 
     def evaluate(self, q: np.ndarray, derivatives: bool = True) -> Coefficients:
         """All coefficients at ``q``; ``derivatives=False`` skips dJ/dq and dg/dq (the servo's
@@ -164,9 +187,20 @@ def _is_rotation(R: np.ndarray, tol: float = 1e-6) -> bool:
 
 
 def from_message(d: dict) -> Coefficients:
-    """The coefficients of a decoded message, after the checks a finite-but-wrong message fails:
-    ``R_WE`` a rotation, ``A`` and ``Lambda`` symmetric, ``A`` positive on its diagonal and
-    ``A_inv`` its inverse. Raises :class:`DecodeError` naming the field (cost: ~45 us here)."""
+    """The coefficients of a decoded message, after :func:`check_message`."""
+    check_message(d)
+    return Coefficients(q=d["q_rad"], p_WE=d["p_WE_m"], R_WE=d["R_WE"], J6=d["J6"], Lambda6=d["Lambda6"], P6=d["P6"],
+                        B6=d["B6"], C6=d["C6"], Lambda3=d["Lambda3"], P3=d["P3"], B3=d["B3"], C3=d["C3"], Bj=d["Bj"],
+                        Cj=d["Cj"], g=d["g_Nm"],
+                        A=d["A"], A_inv=d["A_inv"], sigma_min6=d["sigma_min6"], singular_dims6=int(d["singular_dims6"]),
+                        # all zeros: not evaluated (params.derivatives; no arm has a constant Jacobian)
+                        dJ=d["dJ"] if d["dJ"].any() else None, dg=d["dg"] if d["dg"].any() else None)
+
+
+def check_message(d: dict) -> None:
+    """The checks a decoded, finite-but-wrong coefficient message fails: ``R_WE`` a rotation,
+    ``A`` and ``Lambda`` symmetric, ``A`` positive on its diagonal and ``A_inv`` its inverse.
+    Raises :class:`DecodeError` naming the field."""
     if not _is_rotation(d["R_WE"]):
         raise DecodeError("CFS1.R_WE", "is not a rotation matrix")
     A = d["A"]
@@ -177,9 +211,3 @@ def from_message(d: dict) -> Coefficients:
         raise DecodeError("CFS1.A_inv", "is not the inverse of A")
     _symmetric("Lambda6", d["Lambda6"])
     _symmetric("Lambda3", d["Lambda3"])
-    return Coefficients(q=d["q_rad"], p_WE=d["p_WE_m"], R_WE=d["R_WE"], J6=d["J6"], Lambda6=d["Lambda6"], P6=d["P6"],
-                        B6=d["B6"], C6=d["C6"], Lambda3=d["Lambda3"], P3=d["P3"], B3=d["B3"], C3=d["C3"], Bj=d["Bj"],
-                        Cj=d["Cj"], g=d["g_Nm"],
-                        A=d["A"], A_inv=d["A_inv"], sigma_min6=d["sigma_min6"], singular_dims6=int(d["singular_dims6"]),
-                        # all zeros: not evaluated (params.derivatives; no arm has a constant Jacobian)
-                        dJ=d["dJ"] if d["dJ"].any() else None, dg=d["dg"] if d["dg"].any() else None)

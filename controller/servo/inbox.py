@@ -1,10 +1,11 @@
 """The parameter level's coefficient messages into the compiled servo (a zenoh thread -> the core).
 
 Each message is decoded and validated where it arrives (``bus.messages.COEFFICIENTS``,
-``controller.params.quantities.from_message``): a malformed one is counted under where and why
-and said, never handed over. A valid one goes to the core's inbox - by the cycle of its q in
-lockstep (the core waits for the set of cycle k - d), as the newest set in real time (the core
-takes it at its next cycle). The loop thread never decodes, and never waits on the interpreter.
+``controller.params.quantities.check_message``): a malformed one is counted under where and why
+and said, never handed over. A valid one goes to the core's inbox as its body (the core reads the
+fields in the schema's order) - by the cycle of its q in lockstep (the core waits for the set of
+cycle k - d), as the newest set in real time (the core takes it at its next cycle). The loop
+thread never decodes, and never waits on the interpreter.
 """
 
 from __future__ import annotations
@@ -15,15 +16,7 @@ import time
 from bus import messages
 from bus.errors import DecodeError
 from controller.latency import LatencyWindow
-from controller.params.quantities import Coefficients, from_message
-
-
-def core_coefficients(c: Coefficients) -> dict:
-    """The fields the core's ``offer_coefficients`` takes."""
-    return {"q": c.q, "p_WE": c.p_WE, "R_WE": c.R_WE, "J6": c.J6, "Lambda6": c.Lambda6, "P6": c.P6, "B6": c.B6,
-            "C6": c.C6, "Lambda3": c.Lambda3, "P3": c.P3, "B3": c.B3, "C3": c.C3, "Bj": c.Bj, "Cj": c.Cj, "g": c.g,
-            "A": c.A, "A_inv": c.A_inv, "sigma_min6": c.sigma_min6, "singular_dims6": c.singular_dims6,
-            "dJ": None if c.dJ is None else c.dJ.copy(order="C"), "dg": c.dg}
+from controller.params.quantities import FIELDS, check_message
 
 
 class CoefficientFeed:
@@ -46,8 +39,9 @@ class CoefficientFeed:
     def take(self, arrived: float, payload: bytes) -> None:
         try:
             d = messages.COEFFICIENTS.decode(payload, expect_n=self.n)
-            c = from_message(d)
-            if self.need_derivatives and (c.dJ is None or c.dg is None):
+            check_message(d)
+            # all zeros: not evaluated (params.derivatives)
+            if self.need_derivatives and not (d["dJ"].any() and d["dg"].any()):
                 raise DecodeError("CFS1.dJ", "not evaluated (all zeros), but servo.estimator = 'second_order' "
                                   "needs dJ/dq and dg/dq (params.derivatives)")
         except DecodeError as exc:
@@ -56,4 +50,5 @@ class CoefficientFeed:
             return
         self.received += 1
         self.arrived_s.append(arrived - d["t_eval_s"])
-        self.host.offer_coefficients(int(d["cycle"]), float(d["t_eval_s"]), core_coefficients(c), self.lockstep)
+        self.host.offer_coefficients(int(d["cycle"]), float(d["t_eval_s"]), self.n,
+                                     messages.COEFFICIENTS.body_of(payload), FIELDS, self.lockstep)

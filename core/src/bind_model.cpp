@@ -1,11 +1,12 @@
 // Python bindings of the robot model and the coefficient set (robots/core_model.py builds the
-// spec from the Python model; controller/params/compiled.py wraps evaluate()).
+// spec from the Python model; controller/params/quantities.py wraps evaluate() and evaluate_into()).
 #include <nanobind/eigen/dense.h>
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
 #include <nanobind/stl/string.h>
 #include <nanobind/stl/vector.h>
 
+#include "opspace/coefficient_body.hpp"
 #include "opspace/model.hpp"
 
 namespace nb = nanobind;
@@ -121,6 +122,18 @@ void bind_model(nb::module_& m) {
         }
         return coefficients_dict(c);
       }, nb::arg("q"), nb::arg("frame"), nb::arg("policy"), nb::arg("derivatives") = false)
+      .def("evaluate_into", [](RobotModel& self, const VecN& q, int frame, const SingularityPolicy& policy,
+                               bool derivatives, const std::vector<std::string>& fields,
+                               nb::ndarray<double, nb::ndim<1>, nb::c_contig, nb::device::cpu> body) {
+        Coefficients c;
+        {
+          nb::gil_scoped_release release;
+          self.evaluate(q, frame, policy, derivatives, c);
+        }
+        write_body(c, fields, body.data(), body.shape(0));
+      }, nb::arg("q"), nb::arg("frame"), nb::arg("policy"), nb::arg("derivatives"), nb::arg("fields"), nb::arg("body"),
+         "the set at q written into a message body: the named fields in their order, row-major (the message's "
+         "seq, cycle, t_eval_s and eval_time_s left to the caller)")
       .def("time_evaluate", [](RobotModel& self, const VecN& q, int frame, const SingularityPolicy& policy,
                                bool derivatives, int repeat) {
         // the C++ evaluation alone, without the conversion to Python (opspace bench)
@@ -129,6 +142,12 @@ void bind_model(nb::module_& m) {
         for (int i = 0; i < repeat; ++i) self.evaluate(q, frame, policy, derivatives, c);
       });
 
+  m.def("read_coefficient_body", [](nb::ndarray<const double, nb::ndim<1>, nb::c_contig, nb::device::cpu> body, int n,
+                                    const std::vector<std::string>& fields) {
+    Coefficients c;
+    read_body(body.data(), body.shape(0), n, fields, c);
+    return coefficients_dict(c);
+  }, nb::arg("body"), nb::arg("n"), nb::arg("fields"), "what the servo reads of a message body (its tests)");
   m.def("largest_eigenvalue_sym3", &largest_eigenvalue_sym3);
   m.def("inverse_with_singularities", [](const Eigen::MatrixXd& L_inv, const SingularityPolicy& policy) {
     if (L_inv.rows() == 3 && L_inv.cols() == 3) {

@@ -118,7 +118,7 @@ const char* nmt_name(int s) {
   }
 }
 
-// plant-status.json, as plant_emulator/node.py's status() wrote it
+// plant-status.json, as the Python emulator's status() wrote it (tests/oracles/plant/node.py)
 nb::dict status(const Plant& p) {
   nb::dict counters;
   for (const auto& [k, v] : p.counters()) counters[k.c_str()] = v;

@@ -3,6 +3,7 @@
 // and the pure parts for their tests against the Python oracles.
 #include <nanobind/eigen/dense.h>
 #include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
 #include <nanobind/stl/function.h>
 #include <nanobind/stl/map.h>
 #include <nanobind/stl/pair.h>
@@ -10,6 +11,7 @@
 #include <nanobind/stl/tuple.h>
 #include <nanobind/stl/vector.h>
 
+#include "opspace/coefficient_body.hpp"
 #include "opspace/lockstep.hpp"
 #include "opspace/servo_host.hpp"
 
@@ -328,11 +330,15 @@ void bind_servo(nb::module_& m) {
         nb::gil_scoped_release r;
         return h.link.wait(timeout);
       })
-      .def("offer_coefficients", [](ServoHost& h, int64_t cycle, double t_eval, nb::dict c, bool lockstep) {
-        auto coeffs = coefficients_of(c);
+      .def("offer_coefficients", [](ServoHost& h, int64_t cycle, double t_eval, int n,
+                                    nb::ndarray<const double, nb::ndim<1>, nb::c_contig, nb::device::cpu> body,
+                                    const std::vector<std::string>& fields, bool lockstep) {
+        auto coeffs = std::make_shared<Coefficients>();
+        read_body(body.data(), body.shape(0), n, fields, *coeffs);
         nb::gil_scoped_release r;
         h.link.offer_coefficients(cycle, t_eval, std::move(coeffs), lockstep);
-      })
+      }, nb::arg("cycle"), nb::arg("t_eval_s"), nb::arg("n"), nb::arg("body"), nb::arg("fields"), nb::arg("lockstep"),
+         "a coefficient set as its message's body (bus/messages.py COEFFICIENTS, validated by the caller)")
       .def("take_plan_request", [](ServoHost& h) -> nb::object {
         Vec3 p;
         Mat3 R;

@@ -18,7 +18,7 @@ namespace {
 constexpr double START_COEFFICIENT_TOLERANCE_RAD = 0.01;  // the first coefficients must be evaluated this close
 constexpr double ENCODER_JUMP_MARGIN_RAD = 0.002;  // quantization and a sample taken for its neighbour SYNC
 constexpr double LOCKSTEP_FT_GRACE_S = 0.2;
-// modes (controller/servo/modes.py)
+// modes (tests/oracles/servo/modes.py is their Python statement)
 constexpr int FAULT_RESET_CYCLES = 10;
 constexpr int SHUTDOWN_ACK_CYCLES = 20;
 constexpr double FAULT_QUICK_STOP_S = 0.3;
@@ -73,7 +73,7 @@ int64_t floor_div(int64_t a, int64_t b) {
   return q;
 }
 
-// the encoder-jump rule (controller/servo/watch.py): farther from the prediction than any real
+// the encoder-jump rule (tests/oracles/servo/watch.py): farther from the prediction than any real
 // motion takes a joint over its interval
 bool encoder_jump(const VecN& error, const VecN& over_s, double vmax, double margin, bool late, std::string& why) {
   const int n = static_cast<int>(error.size());

@@ -1,6 +1,7 @@
 // CAN frames, CANopen COB-IDs and the codecs of the cyclic frames, as bus/ids.py and bus/codec.py
-// define them (the DBC, bus/opspace.dbc, is the definition; tests/test_core_codec.py checks every
-// layout here against the codecs Python compiles from it).
+// define them (the DBC, bus/opspace.dbc, is the definition). The tests put the core's frames
+// through Python's codecs and Python's through the core's (tests/test_plant_core.py frame for frame
+// against the Python emulator, tests/test_cyclic_master.py the master against bus.codec frames).
 //
 // Decoders check the length and return false for a frame of the wrong size; encoders saturate
 // integers to the signal's range (Python rounds half to even, as here: std::nearbyint).

@@ -2,13 +2,14 @@
 //
 // A synchronous object (no thread, no I/O): frames in (handle), physics time forward (advance),
 // frames out (release) in wire order at the instants they finish on the modelled wire. The
-// runners (plant_runner.cpp: real time on a socket, lockstep; lockstep.cpp: in one process with
+// runners (plant_host.cpp: real time on a socket, lockstep; lockstep.cpp: in one process with
 // the servo) own the clock. SDO requests are queued for the canopen object dictionaries on the
 // Python side (plant_emulator/dictionary.py), which answer through submit().
 //
-// The Python emulator this replaces (the history of plant_emulator/node.py, drive.py, dynamics.py,
+// The Python emulator this replaced (tests/oracles/plant: node.py, drive.py, dynamics.py,
 // environment.py, ft_sensor.py, faults.py, wire.py) is the reference of every rule here; the
-// module docstrings of those files describe the model, and tests/test_plant_core.py checks it.
+// module docstrings of those files describe the model, and tests/test_plant_core.py checks the
+// core against it frame for frame.
 #pragma once
 
 #include <cstdint>

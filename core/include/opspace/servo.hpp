@@ -1,7 +1,7 @@
 // The servo level's cycle: the CiA 402 master's cyclic I/O (the hardware), the controller (modes,
 // tasks, the laws, the safety rules) and the schedule of one cycle (same-cycle or pipelined),
-// as the Python ServoLoop it replaces ran them (controller/servo/loop.py's history; its module
-// docstring, kept in controller/servo/core.py, is the declared behaviour).
+// as docs/controller.md declares them (the Python servo loop it replaced is in the history before
+// commit ef5e023; its pure parts remain as the test oracle, tests/oracles/servo).
 //
 // The core does no Python: what it needs of the outside comes through ServoLink - the parameter
 // level's coefficients, the planner (scenario and live tasks), and where records and events go.

@@ -57,7 +57,7 @@ class JointObserver:
         self._fresh = True  # every joint's last sample applied: ``since_s`` is all zero
         self._last_dt = dt
         # the corrections' errors, sample - prediction, with the interval each joint was predicted
-        # over (for the encoder-jump rule, controller/servo/watch.py): the last on-time sample's,
+        # over (for the encoder-jump rule, tests/oracles/servo/watch.py): the last on-time sample's,
         # and the late samples' applied since :meth:`take_late_errors`
         self.error_rad = np.zeros(n)
         self.error_over_s: np.ndarray | float = dt

@@ -1,6 +1,6 @@
 """The servo's modes and the rules that move between them (pure functions, no I/O).
 
-``controller/servo/loop.py`` runs one mode per cycle (its docstring and docs/controller.md,
+the servo core (core/src/servo_core.cpp) runs one mode per cycle (its docstring and docs/controller.md,
 "Declared behaviour"); the rules that decide when the drives are enabled, when a stop is
 complete, how a fault brakes and when stale coefficients force a safe hold live here, each
 taking what the cycle knows and returning what to do, so that each is tested on its own

@@ -1,7 +1,7 @@
 """The servo's task sequence: the planned segments, which one runs and for how long, and the
 shift of the references that force tasks leave behind.
 
-Pure state, no I/O: the loop (``controller/servo/loop.py``) asks it what to track, tells it how
+Pure state, no I/O: the servo core (core/src/servo_core.cpp) asks it what to track, tells it how
 much task time passed and where the tool is when a force task ends, and decides itself what an
 ended segment means (events, faults, the force controller). Its rules are tested on their own
 (``tests/test_sequence.py``).
