@@ -89,7 +89,7 @@ class DutyCycle:
     hundreds of ms is a spinning thread, and beside the stack's other FIFO load the loop then
     waited for the GIL for tens of ms at a time (the kernel's RT bandwidth control stopping the
     GIL's holder is the likeliest mechanism; on this 6.18 kernel that is its fair server, which
-    gives starved normal tasks 50 ms of a CPU at once, docs/benchmarks.md): a 16 s joint PD
+    gives starved normal tasks 50 ms of a CPU at once, docs/notebook): a 16 s joint PD
     line planned live (~320 ms of IK) gave a 250 Hz servo cycles of 60-130 ms and a
     following-error fault. A
     FIFO 60 loop at 250 Hz beside two FIFO 50 loads (60 % of a core each) and a 1.5 s CPU-bound

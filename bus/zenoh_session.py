@@ -79,7 +79,7 @@ class AsyncPublisher:
     The worker needs the GIL around each put (zenoh releases it inside). Woken while the loop
     runs Python, it takes the GIL from the loop by a forced switch and gives it back a moment
     later, two cross-CPU wake-ups: on this VM about one stall of the loop longer than 100 us
-    per put (docs/benchmarks.md). So :meth:`put` only queues, and the loop calls :meth:`wake`
+    per put (docs/notebook). So :meth:`put` only queues, and the loop calls :meth:`wake`
     just before it blocks (on its next deadline, on the bus): the worker then runs while the
     GIL is free."""
 

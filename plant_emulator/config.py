@@ -20,7 +20,7 @@ class DriveConfig:
     rated_torque_fraction: float = 0.5  # motor rated torque 0x6076 = this x peak (link-side limit / |G|)
     rpdo_watchdog_periods: int = 5  # SYNC periods without an RPDO before a fault (0x2001); 0 = off
     # no SYNC for this long while enabled -> fault (0x2002); 0 = off. 50 ms: the shared 2-vCPU
-    # reference machine stalls a process for 10-20 ms now and then (docs/benchmarks.md, machine
+    # reference machine stalls a process for 10-20 ms now and then (docs/notebook, machine
     # floor), which at 20 ms faulted about one 60 s run in three; on a dedicated real-time host
     # a few SYNC periods is the usual setting
     sync_timeout_s: float = 0.05

@@ -355,7 +355,7 @@ def overlapping(starts_s: np.ndarray, ends_s: np.ndarray, stall_starts_s: np.nda
 STALL_PROBE_PRIORITY = 99  # above everything of ours: what such a probe waits for is the kernel's or the VM's
 # every 5 ms, not at the servo's rate: at 1 kHz the two probes (FIFO 99, preempting the loops
 # every millisecond) put 7-10 points of a core on the servo's CPU share and raised its misses
-# (interleaved 20 s runs on 2026-12-20, eight with them and twelve without: docs/benchmarks.md).
+# (interleaved 20 s runs on 2026-12-20, eight with them and twelve without: docs/notebook).
 # A stall longer than the period always shows; a shorter one when a wake-up falls in it, which
 # samples the misses and the cycles "in a stall" alike
 STALL_PROBE_PERIOD_S = 0.005

@@ -62,7 +62,7 @@ class StackConfig:
     servo_rate_hz: float = 1000.0
     params_rate_hz: float = 100.0
     # d = 8 makes the lockstep coefficient age (d + 0..9 cycles, median 12.5 ms at 1 kHz) what the
-    # real-time stack measures on the reference 2-core machine (median 12.9 ms, docs/benchmarks.md)
+    # real-time stack measures on the reference 2-core machine (median 12.9 ms, docs/notebook)
     coefficient_delay_cycles: int = 8
     robot: RobotConfig = field(default_factory=RobotConfig)
     bus: BusConfig = field(default_factory=lambda: BusConfig(fd=True))

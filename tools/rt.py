@@ -92,7 +92,7 @@ def apply(opts: RtOptions, process: str) -> RtReport:
 # evaluations, 0.3 ms each alone): at 1 kHz the two loops take 1.35 of 2 cores, and at normal
 # scheduling (even nice -5) it was starved beside the tools - evaluation p99 39 ms, coefficient
 # age p99 82-280 ms, 1-5 % of the cycles in safe hold; at FIFO 10: 4.5 ms, 28 ms, none.
-# Everything else keeps normal scheduling. Measured on this 2-core VM (docs/benchmarks.md):
+# Everything else keeps normal scheduling. Measured on this 2-core VM (docs/notebook):
 # SYNC -> last feedback frame p99 2.2 ms -> 0.82 ms with FIFO.
 REALTIME_DEFAULTS: dict[str, dict] = {"servo": {"sched_fifo_priority": 60},
                                      "plant": {"sched_fifo_priority": 50},
