@@ -55,6 +55,10 @@ class ServoConfig:
     # plausibility: beyond these the servo faults (quick stop) instead of computing on
     max_joint_speed_rad_s: float = 10.0  # estimated joint speed (the PUMA 560's joints reach ~4-8 rad/s)
     max_following_error_m: float = 0.05  # estimated position vs desired, while running a task
+    # a sample farther from the prediction than max_joint_speed_rad_s allows is discarded and
+    # counted (rejected_samples), as a lost frame; this many of a joint in a row is the fault
+    # (1: the first one faults)
+    glitch_fault_samples: int = 3
     settle_cycles: int = 20  # after all drives report OPERATION ENABLED, before the first task
     enable_timeout_s: float = 2.0  # ENABLING longer than this (a drive that will not enable): FAULT
     ft_bias_on_start: bool = True
@@ -93,6 +97,8 @@ class ServoConfig:
                               "allowed >= 0 (0 = off)")
         if not self.max_joint_speed_rad_s > 0 or not self.max_following_error_m > 0:
             raise ConfigError("servo.max_joint_speed_rad_s and servo.max_following_error_m must be > 0")
+        if self.glitch_fault_samples < 1:
+            raise ConfigError(f"servo.glitch_fault_samples: {self.glitch_fault_samples}; allowed >= 1 (1: the first faults)")
         if not 0.1 <= self.feedback_timeout_fraction <= 0.95:
             raise ConfigError("servo.feedback_timeout_fraction: allowed 0.1 to 0.95 of the period")
         if not (self.force_integral_limit_N >= 0 and self.moment_integral_limit_Nm >= 0 and self.contact_loss_s > 0

@@ -27,6 +27,7 @@ import numpy as np
 
 import opspace_core as core
 from bus import ids, messages
+from bus.answer_notes import note_sender
 from bus.claim import claim_as_nodes
 from bus.core_bus import fd_bus_config
 from bus.errors import InitError
@@ -57,6 +58,7 @@ class PlantRun:
     out_dir: Path | None = None
     duration_s: float | None = None
     gc_freeze: bool = True
+    note_port: int = 0  # lockstep: where the servo takes the answer notes (bus/answer_notes.py; 0: none)
 
 
 class _ZenohSinks:
@@ -144,6 +146,7 @@ def _serve(r: PlantRun, robot: RobotDescription, bus: can.BusABC, session, stop:
     dictionaries = _Dictionaries(r, robot, params, plant)
     mode = "lockstep" if r.lockstep else "realtime"
     served = False
+    notes = None
     try:
         claim_as_nodes(bus, plant.node_ids, r.bus.describe())  # before its first frame: the bus is not another's
         # then only what the nodes consume reaches the loop: every other frame (another master's SYNC
@@ -159,6 +162,9 @@ def _serve(r: PlantRun, robot: RobotDescription, bus: can.BusABC, session, stop:
         opts.duration_s = r.duration_s if r.duration_s is not None else -1.0
         opts.truth_batch = TRUTH_BATCH
         opts.load_batch = BUS_LOAD_BATCH
+        if r.lockstep and r.note_port:
+            notes = note_sender(r.note_port)  # open until the loop has ended (the finally below)
+            opts.note_fd = notes.fileno()
         try:
             bus_cfg = fd_bus_config(bus)
         except InitError as exc:
@@ -175,6 +181,8 @@ def _serve(r: PlantRun, robot: RobotDescription, bus: can.BusABC, session, stop:
     finally:
         host.request_stop()
         host.join()
+        if notes is not None:
+            notes.close()
         _publish(host, sinks, events_file)
         if host.error:
             print(f"plant: the loop failed: {host.error}", file=sys.stderr, flush=True)

@@ -23,6 +23,12 @@ CASES = {
     "pipelined_faulting": (EXAMPLES / "contact.toml", {"servo": {"pipelined": "on"}, "plant": {"faults": [
         {"kind": "drop", "frame": "FT", "probability": 0.005, "at_s": 0.5},
         {"kind": "drive_fault", "node": 3, "at_s": 6.0, "code": 8960}]}}),
+    # 1 % of every frame lost (the emulator's answer notes: lost, not a stall, in both)
+    "random_loss": (EXAMPLES / "circle.toml", {"plant": {"faults": [
+        {"kind": "drop", "frame": "any", "probability": 0.01, "at_s": 0.05}]}}),
+    # a drive's frames lost with no sensor to close each answer: the note does
+    "silent_drive": (EXAMPLES / "goto.toml", {"plant": {"ft_sensor": {"enabled": False}, "faults": [
+        {"kind": "drop", "frame": "TPDO1", "node": 4, "at_s": 2.0}]}}),
 }
 
 

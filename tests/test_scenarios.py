@@ -488,40 +488,84 @@ def test_a_drive_whose_feedback_stops_faults_after_the_loss_time(run_lockstep):
     assert r["counters"]["servo"]["stale_feedback_torque"] >= 39
 
 
-def test_without_a_sensor_a_lost_frame_is_a_lockstep_stall_once_not_every_cycle(run_lockstep):
-    """The same loss with no F/T sensor, whose sample would close each SYNC's answer: lockstep
-    cannot tell a dropped frame from a stalled host but by waiting, so the first cycle waits
-    servo.lockstep_stall_timeout_s (here 1 s) and faults; the fault's quick stop and shutdown
-    then run without waiting for the silent drive again (each cycle did, for the full timeout:
-    the run never ended), and every drive is stopped."""
+def test_without_a_sensor_a_lost_frame_is_lost_not_a_stall(run_lockstep):
+    """The same loss with no F/T sensor, whose sample would close each SYNC's answer: the
+    emulator's answer note says drive 4 sent nothing, so lockstep counts the loss as real time
+    does and faults after the same 40 cycles, naming the drive (it waited
+    servo.lockstep_stall_timeout_s for the frame and faulted on a stall), and every drive is
+    stopped. The stall rule is left for an emulator that goes silent (here never)."""
     faults = [{"kind": "drop", "frame": "TPDO1", "node": 4, "at_s": 2.0}]
     r = run_lockstep(EXAMPLES / "goto.toml", plant={"faults": faults, "ft_sensor": {"enabled": False}},
                      servo={"lockstep_stall_timeout_s": 1.0})
-    assert_faulted(r, "lockstep: feedback did not arrive within the stall timeout")
+    assert_faulted(r, "feedback lost from drive 4 for 40 cycles")
+    assert r["faults"][0]["cycle"] == 2000 + 39, r["faults"]
     assert r["counters"]["servo"]["cycles"] > 2000 + 100  # the fault's cycles ran after it
 
 
-def test_an_encoder_glitch_is_named_as_a_jump_in_the_cycle_it_comes(run_lockstep):
-    """Drive 4 reports 1000 increments too many (0.083 rad) from 2 s on: the servo faults in that
-    cycle on the sample's distance from its prediction, naming the joint, and stops every drive.
-    (It faulted a cycle later on "joint 4 velocity estimate 16 rad/s", which sent a user looking
-    at the law.)"""
+def test_random_frame_loss_of_every_kind_is_bridged_in_lockstep(run_lockstep):
+    """1 % of every frame lost from 50 ms on (SYNCs, RPDOs, TPDOs, the sensor's, heartbeats):
+    each is counted, the observer predicts across it as in real time, and the circle holds its
+    bounds; it ended the run at cycle 49 ("lockstep: feedback did not arrive within the stall
+    timeout"). The truth is told by the SYNCs on the wire: a SYNC the drives did not take does
+    not shift the ground truth against the servo's cycles (it read 4.6 mm RMS off a 0.05 mm circle)."""
+    faults = [{"kind": "drop", "frame": "any", "probability": 0.01, "at_s": 0.05}]
+    r = run_lockstep(EXAMPLES / "circle.toml", plant={"faults": faults})
+    assert r["ok"], r["faults"]
+    assert not r["faults"] and r["counters"]["servo"]["feedback_incomplete"] > 200
+    assert seg(r, "circle")["pos_err_mm"]["rms"] < 0.1
+
+
+def test_an_encoder_jump_that_persists_is_named_in_the_cycle_of_its_third_sample(run_lockstep):
+    """Drive 4 reports 1000 increments too many (0.083 rad) from 2 s on: its first two samples
+    are discarded as implausible (counted, the observer predicts across them), the third in a row
+    is the fault, in its own cycle, naming the joint, and every drive is stopped. (A single such
+    sample faulted the arm; before that rule, a cycle later on "joint 4 velocity estimate 16
+    rad/s", which sent a user looking at the law.)"""
     faults = [{"kind": "encoder_glitch", "node": 4, "at_s": 2.0, "duration_s": 0.2, "offset_inc": 1000}]
     r = run_lockstep(EXAMPLES / "goto.toml", plant={"faults": faults})
     assert_faulted(r, "joint 4: its sample is +0.082")  # 1000 increments, less the joint's own motion
-    assert r["faults"][0]["cycle"] == 2000 and r["faults"][0]["reason"].endswith(
-        "from the prediction after 1.0 ms, beyond the 0.0220 rad that 10 rad/s allows (an encoder jump?)")
+    assert r["faults"][0]["cycle"] == 2002 and r["faults"][0]["reason"].endswith(
+        "from the prediction after 3.0 ms, beyond the 0.0620 rad that 10 rad/s allows (an encoder jump?) "
+        "- 3 such samples in a row"), r["faults"][0]
+    assert r["counters"]["servo"]["rejected_samples"] == 2
+
+
+def test_a_single_implausible_sample_is_discarded_and_counted_not_a_fault(run_lockstep):
+    """The same jump for one sample only (2 ms at 1 kHz: two samples, fewer than three in a row):
+    discarded and counted, the arm tracks on; with servo.glitch_fault_samples = 1 the first
+    faults, as before the rule."""
+    faults = [{"kind": "encoder_glitch", "node": 4, "at_s": 2.0, "duration_s": 0.0015, "offset_inc": 1000}]
+    r = run_lockstep(EXAMPLES / "goto.toml", plant={"faults": faults})
+    assert r["ok"] and not r["faults"], r["faults"]
+    assert r["counters"]["servo"]["rejected_samples"] == 2
+    strict = run_lockstep(EXAMPLES / "goto.toml", plant={"faults": faults}, servo={"glitch_fault_samples": 1})
+    assert_faulted(strict, "joint 4: its sample is +0.082")
+    assert strict["faults"][0]["cycle"] == 2000
+
+
+def test_random_corrupted_drive_frames_are_discarded_not_the_end_of_the_run(run_lockstep):
+    """2 % of the drives' TPDO1s with a random bit flipped (a frame that passed the CRC with
+    wrong data): the implausible ones are discarded and counted, the rest are within what real
+    motion does and pass, as they would on any master (it faulted at cycle 16 on one sample).
+    Those that pass still kick the velocity estimate (the torque saturates for a few cycles):
+    the goto ends 0.54 mm off against 0.07 mm without, over its 0.5 mm bound."""
+    faults = [{"kind": "corrupt", "frame": "TPDO1", "probability": 0.02, "at_s": 0.05}]
+    r = run_lockstep(EXAMPLES / "goto.toml", plant={"faults": faults})
+    assert not r["faults"] and all(not s.get("missing") for s in r["segments"]), r["faults"]
+    assert r["counters"]["servo"]["rejected_samples"] > 20
+    assert all(s["pos_err_mm"]["rms"] < 0.5 for s in r["segments"]), r["segments"]
 
 
 def test_an_emulator_gone_bus_off_in_lockstep_is_a_declared_fault_and_its_drives_trip(run_lockstep):
     """The emulator's CAN controller bus-off for 0.1 s from 2 s (it sends and hears nothing):
-    the servo faults on the silence (lockstep's rule, after its stall timeout), the drives trip
+    the servo faults on the silence (its answer notes say nothing was sent: feedback lost, after
+    40 cycles, as in real time), the drives trip
     on their SYNC watchdog (EMCY 0x8100) while bus-off and say so once back (0x8140), and none is
     left enabled. In lockstep the emulator's time followed only the SYNCs it took: bus-off, it
     took none, the window never ended, and the run closed with all six drives enabled."""
     faults = [{"kind": "bus_off", "at_s": 2.0, "duration_s": 0.1}]
     r = run_lockstep(EXAMPLES / "goto.toml", plant={"faults": faults}, servo={"lockstep_stall_timeout_s": 1.0})
-    assert not r["ok"] and r["faults"][0]["reason"] == "lockstep: feedback did not arrive within the stall timeout"
+    assert not r["ok"] and r["faults"][0]["reason"] == "feedback lost from drive 1 for 40 cycles", r["faults"]
     emcys = {(f["node"], f["code"]) for f in r["faults"] if f.get("process") == "plant" and "code" in f}
     assert emcys >= {(n, code) for n in range(1, 7) for code in ("0x8100", "0x8140")}, r["faults"]
     assert set(r["drives_at_end"].values()) == {"FAULT"}  # torque off, brakes on

@@ -112,7 +112,7 @@ def load_stack(args: argparse.Namespace):
 
 def _load_commands() -> None:
     # Later capabilities register their subcommands by import.
-    for module in ("tools.commands", "tools.analysis.commands"):
+    for module in ("tools.commands", "tools.analysis.commands", "tools.campaign.commands"):
         try:
             __import__(module)
         except ModuleNotFoundError as exc:

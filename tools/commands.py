@@ -45,7 +45,8 @@ def _plant(args: argparse.Namespace) -> int:
     rt.apply_from_config(cfg, "plant")
     return run(PlantRun(plant=cfg.plant, robot=cfg.load_robot(), bus=cfg.bus, topics=cfg.topics,
                         zenoh=None if args.no_zenoh else cfg.zenoh, lockstep=cfg.mode == "lockstep",
-                        sync_period_s=cfg.servo_period_s, out_dir=out, duration_s=args.duration))
+                        sync_period_s=cfg.servo_period_s, out_dir=out, duration_s=args.duration,
+                        note_port=cfg.lockstep_note_port if cfg.mode == "lockstep" else 0))
 
 
 # --- params --------------------------------------------------------------------------------------
@@ -89,7 +90,8 @@ def _servo(args: argparse.Namespace) -> int:
     return run(ServoRun(cfg=servo_config(cfg.servo), bus=cfg.bus, topics=cfg.topics, zenoh=cfg.zenoh,
                         robot=cfg.load_robot(), lockstep=cfg.mode == "lockstep", period_s=cfg.servo_period_s,
                         params_every=every, coefficient_delay=cfg.coefficient_delay_cycles, scenario=scenario,
-                        out_dir=_out(args), duration_s=args.duration))
+                        out_dir=_out(args), duration_s=args.duration,
+                        note_port=cfg.lockstep_note_port if cfg.mode == "lockstep" else 0))
 
 
 # --- router --------------------------------------------------------------------------------------

@@ -64,6 +64,9 @@ class StackConfig:
     # d = 8 makes the lockstep coefficient age (d + 0..9 cycles, median 12.5 ms at 1 kHz) what the
     # real-time stack measures on the reference 2-core machine (median 12.9 ms, docs/notebook)
     coefficient_delay_cycles: int = 8
+    # lockstep: the UDP port on 127.0.0.1 where the servo takes the emulator's answer notes
+    # (bus/answer_notes.py); 0: none (a lost frame is then a stall). opspace run picks one.
+    lockstep_note_port: int = 0
     robot: RobotConfig = field(default_factory=RobotConfig)
     bus: BusConfig = field(default_factory=lambda: BusConfig(fd=True))
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
@@ -82,6 +85,8 @@ class StackConfig:
             raise ConfigError(f"params_rate_hz: {self.params_rate_hz}; allowed 1 Hz to servo_rate_hz ({self.servo_rate_hz})")
         if self.coefficient_delay_cycles < 0:
             raise ConfigError("coefficient_delay_cycles: must be >= 0")
+        if not 0 <= self.lockstep_note_port <= 65535:
+            raise ConfigError(f"lockstep_note_port: {self.lockstep_note_port}; allowed 0 (none) or a UDP port")
 
     @property
     def servo_period_s(self) -> float:

@@ -38,6 +38,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from bus.answer_notes import free_udp_port
 from bus.budget import check_cycle_fits
 from bus.errors import ConfigError
 from bus.proc import stop_on_signals
@@ -114,22 +115,28 @@ def stack_data(scenario: Scenario | None, req: RunRequest) -> dict[str, Any]:
     return merged_data(req.config_file, merge(scenario_overrides, req.overrides))
 
 
+def check_stack(stack: StackConfig) -> None:
+    """What the processes resolve for themselves, checked before anything starts (a broken table
+    is then an error here, not a child dying while the others wait): the controller's tables, and
+    that a cycle's frames fit the period on the bus."""
+    servo = servo_config(stack.servo)
+    params_derivatives(params_config(stack.params), servo)
+    b = stack.bus
+    check_cycle_fits(BusTiming(float(b.bitrate), b.fd, float(b.data_bitrate)), stack.servo_period_s,
+                     stack.load_robot().nq, servo.use_drive_velocity, stack.plant.ft_sensor.enabled, b.describe())
+
+
 class Launch:
     def __init__(self, req: RunRequest) -> None:
         self.req = req
         self.scenario = load_scenario(req.scenario_path) if req.scenario_path else None
         data = stack_data(self.scenario, req)
         data.setdefault("base_dir", str(Path.cwd()))  # relative robot paths stay relative to where we ran
+        if data.get("mode") == "lockstep" and not req.in_process and not data.get("lockstep_note_port"):
+            data["lockstep_note_port"] = free_udp_port()  # the emulator's answer notes to the servo
         self.stack: StackConfig = from_mapping(StackConfig, data)
         self.sup = from_mapping(SupervisorConfig, self.stack.supervisor, "supervisor")
-        # the controller's tables are resolved by its processes; check them here too, so a broken
-        # one is an error before anything starts (not a child dying while the others wait)
-        servo = servo_config(self.stack.servo)
-        params_derivatives(params_config(self.stack.params), servo)
-        b = self.stack.bus
-        check_cycle_fits(BusTiming(float(b.bitrate), b.fd, float(b.data_bitrate)), self.stack.servo_period_s,
-                         self.stack.load_robot().nq, servo.use_drive_velocity, self.stack.plant.ft_sensor.enabled,
-                         b.describe())
+        check_stack(self.stack)
         name = self.scenario.name if self.scenario else "live"
         self.out = req.out_dir or Path("out") / name
         self.report_path = req.report_path or self.out / "report.json"

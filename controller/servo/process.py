@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import gc
 import json
+import socket
 import sys
 import threading
 from dataclasses import dataclass
@@ -24,6 +25,7 @@ import numpy as np
 import opspace_core as core
 from bus import codec, ids, messages
 from bus.claim import claim_as_master
+from bus.answer_notes import note_receiver
 from bus.core_bus import fd_bus_config
 from bus.errors import InitError, OpspaceError
 from bus.factory import BusConfig
@@ -60,6 +62,7 @@ class ServoRun:
     scenario: Scenario | None = None
     out_dir: Path | None = None
     duration_s: float | None = None  # live mode: stop after this long (None: until a stop request)
+    note_port: int = 0  # lockstep: where the emulator's answer notes come (bus/answer_notes.py; 0: none)
 
 
 def run(r: ServoRun, stop: threading.Event | None = None) -> int:
@@ -86,6 +89,7 @@ class _Servo:
         # real time: planning runs in worker threads under FIFO, paced so that it never spins
         self.planner = Planner(ModelQuantities(r.robot), pace=None if r.lockstep else DutyCycle())
         self.host: core.ServoHost | None = None
+        self.notes: socket.socket | None = None
         self.pubs: dict = {}
         self.subs: list = []
         self.token = None
@@ -115,6 +119,9 @@ class _Servo:
             bus_cfg = fd_bus_config(self.bus)
         except InitError as exc:
             raise InitError(f"servo: {exc}") from exc
+        if r.lockstep and r.note_port:
+            self.notes = note_receiver(r.note_port)  # open as long as the servo is
+            bus_cfg.note_fd = self.notes.fileno()
         self.host = core.ServoHost(params, bus_cfg)
         self.live = LiveTasks(self.limits, self.planner, r.period_s, r.lockstep, self.host)
         self.coeffs = CoefficientFeed(self.host, self.n, need_derivatives=cfg.estimator == "second_order",
@@ -166,6 +173,8 @@ class _Servo:
                 self.host.request_stop()
                 self.host.stop_waiting()  # a lockstep core waiting on Python waits no more
                 self.host.join()
+                if self.notes is not None:
+                    self.notes.close()
                 self._drain()
                 self._flush(everything=True)
                 result = self._result()

@@ -110,19 +110,29 @@ class Scenario:
     report_baseline_of: str = ""  # informative: name of the segment this scenario compares against
 
 
-def load_scenario(path: Path) -> Scenario:
+def read_scenario(path: Path) -> dict:
+    """A scenario file's tables, as written (``scenario_of`` makes the :class:`Scenario`)."""
     try:
-        data = tomllib.loads(Path(path).read_text())
+        return tomllib.loads(Path(path).read_text())
     except OSError as exc:
         raise ConfigError(f"scenario: cannot read {path}: {exc.strerror}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"scenario: {path} is not valid TOML: {exc}") from exc
+
+
+def scenario_of(data: dict, name: str, where: str = "scenario") -> Scenario:
+    """The :class:`Scenario` of a scenario file's tables (``name`` if it names none)."""
+    data = dict(data)
     tasks = data.pop("task", [])
     if not tasks:
-        raise ConfigError(f"scenario {path}: needs at least one [[task]]")
-    data.setdefault("name", Path(path).stem)
+        raise ConfigError(f"{where}: needs at least one [[task]]")
+    data.setdefault("name", name)
     data["tasks"] = [dict(t) for t in tasks]
     return from_mapping(Scenario, data, "scenario")
+
+
+def load_scenario(path: Path) -> Scenario:
+    return scenario_of(read_scenario(path), Path(path).stem, f"scenario {path}")
 
 
 def parse_task(table: dict, where: str = "task") -> TaskSpec:

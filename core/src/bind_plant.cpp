@@ -304,7 +304,7 @@ void bind_plant(nb::module_& m) {
       .def_rw("kind", &FdBusConfig::kind).def_rw("rx_fd", &FdBusConfig::rx_fd).def_rw("tx_fd", &FdBusConfig::tx_fd)
       .def_rw("dest_group", &FdBusConfig::dest_group).def_rw("dest_port", &FdBusConfig::dest_port)
       .def_rw("own_port", &FdBusConfig::own_port).def_rw("drop_own", &FdBusConfig::drop_own)
-      .def_rw("fd", &FdBusConfig::fd)
+      .def_rw("fd", &FdBusConfig::fd).def_rw("note_fd", &FdBusConfig::note_fd)
       .def_prop_rw("accept", [](const FdBusConfig& c) { return nb::bytes(reinterpret_cast<const char*>(c.accept.data()), c.accept.size()); },
                    [](FdBusConfig& c, nb::bytes b) { c.accept.assign(b.c_str(), b.c_str() + b.size()); });
 
@@ -313,7 +313,8 @@ void bind_plant(nb::module_& m) {
       .def_rw("lockstep", &PlantRunOptions::lockstep).def_rw("sync_period_s", &PlantRunOptions::sync_period_s)
       .def_rw("release_resolution_s", &PlantRunOptions::release_resolution_s)
       .def_rw("wall_stamps", &PlantRunOptions::wall_stamps).def_rw("duration_s", &PlantRunOptions::duration_s)
-      .def_rw("truth_batch", &PlantRunOptions::truth_batch).def_rw("load_batch", &PlantRunOptions::load_batch);
+      .def_rw("truth_batch", &PlantRunOptions::truth_batch).def_rw("load_batch", &PlantRunOptions::load_batch)
+      .def_rw("note_fd", &PlantRunOptions::note_fd);
 
   nb::class_<PlantHost> host(m, "PlantHost");
   host.def(nb::init<const PlantParams&, const RobotModel&>(), nb::arg("params"), nb::arg("arm"))

@@ -221,8 +221,8 @@ bool FdBus::recv(CanFrame& out, double timeout_s) {
       ts.tv_nsec = static_cast<long>((left - static_cast<double>(ts.tv_sec)) * 1e9);
       tsp = &ts;
     }
-    pollfd fds[2] = {{cfg_.rx_fd, POLLIN, 0}, {event_fd_, POLLIN, 0}};
-    const int r = ppoll(fds, 2, tsp, nullptr);
+    pollfd fds[3] = {{cfg_.rx_fd, POLLIN, 0}, {event_fd_, POLLIN, 0}, {cfg_.note_fd, POLLIN, 0}};
+    const int r = ppoll(fds, cfg_.note_fd >= 0 ? 3 : 2, tsp, nullptr);
     if (r < 0 && errno != EINTR) throw std::runtime_error(std::string("poll: ") + std::strerror(errno));
     if (r == 0) return false;  // the timeout: nothing came
     if (r > 0 && (fds[1].revents & POLLIN)) {
@@ -231,8 +231,59 @@ bool FdBus::recv(CanFrame& out, double timeout_s) {
       (void)k;
       return false;
     }
+    if (r > 0 && cfg_.note_fd >= 0 && (fds[2].revents & POLLIN)) {
+      read_notes();
+      if (!notes_.empty()) return false;
+    }
     if (read_some(wall_s()) && take_pending(out)) return true;
   }
+}
+
+void FdBus::read_notes() {
+  uint8_t buf[64];
+  for (;;) {
+    const ssize_t k = ::recv(cfg_.note_fd, buf, sizeof buf, MSG_DONTWAIT);
+    if (k < 0) return;  // EAGAIN: none left (or an error the next look sees again)
+    AnswerNote n;
+    if (decode_answer_note(buf, static_cast<int>(k), n)) notes_.push_back(n);  // else not a note: ignored
+  }
+}
+
+bool FdBus::take_note(AnswerNote& out) {
+  if (cfg_.note_fd < 0) return false;
+  if (notes_.empty()) read_notes();
+  if (notes_.empty()) return false;
+  out = notes_.front();
+  notes_.pop_front();
+  return true;
+}
+
+bool FdBus::wait_note(double timeout_s) {
+  if (cfg_.note_fd < 0) return false;
+  if (notes_.empty()) read_notes();
+  const double deadline = monotonic_s() + timeout_s;
+  while (notes_.empty()) {
+    const double left = deadline - monotonic_s();
+    if (left <= 0) return false;
+    timespec ts{static_cast<time_t>(left), static_cast<long>((left - std::floor(left)) * 1e9)};
+    pollfd fds[2] = {{cfg_.note_fd, POLLIN, 0}, {event_fd_, POLLIN, 0}};
+    const int r = ppoll(fds, 2, &ts, nullptr);
+    if (r < 0 && errno != EINTR) throw std::runtime_error(std::string("poll: ") + std::strerror(errno));
+    if (r > 0 && (fds[1].revents & POLLIN)) {
+      uint64_t v;
+      ssize_t k = read(event_fd_, &v, sizeof v);
+      (void)k;
+      return false;
+    }
+    read_notes();
+  }
+  return true;
+}
+
+bool send_answer_note(int fd, const AnswerNote& note) {
+  uint8_t buf[ANSWER_NOTE_BYTES];
+  encode_answer_note(buf, note);
+  return ::send(fd, buf, sizeof buf, 0) == static_cast<ssize_t>(sizeof buf);
 }
 
 bool FdBus::take_pending(CanFrame& out) {

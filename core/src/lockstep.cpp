@@ -14,7 +14,8 @@ InProcessLockstep::InProcessLockstep(const plant::PlantParams& pp, const RobotMo
 void InProcessLockstep::to_plant(const CanFrame& f) {
   // as the emulator's lockstep loop takes a frame: SYNC k at k periods, the rest at its time;
   // every answer released at once, in wire order
-  if (f.id == ids::SYNC && !f.extended && !f.remote && f.len <= 1) {
+  const bool sync = f.id == ids::SYNC && !f.extended && !f.remote && f.len <= 1;
+  if (sync) {
     ++syncs_;
     const double t = static_cast<double>(syncs_) * sp_.period_s;
     plant.advance(t);
@@ -26,10 +27,15 @@ void InProcessLockstep::to_plant(const CanFrame& f) {
   plant.after_sync();
   plant.release(1e300, out_);
   plant.count_sent(static_cast<int>(out_.size()), 0);
-  for (auto& o : out_) {
-    o.t_wall = clock_ += 1.0;
-    to_servo_.push_back(o);
+  AnswerNote note;
+  note.sync = syncs_;
+  const auto& at = plant.released_at();
+  for (size_t i = 0; i < out_.size(); ++i) {
+    out_[i].t_wall = clock_ += 1.0;
+    to_servo_.push_back(out_[i]);
+    note.add(out_[i], at[i], static_cast<double>(syncs_ + 1) * sp_.period_s);
   }
+  if (sync) notes_.push_back(note);
   plant.background(plant.t());
   gather();
 }
@@ -47,6 +53,13 @@ bool InProcessLockstep::recv(CanFrame& out, double) {
   if (to_servo_.empty()) return false;
   out = to_servo_.front();
   to_servo_.pop_front();
+  return true;
+}
+
+bool InProcessLockstep::take_note(AnswerNote& n) {
+  if (notes_.empty()) return false;
+  n = notes_.front();
+  notes_.pop_front();
   return true;
 }
 

@@ -512,6 +512,7 @@ void Plant::handle(const CanFrame& frame, double t) {
     return;
   }
   if (kind != K_SYNC) wire_.observe_foreign(!p_.lockstep, t, frame.id, frame.data, frame.len);
+  if (kind == K_SYNC) ++wire_syncs_;
   if (bus_off_) {
     inc(RX_DROPPED_INJECTED);
     return;
@@ -650,7 +651,8 @@ void Plant::on_sync(double t) {
   last_sync_s_ = t;
   const PeriodLoad load = wire_.new_period(t);
   wire_.observe_foreign(!p_.lockstep, t, ids::SYNC, nullptr, 0);
-  if (sync_count_ > 1) loads.push_back(LoadRecord{sync_count_ - 1, load});
+  if (sync_count_ > 1) loads.push_back(LoadRecord{last_sync_wire_, load});  // the period the last SYNC began
+  last_sync_wire_ = wire_syncs_;
   for (int j = 0; j < n_; ++j) {
     Drive& d = drives_[j];
     d.encoder_offset_inc = faults_.encoder_offset(t, d.p.node);
@@ -682,7 +684,7 @@ void Plant::on_sync(double t) {
     pending_ft_q_ = q_;
     pending_ft_f_ = f_ext_W_;
   }
-  if (p_.truth_every_n_syncs && sync_count_ % p_.truth_every_n_syncs == 0) {
+  if (p_.truth_every_n_syncs && wire_syncs_ % p_.truth_every_n_syncs == 0) {
     pending_truth_ = truth();
     has_pending_truth_ = true;
   }
@@ -797,6 +799,7 @@ void Plant::after_sdo(bool ok) {
 
 void Plant::release(double now_s, std::vector<CanFrame>& out) {
   out.clear();
+  released_at_.clear();
   wire_.release(now_s, released_);
   const bool fd = wire_.timing().fd;
   for (auto& w : released_) {
@@ -812,6 +815,7 @@ void Plant::release(double now_s, std::vector<CanFrame>& out) {
       continue;
     }
     out.push_back(make_frame(w.id, w.data, w.len, fd));
+    released_at_.push_back(w.t_end);
   }
 }
 
@@ -869,7 +873,7 @@ bool Plant::drive_set(int j, const std::string& f, double value) {
 Truth Plant::truth() const {
   Truth tr;
   tr.t_s = t_;
-  tr.sync_count = sync_count_;
+  tr.sync_count = wire_syncs_;
   tr.q = q_;
   tr.qd = qd_;
   tr.tau = tau_;

@@ -126,11 +126,12 @@ void PlantHost::run() {
   notify(ENDED);
 }
 
-void PlantHost::release_and_send(double now) {
+int PlantHost::release_and_send(double now) {
   plant.release(now, out_);
-  if (out_.empty()) return;
+  if (out_.empty()) return 0;
   const int sent = bus_->send(out_.data(), static_cast<int>(out_.size()));
   plant.count_sent(sent, static_cast<int>(out_.size()) - sent);
+  return sent;
 }
 
 void PlantHost::check_telemetry() {
@@ -190,7 +191,8 @@ void PlantHost::lockstep_loop() {
       if (!bus_->recv(f, 0.2)) continue;
     }
     std::lock_guard<PiMutex> g(mutex);
-    if (f.id == ids::SYNC && !f.extended && !f.remote && f.len <= 1) {
+    const bool sync = f.id == ids::SYNC && !f.extended && !f.remote && f.len <= 1;
+    if (sync) {
       // counted here, from the wire: the node's own count stops for a SYNC it does not take
       ++syncs;
       plant.advance(static_cast<double>(syncs) * T);
@@ -200,7 +202,15 @@ void PlantHost::lockstep_loop() {
     }
     after_frame();
     plant.after_sync();
-    release_and_send(1e300);
+    const int sent = release_and_send(1e300);
+    if (sync && opt_.note_fd >= 0) {  // what this SYNC's answer was, after it went out
+      AnswerNote note;
+      note.sync = syncs;
+      const auto& at = plant.released_at();
+      for (int i = 0; i < sent; ++i) note.add(out_[static_cast<size_t>(i)], at[static_cast<size_t>(i)],
+                                 static_cast<double>(syncs + 1) * T);
+      send_answer_note(opt_.note_fd, note);
+    }
     plant.background(plant.t());
     check_telemetry();
     if (opt_.duration_s >= 0 && plant.t() >= opt_.duration_s) break;

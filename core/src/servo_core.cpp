@@ -122,6 +122,7 @@ ServoCore::ServoCore(const ServoParams& p, FrameBus* bus, ServoLink* link)
   tau_ = tau_hist0_ = tau_hist1_ = VecN::Zero(n_);
   cw_ = IntN::Constant(n_, CW_SHUTDOWN);
   feedback_missing_ = IntN::Zero(n_);
+  rejected_in_row_ = IntN::Zero(n_);
   q_ = qd_ = VecN::Zero(n_);
   qd_products(qd_, qq_, q2_);
   wrench_S_ = Vec6::Constant(std::nan(""));
@@ -148,7 +149,7 @@ ServoCore::ServoCore(const ServoParams& p, FrameBus* bus, ServoLink* link)
 }
 
 const char* ServoCore::counter_name(int c) {
-  static const char* names[] = {"cycles", "deadline_misses", "feedback_incomplete", "late_feedback_frames", "torque_saturated", "stale_feedback_torque", "safe_hold_cycles", "coefficients_used", "skipped_cycles", "same_cycle_after_gap", "contacts_made", "contacts_lost", "ft_stale_cycles", "other_node_emcy"};
+  static const char* names[] = {"cycles", "deadline_misses", "feedback_incomplete", "late_feedback_frames", "torque_saturated", "stale_feedback_torque", "safe_hold_cycles", "coefficients_used", "skipped_cycles", "same_cycle_after_gap", "contacts_made", "contacts_lost", "ft_stale_cycles", "other_node_emcy", "rejected_samples"};
   return names[c];
 }
 
@@ -339,7 +340,8 @@ bool ServoCore::collect(bool has_deadline, double deadline) {
   // lockstep waits for the sensor's sample of the SYNC too (not after a cycle whose sample
   // never came: a silent sensor must not cost every cycle the grace)
   const bool grace = p_.lockstep && ft_silent_cycles_ == 0;
-  // lockstep: a drive silent last cycle is not waited for again
+  // lockstep without the emulator's notes: a drive silent last cycle is not waited for again
+  // (with them, what was sent is waited for, and only that)
   bool any_missing = false;
   BoolN expect(n_);
   for (int j = 0; j < n_; ++j) {
@@ -347,8 +349,9 @@ bool ServoCore::collect(bool has_deadline, double deadline) {
     any_missing = any_missing || feedback_missing_[j] != 0;
   }
   link_->before_blocking();
+  const bool skip_silent = p_.lockstep && any_missing && !master_.has_notes();
   const bool complete = master_.collect(fb_, has_deadline, deadline, p_.lockstep_stall_timeout_s, grace,
-                                        LOCKSTEP_FT_GRACE_S, p_.lockstep, p_.lockstep && any_missing ? &expect : nullptr);
+                                        LOCKSTEP_FT_GRACE_S, p_.lockstep, skip_silent ? &expect : nullptr);
   mark(COLLECT);
   return complete;
 }
@@ -385,6 +388,8 @@ void ServoCore::check_encoders(bool on_time) {
   std::string why;
   bool found = on_time && encoder_jump(observer_.error_rad, observer_.error_over_s, p_.max_joint_speed_rad_s,
                                         ENCODER_JUMP_MARGIN_RAD, false, why);
+  if (found && p_.glitch_fault_samples > 1)
+    why += " - " + std::to_string(p_.glitch_fault_samples) + " such samples in a row";
   for (const auto& e : late) {
     if (found) break;
     found = encoder_jump(e.error, e.over, p_.max_joint_speed_rad_s, ENCODER_JUMP_MARGIN_RAD, true, why);
@@ -429,9 +434,38 @@ std::string ServoCore::describe_emcy(int code, int reg, const uint8_t m[5]) cons
   return out + buf;
 }
 
+// A sample farther from the observer's prediction than any real motion takes the joint over the
+// time it was predicted (the encoder-jump rule) is discarded before the observer sees it, and
+// counted as lost: a master discards one implausible frame (a glitch, a corrupted payload) and
+// predicts across it; glitch_fault_samples of a joint in a row is the fault, naming the joint.
+// Returns whether one was discarded.
+bool ServoCore::screen_samples(const VecN& q_meas) {
+  if (!observer_.initialised || p_.glitch_fault_samples <= 1) return false;  // 1: the first one faults
+  VecN x_pred, v_pred;
+  observer_.predict(has_next_accel_ ? &next_accel_ : nullptr, dt_, x_pred, v_pred);
+  bool any = false;
+  for (int j = 0; j < n_; ++j) {
+    if (!fb_.got_position[j]) continue;
+    const double over_s = observer_.since_s[j] + dt_;
+    const double error = q_meas[j] - x_pred[j];
+    const double limit = 2.0 * p_.max_joint_speed_rad_s * over_s + ENCODER_JUMP_MARGIN_RAD;
+    if (std::abs(error) <= limit) {
+      rejected_in_row_[j] = 0;
+      continue;
+    }
+    if (++rejected_in_row_[j] >= p_.glitch_fault_samples) continue;  // the jump rule faults on it, below
+    fb_.got_position[j] = false;
+    ++counter(C_REJECTED_SAMPLES);
+    any = true;
+  }
+  return any;
+}
+
 void ServoCore::sense(bool complete, const VecN* late_q, const BoolN* late, bool for_next_cycle) {
   if (p_.lockstep && !complete && !fb_.answer_closed)  // closed: a lost frame, the rules below
     fault("lockstep: feedback did not arrive within the stall timeout");
+  const VecN q_meas = fb_.position_inc.cwiseQuotient(inc_per_rad_);
+  if (screen_samples(q_meas)) complete = false;
   if (!complete) ++counter(C_FEEDBACK_INCOMPLETE);
   for (int j = 0; j < n_; ++j) feedback_missing_[j] = (fb_.got_position[j] || fb_.got_late[j]) ? 0 : feedback_missing_[j] + 1;
   if (mode != Mode::FAULT && mode != Mode::DONE) {
@@ -441,7 +475,6 @@ void ServoCore::sense(bool complete, const VecN* late_q, const BoolN* late, bool
     if (feedback_missing_[j] >= loss_fault_cycles_)
       fault("feedback lost from drive " + std::to_string(j + 1) + " for " + std::to_string(feedback_missing_[j]) + " cycles");
   }
-  const VecN q_meas = fb_.position_inc.cwiseQuotient(inc_per_rad_);
   VecN q, qd_obs;
   observer_.update(q_meas, fb_.got_position, has_next_accel_ ? &next_accel_ : nullptr, dt_, late_q,
                    late_q ? late : nullptr, q, qd_obs);

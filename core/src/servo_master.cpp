@@ -23,6 +23,7 @@ void Feedback::reset() {
   got_wrench = false;
   sample_after_sync = false;
   answer_closed = false;
+  answer_frames = 0;
   emcy.clear();
   heartbeats.clear();
   last_frame_s = std::nan("");
@@ -60,6 +61,7 @@ double Master::send_sync(bool with_commands) {
     bus_->send(sync_and_rpdo_.data(), 1);
   }
   ++cycle;
+  have_note_ = false;
   return monotonic_s();
 }
 
@@ -87,9 +89,45 @@ bool Master::all_in(const Feedback& fb, const BoolN* expect, bool& expected_in) 
   return all;
 }
 
+void Master::take_notes() {
+  AnswerNote n;
+  while (bus_->take_note(n)) {
+    if (n.sync == cycle) {
+      note_ = n;
+      have_note_ = true;
+    }  // an older one: its SYNC's answer was judged without it (the stall timeout)
+  }
+}
+
+bool Master::noted_in(const Feedback& fb) const { return have_note_ && fb.answer_frames >= note_.frames; }
+
+bool Master::collect_noted(Feedback& fb, double stall_end) {
+  // the note first, then as many of this SYNC's PDOs as it says were sent: what is missing then
+  // was lost (closed). Reading frames before the note came would take whatever followed the
+  // answer (a delayed frame) whenever the note was slow: the run would depend on the host.
+  // No note within the stall timeout is a stall (not closed).
+  take_notes();
+  while (!have_note_) {
+    const double timeout = stall_end - monotonic_s();
+    if (timeout <= 0 || !bus_->wait_note(timeout)) return false;
+    take_notes();
+  }
+  CanFrame f;
+  while (!noted_in(fb)) {
+    const double timeout = stall_end - monotonic_s();
+    if (timeout <= 0 || !bus_->recv(f, timeout)) return false;
+    on_frame(f, fb, host_clock_timestamps && f.t_wall < t_sync_wall_, monotonic_s());
+  }
+  bool expected_in;
+  const bool complete = all_in(fb, nullptr, expected_in);
+  fb.answer_closed = !complete;
+  return complete;
+}
+
 bool Master::collect(Feedback& fb, bool has_deadline, double deadline_s, double stall_s, bool has_grace,
                      double ft_grace_s, bool sample_closes_answer, const BoolN* expect) {
   const double stall_end = monotonic_s() + stall_s;
+  if (bus_->has_notes()) return collect_noted(fb, stall_end);
   CanFrame f;
   for (;;) {
     bool expected_in;
@@ -148,6 +186,7 @@ void Master::drain(Feedback& fb) {
 }
 
 void Master::on_frame(const CanFrame& f, Feedback& fb, bool late, double arrival_s) {
+  if (!late && AnswerNote::counted(f)) ++fb.answer_frames;
   if (f.extended || f.remote || f.error) {
     count("rx_ignored");
     return;

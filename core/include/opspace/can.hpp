@@ -179,4 +179,45 @@ inline bool decode_ft_command(const CanFrame& f, int& command) {
   return true;
 }
 
+// --- lockstep's answer note (not a CAN frame) -----------------------------------------------------
+//
+// In lockstep only the emulator knows that a frame of its answer was lost (an injected drop, a
+// bus-off), and a master that waits for it cannot tell a lost frame from a slow process. So after
+// each SYNC it takes from the wire the emulator says, on a side channel beside the bus (a loopback
+// datagram; in one process a call), how many PDOs it sent in answer; the master takes that many
+// of this SYNC's and counts what did not come as lost, as a real-time master does at its
+// deadline, instead of waiting. It decides on the frames it took, never on when the note came,
+// so a run is the same in one process and as processes.
+struct AnswerNote {
+  int64_t sync = 0;  // the emulator's count of SYNCs on the wire (1: the first)
+  // its answer's process data (every TPDO1 and TPDO2: the drives' and the sensor's) that leaves
+  // the wire before the next SYNC: a later one (a delay fault) is the next cycle's late frame, as
+  // in real time. EMCYs and heartbeats are not counted: they may also come of frames the node
+  // takes after the SYNC, which the note cannot wait for.
+  int frames = 0;
+  static bool counted(const CanFrame& f) {
+    const uint32_t base = f.id & ids::FUNCTION_MASK;
+    return !f.extended && !f.remote && (base == ids::TPDO1 || base == ids::TPDO2);
+  }
+  void add(const CanFrame& f, double t_end_s, double next_sync_s) {
+    if (counted(f) && t_end_s < next_sync_s) ++frames;
+  }
+};
+constexpr int ANSWER_NOTE_BYTES = 24;
+constexpr uint32_t ANSWER_NOTE_MAGIC = 0x4E41504F;  // "OPAN"
+inline void encode_answer_note(uint8_t* p, const AnswerNote& n) {
+  put_u32(p, ANSWER_NOTE_MAGIC);
+  put_u32(p + 4, static_cast<uint32_t>(n.sync & 0xFFFFFFFF));
+  put_u32(p + 8, static_cast<uint32_t>(static_cast<uint64_t>(n.sync) >> 32));
+  put_u32(p + 12, static_cast<uint32_t>(n.frames));
+  put_u32(p + 16, 0);
+  put_u32(p + 20, 0);
+}
+inline bool decode_answer_note(const uint8_t* p, int len, AnswerNote& n) {
+  if (len != ANSWER_NOTE_BYTES || get_u32(p) != ANSWER_NOTE_MAGIC) return false;
+  n.sync = static_cast<int64_t>(static_cast<uint64_t>(get_u32(p + 4)) | (static_cast<uint64_t>(get_u32(p + 8)) << 32));
+  n.frames = static_cast<int>(get_u32(p + 12));
+  return true;
+}
+
 }  // namespace opspace

@@ -37,7 +37,11 @@ struct FdBusConfig {
   bool drop_own = false;       // udp_loopback: the kernel does not drop them
   bool fd = false;             // CAN FD frames allowed (a classic bus drops them)
   std::vector<uint8_t> accept; // 2048 standard ids (empty: every id)
+  int note_fd = -1;            // lockstep: a bound datagram socket the emulator's answer notes come to
 };
+
+// lockstep: an answer note to the master on a connected datagram socket (can.hpp); false if it failed
+bool send_answer_note(int fd, const AnswerNote& note);
 
 class FdBus {
  public:
@@ -46,8 +50,12 @@ class FdBus {
   FdBus(const FdBus&) = delete;
   FdBus& operator=(const FdBus&) = delete;
 
-  // the next frame, waiting up to timeout_s (< 0: without limit); false on timeout or wake()
+  // the next frame, waiting up to timeout_s (< 0: without limit); false on timeout or wake(), or
+  // when an answer note came (take_note)
   bool recv(CanFrame& out, double timeout_s);
+  bool take_note(AnswerNote& out);  // the oldest answer note that came (without waiting)
+  bool wait_note(double timeout_s);  // until a note is there to take (no frame is read); false: timeout or wake()
+  bool has_notes() const { return cfg_.note_fd >= 0; }
   // frames queued at one instant: one burst datagram where the bus has them
   int send(const CanFrame* frames, int n);  // returns how many went out
   void wake();  // interrupt a blocking recv (any thread)
@@ -61,6 +69,7 @@ class FdBus {
   FdBusConfig cfg_;
   int event_fd_ = -1;
   std::deque<CanFrame> pending_;
+  std::deque<AnswerNote> notes_;
   uint32_t dest_ip_ = 0;
   bool tx_connected_ = false;
   uint8_t bufs_[READ_BATCH][DATAGRAM_MAX];
@@ -69,6 +78,7 @@ class FdBus {
   iovec iov_[READ_BATCH];
   mmsghdr msgs_[READ_BATCH];
   bool take_pending(CanFrame& out);
+  void read_notes();
   bool read_some(double stamp_fallback);
   void take_datagram(const uint8_t* buf, size_t n, double stamp);
   bool accepted(const CanFrame& f) const;

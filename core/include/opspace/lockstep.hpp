@@ -74,10 +74,14 @@ class InProcessLockstep : public servo::ServoLink, public servo::FrameBus {
   int send(const CanFrame* frames, int n) override;
   double wall_now() override { return clock_ += 1.0; }
   bool instant() const override { return true; }
+  bool has_notes() const override { return true; }
+  bool take_note(AnswerNote& n) override;
+  bool wait_note(double) override { return !notes_.empty(); }
 
  private:
   servo::ServoParams sp_;
   InProcessOptions opt_;
+  std::deque<AnswerNote> notes_;
   Planner planner_;
   std::deque<CanFrame> to_servo_;
   std::vector<CanFrame> out_;

@@ -323,6 +323,8 @@ class Plant {
   void after_sync();
   // frames whose last bit has left the wire by now_s, in wire order (faults applied)
   void release(double now_s, std::vector<CanFrame>& out);
+  // when each frame of the last release() leaves the wire (its last bit), in out's order
+  const std::vector<double>& released_at() const { return released_at_; }
   bool next_release(double& t) { return wire_.next_release(t); }
   // work without a deadline: the ground truth, once none of our frames is on the wire at now_s
   void background(double now_s);
@@ -401,7 +403,10 @@ class Plant {
   double next_event_s_ = 1e300;
   double heartbeat_due_s_ = -1e300, consumer_trip_s_ = -1e300;
   std::map<int, double> next_heartbeat_s_;
-  int64_t sync_count_ = 0;
+  int64_t sync_count_ = 0;  // the SYNCs the nodes took
+  // the SYNCs on the wire, taken or not (a dropped one, bus-off): ground truth and bus load are
+  // told by it, as the master counts its cycles
+  int64_t wire_syncs_ = 0, last_sync_wire_ = 0;
   bool has_last_sync_ = false;
   double last_sync_s_ = 0.0;
   bool bus_off_ = false;
@@ -412,6 +417,7 @@ class Plant {
   VecN pending_ft_q_;
   Vec6 pending_ft_f_ = Vec6::Zero();
   std::vector<Wire::Frame> released_;  // reused by release()
+  std::vector<double> released_at_;
   std::vector<std::string> internal_reported_;
 
   void inc(Counter c, int64_t by = 1) {

@@ -54,6 +54,7 @@ struct PlantRunOptions {
   double duration_s = -1.0;  // stop after this much physics time (< 0: until stopped)
   int truth_batch = 1;       // wake the service every so many truths
   int load_batch = 100;
+  int note_fd = -1;  // lockstep: a datagram socket connected to the master's, for answer notes (can.hpp)
 };
 
 class PlantHost {
@@ -102,7 +103,7 @@ class PlantHost {
   void realtime_loop();
   void lockstep_loop();
   void notify(int what);
-  void release_and_send(double now);
+  int release_and_send(double now);  // how many of out_ went out
   void after_frame();  // lockstep: SDO served before the answers go out
   void check_telemetry();
 };

@@ -39,6 +39,10 @@ class FrameBus {
   virtual double wall_now() = 0;
   // an in-memory bus: nothing waits to arrive when it is empty (every answer is in at once)
   virtual bool instant() const { return false; }
+  // lockstep: whether the emulator's answer notes come (can.hpp), and the oldest that came
+  virtual bool has_notes() const { return false; }
+  virtual bool take_note(AnswerNote&) { return false; }
+  virtual bool wait_note(double) { return false; }  // until one is there to take, reading no frame
 };
 
 struct DriveInfo {
@@ -62,7 +66,9 @@ struct Feedback {
   int wrench_a_pending[4] = {};
   bool got_wrench = false;
   bool sample_after_sync = false;  // one completed from this SYNC's frames
-  bool answer_closed = false;      // lockstep: the sample came before a drive's frame (lost)
+  int answer_frames = 0;           // PDOs taken since this SYNC (not late; AnswerNote::counted)
+  bool answer_closed = false;      // lockstep: what did not come is lost (the sample came before a
+                                   // drive's frame, or the emulator's note says so)
   struct Emcy {
     int node, code, reg;
     uint8_t manufacturer[5];
@@ -99,6 +105,7 @@ class Master {
   // woke_s: when the wait ended.
   bool collect_at(Feedback& fb, double deadline_s, double& woke_s);
   void drain(Feedback& fb);
+  bool has_notes() const { return bus_ && bus_->has_notes(); }  // lockstep: the emulator says what it sent
   bool host_clock_timestamps = false;
   bool ft_every_sync = false;
   int64_t cycle = 0;  // SYNCs sent
@@ -112,7 +119,12 @@ class Master {
   double t_sync_wall_ = 1e300, t_sync_mono_ = 0.0;  // one reading of both clocks as the SYNC went out
   std::vector<CanFrame> sync_and_rpdo_;  // SYNC first, as on a wire where its COB-ID wins
   std::vector<CanFrame> carried_;        // stamped after collect_at's deadline: the next drain's
+  AnswerNote note_;                      // lockstep: the emulator's account of this SYNC's answer
+  bool have_note_ = false;
   bool all_in(const Feedback& fb, const BoolN* expect, bool& expected_in) const;
+  void take_notes();
+  bool collect_noted(Feedback& fb, double stall_end);
+  bool noted_in(const Feedback& fb) const;  // as many frames taken as the note says were sent
   // arrival_s: when the frame came, on the monotonic clock (the feedback latency's end)
   void on_frame(const CanFrame& f, Feedback& fb, bool late, double arrival_s);
   void count(const char* key);
@@ -139,6 +151,7 @@ struct ServoParams {
   double drive_heartbeat_timeout_periods = 3.0;
   double safe_hold_kp = 100.0, safe_hold_kv = 20.0, stop_timeout_s = 1.0;
   double max_joint_speed_rad_s = 10.0, max_following_error_m = 0.05;
+  int glitch_fault_samples = 3;  // implausible samples of a joint in a row that fault (fewer: discarded)
   int settle_cycles = 20;
   double enable_timeout_s = 2.0;
   double force_integral_limit_N = 10.0, moment_integral_limit_Nm = 0.5, max_align_speed_rad_s = 0.5,
@@ -250,7 +263,7 @@ class ServoCore {
   std::vector<std::pair<int64_t, std::string>> faults;
   std::vector<std::string> rejections;
   // the counters of servo-result.json, in its order
-  enum Counter { C_CYCLES, C_DEADLINE_MISSES, C_FEEDBACK_INCOMPLETE, C_LATE_FEEDBACK_FRAMES, C_TORQUE_SATURATED, C_STALE_FEEDBACK_TORQUE, C_SAFE_HOLD_CYCLES, C_COEFFICIENTS_USED, C_SKIPPED_CYCLES, C_SAME_CYCLE_AFTER_GAP, C_CONTACTS_MADE, C_CONTACTS_LOST, C_FT_STALE_CYCLES, C_OTHER_NODE_EMCY, N_COUNTERS };
+  enum Counter { C_CYCLES, C_DEADLINE_MISSES, C_FEEDBACK_INCOMPLETE, C_LATE_FEEDBACK_FRAMES, C_TORQUE_SATURATED, C_STALE_FEEDBACK_TORQUE, C_SAFE_HOLD_CYCLES, C_COEFFICIENTS_USED, C_SKIPPED_CYCLES, C_SAME_CYCLE_AFTER_GAP, C_CONTACTS_MADE, C_CONTACTS_LOST, C_FT_STALE_CYCLES, C_OTHER_NODE_EMCY, C_REJECTED_SAMPLES, N_COUNTERS };
   static const char* counter_name(int c);
   int64_t counters[N_COUNTERS] = {};
   int64_t& counter(Counter c) { return counters[c]; }
@@ -294,6 +307,7 @@ class ServoCore {
   int settle_ = 0, stop_cycles_ = 0, shutdown_cycles_ = 0;
   std::vector<cia402::State> drive_states_;  // after a fault, for drives_safe()
   IntN feedback_missing_;
+  IntN rejected_in_row_;  // each joint's implausible samples in a row (screen_samples)
   std::vector<std::pair<int, int>> emcy_said_;
   std::map<int, int> heartbeat_ms_;
   // coefficients
@@ -356,6 +370,7 @@ class ServoCore {
   bool collect_at(double deadline);  // pipelined, real time, frames stamped on this host: Master::collect_at
   void sleep_until(double t_sync_due);
   void check_encoders(bool on_time);
+  bool screen_samples(const VecN& q_meas);
   bool acting() const;
   bool take_late(VecN& late_q, BoolN& late);
   void set_state(const VecN& q, const VecN& qd);

@@ -30,6 +30,9 @@ class SocketBus : public FrameBus {
   bool recv(CanFrame& out, double timeout_s) override { return bus_.recv(out, timeout_s); }
   int send(const CanFrame* frames, int n) override { return bus_.send(frames, n); }
   double wall_now() override { return wall_s(); }
+  bool has_notes() const override { return bus_.has_notes(); }
+  bool take_note(AnswerNote& n) override { return bus_.take_note(n); }
+  bool wait_note(double timeout_s) override { return bus_.wait_note(timeout_s); }
   FdBus& fd_bus() { return bus_; }
 
  private:
