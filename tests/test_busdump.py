@@ -37,7 +37,7 @@ def start_dump(spawn, cfg: BusConfig, out: Path, *extra: str):
 
 
 def capture_live_session(spawn, cfg: BusConfig, out: Path, cycles: int = 80) -> None:
-    plant = spawn("plant", *bus_args(cfg), "--no-zenoh")
+    plant = spawn("plant", *bus_args(cfg))
     plant.wait_for_output("plant ready", timeout=60)
     dump = start_dump(spawn, cfg, out)
     rng = random.Random(3)
@@ -65,6 +65,9 @@ def test_dump_replay_round_trip_reproduces_the_frames(spawn, fd_bus, tmp_path):
     original = tmp_path / "session.log"
     capture_live_session(spawn, fd_bus, original)
     recorded = frames_of(original)
+    # the interface column canplayer needs (an interface name: udp_loopback's group:port is not one)
+    names = {line.split()[1] for line in original.read_text().splitlines() if line.strip()}
+    assert names == {fd_bus.channel if fd_bus.interface == "socketcan" else "can0"}, names
     kinds = {(ids.classify(i) or ("?", 0))[0] for i, _, _ in recorded}
     assert {"NMT", "SYNC", "RPDO1", "TPDO1", "TPDO2", "SDO_RX", "SDO_TX", "HEARTBEAT"} <= kinds, kinds
     assert sum(1 for i, _, _ in recorded if i == ids.SYNC_ID) == 80
@@ -111,6 +114,20 @@ def test_replay_from_nodes_plays_only_the_emulators_part(spawn, fd_bus, tmp_path
     got = frames_of(out)
     assert got == nodes_only
     assert not any(ids.classify(i)[0] in {"NMT", "SYNC", "RPDO1", "SDO_RX"} for i, _, _ in got)
+
+
+def test_a_log_capture_names_its_interface_as_asked(spawn, can_config, tmp_path):
+    out = tmp_path / "named.log"
+    dump = start_dump(spawn, can_config, out, "--channel-name", "vcan7")
+    with open_bus(can_config) as bus:
+        bus.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
+        time.sleep(0.3)
+    assert dump.stop() == 0
+    assert [line.split()[1:] for line in out.read_text().splitlines()] == [["vcan7", "123#0102", "R"]]
+    bad = spawn("bus", "dump", *bus_args(can_config), "--out", str(tmp_path / "y.log"), "--channel-name",
+                "239.74.163.2:47999", name="bad-name")
+    assert bad.proc.wait(60) == 2
+    assert "--channel-name: '239.74.163.2:47999' is not an interface name (1-15 characters" in bad.output()
 
 
 def test_bad_capture_arguments_are_reported(spawn, can_config, tmp_path):

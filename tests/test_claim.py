@@ -70,7 +70,7 @@ def test_a_master_takes_a_bus_with_drives_only(pair):
 
 def test_a_second_emulator_on_a_running_emulators_bus_refuses_to_start(spawn, can_config):
     first = start_plant(spawn, can_config)  # real time: its nodes' heartbeats every 100 ms
-    second = spawn("plant", *bus_args(can_config), "--no-zenoh", name="second-plant")
+    second = spawn("plant", *bus_args(can_config), name="second-plant")
     assert second.wait_exit(60) == 1
     assert "is in use: HEARTBEAT 0x70" in second.output() and "another emulator on it?" in second.output()
     assert first.proc.poll() is None  # the first one runs on

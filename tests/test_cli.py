@@ -43,8 +43,15 @@ def run(capsys, *argv: str) -> tuple[int, str]:
 def test_the_console_script_lists_every_subcommand():
     r = subprocess.run([sys.executable, "-m", "tools.cli", "--help"], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0
-    for name in ("plant", "params", "servo", "router", "run", "up", "record", "stats", "task", "bench", "bus", "analyze"):
+    for name in ("plant", "params", "servo", "router", "run", "up", "record", "stats", "task", "bench", "bus", "analyze",
+                 "campaign"):
         assert name in r.stdout, name
+
+
+def test_version_is_the_installed_package_s():
+    from importlib.metadata import version
+    done = subprocess.run([str(Path(sys.executable).parent / "opspace"), "--version"], capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.strip() == f"opspace-hil {version('opspace-hil')}", done
 
 
 @pytest.mark.parametrize("argv", ALL, ids=" ".join)

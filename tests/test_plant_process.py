@@ -6,6 +6,8 @@ import json
 import math
 import random
 import signal
+import subprocess
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -74,7 +76,7 @@ class TruthCollector:
 
 def start_plant(spawn, cfg: BusConfig, *extra: str, router: str | None = None, config: Path | None = None):
     args = ["plant", *bus_args(cfg), *extra]
-    args += ["--zenoh-connect", router] if router else ["--no-zenoh"]
+    args += ["--zenoh-connect", router] if router else []
     if config:
         args += ["--config", str(config)]
     p = spawn(*args)
@@ -92,6 +94,35 @@ def canopen_beside_plant(spawn, can_config: BusConfig, tmp_path: Path, plant_tom
     network = canopen.Network()
     network.connect(interface=bus_cfg.interface, channel=bus_cfg.channel)
     return network
+
+
+def _readme_master() -> str:
+    """The python canopen master of the README's "Use the emulated drives with your own master"."""
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text.split("## Use the emulated drives with your own master", 1)[1]
+    return section.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_the_emulator_alone_serves_the_readmes_classic_canopen_master_on_its_fd_bus(spawn, can_config, tmp_path):
+    """`opspace plant` with nothing else running (no zenoh router: zenoh is off unless asked),
+    on its default CAN FD bus, and the README's python canopen master run as written on a
+    classic-CAN bus (only its interface and channel put on the test's bus): every SDO answered,
+    the mode read back, the TPDO1 a classic SYNC brought - classic frames in answer to classic
+    ones (a classic master got no SDO answer at all)."""
+    plant = start_plant(spawn, fd(can_config))
+    assert "zenoh off" in plant.output()
+    code = _readme_master().replace('interface="udp_loopback", channel="239.74.163.2:43113"',
+                                    f'interface="{can_config.interface}", channel="{can_config.channel}"')
+    assert f'channel="{can_config.channel}"' in code
+    script = tmp_path / "example.py"
+    script.write_text(code)
+    done = subprocess.run([sys.executable, str(script)], cwd=Path(__file__).resolve().parents[1],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    lines = dict(line.split(" ", 1) for line in done.stdout.splitlines())
+    assert lines["device"] == "type 0x20192" and lines["mode"] == "10", done.stdout
+    assert lines["vendor"].startswith("0x") and "position" in lines["statusword"], done.stdout
+    assert plant.proc.poll() is None  # still serving
 
 
 def test_canopen_base_node_402_runs_the_emulated_drives(spawn, can_config, tmp_path):

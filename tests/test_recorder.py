@@ -53,3 +53,45 @@ def test_malformed_batches_are_counted_and_valid_rows_all_arrive(spawn, zenoh_ro
     assert rows["/wrench/Fx_N"] == batches * TASK_BATCH
     assert rows["/timing/servo/compute_us"] == 100
     assert report["rows"]["torque/joint1"] == batches * TASK_BATCH
+
+
+class _Sample:
+    """What a zenoh subscriber hands the recorder: a payload with ``to_bytes``."""
+
+    def __init__(self, data: bytes) -> None:
+        self.payload = self
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+def test_the_recording_has_a_cycle_timeline_a_timed_histogram_and_leaks_no_time(tmp_path):
+    """A real Recorder writing a real .rrd, read back with rerun's reader: the task and timing
+    series carry the SYNC count as a sequence timeline beside `time`; the lateness histogram is
+    logged at a time (not as a timeless row); an event is logged on its own time and leaves
+    none set on the thread (the next row logged there has no `time`)."""
+    import rerun as rr
+
+    from robots.description import load_robot
+    from tools.recorder import Recorder, _chunks
+
+    rrd = tmp_path / "t.rrd"
+    rec = rr.RecordingStream("opspace-test")
+    rec.save(str(rrd))
+    r = Recorder(rec, load_robot(), coalesce_rows=1)
+    rng = np.random.default_rng(2)
+    r.on_task(_Sample(_task_batch(100, 1000.0, rng)))
+    r.on_timing("servo", _Sample(_timing_batch(100, 100, 1000.0, rng, True)))
+    r.on_event(_Sample(json.dumps({"type": "segment_start", "cycle": 150, "t_s": 0.15}).encode()))
+    rr.log("after_event", rr.TextLog("no time of its own"), recording=rec)
+    r.flush()
+    rec.flush()
+    rec.disconnect()
+    timelines: dict[str, set[str]] = {}
+    for chunk in _chunks(rrd):
+        if not chunk.is_static:
+            timelines.setdefault(chunk.entity_path, set()).update(chunk.timeline_names)
+    for entity in ("/torque/joint1", "/error/position_mm", "/timing/servo/lateness_us", "/timing/histogram", "/events"):
+        assert {"time", "cycle"} <= timelines[entity], (entity, timelines.get(entity))
+    assert "time" not in timelines.get("/after_event", set()), timelines.get("/after_event")

@@ -28,6 +28,23 @@ from bus.proc import stop_on_signals
 from bus.timing import BusTiming
 
 FORMATS = (".log", ".asc", ".blf")
+IFNAMSIZ = 16  # Linux interface names: at most 15 characters (canplayer refuses longer ones)
+
+
+def log_channel_name(channel: str, given: str | None) -> str:
+    """The interface column of a candump ``.log``: ``given``, else the channel when it is an
+    interface name (``vcan0``, ``can1``), else ``can0`` (udp_loopback's ``239.74.163.2:47999`` is
+    not one)."""
+    name = given if given is not None else (channel if _is_ifname(channel) else "can0")
+    if not _is_ifname(name):
+        raise ConfigError(f"--channel-name: {name!r} is not an interface name (1-15 characters, no '/', ':' or spaces)")
+    return name
+
+
+def _is_ifname(name: str) -> bool:
+    return 0 < len(name) < IFNAMSIZ and not any(c in name for c in "/: \t")
+
+
 def _stopper(duration_s: float | None) -> threading.Event:
     stop = threading.Event()
     stop_on_signals(stop.set)
@@ -50,9 +67,11 @@ def decode_line(msg: can.Message) -> str:
     return f"{msg.arbitration_id:03X}  {m.name:18s} " + " ".join(f"{k.split('_', 1)[-1]}={v}" for k, v in sig.items())
 
 
-def dump(cfg: BusConfig, out: Path | None, decode: bool, duration_s: float | None) -> int:
+def dump(cfg: BusConfig, out: Path | None, decode: bool, duration_s: float | None,
+         channel_name: str | None = None) -> int:
     if out is not None and out.suffix not in FORMATS:
         raise ConfigError(f"--out: {out.suffix!r} is not a capture format; allowed: {', '.join(FORMATS)}")
+    name = log_channel_name(str(cfg.channel), channel_name) if out is not None and out.suffix == ".log" else None
     bus = open_bus(cfg)
     writer = can.Logger(str(out)) if out is not None else None
     stop = _stopper(duration_s)
@@ -65,12 +84,14 @@ def dump(cfg: BusConfig, out: Path | None, decode: bool, duration_s: float | Non
                 continue
             n += 1
             if writer is not None:
+                msg.channel = name  # .log: its interface column; the binary formats number channels
                 writer(msg)
             if decode:
                 print(f"{msg.timestamp:.6f}  {decode_line(msg)}", flush=False)
         while (msg := bus.recv(0)) is not None:  # what was already delivered when the stop came
             n += 1
             if writer is not None:
+                msg.channel = name
                 writer(msg)
     finally:
         if writer is not None:

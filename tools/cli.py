@@ -120,9 +120,18 @@ def _load_commands() -> None:
                 raise
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("opspace-hil")
+    except PackageNotFoundError:  # run from a checkout that is not installed
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     _load_commands()
     parser = argparse.ArgumentParser(prog="opspace", description="Operational space control of a PUMA 560, hardware-in-the-loop style.")
+    parser.add_argument("--version", action="version", version=f"opspace-hil {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, help_text, configure, fn in _COMMANDS:
         p = sub.add_parser(name, help=help_text, description=help_text)

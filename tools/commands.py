@@ -30,10 +30,26 @@ def _process_args(p: argparse.ArgumentParser) -> None:
 
 # --- plant ---------------------------------------------------------------------------------------
 
+PLANT_EPILOG = """\
+Your own master: the drives are CANopen nodes 1-6 (CiA 402, cyclic synchronous torque) and the
+F/T sensor node 7, on the bus given (default: udp_loopback 239.74.163.2:43113, CAN FD 1/5 Mbit/s;
+--can-interface socketcan --can-channel vcan0 on Linux). Open the same bus from your master
+(python-can interface "udp_loopback" and that channel, installed with opspace-hil; or the vcan),
+load bus/eds/drive.eds and bus/eds/ftsensor.eds, configure by SDO, NMT-start, then SYNC and RPDOs.
+A classic-CAN master on the FD bus is answered with classic frames. The README's section "Use the
+emulated drives with your own master" has a python canopen example.
+
+zenoh is off unless --zenoh (or a --zenoh-* endpoint option) is given: then the ground truth, bus
+load and events are published and a liveliness token declared (what opspace up / run do)."""
+
+
 def _plant_args(p: argparse.ArgumentParser) -> None:
     _process_args(p)
-    p.add_argument("--no-zenoh", action="store_true", help="run without zenoh (no debug truth, no liveliness)")
+    p.add_argument("--zenoh", action="store_true",
+                   help="publish ground truth, bus load and events on zenoh (implied by --zenoh-connect/-listen/-mode)")
     p.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds of physics time")
+    p.epilog = PLANT_EPILOG
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
 
 
 @command("plant", "the PUMA 560 behind six emulated CiA 402 drives and an F/T sensor on CAN", _plant_args)
@@ -43,8 +59,11 @@ def _plant(args: argparse.Namespace) -> int:
     cfg = load_stack(args)
     out = _out(args)
     rt.apply_from_config(cfg, "plant")
+    zenoh = args.zenoh or bool(args.zenoh_connect or args.zenoh_listen or args.zenoh_mode)
+    if not zenoh:
+        print("plant: zenoh off (no ground truth or events published; --zenoh to publish them)", flush=True)
     return run(PlantRun(plant=cfg.plant, robot=cfg.load_robot(), bus=cfg.bus, topics=cfg.topics,
-                        zenoh=None if args.no_zenoh else cfg.zenoh, lockstep=cfg.mode == "lockstep",
+                        zenoh=cfg.zenoh if zenoh else None, lockstep=cfg.mode == "lockstep",
                         sync_period_s=cfg.servo_period_s, out_dir=out, duration_s=args.duration,
                         note_port=cfg.lockstep_note_port if cfg.mode == "lockstep" else 0))
 
@@ -330,6 +349,9 @@ def _bus_args(p: argparse.ArgumentParser) -> None:
     d.add_argument("--out", type=Path, metavar="FILE", help="capture file: .log, .asc or .blf")
     d.add_argument("--decode", action="store_true", help="print each frame decoded through bus/opspace.dbc")
     d.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds")
+    d.add_argument("--channel-name", metavar="NAME",
+                   help=".log: the interface column (default: the channel if it is an interface name such as "
+                        "vcan0, else can0), so that can-utils' canplayer replays the file")
     r = sub.add_parser("replay", help="play a capture back onto the bus with its original timing",
                        description="Play a .log/.asc/.blf capture back onto the bus with its original timing.")
     r.add_argument("capture", type=Path, help="a file written by opspace bus dump (or candump -l, CANalyzer)")
@@ -349,7 +371,7 @@ def _bus(args: argparse.Namespace) -> int:
     from tools import busdump
     cfg = load_stack(args)
     if args.bus_command == "dump":
-        return busdump.dump(cfg.bus, args.out, args.decode, args.duration)
+        return busdump.dump(cfg.bus, args.out, args.decode, args.duration, args.channel_name)
     if args.bus_command == "replay":  # --speed and --period are checked by their type (positive)
         return busdump.replay(cfg.bus, args.capture, args.speed, args.from_nodes)
     return busdump.load(cfg.bus, args.period, args.duration)

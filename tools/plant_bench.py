@@ -1,7 +1,7 @@
 """The emulator alone in real time (``opspace bench plant``): CPU per SYNC, and the highest SYNC
 rate at which it answers every SYNC in full within the period.
 
-The real emulator process (``opspace plant --no-zenoh``) on udp_loopback, against a master built
+The real emulator process (``opspace plant``, zenoh off) on udp_loopback, against a master built
 from the servo's own parts: :class:`~controller.servo.master.Cia402Master` configures the drives
 by SDO and NMT-starts them, the compiled cyclic master (``opspace_core.CyclicMaster``) takes each
 drive through the CiA 402 enable sequence from its statusword; a gravity + PD law (pinocchio's,
@@ -108,7 +108,7 @@ def bench_plant(rates: tuple[float, ...] = RATES_HZ, seconds: float = 8.0) -> di
     out: dict = {"rates": {}}
     for i, rate in enumerate(rates):
         bus_cfg = BusConfig(interface="udp_loopback", channel=f"239.74.241.{i + 1}:{43300 + i}", fd=True)
-        plant = subprocess.Popen([sys.executable, "-m", "tools.cli", "plant", "--no-zenoh", "--can-interface", "udp_loopback",
+        plant = subprocess.Popen([sys.executable, "-m", "tools.cli", "plant", "--can-interface", "udp_loopback",
                                   "--can-channel", bus_cfg.channel, "--fd", "--servo-rate", str(rate),
                                   "--duration", str(seconds + 30)], cwd=REPO,
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

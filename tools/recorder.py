@@ -118,11 +118,20 @@ class Recorder:
     def _count(self, entity: str, rows: int) -> None:
         self.counts[entity] = self.counts.get(entity, 0) + rows
 
-    def _scalars(self, entity: str, t: np.ndarray, values: np.ndarray) -> None:
+    @staticmethod
+    def _indexes(t: np.ndarray, cycle: np.ndarray | None) -> list:
+        """The timelines of a column batch: ``time`` (the servo's clock), and ``cycle`` (the SYNC
+        count, a sequence) for the streams that carry it."""
+        out = [rr.TimeColumn("time", duration=t)]
+        if cycle is not None:
+            out.append(rr.TimeColumn("cycle", sequence=np.asarray(cycle, dtype=np.int64)))
+        return out
+
+    def _scalars(self, entity: str, t: np.ndarray, values: np.ndarray, cycle: np.ndarray | None = None) -> None:
         keep = np.isfinite(values)
         if not keep.any():
             return
-        rr.send_columns(entity, indexes=[rr.TimeColumn("time", duration=t[keep])],
+        rr.send_columns(entity, indexes=self._indexes(t[keep], None if cycle is None else cycle[keep]),
                         columns=rr.Scalars.columns(scalars=values[keep]), recording=self.rec)
         self._count(entity, int(keep.sum()))
 
@@ -167,46 +176,52 @@ class Recorder:
 
     def _log_task(self, d: dict) -> None:
         t = np.asarray(d["t_s"])
+        c = np.asarray(d["cycle"])
         running = d["mode"] >= 1.0
         q = d["q_rad"]
         for j, joint in enumerate(self.joints[: self.n]):
-            rr.send_columns(f"arm/joints/{joint.name}", indexes=[rr.TimeColumn("time", duration=t)],
+            rr.send_columns(f"arm/joints/{joint.name}", indexes=self._indexes(t, c),
                             columns=joint.compute_transform_columns(q[:, j], clamp=False), recording=self.rec)
             self._count(f"arm/joints/{joint.name}", t.size)
-            self._scalars(f"torque/joint{j + 1}", t, d["tau_Nm"][:, j])
+            self._scalars(f"torque/joint{j + 1}", t, d["tau_Nm"][:, j], c)
         if running.any():
-            tt = t[running]
+            tt, cc = t[running], c[running]
             for name, key in (("desired", "p_des_m"), ("measured", "p_m")):
-                rr.send_columns(f"paths/{name}", indexes=[rr.TimeColumn("time", duration=tt)],
+                rr.send_columns(f"paths/{name}", indexes=self._indexes(tt, cc),
                                 columns=rr.Points3D.columns(positions=d[key][running]), recording=self.rec)
                 self._count(f"paths/{name}", tt.size)
-            self._scalars("error/position_mm", tt, 1e3 * np.linalg.norm(d["p_m"][running] - d["p_des_m"][running], axis=1))
-            self._scalars("error/orientation_deg", tt, np.degrees(np.linalg.norm(d["ori_err_rad"][running], axis=1)))
+            self._scalars("error/position_mm", tt, 1e3 * np.linalg.norm(d["p_m"][running] - d["p_des_m"][running], axis=1),
+                          cc)
+            self._scalars("error/orientation_deg", tt, np.degrees(np.linalg.norm(d["ori_err_rad"][running], axis=1)), cc)
         w = d["wrench_S"]
         for k, name in enumerate(("Fx_N", "Fy_N", "Fz_N", "Tx_Nm", "Ty_Nm", "Tz_Nm")):
-            self._scalars(f"wrench/{name}", t, w[:, k])
+            self._scalars(f"wrench/{name}", t, w[:, k], c)
         forced = d["force_phase"] > 0.0  # force tasks: the force reference (applied by the tool, world)
         if forced.any():
             for k, axis in enumerate("xyz"):
-                self._scalars(f"force/reference_{axis}_N", t[forced], d["f_des_W"][forced, k])
-            self._scalars("force/phase", t[forced], d["force_phase"][forced])
+                self._scalars(f"force/reference_{axis}_N", t[forced], d["f_des_W"][forced, k], c[forced])
+            self._scalars("force/phase", t[forced], d["force_phase"][forced], c[forced])
 
     def on_timing(self, process: str, sample) -> None:
         self._take(messages.TIMING, process, sample)
 
     def _log_servo_timing(self, d: dict) -> None:
         t = np.asarray(d["scheduled_s"])
+        c = np.asarray(d["cycle"])
         late = (d["woke_s"] - d["scheduled_s"]) * 1e6
-        self._scalars("timing/servo/period_us", t, d["period_s"] * 1e6)
-        self._scalars("timing/servo/lateness_us", t, late)
-        self._scalars("timing/servo/compute_us", t, d["compute_s"] * 1e6)
-        self._scalars("timing/servo/cpu_us", t, d["cpu_s"] * 1e6)
-        self._scalars("timing/servo/feedback_latency_us", t, d["feedback_latency_s"] * 1e6)
-        self._scalars("timing/servo/command_latency_us", t, d["command_latency_s"] * 1e6)
-        self._scalars("timing/servo/deadline_missed", t, d["deadline_missed"])
-        self._scalars("timing/coeff_age_ms", t, d["coeff_age_s"] * 1e3)
+        self._scalars("timing/servo/period_us", t, d["period_s"] * 1e6, c)
+        self._scalars("timing/servo/lateness_us", t, late, c)
+        self._scalars("timing/servo/compute_us", t, d["compute_s"] * 1e6, c)
+        self._scalars("timing/servo/cpu_us", t, d["cpu_s"] * 1e6, c)
+        self._scalars("timing/servo/feedback_latency_us", t, d["feedback_latency_s"] * 1e6, c)
+        self._scalars("timing/servo/command_latency_us", t, d["command_latency_s"] * 1e6, c)
+        self._scalars("timing/servo/deadline_missed", t, d["deadline_missed"], c)
+        self._scalars("timing/coeff_age_ms", t, d["coeff_age_s"] * 1e3, c)
         self.hist += np.histogram(np.clip(late[np.isfinite(late)], 0, None), HIST_EDGES_US)[0]
-        rr.log("timing/histogram", rr.BarChart(self.hist), recording=self.rec)
+        if t.size:  # the histogram so far, at the batch's last cycle (a time, not a timeless row)
+            rr.send_columns("timing/histogram", indexes=self._indexes(t[-1:], c[-1:]),
+                            columns=rr.BarChart.columns(values=self.hist[np.newaxis, :]), recording=self.rec)
+            self._count("timing/histogram", 1)
 
     def _log_loop_timing(self, process: str, d: dict) -> None:
         t = np.asarray(d["scheduled_s"])
@@ -240,9 +255,12 @@ class Recorder:
             self.rejected += 1
             return
         level = "ERROR" if ev.get("type") in ("fault", "emcy") else "INFO"
-        with self.lock:
-            rr.set_time("time", duration=float(ev.get("t_s", 0.0)), recording=self.rec)
-            rr.log("events", rr.TextLog(json.dumps(ev, default=str), level=level), recording=self.rec)
+        t_s = float(ev.get("t_s", 0.0))
+        cycle = ev.get("cycle")
+        with self.lock:  # on the event's own time, left set on no thread
+            rr.send_columns("events", indexes=self._indexes(np.array([t_s]), None if cycle is None else np.array([cycle])),
+                            columns=rr.TextLog.columns(text=[json.dumps(ev, default=str)], level=[level]),
+                            recording=self.rec)
             self._count("events", 1)
 
 

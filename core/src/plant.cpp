@@ -511,6 +511,7 @@ void Plant::handle(const CanFrame& frame, double t) {
     inc(RX_NOT_FOR_US);
     return;
   }
+  answer_fd_ = frame.fd;  // every frame the nodes take is the master's
   if (kind != K_SYNC) wire_.observe_foreign(!p_.lockstep, t, frame.id, frame.data, frame.len);
   if (kind == K_SYNC) ++wire_syncs_;
   if (bus_off_) {
@@ -801,7 +802,7 @@ void Plant::release(double now_s, std::vector<CanFrame>& out) {
   out.clear();
   released_at_.clear();
   wire_.release(now_s, released_);
-  const bool fd = wire_.timing().fd;
+  const bool fd = wire_.timing().fd && answer_fd_;
   for (auto& w : released_) {
     const FrameKind kind = tx_kind(w.id);
     if (bus_off_) {

@@ -410,6 +410,9 @@ class Plant {
   bool has_last_sync_ = false;
   double last_sync_s_ = 0.0;
   bool bus_off_ = false;
+  // a CAN FD controller takes classic frames too, and the nodes answer in the kind of the
+  // master's last frame (a classic-CAN master on an FD bus gets classic answers)
+  bool answer_fd_ = true;
   bool has_pending_truth_ = false;
   Truth pending_truth_;
   bool has_pending_ft_ = false;
