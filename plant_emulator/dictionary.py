@@ -24,12 +24,15 @@ import canopen
 from canopen.sdo import SdoAbortedError
 
 from bus.codec import DBC_PATH
+from bus.ids import MASTER_NODE
 
 EDS_DIR = DBC_PATH.parent / "eds"
 DRIVE_EDS = EDS_DIR / "drive.eds"
 FTS_EDS = EDS_DIR / "ftsensor.eds"
 
 ABORT_VALUE_RANGE = 0x06090030
+ABORT_VALUE_TOO_HIGH = 0x06090031
+ABORT_VALUE_TOO_LOW = 0x06090032
 ABORT_READ_ONLY = 0x06010002
 ABORT_CANNOT_MAP = 0x06040041
 
@@ -84,7 +87,29 @@ def serve_sdo(node: canopen.LocalNode, adapter: WireAdapter, can_id: int, data: 
 def _local_node(node_id: int, eds: Path, adapter: WireAdapter) -> canopen.LocalNode:
     node = canopen.LocalNode(node_id, canopen.import_od(str(eds), node_id))
     node.associate_network(adapter)
+    # the identity's serial number, which the EDS leaves to the device (it was not readable)
+    node.data_store.setdefault(0x1018, {})[4] = node.object_dictionary[0x1018][4].encode_raw(SERIAL_BASE + node_id)
     return node
+
+
+SERIAL_BASE = 0x4F500000  # "OP" and the node id
+
+
+def check_limits(od, data: bytes) -> int:
+    """The value of a write, within the EDS's LowLimit / HighLimit (else the SDO abort CiA 301
+    names: 0x06090031 too high, 0x06090032 too low)."""
+    value = od.decode_raw(data)
+    if od.max is not None and value > od.max:
+        raise SdoAbortedError(ABORT_VALUE_TOO_HIGH)
+    if od.min is not None and value < od.min:
+        raise SdoAbortedError(ABORT_VALUE_TOO_LOW)
+    return value
+
+
+def check_cob_id(value: int, default: int) -> None:
+    """A PDO's COB-ID may be switched on or off (bit 31), never moved: the nodes' ids are the DBC's."""
+    if (value & 0x7FF) != (default & 0x7FF) or value & 0x20000000:
+        raise SdoAbortedError(ABORT_VALUE_RANGE)
 
 
 class CoreDrive:
@@ -94,7 +119,8 @@ class CoreDrive:
     _READ = ("statusword", "position_inc", "velocity_inc_s", "torque_actual_permille", "mode_display", "mode",
              "error_code", "error_register", "target_permille", "controlword", "heartbeat_producer_ms")
     _WRITE = ("target_permille", "rated_torque_mNm", "max_torque_permille", "heartbeat_consumer_ms",
-              "heartbeat_producer_ms", "tpdo2_enabled")
+              "heartbeat_producer_ms", "tpdo2_enabled", "rpdo_watchdog_periods", "sync_timeout_s", "quick_stop_option",
+              "limit_lo", "limit_hi")
 
     def __init__(self, plant, j: int, params) -> None:
         object.__setattr__(self, "_plant", plant)
@@ -124,7 +150,7 @@ class CoreDrive:
 class DriveDictionary:
     """Object dictionary of one drive, wired to its :class:`Drive`."""
 
-    def __init__(self, drive, adapter: WireAdapter, limits_inc: tuple[int, int]) -> None:
+    def __init__(self, drive, adapter: WireAdapter, limits_inc: tuple[int, int], sync_period_s: float = 0.0) -> None:
         self.drive = drive
         self.adapter = adapter
         p = drive.p
@@ -152,6 +178,7 @@ class DriveDictionary:
         put(0x2002, 0, round(p.sync_timeout_s * 1e6))
         put(0x605A, 0, p.quick_stop_option)
         put(0x1017, 0, drive.heartbeat_producer_ms)
+        put(0x1006, 0, round(sync_period_s * 1e6))
         self.node.add_read_callback(self._read)
         self.node.add_write_callback(self._write)
 
@@ -166,8 +193,10 @@ class DriveDictionary:
         return live.get(index)
 
     def _write(self, index: int, subindex: int, od, data: bytes) -> None:
+        """Every writable object of drive.eds takes effect here, or is refused with its abort."""
         d = self.drive
-        value = od.decode_raw(data)
+        value = check_limits(od, data)
+        node = self.node.id
         if index == 0x6060:
             if not d.set_mode(int(value)):
                 raise SdoAbortedError(ABORT_VALUE_RANGE)
@@ -182,44 +211,87 @@ class DriveDictionary:
         elif index == 0x6072:
             d.max_torque_permille = int(value)
         elif index == 0x1016 and subindex == 1:
+            consumer = (int(value) >> 16) & 0xFF
+            if value & 0xFFFF and consumer not in (MASTER_NODE,):
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # the drive consumes the master's heartbeat only
             d.heartbeat_consumer_ms = int(value) & 0xFFFF
         elif index == 0x1017:
             d.heartbeat_producer_ms = int(value)
-        elif index == 0x1801 and subindex == 1:
-            d.tpdo2_enabled = not (int(value) & 0x80000000)
+        elif index in (0x1400, 0x1800, 0x1801) and subindex == 1:
+            check_cob_id(int(value), {0x1400: 0x200, 0x1800: 0x180, 0x1801: 0x280}[index] + node)
+            if index == 0x1801:
+                d.tpdo2_enabled = not (int(value) & 0x80000000)
+            elif int(value) & 0x80000000:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # the cyclic PDOs cannot be switched off
+        elif index == 0x1400 and subindex == 2 and not 0 <= int(value) <= 240:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)  # synchronous only: applied at the next SYNC
         elif index in (0x1800, 0x1801) and subindex == 2 and int(value) != 1:
             raise SdoAbortedError(ABORT_VALUE_RANGE)  # TPDOs are synchronous (every SYNC) only
-        elif index in (0x1800, 0x1400) and subindex == 1 and int(value) & 0x80000000:
-            raise SdoAbortedError(ABORT_VALUE_RANGE)  # the cyclic PDOs cannot be switched off
+        elif index in (0x1800, 0x1801) and subindex in (3, 5) and int(value) != 0:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)  # no inhibit time or event timer on a synchronous PDO
+        elif index == 0x2001:
+            d.rpdo_watchdog_periods = int(value)
+        elif index == 0x2002:
+            d.sync_timeout_s = int(value) * 1e-6
+        elif index == 0x605A:
+            d.quick_stop_option = int(value)
+        elif index == 0x607D:
+            if subindex == 1:
+                d.limit_lo = int(value)
+            else:
+                d.limit_hi = int(value)
 
     def on_request(self, can_id: int, data: bytes, t: float) -> bool:
         return serve_sdo(self.node, self.adapter, can_id, data, t)
 
 
 class SensorDictionary:
-    """Object dictionary of the F/T sensor."""
+    """Object dictionary of the F/T sensor. ``plant``: the emulator's state the sensor's
+    configuration objects set (its transmission type, its heartbeat producer time)."""
 
     def __init__(self, node_id: int, adapter: WireAdapter, live: Callable[[], tuple[tuple[int, ...], int, int]],
-                 command: Callable[[int], bool], every_sync: bool = True) -> None:
+                 command: Callable[[int], bool], plant, cutoff_hz: float = 0.0) -> None:
         self.node = _local_node(node_id, FTS_EDS, adapter)
         self.adapter = adapter
         self._live = live
         self._command = command
-        # TPDO1 transmission type (0x1800:02): 1 = a sample at every SYNC, 254 = on the 0x02 request
-        self._transmission_type = 1 if every_sync else 254
+        self._plant = plant
+        self.node.data_store.setdefault(0x2130, {})[0] = self.node.object_dictionary[0x2130].encode_raw(
+            round(cutoff_hz))
         self.node.add_read_callback(self._read)
         self.node.add_write_callback(self._write)
 
     def _read(self, index: int, subindex: int, od) -> int | None:
         if index in (0x1800, 0x1801) and subindex == 2:
-            return self._transmission_type
+            # TPDO transmission type: 1 = a sample at every SYNC, 254 = on the 0x02 request
+            return 1 if self._plant.ft_every_sync else 254
+        if index == 0x1017:
+            return self._plant.ft_heartbeat_ms
         counts, status, sample = self._live()
         if index == 0x2100 and 1 <= subindex <= 6:
             return counts[subindex - 1]
         return {0x2101: status, 0x2102: sample}.get(index)
 
     def _write(self, index: int, subindex: int, od, data: bytes) -> None:
-        if index == 0x2120 and not self._command(struct.unpack("<B", data[:1])[0]):
+        """Every writable object of ftsensor.eds takes effect here, or is refused with its abort."""
+        value = check_limits(od, data)
+        node = self.node.id
+        if index == 0x2120:
+            if not self._command(struct.unpack("<B", data[:1])[0]):
+                raise SdoAbortedError(ABORT_VALUE_RANGE)
+        elif index == 0x1017:
+            self._plant.ft_heartbeat_ms = int(value)
+        elif index in (0x1400, 0x1800, 0x1801) and subindex == 1:
+            check_cob_id(int(value), {0x1400: 0x200, 0x1800: 0x180, 0x1801: 0x280}[index] + node)
+            if int(value) & 0x80000000:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)  # the sensor's PDOs cannot be switched off
+        elif index == 0x1400 and subindex == 2 and int(value) != 255:
+            raise SdoAbortedError(ABORT_VALUE_RANGE)  # a command is carried out as it comes
+        elif index in (0x1800, 0x1801) and subindex == 2:
+            if int(value) not in (1, 254):
+                raise SdoAbortedError(ABORT_VALUE_RANGE)
+            self._plant.ft_every_sync = int(value) == 1  # both frames of a sample go together
+        elif index in (0x1800, 0x1801) and subindex in (3, 5) and int(value) != 0:
             raise SdoAbortedError(ABORT_VALUE_RANGE)
 
     def on_request(self, can_id: int, data: bytes, t: float) -> bool:

@@ -269,6 +269,10 @@ void bind_plant(nb::module_& m) {
       })
       .def("drive_set", &Plant::drive_set)
       .def("ft_command", &Plant::ft_command)
+      .def_prop_rw("ft_every_sync", [](const Plant& p) { return p.ft_every_sync(); },
+                   [](Plant& p, bool v) { p.set_ft_every_sync(v); })
+      .def_prop_rw("ft_heartbeat_ms", [](const Plant& p) { return p.ft_heartbeat_ms(); },
+                   [](Plant& p, int v) { p.set_ft_heartbeat_ms(v); })
       .def("ft_live", [](const Plant& p) {
         const auto& ft = p.ft();
         return nb::make_tuple(nb::make_tuple(ft.counts[0], ft.counts[1], ft.counts[2], ft.counts[3], ft.counts[4],

@@ -81,12 +81,17 @@ Plant::Plant(const PlantParams& params, const RobotModel& arm)
   travel_m_per_rad_s_ = 1.5 * p_.dt * (arm_.chain_length_m(tool_frame_) + p_.face_radius_m);
   inc_per_rad_.resize(n_);
   qs_damping_.resize(n_);
-  limit_check_ = true;
   for (int j = 0; j < n_; ++j) {
     inc_per_rad_[j] = drives_[j].p.increments_per_rad();
     qs_damping_[j] = drives_[j].p.quick_stop_damping_Nms;
-    limit_check_ = limit_check_ && drives_[j].p.has_position_limit;
   }
+  refresh_limits();
+  refresh_drives();
+}
+
+void Plant::refresh_limits() {
+  limit_check_ = false;
+  for (int j = 0; j < n_; ++j) limit_check_ = limit_check_ || drives_[j].p.has_position_limit;
   // the joint box strictly inside both the hard stops and the drives' position limits (1e-9 rad
   // in): an arm inside it needs neither the stop torques nor the exact limit test
   VecN lo = p_.q_min, hi = p_.q_max;
@@ -94,6 +99,11 @@ Plant::Plant(const PlantParams& params, const RobotModel& arm)
     limit_lo_.resize(n_);
     limit_hi_.resize(n_);
     for (int j = 0; j < n_; ++j) {
+      if (!drives_[j].p.has_position_limit) {  // a drive without limits never trips on them
+        limit_lo_[j] = -kInf;
+        limit_hi_[j] = kInf;
+        continue;
+      }
       limit_lo_[j] = static_cast<double>(drives_[j].p.limit_lo);
       limit_hi_[j] = static_cast<double>(drives_[j].p.limit_hi);
       const double a = limit_lo_[j] / inc_per_rad_[j], b = limit_hi_[j] / inc_per_rad_[j];
@@ -107,7 +117,6 @@ Plant::Plant(const PlantParams& params, const RobotModel& arm)
   }
   inside_mid_ = (lo + hi) / 2.0;
   inside_half_ = (hi - lo) / 2.0;
-  refresh_drives();
 }
 
 namespace {
@@ -865,7 +874,14 @@ bool Plant::drive_set(int j, const std::string& f, double value) {
   else if (f == "heartbeat_consumer_ms") d.heartbeat_consumer_ms = v & 0xFFFF;
   else if (f == "heartbeat_producer_ms") d.heartbeat_producer_ms = v;
   else if (f == "tpdo2_enabled") d.tpdo2_enabled = v != 0;
-  else return false;
+  else if (f == "rpdo_watchdog_periods") d.p.rpdo_watchdog_periods = v;  // 0x2001 (0: off)
+  else if (f == "sync_timeout_s") d.p.sync_timeout_s = value;           // 0x2002 (0: off)
+  else if (f == "quick_stop_option") d.p.quick_stop_option = v;         // 0x605A
+  else if (f == "limit_lo" || f == "limit_hi") {                        // 0x607D:1, :2
+    (f == "limit_lo" ? d.p.limit_lo : d.p.limit_hi) = static_cast<int64_t>(value);
+    d.p.has_position_limit = true;
+    refresh_limits();
+  } else return false;
   return true;
 }
 

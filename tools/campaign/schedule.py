@@ -11,10 +11,12 @@ from __future__ import annotations
 import json
 import logging
 import sys
+import threading
 import time
 from pathlib import Path
 
 from bus.errors import ConfigError
+from bus.proc import stop_on_signals
 from tools.campaign.cases import run_case
 from tools.campaign.results import ROWS, plot, print_summary, read_rows, summarize, write_tables
 from tools.campaign.spec import Campaign
@@ -67,6 +69,23 @@ def prepare(campaign: Campaign, out_dir: Path, resume: bool) -> dict[str, dict]:
     return rows if resume else {}
 
 
+def _take(fut, case, entries: dict[str, dict], reports: Path, rows_file, progress: Progress) -> None:
+    """A finished case's row, taken once: to results.jsonl (flushed: a kill keeps it), its report."""
+    if case.id in entries:
+        return
+    try:
+        result = fut.result()
+        entry = {"row": result["row"], "wall_s": result["wall_s"]}
+        (reports / f"{case.id}.json").write_text(json.dumps(result["report"], indent=1, default=str))
+    except Exception as exc:  # the case's own error (a bug, a worker lost too often): its row says so
+        entry = {"row": {"case": case.id, "index": case.index, "seed": case.seed, **case.values,
+                         "ok": False, "error": f"{type(exc).__name__}: {exc}"}, "wall_s": None}
+    entries[case.id] = entry
+    rows_file.write(json.dumps(entry, default=str) + "\n")
+    rows_file.flush()
+    progress.step(bool(entry["row"].get("ok")))
+
+
 def _client(workers: int, scheduler: str | None):
     from dask.distributed import Client, LocalCluster
     if scheduler:
@@ -91,32 +110,28 @@ def run_campaign(campaign: Campaign, out_dir: Path, workers: int = 2, scheduler:
     t0 = time.monotonic()
     client = cluster = None
     where = f"{workers} local worker processes"
+    stop = threading.Event()
+    restore_signals = stop_on_signals(stop.set)  # Ctrl-C: keep the rows, close the cluster
     try:
         if todo:
-            from dask.distributed import as_completed
+            from dask.distributed import wait
             client, cluster, where = _client(workers, scheduler)
             keys = [f"opspace-case-{campaign.digest()}-{c.id}" for c in todo]
-            futures = client.map(run_case, [c.to_json() for c in todo], key=keys, pure=False)
+            pending = set(client.map(run_case, [c.to_json() for c in todo], key=keys, pure=False))
             by_key = {k: c for k, c in zip(keys, todo)}
             with open(out_dir / ROWS, "a") as rows_file:
-                for fut in as_completed(futures):
-                    case = by_key[fut.key]
+                while pending and not stop.is_set():
                     try:
-                        result = fut.result()
-                        entry = {"row": result["row"], "wall_s": result["wall_s"]}
-                        (reports / f"{case.id}.json").write_text(json.dumps(result["report"], indent=1, default=str))
-                    except Exception as exc:  # the case's own error (a bug, a worker lost too often): its row says so
-                        entry = {"row": {"case": case.id, "index": case.index, "seed": case.seed, **case.values,
-                                         "ok": False, "error": f"{type(exc).__name__}: {exc}"}, "wall_s": None}
-                    if case.id in entries:
-                        continue  # taken once
-                    entries[case.id] = entry
-                    rows_file.write(json.dumps(entry, default=str) + "\n")
-                    rows_file.flush()
-                    progress.step(bool(entry["row"].get("ok")))
-    except KeyboardInterrupt:
+                        done, pending = wait(pending, timeout=0.25, return_when="FIRST_COMPLETED")
+                    except TimeoutError:
+                        continue  # none finished: look at the stop flag again
+                    for fut in sorted(done, key=lambda f: by_key[f.key].index):
+                        _take(fut, by_key[fut.key], entries, reports, rows_file, progress)
+            interrupted = stop.is_set()
+    except KeyboardInterrupt:  # a second Ctrl-C while the cluster starts or closes
         interrupted = True
     finally:
+        restore_signals()
         progress.close()
         if client is not None:
             client.close()

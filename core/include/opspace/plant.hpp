@@ -341,6 +341,11 @@ class Plant {
   bool drive_get(int j, const std::string& field, double& value) const;
   bool drive_set(int j, const std::string& field, double value);  // false: refused
   bool ft_command(int cmd);
+  bool ft_every_sync() const { return p_.ft_every_sync; }
+  // the sensor's TPDO1 transmission type (0x1800:2): 1, a sample at every SYNC; 254, on request
+  void set_ft_every_sync(bool every_sync) { p_.ft_every_sync = every_sync; }
+  int ft_heartbeat_ms() const { return p_.heartbeat_producer_ms; }  // the sensor's 0x1017
+  void set_ft_heartbeat_ms(int ms) { p_.heartbeat_producer_ms = ms; heartbeat_due_s_ = -1e300; }
 
   // telemetry taken by the runner / Python (each drained by its reader)
   std::vector<Truth> truths;
@@ -441,6 +446,7 @@ class Plant {
   void take_fault_events();
   void refresh_commands();
   void refresh_drives();
+  void refresh_limits();  // the drives' position limits (0x607D) into the stepping's box
   void set_brakes(const BoolN& engaged);
   void timed_events(double t);
   void watchdog(double t);

@@ -123,8 +123,9 @@ class PlantNode:
         self.ft = FtSensor(cfg.ft_sensor, cfg.seed)
         self.ft_nmt = ids.NmtState.PRE_OPERATIONAL
         self.ft_heartbeat_ms = cfg.drive.heartbeat_producer_ms
+        self.ft_every_sync = cfg.ft_sensor.trigger == "sync"  # 0x1800:2, which the dictionary sets
         self.ft_dict = SensorDictionary(ids.FT_NODE, adapter, lambda: (self.ft.last_counts, self.ft.status, self.ft.sample),
-                                        self._ft_command, cfg.ft_sensor.trigger == "sync") if cfg.ft_sensor.enabled else None
+                                        self._ft_command, self, cfg.ft_sensor.cutoff_hz) if cfg.ft_sensor.enabled else None
         self._node_ids = tuple(dr.p.node for dr in self.drives) + ((ids.FT_NODE,) if self.ft_dict else ())
         self.faults = FaultInjector(cfg.faults, cfg.seed, self._on_fault_event)
         self.fault_log: list[FaultEvent] = []
@@ -520,7 +521,7 @@ class PlantNode:
             if rec:
                 self._send_emcy(rec)
         self.refresh_commands()
-        if self.ft_dict is not None and self.cfg.ft_sensor.trigger == "sync" and self.ft_nmt == ids.NmtState.OPERATIONAL:
+        if self.ft_dict is not None and self.ft_every_sync and self.ft_nmt == ids.NmtState.OPERATIONAL:
             # the sensor's frames come last in arbitration order: sample from the state at SYNC
             # once the drives' frames are queued (see :meth:`after_sync`)
             self.pending_ft = (t, dt_sync, self.state.q_rad.copy(), self.f_ext_W.copy())
