@@ -556,6 +556,21 @@ def test_random_corrupted_drive_frames_are_discarded_not_the_end_of_the_run(run_
     assert all(s["pos_err_mm"]["rms"] < 0.5 for s in r["segments"]), r["segments"]
 
 
+def test_random_corrupted_sensor_frames_are_discarded_and_a_sensor_corrupted_for_good_faults(run_lockstep):
+    """5 % of the F/T sensor's frames with a bit flipped while pressing and sliding: the samples
+    flagged saturated or faulty, or beyond the sensor's range, are discarded and counted (the
+    last one held), so the force task runs to its end (one such sample faulted it); every frame
+    corrupted from 3 s on: flagged samples three in a row are the fault they always were."""
+    faults = [{"kind": "corrupt", "frame": "FT", "probability": 0.05, "at_s": 0.05}]
+    r = run_lockstep(EXAMPLES / "contact.toml", plant={"faults": faults})
+    assert not r["faults"] and all(not s.get("missing") for s in r["segments"]), r["faults"]
+    assert r["counters"]["servo"]["rejected_wrenches"] > 20
+    always = [{"kind": "corrupt", "frame": "FT", "probability": 1.0, "at_s": 3.0}]
+    r = run_lockstep(EXAMPLES / "contact.toml", plant={"faults": always})
+    assert_faulted(r, "force task: the F/T sensor reports status 0x")
+    assert r["counters"]["servo"]["rejected_wrenches"] >= 2
+
+
 def test_an_emulator_gone_bus_off_in_lockstep_is_a_declared_fault_and_its_drives_trip(run_lockstep):
     """The emulator's CAN controller bus-off for 0.1 s from 2 s (it sends and hears nothing):
     the servo faults on the silence (its answer notes say nothing was sent: feedback lost, after

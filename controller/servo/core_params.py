@@ -50,7 +50,7 @@ def servo_params(cfg: ServoConfig, robot: RobotDescription, *, period_s: float, 
                  "feedback_loss_fault_s", "coefficient_max_age_s", "start_timeout_s", "lockstep_stall_timeout_s",
                  "velocity_filter_hz", "observer_model_acceleration", "use_drive_velocity", "heartbeat_period_ms",
                  "drive_heartbeat_timeout_periods", "safe_hold_kp", "safe_hold_kv", "stop_timeout_s",
-                 "max_joint_speed_rad_s", "max_following_error_m", "glitch_fault_samples", "settle_cycles", "enable_timeout_s",
+                 "max_joint_speed_rad_s", "max_following_error_m", "glitch_fault_samples", "ft_range_N", "ft_range_Nm", "settle_cycles", "enable_timeout_s",
                  "force_integral_limit_N", "moment_integral_limit_Nm", "max_align_speed_rad_s", "max_align_angle_deg",
                  "max_comply_speed_m_s", "max_comply_m", "contact_loss_s", "ft_silence_fault_s"):
         setattr(p, name, getattr(cfg, name))

@@ -290,6 +290,7 @@ void bind_servo(nb::module_& m) {
       .def_rw("stop_timeout_s", &ServoParams::stop_timeout_s)
       .def_rw("max_joint_speed_rad_s", &ServoParams::max_joint_speed_rad_s)
       .def_rw("glitch_fault_samples", &ServoParams::glitch_fault_samples)
+      .def_rw("ft_range_N", &ServoParams::ft_range_N).def_rw("ft_range_Nm", &ServoParams::ft_range_Nm)
       .def_rw("max_following_error_m", &ServoParams::max_following_error_m)
       .def_rw("settle_cycles", &ServoParams::settle_cycles).def_rw("enable_timeout_s", &ServoParams::enable_timeout_s)
       .def_rw("force_integral_limit_N", &ServoParams::force_integral_limit_N)

@@ -149,7 +149,7 @@ ServoCore::ServoCore(const ServoParams& p, FrameBus* bus, ServoLink* link)
 }
 
 const char* ServoCore::counter_name(int c) {
-  static const char* names[] = {"cycles", "deadline_misses", "feedback_incomplete", "late_feedback_frames", "torque_saturated", "stale_feedback_torque", "safe_hold_cycles", "coefficients_used", "skipped_cycles", "same_cycle_after_gap", "contacts_made", "contacts_lost", "ft_stale_cycles", "other_node_emcy", "rejected_samples"};
+  static const char* names[] = {"cycles", "deadline_misses", "feedback_incomplete", "late_feedback_frames", "torque_saturated", "stale_feedback_torque", "safe_hold_cycles", "coefficients_used", "skipped_cycles", "same_cycle_after_gap", "contacts_made", "contacts_lost", "ft_stale_cycles", "other_node_emcy", "rejected_samples", "rejected_wrenches"};
   return names[c];
 }
 
@@ -487,7 +487,24 @@ void ServoCore::sense(bool complete, const VecN* late_q, const BoolN* late, bool
   } else {
     set_state(q, qd);
   }
-  if (fb_.has_wrench) {  // the sensor's last whole sample, for this cycle's law and records
+  if (fb_.has_wrench && fb_.wrench_seq != frames_seq_ && !wrench_plausible(fb_.wrench_a, fb_.wrench_b) &&
+      ++ft_rejected_in_row_ < p_.glitch_fault_samples) {
+    // flagged saturated or faulty, or beyond the sensor's range: a glitch until it repeats,
+    // discarded and counted as a lost sample (the last one held)
+    ++counter(C_REJECTED_WRENCHES);
+    fb_.got_wrench = false;
+    frames_seq_ = fb_.wrench_seq;
+  } else if (fb_.has_wrench) {  // the sensor's last whole sample, for this cycle's law and records
+    if (fb_.wrench_seq != frames_seq_) {
+      if (wrench_plausible(fb_.wrench_a, fb_.wrench_b)) {
+        ft_rejected_in_row_ = 0;
+      } else if (!(fb_.wrench_b[2] & (ft::STATUS_SATURATED | ft::STATUS_FAULT)) && mode != Mode::FAULT &&
+                 mode != Mode::DONE) {  // flagged: the force task's rule names it
+        fault("the F/T sensor's sample is beyond its range (servo.ft_range_N " + py_repr(p_.ft_range_N) +
+              " N, ft_range_Nm " + py_repr(p_.ft_range_Nm) + " N m) - " + std::to_string(ft_rejected_in_row_) +
+              " such samples in a row");
+      }
+    }
     has_frames_ = true;
     std::copy(fb_.wrench_a, fb_.wrench_a + 4, frames_a_);
     std::copy(fb_.wrench_b, fb_.wrench_b + 4, frames_b_);
@@ -613,6 +630,14 @@ bool ServoCore::model_acceleration_now(VecN& out) {
   if (!coeffs_ || !p_.observer_model_acceleration) return false;
   out = model_acceleration(*coeffs_, tau_hist0_, qd_, p_.friction.torque(qd_), driven_);
   return true;
+}
+
+bool ServoCore::wrench_plausible(const int a[4], const int b[4]) const {
+  if (b[2] & (ft::STATUS_SATURATED | ft::STATUS_FAULT)) return false;
+  const double kf = 1.0 / ft::COUNTS_PER_N, kt = 1.0 / ft::COUNTS_PER_NM;
+  const double f = std::max({std::abs(a[0] * kf), std::abs(a[2] * kf), std::abs(b[0] * kf)});
+  const double t = std::max({std::abs(a[1] * kt), std::abs(a[3] * kt), std::abs(b[1] * kt)});
+  return f <= p_.ft_range_N && t <= p_.ft_range_Nm;
 }
 
 void ServoCore::decode_wrench() {

@@ -151,7 +151,8 @@ struct ServoParams {
   double drive_heartbeat_timeout_periods = 3.0;
   double safe_hold_kp = 100.0, safe_hold_kv = 20.0, stop_timeout_s = 1.0;
   double max_joint_speed_rad_s = 10.0, max_following_error_m = 0.05;
-  int glitch_fault_samples = 3;  // implausible samples of a joint in a row that fault (fewer: discarded)
+  int glitch_fault_samples = 3;  // implausible samples of a joint (or the sensor) in a row that fault
+  double ft_range_N = 500.0, ft_range_Nm = 25.0;  // the F/T sensor's range: a sample beyond it is implausible
   int settle_cycles = 20;
   double enable_timeout_s = 2.0;
   double force_integral_limit_N = 10.0, moment_integral_limit_Nm = 0.5, max_align_speed_rad_s = 0.5,
@@ -263,7 +264,7 @@ class ServoCore {
   std::vector<std::pair<int64_t, std::string>> faults;
   std::vector<std::string> rejections;
   // the counters of servo-result.json, in its order
-  enum Counter { C_CYCLES, C_DEADLINE_MISSES, C_FEEDBACK_INCOMPLETE, C_LATE_FEEDBACK_FRAMES, C_TORQUE_SATURATED, C_STALE_FEEDBACK_TORQUE, C_SAFE_HOLD_CYCLES, C_COEFFICIENTS_USED, C_SKIPPED_CYCLES, C_SAME_CYCLE_AFTER_GAP, C_CONTACTS_MADE, C_CONTACTS_LOST, C_FT_STALE_CYCLES, C_OTHER_NODE_EMCY, C_REJECTED_SAMPLES, N_COUNTERS };
+  enum Counter { C_CYCLES, C_DEADLINE_MISSES, C_FEEDBACK_INCOMPLETE, C_LATE_FEEDBACK_FRAMES, C_TORQUE_SATURATED, C_STALE_FEEDBACK_TORQUE, C_SAFE_HOLD_CYCLES, C_COEFFICIENTS_USED, C_SKIPPED_CYCLES, C_SAME_CYCLE_AFTER_GAP, C_CONTACTS_MADE, C_CONTACTS_LOST, C_FT_STALE_CYCLES, C_OTHER_NODE_EMCY, C_REJECTED_SAMPLES, C_REJECTED_WRENCHES, N_COUNTERS };
   static const char* counter_name(int c);
   int64_t counters[N_COUNTERS] = {};
   int64_t& counter(Counter c) { return counters[c]; }
@@ -308,6 +309,7 @@ class ServoCore {
   std::vector<cia402::State> drive_states_;  // after a fault, for drives_safe()
   IntN feedback_missing_;
   IntN rejected_in_row_;  // each joint's implausible samples in a row (screen_samples)
+  int ft_rejected_in_row_ = 0;
   std::vector<std::pair<int, int>> emcy_said_;
   std::map<int, int> heartbeat_ms_;
   // coefficients
@@ -371,6 +373,7 @@ class ServoCore {
   void sleep_until(double t_sync_due);
   void check_encoders(bool on_time);
   bool screen_samples(const VecN& q_meas);
+  bool wrench_plausible(const int a[4], const int b[4]) const;  // not flagged, within the range
   bool acting() const;
   bool take_late(VecN& late_q, BoolN& late);
   void set_state(const VecN& q, const VecN& qd);
