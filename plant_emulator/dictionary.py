@@ -120,7 +120,7 @@ class CoreDrive:
              "error_code", "error_register", "target_permille", "controlword", "heartbeat_producer_ms")
     _WRITE = ("target_permille", "rated_torque_mNm", "max_torque_permille", "heartbeat_consumer_ms",
               "heartbeat_producer_ms", "tpdo2_enabled", "rpdo_watchdog_periods", "sync_timeout_s", "quick_stop_option",
-              "limit_lo", "limit_hi")
+              "limit_lo", "limit_hi", "cycle_period_s")
 
     def __init__(self, plant, j: int, params) -> None:
         object.__setattr__(self, "_plant", plant)
@@ -150,7 +150,7 @@ class CoreDrive:
 class DriveDictionary:
     """Object dictionary of one drive, wired to its :class:`Drive`."""
 
-    def __init__(self, drive, adapter: WireAdapter, limits_inc: tuple[int, int], sync_period_s: float = 0.0) -> None:
+    def __init__(self, drive, adapter: WireAdapter, limits_inc: tuple[int, int]) -> None:
         self.drive = drive
         self.adapter = adapter
         p = drive.p
@@ -178,7 +178,6 @@ class DriveDictionary:
         put(0x2002, 0, round(p.sync_timeout_s * 1e6))
         put(0x605A, 0, p.quick_stop_option)
         put(0x1017, 0, drive.heartbeat_producer_ms)
-        put(0x1006, 0, round(sync_period_s * 1e6))
         self.node.add_read_callback(self._read)
         self.node.add_write_callback(self._write)
 
@@ -233,6 +232,8 @@ class DriveDictionary:
             d.rpdo_watchdog_periods = int(value)
         elif index == 0x2002:
             d.sync_timeout_s = int(value) * 1e-6
+        elif index == 0x1006:
+            d.cycle_period_s = int(value) * 1e-6  # the SYNC period to monitor (0: none)
         elif index == 0x605A:
             d.quick_stop_option = int(value)
         elif index == 0x607D:

@@ -122,8 +122,7 @@ class _Dictionaries:
                 encoder_cpr=p.encoder_cpr, gear_ratio=p.gear_ratio, current_loop_tau_s=r.plant.drive.current_loop_tau_s,
                 rpdo_watchdog_periods=p.rpdo_watchdog_periods, sync_timeout_s=p.sync_timeout_s,
                 quick_stop_option=p.quick_stop_option)
-            self.by_node[p.node] = DriveDictionary(CoreDrive(plant, j, objects), adapter, joint_limits_inc(robot, p, j),
-                                                   r.sync_period_s)
+            self.by_node[p.node] = DriveDictionary(CoreDrive(plant, j, objects), adapter, joint_limits_inc(robot, p, j))
         if r.plant.ft_sensor.enabled:
             self.by_node[ids.FT_NODE] = SensorDictionary(ids.FT_NODE, adapter, plant.ft_live, plant.ft_command, plant,
                                                          r.plant.ft_sensor.cutoff_hz)

@@ -72,10 +72,10 @@ def test_the_serial_number_is_readable_on_every_node(rig):
 
 def test_properties_of_the_emulated_hardware_are_read_only_and_say_what_they_are(rig):
     drive, sensor, _, _ = rig
-    for obj in (drive.sdo[0x607E], drive.sdo[0x608F][1], drive.sdo[0x6091][1], drive.sdo[0x2000], drive.sdo[0x1006],
+    for obj in (drive.sdo[0x607E], drive.sdo[0x608F][1], drive.sdo[0x6091][1], drive.sdo[0x2000],
                 drive.sdo[0x1005], drive.sdo[0x6065], sensor.sdo[0x2130], sensor.sdo[0x1016][1]):
         assert _abort(lambda o=obj: setattr(o, "raw", o.raw)) == 0x06010002, obj.od.name  # read only
-    assert drive.sdo[0x1006].raw == round(PERIOD_S * 1e6)  # the SYNC period the drive expects
+    assert drive.sdo[0x1005].raw == 0x80  # the SYNC the drives consume
 
 
 def test_a_pdo_cob_id_cannot_be_moved_nor_a_synchronous_pdo_given_timers(rig):
@@ -124,6 +124,29 @@ def test_sync_watchdog_0x2002_sets_how_long_the_drive_waits_for_a_sync(rig):
     m.sync(ft=False)
     tripped = m.drain(0.3, max_s=0.4)
     assert 0x8100 in _emcys(m, 1, tripped), [hex(f.arbitration_id) for f in tripped]
+
+
+def test_the_communication_cycle_period_0x1006_makes_the_drive_watch_its_sync_period(rig):
+    """A 40 ms gap between SYNCs while enabled, the SYNC watchdog 0x2002 off: with 0x1006 = 0
+    (the default, not monitored) the drive runs on; with 0x1006 = 10 ms the gap is more than 1.5
+    periods, a SYNC error (EMCY 0x8100) at the SYNC that ends it."""
+    drive, _, m, _ = rig
+    drive.sdo[0x2002].raw = 0
+
+    def gap() -> list[int]:
+        m.rpdo(1, 0x0F)
+        m.sync(ft=False)
+        time.sleep(0.04)
+        m.rpdo(1, 0x0F)
+        return _emcys(m, 1, m.sync(ft=False).frames + m.drain(0.05, max_s=0.1))
+
+    _enable(m)
+    assert 0x8100 not in gap()
+    drive.sdo[0x6040].raw = 0x06  # not enabled while the SDO write's own pause goes by
+    drive.sdo[0x1006].raw = 10_000
+    assert drive.sdo[0x1006].raw == 10_000
+    _enable(m)  # at the rate this master sends, well within 1.5 periods
+    assert 0x8100 in gap()
 
 
 def test_quick_stop_option_0x605A_decides_where_a_quick_stop_ends(rig):

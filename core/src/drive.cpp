@@ -145,8 +145,13 @@ void Drive::sample(double q_rad, double t_s) {
 }
 
 Drive::Emcy Drive::on_sync(double t_s) {
+  // 0x1006 set: the SYNC period the drive expects; one more than half a period late while it
+  // runs is a SYNC error (CiA 301's consumer monitoring), as the drive sees the interval
+  const bool late = p.cycle_period_s > 0 && has_last_sync && t_s - last_sync_s > 1.5 * p.cycle_period_s;
   has_last_sync = true;
   last_sync_s = t_s;
+  if (late && (state == OPERATION_ENABLED || state == QUICK_STOP_ACTIVE))
+    return fault(EMCY_COMMUNICATION, ERR_REG_GENERIC | ERR_REG_COMMUNICATION, t_s, SRC_SYNC);
   Emcy emcy;
   if (has_pending_cw) write_controlword(pending_controlword);
   if (has_pending_target) target_permille = pending_target;

@@ -851,6 +851,7 @@ bool Plant::drive_get(int j, const std::string& f, double& v) const {
   else if (f == "error_register") v = d.error_register;
   else if (f == "target_permille") v = d.target_permille;
   else if (f == "brake_engaged") v = d.brake_engaged() ? 1 : 0;
+  else if (f == "cycle_period_s") v = d.p.cycle_period_s;
   else if (f == "controlword") v = d.controlword;
   else if (f == "heartbeat_producer_ms") v = d.heartbeat_producer_ms;
   else if (f == "heartbeat_consumer_ms") v = d.heartbeat_consumer_ms;
@@ -876,6 +877,7 @@ bool Plant::drive_set(int j, const std::string& f, double value) {
   else if (f == "tpdo2_enabled") d.tpdo2_enabled = v != 0;
   else if (f == "rpdo_watchdog_periods") d.p.rpdo_watchdog_periods = v;  // 0x2001 (0: off)
   else if (f == "sync_timeout_s") d.p.sync_timeout_s = value;           // 0x2002 (0: off)
+  else if (f == "cycle_period_s") d.p.cycle_period_s = value;           // 0x1006 (0: not monitored)
   else if (f == "quick_stop_option") d.p.quick_stop_option = v;         // 0x605A
   else if (f == "limit_lo" || f == "limit_hi") {                        // 0x607D:1, :2
     (f == "limit_lo" ? d.p.limit_lo : d.p.limit_hi) = static_cast<int64_t>(value);

@@ -39,6 +39,7 @@ struct DriveParams {
   int max_torque_permille = 1000;  // 0x6072
   int rpdo_watchdog_periods = 5;
   double sync_timeout_s = 0.05;
+  double cycle_period_s = 0.0;  // 0x1006: the SYNC period the drive monitors (0: none)
   int quick_stop_option = 6;
   double quick_stop_damping_Nms = 1.0;
   bool over_torque_fault = false;
