@@ -95,6 +95,24 @@ def test_a_grid_is_every_combination_and_random_samples_repeat_with_their_seed(t
     assert a.digest() == b.digest() != grid.digest()
 
 
+def test_a_row_flattens_each_segment_s_figures_and_the_counters():
+    """row_of on a report's shape (pure): the position and orientation errors, a force task's
+    force error (under its "force" table), saturation, violations, the counters."""
+    from tools.campaign.cases import row_of
+    from tools.campaign.spec import Case
+    report = {"ok": False, "faults": [{"reason": "x"}], "counters": {"servo": {"cycles": 10, "rejected_samples": 2}},
+              "segments": [
+                  {"name": "press", "cycles": 5, "pos_err_mm": {"rms": 0.2, "max": 0.4}, "ori_err_deg": {"rms": 0.01},
+                   "torque_saturated_cycles": 1, "violations": ["a", "b"], "force": {"force_err_N": {"rms": 0.3}}},
+                  {"name": "lift", "cycles": 0, "missing": True, "torque_saturated_cycles": 0, "violations": ["none"]}]}
+    row = row_of(Case("c1", 1, 7, {"stack.plant.payload_kg": 1.0}, {}, ""), report)
+    assert row == {"case": "c1", "index": 1, "seed": 7, "stack.plant.payload_kg": 1.0, "ok": False, "faults": 1,
+                   "first_fault": "x", "press.done": True, "press.pos_rms_mm": 0.2, "press.pos_max_mm": 0.4,
+                   "press.ori_rms_deg": 0.01, "press.force_rms_N": 0.3, "press.saturated_cycles": 1,
+                   "press.violations": 2, "lift.done": False, "lift.saturated_cycles": 0, "lift.violations": 1,
+                   "worst_pos_rms_mm": 0.2, "servo.cycles": 10, "servo.rejected_samples": 2}
+
+
 def _rows(out: Path) -> list[dict]:
     with open(out / "results.csv") as f:
         return list(csv.DictReader(f))

@@ -127,24 +127,25 @@ def test_sync_watchdog_0x2002_sets_how_long_the_drive_waits_for_a_sync(rig):
 
 
 def test_the_communication_cycle_period_0x1006_makes_the_drive_watch_its_sync_period(rig):
-    """A 40 ms gap between SYNCs while enabled, the SYNC watchdog 0x2002 off: with 0x1006 = 0
-    (the default, not monitored) the drive runs on; with 0x1006 = 10 ms the gap is more than 1.5
-    periods, a SYNC error (EMCY 0x8100) at the SYNC that ends it."""
+    """A 0.2 s gap between SYNCs while enabled, the SYNC watchdog 0x2002 off: with 0x1006 = 0
+    (the default, not monitored) the drive runs on; with 0x1006 = 50 ms the gap is more than 1.5
+    periods, a SYNC error (EMCY 0x8100) at the SYNC that ends it. (50 ms: a stall of this host
+    within the enabling's SYNCs does not reach 75 ms.)"""
     drive, _, m, _ = rig
     drive.sdo[0x2002].raw = 0
 
     def gap() -> list[int]:
         m.rpdo(1, 0x0F)
         m.sync(ft=False)
-        time.sleep(0.04)
+        time.sleep(0.2)
         m.rpdo(1, 0x0F)
         return _emcys(m, 1, m.sync(ft=False).frames + m.drain(0.05, max_s=0.1))
 
     _enable(m)
     assert 0x8100 not in gap()
     drive.sdo[0x6040].raw = 0x06  # not enabled while the SDO write's own pause goes by
-    drive.sdo[0x1006].raw = 10_000
-    assert drive.sdo[0x1006].raw == 10_000
+    drive.sdo[0x1006].raw = 50_000
+    assert drive.sdo[0x1006].raw == 50_000
     _enable(m)  # at the rate this master sends, well within 1.5 periods
     assert 0x8100 in gap()
 

@@ -27,15 +27,11 @@ void InProcessLockstep::to_plant(const CanFrame& f) {
   plant.after_sync();
   plant.release(1e300, out_);
   plant.count_sent(static_cast<int>(out_.size()), 0);
-  AnswerNote note;
-  note.sync = syncs_;
-  const auto& at = plant.released_at();
-  for (size_t i = 0; i < out_.size(); ++i) {
-    out_[i].t_wall = clock_ += 1.0;
-    to_servo_.push_back(out_[i]);
-    note.add(out_[i], at[i], static_cast<double>(syncs_ + 1) * sp_.period_s);
+  if (sync) notes_.push_back(plant.answer_note(out_, out_.size()));
+  for (auto& o : out_) {
+    o.t_wall = clock_ += 1.0;
+    to_servo_.push_back(o);
   }
-  if (sync) notes_.push_back(note);
   plant.background(plant.t());
   gather();
 }

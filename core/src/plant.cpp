@@ -829,6 +829,14 @@ void Plant::release(double now_s, std::vector<CanFrame>& out) {
   }
 }
 
+AnswerNote Plant::answer_note(const std::vector<CanFrame>& released, size_t sent) const {
+  AnswerNote note;
+  note.sync = wire_syncs_;  // lockstep: SYNC k at k periods, the next one at k + 1
+  const double next_sync_s = static_cast<double>(wire_syncs_ + 1) * p_.sync_period_s;
+  for (size_t i = 0; i < sent && i < released.size(); ++i) note.add(released[i], released_at_[i], next_sync_s);
+  return note;
+}
+
 void Plant::background(double now_s) {
   // not "when nothing is queued": a frame a delay fault holds back is queued for its whole window
   if (has_pending_truth_ && wire_.idle_at(now_s)) {

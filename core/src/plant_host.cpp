@@ -204,12 +204,7 @@ void PlantHost::lockstep_loop() {
     plant.after_sync();
     const int sent = release_and_send(1e300);
     if (sync && opt_.note_fd >= 0) {  // what this SYNC's answer was, after it went out
-      AnswerNote note;
-      note.sync = syncs;
-      const auto& at = plant.released_at();
-      for (int i = 0; i < sent; ++i) note.add(out_[static_cast<size_t>(i)], at[static_cast<size_t>(i)],
-                                 static_cast<double>(syncs + 1) * T);
-      send_answer_note(opt_.note_fd, note);
+      send_answer_note(opt_.note_fd, plant.answer_note(out_, static_cast<size_t>(sent)));
     }
     plant.background(plant.t());
     check_telemetry();

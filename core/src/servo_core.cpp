@@ -487,24 +487,25 @@ void ServoCore::sense(bool complete, const VecN* late_q, const BoolN* late, bool
   } else {
     set_state(q, qd);
   }
-  if (fb_.has_wrench && fb_.wrench_seq != frames_seq_ && !wrench_plausible(fb_.wrench_a, fb_.wrench_b) &&
-      ++ft_rejected_in_row_ < p_.glitch_fault_samples) {
-    // flagged saturated or faulty, or beyond the sensor's range: a glitch until it repeats,
-    // discarded and counted as a lost sample (the last one held)
-    ++counter(C_REJECTED_WRENCHES);
-    fb_.got_wrench = false;
-    frames_seq_ = fb_.wrench_seq;
-  } else if (fb_.has_wrench) {  // the sensor's last whole sample, for this cycle's law and records
-    if (fb_.wrench_seq != frames_seq_) {
-      if (wrench_plausible(fb_.wrench_a, fb_.wrench_b)) {
-        ft_rejected_in_row_ = 0;
-      } else if (!(fb_.wrench_b[2] & (ft::STATUS_SATURATED | ft::STATUS_FAULT)) && mode != Mode::FAULT &&
-                 mode != Mode::DONE) {  // flagged: the force task's rule names it
-        fault("the F/T sensor's sample is beyond its range (servo.ft_range_N " + py_repr(p_.ft_range_N) +
-              " N, ft_range_Nm " + py_repr(p_.ft_range_Nm) + " N m) - " + std::to_string(ft_rejected_in_row_) +
-              " such samples in a row");
-      }
+  bool take_wrench = fb_.has_wrench;  // the sensor's last whole sample, for this cycle's law and records
+  if (fb_.has_wrench && fb_.wrench_seq != frames_seq_) {
+    if (wrench_plausible(fb_.wrench_a, fb_.wrench_b)) {
+      ft_rejected_in_row_ = 0;
+    } else if (++ft_rejected_in_row_ < p_.glitch_fault_samples) {
+      // flagged saturated or faulty, or beyond the sensor's range: a glitch until it repeats,
+      // discarded and counted as a lost sample (the last one held)
+      ++counter(C_REJECTED_WRENCHES);
+      fb_.got_wrench = false;
+      frames_seq_ = fb_.wrench_seq;
+      take_wrench = false;
+    } else if (!(fb_.wrench_b[2] & (ft::STATUS_SATURATED | ft::STATUS_FAULT)) && mode != Mode::FAULT &&
+               mode != Mode::DONE) {  // flagged: the force task's rule names it
+      fault("the F/T sensor's sample is beyond its range (servo.ft_range_N " + py_repr(p_.ft_range_N) +
+            " N, ft_range_Nm " + py_repr(p_.ft_range_Nm) + " N m) - " + std::to_string(ft_rejected_in_row_) +
+            " such samples in a row");
     }
+  }
+  if (take_wrench) {
     has_frames_ = true;
     std::copy(fb_.wrench_a, fb_.wrench_a + 4, frames_a_);
     std::copy(fb_.wrench_b, fb_.wrench_b + 4, frames_b_);

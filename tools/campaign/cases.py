@@ -16,7 +16,7 @@ from tools.campaign.spec import Case, resolve_case
 
 # a segment's report fields that go into the row, as (row suffix, path in the segment)
 SEGMENT_FIELDS = (("pos_rms_mm", ("pos_err_mm", "rms")), ("pos_max_mm", ("pos_err_mm", "max")),
-                  ("ori_rms_deg", ("ori_err_deg", "rms")), ("force_rms_N", ("force_err_N", "rms")),
+                  ("ori_rms_deg", ("ori_err_deg", "rms")), ("force_rms_N", ("force", "force_err_N", "rms")),
                   ("saturated_cycles", ("torque_saturated_cycles",)))
 
 

@@ -70,9 +70,8 @@ def prepare(campaign: Campaign, out_dir: Path, resume: bool) -> dict[str, dict]:
 
 
 def _take(fut, case, entries: dict[str, dict], reports: Path, rows_file, progress: Progress) -> None:
-    """A finished case's row, taken once: to results.jsonl (flushed: a kill keeps it), its report."""
-    if case.id in entries:
-        return
+    """A finished case's row: to results.jsonl (flushed: a kill keeps it), its report. Dask hands
+    each future's result once, whichever worker ran it last."""
     try:
         result = fut.result()
         entry = {"row": result["row"], "wall_s": result["wall_s"]}

@@ -324,8 +324,9 @@ class Plant {
   void after_sync();
   // frames whose last bit has left the wire by now_s, in wire order (faults applied)
   void release(double now_s, std::vector<CanFrame>& out);
-  // when each frame of the last release() leaves the wire (its last bit), in out's order
-  const std::vector<double>& released_at() const { return released_at_; }
+  // lockstep: the answer note of the last SYNC on the wire (can.hpp), of the first `sent` frames
+  // of the last release()
+  AnswerNote answer_note(const std::vector<CanFrame>& released, size_t sent) const;
   bool next_release(double& t) { return wire_.next_release(t); }
   // work without a deadline: the ground truth, once none of our frames is on the wire at now_s
   void background(double now_s);
@@ -426,7 +427,7 @@ class Plant {
   VecN pending_ft_q_;
   Vec6 pending_ft_f_ = Vec6::Zero();
   std::vector<Wire::Frame> released_;  // reused by release()
-  std::vector<double> released_at_;
+  std::vector<double> released_at_;  // when each frame of the last release() leaves the wire
   std::vector<std::string> internal_reported_;
 
   void inc(Counter c, int64_t by = 1) {
