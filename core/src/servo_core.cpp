@@ -487,8 +487,10 @@ void ServoCore::sense(bool complete, const VecN* late_q, const BoolN* late, bool
   } else {
     set_state(q, qd);
   }
-  bool take_wrench = fb_.has_wrench;  // the sensor's last whole sample, for this cycle's law and records
-  if (fb_.has_wrench && fb_.wrench_seq != frames_seq_) {
+  // a new whole sample of the sensor, for this cycle's law and records (a discarded one stays
+  // discarded: the sample held is the last one taken)
+  bool take_wrench = fb_.has_wrench && fb_.wrench_seq != frames_seq_;
+  if (take_wrench) {
     if (wrench_plausible(fb_.wrench_a, fb_.wrench_b)) {
       ft_rejected_in_row_ = 0;
     } else if (++ft_rejected_in_row_ < p_.glitch_fault_samples) {
