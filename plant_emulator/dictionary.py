@@ -87,7 +87,7 @@ def serve_sdo(node: canopen.LocalNode, adapter: WireAdapter, can_id: int, data: 
 def _local_node(node_id: int, eds: Path, adapter: WireAdapter) -> canopen.LocalNode:
     node = canopen.LocalNode(node_id, canopen.import_od(str(eds), node_id))
     node.associate_network(adapter)
-    # the identity's serial number, which the EDS leaves to the device (it was not readable)
+    # the identity's serial number, which the EDS leaves to the device: SERIAL_BASE + node id
     node.data_store.setdefault(0x1018, {})[4] = node.object_dictionary[0x1018][4].encode_raw(SERIAL_BASE + node_id)
     return node
 
