@@ -167,13 +167,16 @@ class Schema:
 
 # --- the messages ------------------------------------------------------------------------------
 
-JOINT_STATE = Schema(b"JST1", 1, (
+JOINT_STATE = Schema(b"JST1", 2, (
     Field("seq", scalar), Field("cycle", scalar), Field("t_s", scalar),
     Field("q_rad", joints), Field("qd_rad_s", joints), Field("tau_cmd_Nm", joints),
     Field("evaluate", scalar),  # 1: the params level should evaluate at this q (lockstep request)
+    # v2: the payload the servo identified (identify_payload) for the params level's model: its
+    # number (0: none yet, the configured model stands), mass and centre of mass in the tool frame
+    Field("payload_seq", scalar), Field("payload_kg", scalar), Field("payload_com_m", vec(3)),
 ), "servo -> params: measured joint state")
 
-COEFFICIENTS = Schema(b"CFS1", 1, (
+COEFFICIENTS = Schema(b"CFS1", 2, (
     Field("seq", scalar), Field("cycle", scalar), Field("t_eval_s", scalar), Field("eval_time_s", scalar),
     Field("q_rad", joints),
     Field("p_WE_m", vec(3)), Field("R_WE", mat(3, 3)),
@@ -184,6 +187,7 @@ COEFFICIENTS = Schema(b"CFS1", 1, (
     Field("Bj", mat(lambda n: n, pairs)), Field("Cj", mat(lambda n: n, lambda n: n)),
     Field("g_Nm", joints), Field("A", mat(lambda n: n, lambda n: n)), Field("A_inv", mat(lambda n: n, lambda n: n)),
     Field("sigma_min6", scalar), Field("singular_dims6", scalar),
+    Field("grad_log_w6", joints),  # v2: d log(manipulability) / dq, for the null-space task
     Field("dJ", lambda n, r: (n, 6, n)), Field("dg", mat(lambda n: n, lambda n: n)),
 ), "params -> servo: the dynamic coefficients of eq. 9-13, 22-26 at q (see controller/params/quantities.py)")
 

@@ -63,6 +63,7 @@ class ServoConfig:
     # glitch): discarded and counted (rejected_wrenches), glitch_fault_samples in a row a fault
     ft_range_N: float = 500.0
     ft_range_Nm: float = 25.0
+    max_payload_kg: float = 10.0  # an identify_payload task that finds more faults (a wrong sensor or frame)
     settle_cycles: int = 20  # after all drives report OPERATION ENABLED, before the first task
     enable_timeout_s: float = 2.0  # ENABLING longer than this (a drive that will not enable): FAULT
     ft_bias_on_start: bool = True
@@ -103,6 +104,8 @@ class ServoConfig:
             raise ConfigError("servo.max_joint_speed_rad_s and servo.max_following_error_m must be > 0")
         if not (self.ft_range_N > 0 and self.ft_range_Nm > 0):
             raise ConfigError("servo.ft_range_N and servo.ft_range_Nm must be > 0")
+        if not self.max_payload_kg > 0:
+            raise ConfigError("servo.max_payload_kg must be > 0")
         if self.glitch_fault_samples < 1:
             raise ConfigError(f"servo.glitch_fault_samples: {self.glitch_fault_samples}; allowed >= 1 (1: the first faults)")
         if not 0.1 <= self.feedback_timeout_fraction <= 0.95:

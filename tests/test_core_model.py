@@ -46,6 +46,9 @@ def test_coefficients_equal_the_python_oracle_on_random_configurations(name):
             tol = 1e-12 * (cond if f in ("Lambda6", "P6", "B6", "C6", "Lambda3", "P3", "B3", "C3") else 1.0)
             assert np.abs(x - y).max() <= tol * scale, (name, f, float(np.abs(x - y).max()), tol * scale)
         assert a.singular_dims6 == b.singular_dims6
+        # the oracle differentiates w6 numerically (error ~ eps^2 |d3 log w|), the core exactly
+        grad_scale = max(1.0, float(np.abs(b.grad_log_w6).max()))
+        assert np.abs(a.grad_log_w6 - b.grad_log_w6).max() <= 1e-6 * grad_scale ** 3, (name, a.grad_log_w6, b.grad_log_w6)
         assert a.sigma_min6 == pytest.approx(b.sigma_min6, rel=1e-9, abs=1e-15)
 
 

@@ -27,6 +27,8 @@ CASES = {
     "random_loss": (EXAMPLES / "circle.toml", {"plant": {"faults": [
         {"kind": "drop", "frame": "any", "probability": 0.01, "at_s": 0.05}]}}),
     # a drive's frames lost with no sensor to close each answer: the note does
+    # a payload identified by the servo, which the parameter level's model then carries
+    "payload": (EXAMPLES / "payload.toml", {}),
     "silent_drive": (EXAMPLES / "goto.toml", {"plant": {"ft_sensor": {"enabled": False}, "faults": [
         {"kind": "drop", "frame": "TPDO1", "node": 4, "at_s": 2.0}]}}),
 }

@@ -13,15 +13,22 @@ import numpy as np
 
 from bus import messages
 from bus.topics import Topics
+from controller.params.quantities import ModelQuantities
+from robots.description import load_robot, with_payload
 
 N = 6
 HEADER = 12  # tag[4] | version u16 | n u16 | records u32 (bus/messages.py)
 
 
-def joint_state(cycle: int, n: int = N) -> bytes:
-    q = np.array([0.0, 0.785, 3.14, 0.0, 0.785, 0.0])[:n]
-    return messages.JOINT_STATE.encode({"seq": cycle // 10, "cycle": cycle, "t_s": cycle * 1e-3, "q_rad": q,
-                                        "qd_rad_s": np.zeros(n), "tau_cmd_Nm": np.zeros(n), "evaluate": 1.0}, n)
+Q = np.array([0.0, 0.785, 3.14, 0.0, 0.785, 0.0])
+PAYLOAD = (2.0, np.array([0.01, -0.02, 0.05]))  # kg, tool frame
+
+
+def joint_state(cycle: int, n: int = N, payload_seq: int = 0) -> bytes:
+    mass, com = PAYLOAD if payload_seq else (0.0, np.zeros(3))
+    return messages.JOINT_STATE.encode({"seq": cycle // 10, "cycle": cycle, "t_s": cycle * 1e-3, "q_rad": Q[:n],
+                                        "qd_rad_s": np.zeros(n), "tau_cmd_Nm": np.zeros(n), "evaluate": 1.0,
+                                        "payload_seq": payload_seq, "payload_kg": mass, "payload_com_m": com}, n)
 
 
 def test_params_rejects_malformed_joint_states_by_reason_and_evaluates_the_good_ones(spawn, zenoh_router,
@@ -50,8 +57,9 @@ def test_params_rejects_malformed_joint_states_by_reason_and_evaluates_the_good_
         pub.put(payload)
     pub.put(good)
     pub.put(joint_state(50))
+    pub.put(joint_state(60, payload_seq=1))  # the servo identified a payload: the model carries it
     deadline = time.monotonic() + 30.0
-    while len(got) < 2 and time.monotonic() < deadline:
+    while len(got) < 3 and time.monotonic() < deadline:
         time.sleep(0.05)
     time.sleep(0.5)  # nothing else is coming
     sub.undeclare()
@@ -59,15 +67,20 @@ def test_params_rejects_malformed_joint_states_by_reason_and_evaluates_the_good_
 
     # the two good joint states, each evaluated once, in order, at its own q and cycle
     decoded = [messages.COEFFICIENTS.decode(p, expect_n=N) for p in got]
-    assert [int(c["cycle"]) for c in decoded] == [40, 50]
+    assert [int(c["cycle"]) for c in decoded] == [40, 50, 60]
+    bare, loaded = ModelQuantities(load_robot()), ModelQuantities(with_payload(load_robot(), *PAYLOAD))
+    assert np.allclose(decoded[1]["g_Nm"], bare.evaluate(Q, derivatives=False).g, rtol=1e-12, atol=1e-12)
+    assert np.allclose(decoded[2]["g_Nm"], loaded.evaluate(Q, derivatives=False).g, rtol=1e-12, atol=1e-12)
+    assert not np.allclose(decoded[1]["g_Nm"], decoded[2]["g_Nm"])
+    assert "params: model payload 2.0000 kg" in params.output()
     assert np.allclose(decoded[0]["q_rad"], [0.0, 0.785, 3.14, 0.0, 0.785, 0.0])  # lockstep: no lookahead at qd = 0
     result = json.loads((tmp_path / "params-result.json").read_text())
-    assert result["evaluations"] == 2
+    assert result["evaluations"] == 3
     rejected = result["rejected"]
     assert sum(rejected.values()) == len(bad), rejected
     reasons = " | ".join(rejected)
     for expected in ("JST1: 8 bytes is shorter than the 12-byte header", "JST1.q_rad: contains NaN or infinity",
-                     "JST1: carries 5 joints, expected 6", "JST1: 180 bytes, expected 188", "JST1: schema version 2"):
+                     "JST1: carries 5 joints, expected 6", "JST1: 220 bytes, expected 228", "JST1: schema version 3"):
         assert expected in reasons, (expected, rejected)
     log = params.output()
     assert log.count("params: rejected joint state:") == len(bad), log[-3000:]

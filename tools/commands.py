@@ -246,7 +246,7 @@ def _stats(args: argparse.Namespace) -> int:
 
 # TaskSpec.kind's values (controller/servo/tasks.py; a test keeps the two equal - importing the
 # planner here would cost every command numpy's import)
-TASK_KINDS = ("hold", "goto", "line", "circle", "joint_goto", "force")
+TASK_KINDS = ("hold", "goto", "line", "circle", "joint_goto", "force", "identify_payload")
 
 
 def _task_fields(text: str) -> dict:

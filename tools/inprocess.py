@@ -106,6 +106,8 @@ def run_in_process(stack: StackConfig, scenario: Scenario, out: Path | None, dur
     model = controller_model(robot, pcfg)
     params_model = core_model(model)
     opts = core.InProcessOptions()
+    opts.payload_frame = params_model.frame(TOOL_FRAME)
+    params_model.set_payload(opts.payload_frame, pcfg.model_payload_kg, np.zeros(3))
     opts.frame = params_model.frame(pcfg.frame)
     opts.policy = core.SingularityPolicy(pcfg.singularity.s_hi, pcfg.singularity.s_lo, pcfg.singularity.enabled)
     opts.derivatives = params_derivatives(pcfg, scfg)

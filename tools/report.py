@@ -10,6 +10,14 @@
                     "nonsingular_pos_err_mm": {"rms", "max"}, "singular_cycles"  (6-D segments),
                     "self_motion": {"peak_rad_s", "final_rad_s"}  (position-only segments: joint
                                    speed, peak in the first 0.3 s and at the end),
+                    "payload": {"mass_kg", "com_m", "offset", "residual_rms", "condition", "samples"}
+                               (identify_payload segments: the payload found, its centre of mass in
+                               the tool frame, the sensor's offsets (N, N m), the fit's residual,
+                               the normal equations' condition, the samples used),
+                    "null_space": {"log_w6": {"start", "final", "min"}, "limit_margin_deg": {"start", "min"},
+                                   "posture_err_deg": {"start", "final"}}  (segments with a null-space
+                                   task: the log of the manipulability sqrt(det(J6 J6^T)), the
+                                   smallest distance of any joint from its limit, |q - posture|),
                     "force": {"force_N", "contact_s", "regulated_cycles", "force_err_N": {"rms", "max"},
                               "peak_normal_force_N", "contacts_lost", "across_force_N": {"rms", "max"},
                               "align", "comply",
@@ -52,7 +60,7 @@ import pinocchio as pin
 from bus.cia402 import LIVE
 from controller.servo.force import ForcePhase
 from controller.servo.law import exp_so3, log_so3
-from controller.servo.tasks import Acceptance, Scenario
+from controller.servo.tasks import Acceptance, NullSpaceSpec, Scenario
 from robots.description import TOOL_FRAME, RobotDescription
 
 SCHEMA = "opspace.report/1"
@@ -82,6 +90,7 @@ class TruthKinematics:
         self.model = robot.model
         self.data = self.model.createData()
         self.frame = robot.frame_id(TOOL_FRAME)
+        self.named_q = robot.named_configurations
 
     def pose_and_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         pin.computeJointJacobians(self.model, self.data, q)
@@ -142,6 +151,26 @@ def force_metrics(cols: dict, rows: list[int], w_true_applied_W: np.ndarray, spe
             "final_moment_Nm": round(float(np.mean(m_t[t >= t[-1] - FINAL_WINDOW_S])), 4)}
 
 
+def null_space_metrics(ns: NullSpaceSpec, q: np.ndarray, log_w6: np.ndarray, kin: TruthKinematics) -> dict:
+    """A segment with a null-space task: what it chose (see the schema above), from the true q."""
+    lo, hi = kin.model.lowerPositionLimit, kin.model.upperPositionLimit
+    margin = np.minimum(q - lo, hi - q).min(axis=1)
+    out = {"log_w6": {"start": round(float(log_w6[0]), 5), "final": round(float(log_w6[-1]), 5),
+                      "min": round(float(log_w6.min()), 5)},
+           "limit_margin_deg": {"start": round(math.degrees(margin[0]), 4), "min": round(math.degrees(margin.min()), 4)}}
+    q_p = None
+    if isinstance(ns.posture, str) and ns.posture:
+        q_p = kin.named_q.get(ns.posture)
+    elif not isinstance(ns.posture, str):
+        q_p = np.asarray(ns.posture, float)
+    elif ns.posture_deg is not None:
+        q_p = np.deg2rad(ns.posture_deg)
+    if q_p is not None:
+        err = np.degrees(np.linalg.norm(q - q_p, axis=1))
+        out["posture_err_deg"] = {"start": round(float(err[0]), 4), "final": round(float(err[-1]), 4)}
+    return out
+
+
 def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_qd: list, kin: TruthKinematics,
                     segments: list[dict], scenario: Scenario, period_s: float,
                     truth_f_ext: list | None = None) -> list[dict]:
@@ -163,7 +192,7 @@ def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_
             continue
         entry["t_start_s"] = round(float(cols["t_s"][rows[0]]), 6)
         entry["t_end_s"] = round(float(cols["t_s"][rows[-1]]) + period_s, 6)
-        pos_err, ori_err, ns_err, line_dev = [], [], [], []
+        pos_err, ori_err, ns_err, line_dev, log_w6, qs = [], [], [], [], [], []
         singular = 0
         p_start, p_end = cols["p_des_m"][rows[0]], cols["p_des_m"][rows[-1]]
         axis = p_end - p_start
@@ -184,6 +213,8 @@ def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_
                 d = p - p_start
                 line_dev.append(np.linalg.norm(d - (d @ axis_n) * axis_n))
             U, sv, _ = np.linalg.svd(J)
+            qs.append(q)
+            log_w6.append(float(np.sum(np.log(sv))))  # log sqrt(det(J J^T))
             if sv[-1] / sv[0] < 1e-2:
                 singular += 1
                 u_p = U[:3, -1]
@@ -199,6 +230,8 @@ def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_
         entry["singular_cycles"] = singular
         if line_dev:
             entry["line_dev_mm"] = rms_max(np.array(line_dev) * 1e3)
+        if spec is not None and spec.null_space is not None:
+            entry["null_space"] = null_space_metrics(spec.null_space, np.array(qs), np.array(log_w6), kin)
         sat = cols["saturated"][sel]
         entry["torque_saturated_cycles"] = int(np.sum(sat > 0.5))
         entry["max_abs_torque_Nm"] = np.round(np.abs(cols["tau_Nm"][sel]).max(axis=0), 3).tolist()
@@ -251,6 +284,10 @@ def build_report(*, scenario: Scenario, mode: str, servo_rate_hz: float, params_
     segments = (servo_result or {}).get("segments", [])
     seg = segment_metrics(cols, truth_idx, collector.truth_q, collector.truth_qd, TruthKinematics(robot), segments,
                           scenario, period, collector.truth_f_ext)
+    for ev in collector.events:  # what an identify_payload segment found
+        if ev.get("type") == "payload_identified" and 0 <= int(ev.get("segment", -1)) < len(seg):
+            seg[int(ev["segment"])]["payload"] = {k: ev[k] for k in ("mass_kg", "com_m", "offset", "residual_rms",
+                                                                    "condition", "samples")}
     tim = collector.timing_columns("servo")
     counters = (servo_result or {}).get("counters", {})
     timing: dict = {"deadline_misses": int(counters.get("deadline_misses", 0)),

@@ -43,7 +43,7 @@ from bus.zenoh_session import congestion, links, open_session
 from controller.config import ParamsConfig
 from controller.latency import LatencyWindow
 from controller.params.quantities import ModelQuantities
-from robots.description import RobotDescription, with_mass_scale, with_payload
+from robots.description import RobotDescription, with_mass_scale
 
 
 @dataclass(frozen=True)
@@ -59,8 +59,10 @@ class ParamsRun:
 
 
 def controller_model(robot: RobotDescription, cfg: ParamsConfig) -> RobotDescription:
-    """The controller's model: the robot description with the configured deliberate errors."""
-    return with_mass_scale(with_payload(robot, cfg.model_payload_kg), cfg.model_mass_scale)
+    """The controller's model: the robot description with its links' masses scaled as configured
+    (a deliberate error); the payload it believes in goes on with ``set_payload`` (the configured
+    ``model_payload_kg`` first, then each one the servo identifies instead)."""
+    return with_mass_scale(robot, cfg.model_mass_scale)
 
 
 def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
@@ -69,6 +71,7 @@ def run(r: ParamsRun, stop: threading.Event | None = None) -> int:
     try:  # whatever fails from here, the session is closed (see open_session)
         model = controller_model(r.robot, r.cfg)
         mq = ModelQuantities(model, r.cfg.frame, r.cfg.singularity)
+        mq.set_payload(r.cfg.model_payload_kg)
         with open_session(r.zenoh) as session:
             return _serve(r, model, mq, session, stop)
     finally:
@@ -106,8 +109,15 @@ def _serve(r: ParamsRun, model, mq: ModelQuantities, session: zenoh.Session, sto
     latency = {k: LatencyWindow() for k in ("evaluation", "published")}
     t0 = time.monotonic()
 
+    payload_seq = 0  # the servo's identified payload the model carries (0: the configured one)
+
     def evaluate(js: dict, scheduled: float, woke: float, period: float) -> None:
-        nonlocal seq
+        nonlocal seq, payload_seq
+        if int(js["payload_seq"]) != payload_seq:
+            payload_seq = int(js["payload_seq"])
+            mq.set_payload(js["payload_kg"], js["payload_com_m"])
+            print(f"params: model payload {js['payload_kg']:.4f} kg at {np.round(js['payload_com_m'], 4).tolist()} m "
+                  f"(tool frame), identified by the servo ({payload_seq})", flush=True)
         q = np.asarray(js["q_rad"])
         if r.cfg.lookahead_s:  # the message carries the q evaluated at: the servo's estimator expands about it
             q = q + np.asarray(js["qd_rad_s"]) * r.cfg.lookahead_s

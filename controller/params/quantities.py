@@ -73,6 +73,9 @@ class Coefficients:
     A_inv: np.ndarray
     sigma_min6: float  # smallest eigenvalue of Lambda6^-1 relative to the largest
     singular_dims6: int  # directions with w(s) < 1
+    # d log w6 / dq, w6 = sqrt(det(J6 J6^T + 1e-8 I)) (Yoshikawa's manipulability, sec. 7): what
+    # the null-space task that keeps away from singularities climbs
+    grad_log_w6: np.ndarray
     dJ: np.ndarray | None = None  # dJ[i] = dJ6/dq_i (n x 6 x n), for the second-order estimator
     dg: np.ndarray | None = None  # dg/dq (n x n): g(q) = g(q_k) + dg (q - q_k) between evaluations
 
@@ -113,6 +116,12 @@ class ModelQuantities:
         self._body: np.ndarray | None = None  # message(): the body it fills, and where its scalars go
         self._scalars: list[int] = []
 
+    def set_payload(self, mass_kg: float, com_m=(0.0, 0.0, 0.0)) -> None:
+        """The model carries a point-like payload at ``com_m`` in the tool frame (replacing the last
+        one set; 0 kg: none): a configured belief (params.model_payload_kg) or what the servo
+        identified (as robots/description.py's with_payload, tested equal)."""
+        self.core.set_payload(self.core.frame(TOOL_FRAME), float(mass_kg), np.asarray(com_m, dtype=float))
+
     def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(p_WE, R_WE, J6)`` at ``q``."""
         return self.core.kinematics(np.asarray(q, dtype=float), self.frame)
@@ -143,7 +152,7 @@ class ModelQuantities:
         return Coefficients(q=d["q"], p_WE=d["p_WE"], R_WE=d["R_WE"], J6=d["J6"], Lambda6=d["Lambda6"], P6=d["P6"],
                             B6=d["B6"], C6=d["C6"], Lambda3=d["Lambda3"], P3=d["P3"], B3=d["B3"], C3=d["C3"],
                             Bj=d["Bj"], Cj=d["Cj"], g=d["g"], A=d["A"], A_inv=d["A_inv"], sigma_min6=d["sigma_min6"],
-                            singular_dims6=d["singular_dims6"], dJ=d["dJ"], dg=d["dg"])
+                            singular_dims6=d["singular_dims6"], grad_log_w6=d["grad_log_w6"], dJ=d["dJ"], dg=d["dg"])
 
 
 def to_message(c: Coefficients, seq: int, cycle: int, t_eval_s: float, eval_time_s: float) -> dict:
@@ -151,7 +160,7 @@ def to_message(c: Coefficients, seq: int, cycle: int, t_eval_s: float, eval_time
     return {"seq": seq, "cycle": cycle, "t_eval_s": t_eval_s, "eval_time_s": eval_time_s, "q_rad": c.q,
             "p_WE_m": c.p_WE, "R_WE": c.R_WE, "J6": c.J6, "Lambda6": c.Lambda6, "P6": c.P6, "B6": c.B6, "C6": c.C6,
             "Lambda3": c.Lambda3, "P3": c.P3, "B3": c.B3, "C3": c.C3, "Bj": c.Bj, "Cj": c.Cj, "g_Nm": c.g, "A": c.A, "A_inv": c.A_inv,
-            "sigma_min6": c.sigma_min6, "singular_dims6": c.singular_dims6,
+            "sigma_min6": c.sigma_min6, "singular_dims6": c.singular_dims6, "grad_log_w6": c.grad_log_w6,
             "dJ": c.dJ if c.dJ is not None else np.zeros((c.q.size, 6, c.q.size)),
             "dg": c.dg if c.dg is not None else np.zeros((c.q.size, c.q.size))}
 
@@ -193,6 +202,7 @@ def from_message(d: dict) -> Coefficients:
                         B6=d["B6"], C6=d["C6"], Lambda3=d["Lambda3"], P3=d["P3"], B3=d["B3"], C3=d["C3"], Bj=d["Bj"],
                         Cj=d["Cj"], g=d["g_Nm"],
                         A=d["A"], A_inv=d["A_inv"], sigma_min6=d["sigma_min6"], singular_dims6=int(d["singular_dims6"]),
+                        grad_log_w6=d["grad_log_w6"],
                         # all zeros: not evaluated (params.derivatives; no arm has a constant Jacobian)
                         dJ=d["dJ"] if d["dJ"].any() else None, dg=d["dg"] if d["dg"].any() else None)
 

@@ -14,7 +14,8 @@ from controller.servo.tasks import Segment
 from robots.description import FT_SENSOR_FRAME, TOOL_FRAME, RobotDescription
 
 _FRICTION = {"off": 0, "desired": 1, "measured": 2}
-_KINDS = {k: getattr(core.Segment.Kind, k) for k in ("hold", "goto", "line", "circle", "joint_goto", "force")}
+_KINDS = {k: getattr(core.Segment.Kind, k)
+          for k in ("hold", "goto", "line", "circle", "joint_goto", "force", "identify_payload")}
 
 
 def sensor_placement(robot: RobotDescription) -> tuple[np.ndarray, np.ndarray] | None:
@@ -69,6 +70,8 @@ def servo_params(cfg: ServoConfig, robot: RobotDescription, *, period_s: float, 
     p.has_sensor_placement = placement is not None
     if placement is not None:
         p.R_TS, p.p_TS = placement
+    p.gravity_W = np.asarray(robot.model.gravity.linear, float)
+    p.max_payload_kg = cfg.max_payload_kg
     p.fd, p.host_clock_timestamps = fd, host_clock_timestamps
     p.emcy_names = {int(k): v for k, v in EMCY_NAMES.items()}
     return p
@@ -112,4 +115,15 @@ def core_segment(seg: Segment) -> core.Segment:
         fs.approach_speed_m_s, fs.ramp_s, fs.contact_N = f.approach_speed_m_s, f.ramp_s, f.contact_N
         fs.approach_limit_m, fs.align, fs.comply = f.approach_limit_m, f.align, f.comply
         out.has_force, out.force = True, fs
+    if seg.poses is not None:
+        out.poses = [np.asarray(R, float) for R in seg.poses]
+        out.move_s, out.dwell_s, out.measure_s = float(spec.move_s), float(spec.dwell_s), float(spec.measure_s)
+    if seg.null_space is not None:
+        ns, t = seg.null_space, core.NullSpaceTask()
+        t.active = True
+        if ns.q_posture is not None:
+            t.has_posture, t.q_posture = True, np.asarray(ns.q_posture, float)
+        t.kp_posture, t.kp_limits, t.kp_singularity = float(ns.kp_posture), float(ns.kp_limits), float(ns.kp_singularity)
+        t.q_lo, t.q_hi, t.max_accel = np.asarray(ns.q_lo, float), np.asarray(ns.q_hi, float), float(ns.max_accel)
+        out.null_space = t
     return out

@@ -36,7 +36,6 @@ class Gains:
     kim: float = 20.0  # 1/s
     kam: float = 0.5  # rad/s per N m: the tangential rotation's velocity reference (force.py)
     kac: float = 0.005  # m/s per N: complying force tasks, the velocity reference across the force
-    kp_posture: float = 0.0  # optional null-space posture stiffness (1/s^2)
     kp_joint: float = 400.0  # joint-space segments (1/s^2)
     kv_joint: float = 40.0
 

@@ -79,7 +79,7 @@ def limits_of(cfg: ServoConfig, robot: RobotDescription, force_sensing: bool) ->
     shoulder = robot.model.jointPlacements[2].translation.copy() if robot.nq >= 2 else np.zeros(3)
     return Limits(cfg.max_speed_m_s, cfg.max_angular_speed_rad_s, cfg.max_acceleration_m_s2, cfg.max_force_N,
                   cfg.max_approach_speed_m_s, cfg.workspace_radius_m, cfg.workspace_min_z_m, shoulder,
-                  robot.q_min_rad, robot.q_max_rad, force_sensing)
+                  robot.q_min_rad, robot.q_max_rad, force_sensing, dict(robot.named_configurations))
 
 
 class _Servo:
@@ -235,11 +235,12 @@ class _Servo:
         joint_states, timing, tasks, events = self.host.take()
         for typ, cycle, t_s, fields in events:
             self._event(typ, cycle, t_s, fields)
-        for seq, cycle, t_s, q, qd, tau in joint_states:
+        for seq, cycle, t_s, q, qd, tau, payload_seq, payload_kg, payload_com in joint_states:
             if "joint_state" in self.pubs:
                 self.pubs["joint_state"].put(messages.JOINT_STATE.encode(
                     {"seq": seq, "cycle": cycle, "t_s": t_s, "q_rad": q, "qd_rad_s": qd, "tau_cmd_Nm": tau,
-                     "evaluate": 1.0}, self.n))
+                     "evaluate": 1.0, "payload_seq": payload_seq, "payload_kg": payload_kg,
+                     "payload_com_m": payload_com}, self.n))
         self.records.add("timing", timing)
         self.records.add("task_state", tasks)
         self._flush()

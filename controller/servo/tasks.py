@@ -63,8 +63,39 @@ class Acceptance:
 
 
 @dataclass(frozen=True)
+class NullSpaceSpec:
+    """A task's null-space task (eq. 24, ``[task.null_space]``): the joint acceleration ``a_0``
+    whose ``Gamma_0 = A a_0`` the servo applies through ``N^T``, so that it chooses among the
+    configurations the task leaves free without disturbing the task. Each term is optional (a gain
+    of 0 leaves it out): a posture, one-sided springs ``limit_margin_deg`` inside the joint limits,
+    and the climb of the manipulability's log (the distance from singularities, the wrist's too)."""
+
+    posture: str | tuple[float, ...] = ""  # a named configuration of the robot, or joint angles (rad)
+    posture_deg: tuple[float, ...] | None = None  # or in degrees
+    kp_posture: float = 25.0  # 1/s^2, with a posture
+    kp_limits: float = 0.0  # 1/s^2
+    limit_margin_deg: float = 15.0
+    kp_singularity: float = 0.0  # rad/s^2 per unit of d log(w) / dq
+    max_accel_rad_s2: float = 20.0  # per joint, the sum of the terms
+
+
+@dataclass(frozen=True)
+class NullSpacePlan:
+    """A :class:`NullSpaceSpec` resolved against the robot: the posture (None: no posture term)
+    and the limits moved inwards by the margin (tests/oracles/servo/law.py has its law)."""
+
+    q_posture: np.ndarray | None
+    kp_posture: float
+    q_lo: np.ndarray
+    q_hi: np.ndarray
+    kp_limits: float
+    kp_singularity: float
+    max_accel: float
+
+
+@dataclass(frozen=True)
 class TaskSpec:
-    kind: Literal["hold", "goto", "line", "circle", "joint_goto", "force"]
+    kind: Literal["hold", "goto", "line", "circle", "joint_goto", "force", "identify_payload"]
     name: str = ""
     duration_s: float = 0.0
     position_m: tuple[float, float, float] | None = None  # goto/line target (world)
@@ -92,6 +123,11 @@ class TaskSpec:
     approach_limit_m: float = 0.05  # force: no contact within this much approach is a fault
     align: bool = False  # force: in contact, control the moments about the axes across the force to zero
     comply: bool = False  # force: after a contact, control the forces across the force direction to zero
+    null_space: NullSpaceSpec | None = None  # a null-space task (posture, joint limits, singularities)
+    tilt_deg: float = 40.0  # identify_payload: the tool tilted this much about world x and y, both ways
+    move_s: float = 1.0  # identify_payload: each turn to the next orientation
+    dwell_s: float = 1.0  # identify_payload: each stay, of which the last measure_s is measured
+    measure_s: float = 0.5
     acceptance: Acceptance | None = None
 
     def __post_init__(self) -> None:
@@ -227,6 +263,8 @@ class Segment:
     q1: np.ndarray | None = None
     joint_plan: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # t, q, qd for the baseline
     force: ForceSpec | None = None  # force segments
+    null_space: NullSpacePlan | None = None
+    poses: list[np.ndarray] | None = None  # identify_payload: the orientations visited, in order
     _circle: dict | None = None
     _profile: SmoothTrapezoid | None = None
 
@@ -263,12 +301,36 @@ class Segment:
             return Reference(self.p0 + s * u, ds * u, dds * u, self.R0, zero, zero)
         if k == "force":  # no motion: hold across the force direction
             return Reference(self.p1, zero, zero, self.R1, zero, zero)
+        if k == "identify_payload":
+            return self._identify_reference(t)
         # goto: min-jerk on position and orientation
         s, ds, dds = min_jerk(t / motion_T)
         ds, dds = ds / motion_T, dds / motion_T ** 2
         d = self.p1 - self.p0
         rot = log_so3(self.R1 @ self.R0.T)
         return Reference(self.p0 + s * d, ds * d, dds * d, exp_so3(s * rot) @ self.R0, ds * rot, dds * rot)
+
+    def _identify_reference(self, t: float) -> Reference:
+        """Stay at ``poses[0]``, then for each next pose turn to it (min-jerk, constant axis) and
+        stay there: dwell_s, (move_s + dwell_s) for each pose after the first."""
+        spec, zero = self.spec, np.zeros(3)
+        k, u = self.identify_phase(t)
+        if u is None:
+            return Reference(self.p0, zero, zero, self.poses[k], zero, zero)
+        s, ds, dds = min_jerk(u)
+        rot = log_so3(self.poses[k] @ self.poses[k - 1].T)
+        return Reference(self.p0, zero, zero, exp_so3(s * rot) @ self.poses[k - 1], ds / spec.move_s * rot,
+                         dds / spec.move_s ** 2 * rot)
+
+    def identify_phase(self, t: float) -> tuple[int, float | None]:
+        """(the pose index, the fraction of the turn to it, or None while staying at it)."""
+        spec = self.spec
+        if t < spec.dwell_s:
+            return 0, None
+        step = spec.move_s + spec.dwell_s
+        k = min(int((t - spec.dwell_s) // step) + 1, len(self.poses) - 1)
+        into = t - spec.dwell_s - (k - 1) * step
+        return (k, into / spec.move_s) if into < spec.move_s else (k, None)
 
     def _circle_reference(self, t: float) -> Reference:
         c = self._circle
@@ -300,6 +362,10 @@ class Segment:
             r = c["r"]
             return (c["center"] - r * radial, -r * dth[:, None] * tangent,
                     zero, -r * ddth[:, None] * tangent + r * (dth * dth)[:, None] * radial)
+        if k == "identify_payload":
+            refs = [self._identify_reference(float(x)) for x in t]
+            return (np.array([r.p_m for r in refs]), np.array([r.v_m_s for r in refs]),
+                    np.array([r.w_rad_s for r in refs]), np.array([r.a_m_s2 for r in refs]))
         if k in ("line", "force"):
             s, ds, dds = self._profile.at(t)
             d = self.p1 - self.p0
@@ -339,6 +405,7 @@ class Limits:
     q_min: np.ndarray
     q_max: np.ndarray
     force_sensing: bool = False  # a wrist F/T sensor sampling at every SYNC, in the controller's model
+    named_q: dict[str, np.ndarray] = field(default_factory=dict)  # the robot's named configurations
 
 
 def rpy_matrix(rpy_deg) -> np.ndarray:
@@ -409,7 +476,11 @@ def plan(spec: TaskSpec, index: int, p0: np.ndarray, R0: np.ndarray, q0: np.ndar
         seg.duration = seg._profile.duration + spec.settle_s
     elif k == "force":
         _plan_force(seg, where, limits, previous)
+    elif k == "identify_payload":
+        _plan_identify(seg, where, limits, ik, servo_period_s)
     elif k == "joint_goto":
+        if spec.null_space is not None:
+            raise TaskRejected(f"{where}: a joint_goto has no null space (it controls every joint)")
         if spec.q_rad is None and spec.q_deg is None:
             raise TaskRejected(f"{where}: joint_goto needs q_rad or q_deg")
         q1 = np.asarray(spec.q_rad if spec.q_rad is not None else np.deg2rad(spec.q_deg), float)
@@ -430,11 +501,116 @@ def plan(spec: TaskSpec, index: int, p0: np.ndarray, R0: np.ndarray, q0: np.ndar
         _validate_joint_speed(seg, where, limits)
         return seg
     _validate_cartesian(seg, where, limits, servo_period_s)
+    if spec.null_space is not None:
+        if spec.controller == "joint_pd":
+            raise TaskRejected(f"{where}: null_space is for operational space tasks (controller = 'opspace')")
+        seg.null_space = plan_null_space(spec.null_space, f"{where}: null_space", limits, q0.size)
     if spec.controller == "joint_pd":
         if ik is None:
             raise TaskRejected(f"{where}: the joint_pd baseline needs a kinematic model to plan joint references")
         seg.joint_plan = ik.plan(seg, q0)
     return seg
+
+
+def plan_null_space(ns: NullSpaceSpec, where: str, limits: Limits, n: int) -> NullSpacePlan:
+    """``ns`` resolved against the robot (TaskRejected naming the field)."""
+    for name in ("kp_posture", "kp_limits", "kp_singularity"):
+        if getattr(ns, name) < 0:
+            raise TaskRejected(f"{where}.{name} = {getattr(ns, name)}: must be >= 0")
+    if not ns.max_accel_rad_s2 > 0:
+        raise TaskRejected(f"{where}.max_accel_rad_s2 = {ns.max_accel_rad_s2}: must be > 0")
+    if ns.posture != "" and ns.posture_deg is not None:
+        raise TaskRejected(f"{where}: give posture or posture_deg, not both")
+    q_p = None
+    if isinstance(ns.posture, str) and ns.posture:
+        if ns.posture not in limits.named_q:
+            raise TaskRejected(f"{where}.posture = {ns.posture!r}: not a named configuration of the robot; "
+                               f"known: {sorted(limits.named_q)}")
+        q_p = np.asarray(limits.named_q[ns.posture], float)
+    elif not isinstance(ns.posture, str):
+        q_p = np.asarray(ns.posture, float)
+    elif ns.posture_deg is not None:
+        q_p = np.deg2rad(np.asarray(ns.posture_deg, float))
+    if q_p is not None:
+        if q_p.size != n:
+            raise TaskRejected(f"{where}.posture: {q_p.size} values, the arm has {n} joints")
+        out = np.where((q_p < limits.q_min) | (q_p > limits.q_max))[0]
+        if out.size:
+            j = int(out[0])
+            raise TaskRejected(f"{where}.posture: joint {j + 1} at {math.degrees(q_p[j]):.1f} deg is outside its limits "
+                               f"[{math.degrees(limits.q_min[j]):.1f}, {math.degrees(limits.q_max[j]):.1f}] deg")
+    margin = math.radians(ns.limit_margin_deg)
+    half = float(np.min(limits.q_max - limits.q_min)) / 2
+    if not 0.0 <= margin < half:
+        raise TaskRejected(f"{where}.limit_margin_deg = {ns.limit_margin_deg}: allowed from 0 to below half the "
+                           f"narrowest joint range ({math.degrees(half):.1f} deg)")
+    if (q_p is None or ns.kp_posture == 0) and ns.kp_limits == 0 and ns.kp_singularity == 0:
+        raise TaskRejected(f"{where}: no term - give a posture (with kp_posture > 0), kp_limits > 0 or "
+                           "kp_singularity > 0")
+    return NullSpacePlan(q_p if ns.kp_posture > 0 else None, ns.kp_posture, limits.q_min + margin,
+                         limits.q_max - margin, ns.kp_limits, ns.kp_singularity, ns.max_accel_rad_s2)
+
+
+def _plan_identify(seg: Segment, where: str, limits: Limits, ik, servo_period_s: float) -> None:
+    """The orientations a payload identification visits: from the start, the tool tilted by
+    tilt_deg about world x (both ways) and world y (both ways), each turn taken from where the
+    last one ended and kept only if the arm can make it (the planner's differential IK along it
+    stays inside the joint limits and away from singular configurations), then back to the start.
+    It needs a tilt about each axis: gravity then turns in all three of the sensor's axes, and
+    the mass, the centre of mass and the sensor's six offsets are all observable (PayloadEstimator,
+    core/include/opspace/servo_law.hpp)."""
+    spec = seg.spec
+    if not limits.force_sensing:
+        raise TaskRejected(f"{where}: identify_payload needs the wrist F/T sensor sampling at every SYNC "
+                           "(TPDO1 transmission type 1) and its frame in the controller's model; this servo has not")
+    if not 10.0 <= spec.tilt_deg <= 60.0:
+        raise TaskRejected(f"{where}: tilt_deg = {spec.tilt_deg}; allowed from 10 (gravity must turn in the "
+                           "sensor's axes for the centre of mass to show) to 60 deg")
+    if not spec.move_s > 0 or not 0.0 < spec.measure_s <= spec.dwell_s:
+        raise TaskRejected(f"{where}: needs move_s > 0 and 0 < measure_s <= dwell_s (the last measure_s of each "
+                           "stay is measured)")
+    if spec.space != "pose" or spec.controller != "opspace":
+        raise TaskRejected(f"{where}: identify_payload is a 6-D operational space task")
+    if ik is None:
+        raise TaskRejected(f"{where}: identify_payload needs the kinematic model to choose its orientations")
+    tilt = math.radians(spec.tilt_deg)
+    R, q = seg.R0, seg.q0
+    poses, axes = [seg.R0], []
+    for axis in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0)):
+        target = exp_so3(tilt * np.asarray(axis, float)) @ seg.R0
+        q_end = _turn_feasible(seg.p0, R, target, q, spec.move_s, limits, ik, servo_period_s)
+        if q_end is not None:
+            poses.append(target)
+            axes.append(axis)
+            R, q = target, q_end
+    if not any(a[0] for a in axes) or not any(a[1] for a in axes) or \
+            _turn_feasible(seg.p0, R, seg.R0, q, spec.move_s, limits, ik, servo_period_s) is None:
+        raise TaskRejected(f"{where}: from this pose the arm cannot tilt the tool {spec.tilt_deg} deg about both "
+                           f"world x and y and come back (tilts it can make: {axes}); a smaller tilt_deg or "
+                           "another pose")
+    seg.poses = poses + [seg.R0]
+    seg.duration = spec.dwell_s + (len(seg.poses) - 1) * (spec.move_s + spec.dwell_s)
+
+
+def _turn_feasible(p: np.ndarray, R0: np.ndarray, R1: np.ndarray, q0: np.ndarray, move_s: float, limits: Limits, ik,
+                   servo_period_s: float) -> np.ndarray | None:
+    """The configuration a turn from R0 to R1 about the point p ends in, or None if the planner's
+    IK along it leaves the joint limits (less 5 deg) or nears a singular configuration (the
+    Jacobian's smallest singular value under 2 % of its largest)."""
+    turn = TaskSpec("goto", duration_s=move_s, rotate_deg=tuple(np.degrees(log_so3(R1 @ R0.T))))
+    try:
+        seg = plan(turn, 0, p, R0, q0, limits, None, servo_period_s)
+    except TaskRejected:
+        return None
+    _, qs, _ = ik.plan(seg, q0)
+    margin = math.radians(5.0)
+    if ((qs < limits.q_min + margin) | (qs > limits.q_max - margin)).any():
+        return None
+    for q in qs[:: max(1, len(qs) // 50)]:
+        sv = np.linalg.svd(ik.mq.kinematics(q)[2], compute_uv=False)
+        if sv[-1] < 0.02 * sv[0]:
+            return None
+    return qs[-1]
 
 
 def _plan_force(seg: Segment, where: str, limits: Limits, previous: Segment | None) -> None:
@@ -556,5 +732,5 @@ def plan_all(specs: tuple[TaskSpec, ...], p0: np.ndarray, R0: np.ndarray, q0: np
     return out
 
 
-__all__ = ["Acceptance", "Limits", "Scenario", "Segment", "TaskRejected", "TaskSpec", "load_scenario", "parse_task",
-           "plan", "plan_all", "rebase_joint_goto", "replace"]
+__all__ = ["Acceptance", "Limits", "NullSpacePlan", "NullSpaceSpec", "Scenario", "Segment", "TaskRejected", "TaskSpec", "load_scenario", "parse_task",
+           "plan", "plan_all", "plan_null_space", "rebase_joint_goto", "replace"]

@@ -47,6 +47,7 @@ nb::dict coefficients_dict(const Coefficients& c) {
   d["A_inv"] = Eigen::MatrixXd(c.A_inv);
   d["sigma_min6"] = c.sigma_min6;
   d["singular_dims6"] = c.singular_dims6;
+  d["grad_log_w6"] = Eigen::VectorXd(c.grad_log_w6);
   if (c.has_derivatives) {
     d["dJ"] = array3(c.dJ, n);
     d["dg"] = Eigen::MatrixXd(c.dg);
@@ -113,6 +114,7 @@ void bind_model(nb::module_& m) {
         return nb::make_tuple(Eigen::Vector3d(p), Eigen::Matrix3d(R), Eigen::MatrixXd(J));
       })
       .def("mass_matrix", [](RobotModel& self, const VecN& q) { return Eigen::MatrixXd(self.mass_matrix(q)); })
+      .def("set_payload", &RobotModel::set_payload, nb::arg("frame"), nb::arg("mass_kg"), nb::arg("com_m"))
       .def("evaluate", [](RobotModel& self, const VecN& q, int frame, const SingularityPolicy& policy,
                           bool derivatives) {
         Coefficients c;

@@ -48,6 +48,8 @@ std::shared_ptr<Coefficients> coefficients_of(nb::dict d) {
   c->A_inv = mat("A_inv");
   c->sigma_min6 = nb::cast<double>(d["sigma_min6"]);
   c->singular_dims6 = nb::cast<int>(d["singular_dims6"]);
+  if (d.contains("grad_log_w6") && !d["grad_log_w6"].is_none()) c->grad_log_w6 = vec("grad_log_w6");
+  else c->grad_log_w6 = VecN::Zero(c->n);
   c->has_derivatives = !d["dJ"].is_none();
   if (c->has_derivatives) {
     // dJ: n x 6 x n, C order
@@ -137,7 +139,8 @@ nb::list joint_states(const std::vector<JointState>& v) {
   nb::list out;
   for (const auto& js : v)
     out.append(nb::make_tuple(js.seq, js.cycle, js.t_s, Eigen::VectorXd(js.q), Eigen::VectorXd(js.qd),
-                              Eigen::VectorXd(js.tau)));
+                              Eigen::VectorXd(js.tau), js.payload_seq, js.payload_kg,
+                              Eigen::Vector3d(js.payload_com_T)));
   return out;
 }
 
@@ -174,12 +177,11 @@ nb::dict results(const ServoCore& c) {
   out["loop_s"] = c.t_end - c.t0;
   out["pending"] = c.sequence().pending();
   nb::list segments;
-  static const char* kinds[] = {"hold", "goto", "line", "circle", "joint_goto", "force"};
   for (const auto& s : c.sequence().segments) {
     nb::dict d;
     d["index"] = s.index;
     d["name"] = s.name;
-    d["kind"] = kinds[s.kind];
+    d["kind"] = kind_name(s.kind);
     d["duration_s"] = s.duration;
     segments.append(d);
   }
@@ -210,7 +212,7 @@ void bind_servo(nb::module_& m) {
       .def_rw("kp_pos", &Gains::kp_pos).def_rw("kv_pos", &Gains::kv_pos).def_rw("kp_ori", &Gains::kp_ori)
       .def_rw("kv_ori", &Gains::kv_ori).def_rw("kvq", &Gains::kvq).def_rw("kvf", &Gains::kvf)
       .def_rw("kpf", &Gains::kpf).def_rw("kif", &Gains::kif).def_rw("kpm", &Gains::kpm).def_rw("kim", &Gains::kim)
-      .def_rw("kam", &Gains::kam).def_rw("kac", &Gains::kac).def_rw("kp_posture", &Gains::kp_posture)
+      .def_rw("kam", &Gains::kam).def_rw("kac", &Gains::kac)
       .def_rw("kp_joint", &Gains::kp_joint).def_rw("kv_joint", &Gains::kv_joint);
 
   nb::class_<Reference>(m, "Reference")
@@ -235,10 +237,22 @@ void bind_servo(nb::module_& m) {
         return nb::make_tuple(s, ds, dds);
       });
 
+  nb::class_<NullSpaceTask>(m, "NullSpaceTask")
+      .def(nb::init<>())
+      .def_rw("active", &NullSpaceTask::active).def_rw("has_posture", &NullSpaceTask::has_posture)
+      .def_rw("q_posture", &NullSpaceTask::q_posture).def_rw("kp_posture", &NullSpaceTask::kp_posture)
+      .def_rw("q_lo", &NullSpaceTask::q_lo).def_rw("q_hi", &NullSpaceTask::q_hi)
+      .def_rw("kp_limits", &NullSpaceTask::kp_limits).def_rw("kp_singularity", &NullSpaceTask::kp_singularity)
+      .def_rw("max_accel", &NullSpaceTask::max_accel)
+      .def("acceleration", [](const NullSpaceTask& t, const VecN& q, const VecN& grad) {
+        return Eigen::VectorXd(t.acceleration(q, grad));
+      });
+
   nb::class_<Segment> seg(m, "Segment");
   nb::enum_<Segment::Kind>(seg, "Kind")
       .value("hold", Segment::HOLD).value("goto", Segment::GOTO).value("line", Segment::LINE)
-      .value("circle", Segment::CIRCLE).value("joint_goto", Segment::JOINT_GOTO).value("force", Segment::FORCE);
+      .value("circle", Segment::CIRCLE).value("joint_goto", Segment::JOINT_GOTO).value("force", Segment::FORCE)
+      .value("identify_payload", Segment::IDENTIFY_PAYLOAD);
   seg.def(nb::init<>())
       .def_rw("kind", &Segment::kind).def_rw("index", &Segment::index).def_rw("name", &Segment::name)
       .def_rw("duration", &Segment::duration).def_rw("settle_s", &Segment::settle_s)
@@ -251,6 +265,9 @@ void bind_servo(nb::module_& m) {
       .def_rw("circle_v", &Segment::circle_v).def_rw("circle_r", &Segment::circle_r)
       .def_rw("plan_t", &Segment::plan_t).def_rw("plan_q", &Segment::plan_q).def_rw("plan_qd", &Segment::plan_qd)
       .def_rw("has_force", &Segment::has_force).def_rw("force", &Segment::force)
+      .def_rw("null_space", &Segment::null_space)
+      .def_rw("poses", &Segment::poses).def_rw("move_s", &Segment::move_s).def_rw("dwell_s", &Segment::dwell_s)
+      .def_rw("measure_s", &Segment::measure_s)
       .def("reference", [](const Segment& s, double t) {
         const Reference r = s.reference(t);
         return nb::make_tuple(Eigen::Vector3d(r.p), Eigen::Vector3d(r.v), Eigen::Vector3d(r.a), Eigen::Matrix3d(r.R),
@@ -292,6 +309,7 @@ void bind_servo(nb::module_& m) {
       .def_rw("glitch_fault_samples", &ServoParams::glitch_fault_samples)
       .def_rw("ft_range_N", &ServoParams::ft_range_N).def_rw("ft_range_Nm", &ServoParams::ft_range_Nm)
       .def_rw("max_following_error_m", &ServoParams::max_following_error_m)
+      .def_rw("gravity_W", &ServoParams::gravity_W).def_rw("max_payload_kg", &ServoParams::max_payload_kg)
       .def_rw("settle_cycles", &ServoParams::settle_cycles).def_rw("enable_timeout_s", &ServoParams::enable_timeout_s)
       .def_rw("force_integral_limit_N", &ServoParams::force_integral_limit_N)
       .def_rw("moment_integral_limit_Nm", &ServoParams::moment_integral_limit_Nm)
@@ -413,7 +431,8 @@ void bind_servo(nb::module_& m) {
       .def_rw("heartbeat_consumer_ms", &InProcessOptions::heartbeat_consumer_ms)
       .def_rw("use_drive_velocity", &InProcessOptions::use_drive_velocity)
       .def_rw("ft_bias_on_start", &InProcessOptions::ft_bias_on_start)
-      .def_rw("fault_exit_s", &InProcessOptions::fault_exit_s);
+      .def_rw("fault_exit_s", &InProcessOptions::fault_exit_s)
+      .def_rw("payload_frame", &InProcessOptions::payload_frame);
 
   nb::class_<InProcessLockstep>(m, "InProcessLockstep")
       .def("__init__", [](InProcessLockstep* self, const plant::PlantParams& pp, const RobotModel& plant_model,
@@ -504,6 +523,24 @@ void bind_servo(nb::module_& m) {
      nb::arg("gains"), nb::arg("omega").none(), nb::arg("f_a").none(), nb::arg("posture").none(),
      nb::arg("xdot_f").none());
   m.def("predict_across", &predict_across, nb::arg("gap_s"), nb::arg("period_s"));
+  m.def("payload_wrench_S", [](double m_kg, const Vec3& com_S, const Mat3& R_WS, const Vec3& g_W) {
+    return Eigen::VectorXd(payload_wrench_S(m_kg, com_S, R_WS, g_W));
+  });
+  nb::class_<PayloadEstimator>(m, "PayloadEstimator")
+      .def(nb::init<>())
+      .def("add", &PayloadEstimator::add, nb::arg("wrench_S"), nb::arg("R_WS"), nb::arg("g_W"))
+      .def_prop_ro("samples", &PayloadEstimator::samples)
+      .def("solve", [](const PayloadEstimator& e) {
+        const PayloadEstimate r = e.solve();
+        nb::dict d;
+        d["mass_kg"] = r.mass_kg;
+        d["com_S"] = Eigen::Vector3d(r.com_S);
+        d["offset"] = Eigen::VectorXd(r.offset);
+        d["residual_rms"] = r.residual_rms;
+        d["condition"] = r.condition;
+        d["samples"] = r.samples;
+        return d;
+      });
   m.def("joint_computed_torque", [](nb::dict coeffs, const VecN& q, const VecN& qd, const VecN& q_d, const VecN& qd_d,
                                     const VecN& qdd_d, const Gains& g) {
     return Eigen::VectorXd(joint_computed_torque(*coefficients_of(coeffs), q, qd, q_d, qd_d, qdd_d, g));

@@ -74,6 +74,7 @@ void write_body(const Coefficients& c, const std::vector<std::string>& fields, d
     else if (f == "A_inv") put(c.A_inv, out, k);
     else if (f == "sigma_min6") out[k.take(1)] = c.sigma_min6;
     else if (f == "singular_dims6") out[k.take(1)] = static_cast<double>(c.singular_dims6);
+    else if (f == "grad_log_w6") put(c.grad_log_w6.transpose(), out, k);
     else if (f == "dJ") {
       if (!c.has_derivatives) {  // all zeros: not evaluated
         double* p = out + k.take(static_cast<size_t>(n) * 6 * n);
@@ -121,6 +122,7 @@ void read_body(const double* in, size_t size, int n, const std::vector<std::stri
     else if (f == "A_inv") get(in, k, n, n, c.A_inv);
     else if (f == "sigma_min6") c.sigma_min6 = in[k.take(1)];
     else if (f == "singular_dims6") c.singular_dims6 = static_cast<int>(in[k.take(1)]);
+    else if (f == "grad_log_w6") get(in, k, n, 1, c.grad_log_w6);
     else if (f == "dJ") {
       for (int i = 0; i < n; ++i) get(in, k, 6, n, c.dJ[i]);
       for (int i = 0; i < n && !derivatives; ++i) derivatives = !c.dJ[i].isZero(0.0);

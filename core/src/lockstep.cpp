@@ -65,7 +65,12 @@ int InProcessLockstep::send(const CanFrame* frames, int n) {
 }
 
 void InProcessLockstep::publish_joint_state(const servo::JointState& js) {
-  // the parameter level's lockstep: one evaluation per joint state, at q + qd lookahead
+  // the parameter level's lockstep: one evaluation per joint state, at q + qd lookahead, with the
+  // payload the servo identified last (as controller/params/loop.py takes it)
+  if (js.payload_seq != payload_seq) {
+    params_model.set_payload(opt_.payload_frame, js.payload_kg, js.payload_com_T);
+    payload_seq = js.payload_seq;
+  }
   VecN q = js.q;
   if (opt_.lookahead_s) q = js.q + js.qd * opt_.lookahead_s;
   auto c = std::make_shared<Coefficients>();

@@ -31,6 +31,7 @@ struct RobotModel::Impl {
   pin::container::aligned_vector<pin::Force> fext;
   Eigen::VectorXd qx, vx, taux;  // pinocchio's dynamic vectors, reused (no allocation per call)
   pin::Data::Matrix6x J, Jd;
+  pin::container::aligned_vector<pin::Inertia> built;  // the inertias as built, without a payload
 
   void init_workspace() {
     data = pin::Data(model);
@@ -81,13 +82,30 @@ RobotModel::RobotModel(const ModelSpec& spec) : impl_(std::make_unique<Impl>()) 
       throw std::invalid_argument("frame " + f.name + ": no joint " + std::to_string(f.parent_joint));
     m.addFrame(pin::Frame(f.name, static_cast<pin::JointIndex>(f.parent_joint), pin::SE3(f.R, f.p), pin::BODY));
   }
+  impl_->built = m.inertias;
   impl_->init_workspace();
 }
 
 RobotModel::RobotModel(const RobotModel& other) : impl_(std::make_unique<Impl>()) {
   impl_->name = other.impl_->name;
   impl_->model = other.impl_->model;
+  impl_->built = other.impl_->built;
   impl_->init_workspace();
+}
+
+void RobotModel::set_payload(int frame, double mass_kg, const Vec3& com) {
+  auto& I = *impl_;
+  if (frame < 0 || frame >= static_cast<int>(I.model.nframes))
+    throw std::invalid_argument("set_payload: no frame " + std::to_string(frame));
+  if (!(mass_kg >= 0.0) || !com.allFinite())
+    throw std::invalid_argument("set_payload: the mass must be >= 0 and the centre of mass finite");
+  I.model.inertias = I.built;
+  if (mass_kg > 0.0) {  // as robots/description.py's with_payload: a 1 cm sphere at com in the frame
+    const auto& f = I.model.frames[static_cast<size_t>(frame)];
+    const pin::SE3 X = f.placement * pin::SE3(Mat3::Identity(), com);
+    I.model.inertias[f.parentJoint] += X.act(pin::Inertia::FromSphere(mass_kg, 0.01));
+  }
+  I.init_workspace();
 }
 
 RobotModel::~RobotModel() = default;
@@ -332,6 +350,14 @@ void RobotModel::evaluate(const VecN& q, int frame, const SingularityPolicy& pol
       h_pair.col(k) = Jds[i].col(j) + Jds[j].col(i);
     }
   kinematics(q, frame, c.p_WE, c.R_WE, c.J6);
+  // d log w6 / dq_k = 1/2 tr(M^-1 dM/dq_k) = tr(M^-1 J6 dJ6_k^T), M = J6 J6^T + floor I, with
+  // dJ6/dq_k = Jdot(q, e_k) (the time variation at qd = e_k, exactly)
+  {
+    const Mat6 M = c.J6 * c.J6.transpose() + kManipulabilityFloor * Mat6::Identity();
+    const Mat6N MiJ = M.ldlt().solve(c.J6);
+    c.grad_log_w6.resize(n);
+    for (int i = 0; i < n; ++i) c.grad_log_w6[i] = MiJ.cwiseProduct(Jds[i]).sum();
+  }
   c.A = mass_matrix(q);
   const MatN Ai = c.A.inverse();
   c.A_inv = 0.5 * (Ai + Ai.transpose());

@@ -48,11 +48,6 @@ std::string state_names(const std::vector<State>& states) {
   return out + "]";
 }
 
-const char* segment_kind(Segment::Kind k) {
-  static const char* names[] = {"hold", "goto", "line", "circle", "joint_goto", "force"};
-  return names[k];
-}
-
 std::string nmt_name(int state) {
   switch (state) {
     case nmt::BOOTUP: return "BOOTUP";
@@ -617,6 +612,9 @@ void ServoCore::publish_joint_state(double t_s) {
   js.q = q_;
   js.qd = qd_;
   js.tau = tau_;
+  js.payload_seq = payload_seq_;
+  js.payload_kg = payload_.mass_kg;
+  js.payload_com_T = payload_com_T_;
   link_->publish_joint_state(js);
 }
 
@@ -930,7 +928,7 @@ void ServoCore::segment_started() {
   if (!seq_.current()) return;
   Segment& seg = seq_.segments[seq_.index];
   event("segment_start", "\"segment\": " + std::to_string(seq_.index) + ", \"name\": " + quoted(seg.name) +
-                             ", \"kind\": " + quoted(segment_kind(seg.kind)) +
+                             ", \"kind\": " + quoted(kind_name(seg.kind)) +
                              ", \"duration_s\": " + plant::json_number(seg.duration));
   if (seg.joint_space() || seg.joint_pd) seq_.absolute();
   if (seg.kind == Segment::JOINT_GOTO) {
@@ -958,6 +956,7 @@ VecN ServoCore::running() {
             (nxt && nxt->slides() ? "; " + nxt->name + " slides along a surface it has not found" : ""));
       return VecN::Zero(n_);
     }
+    if (seg.kind == Segment::IDENTIFY_PAYLOAD && !identified(seg)) return VecN::Zero(n_);
     if (seg.has_force) {  // the frame the tool's contact leaves for what follows
       Vec3 p;
       Mat3 R;
@@ -982,9 +981,14 @@ VecN ServoCore::running() {
   const double t = seq_.tick(law_dt_);  // the task clock follows the states the law runs on
   Gains gains = cfg.gains;
   if (seg.has_kvq) gains.kvq = seg.kvq;
-  VecN kick;
+  // the null-space acceleration: the task's Gamma_0 (eq. 24) and the redundancy demo's kick
+  VecN a0;
   const bool has_kick = seg.has_perturb && t < 0.1;
-  if (has_kick) kick = seg.perturb_qd / 0.1;  // a joint acceleration for 0.1 s
+  const bool has_a0 = has_kick || seg.null_space.active;
+  if (has_a0) {
+    a0 = seg.null_space.active ? seg.null_space.acceleration(q_, coeffs_->grad_log_w6) : VecN(VecN::Zero(n_));
+    if (has_kick) a0 += seg.perturb_qd / 0.1;  // a joint acceleration for 0.1 s
+  }
   if (seg.joint_space() || seg.joint_pd) {
     VecN q_d, qd_d, qdd_d;
     seg.joint_reference(t, q_d, qd_d, qdd_d);
@@ -1002,8 +1006,9 @@ VecN ServoCore::running() {
     return tau + friction_ff(qd_d);
   }
   const Reference ref = seq_.shifted(seg.reference(t));
-  if (seg.has_force) return force_law(seg, ref, gains);
-  return opspace(ref, seg.m, gains, has_kick ? &kick : nullptr, nullptr);
+  if (seg.has_force) return force_law(seg, ref, gains, has_a0 ? &a0 : nullptr);
+  if (seg.kind == Segment::IDENTIFY_PAYLOAD) identify(seg, t);
+  return opspace(ref, seg.m, gains, has_a0 ? &a0 : nullptr, nullptr);
 }
 
 VecN ServoCore::friction_ff(const VecN& qd_desired) const {
@@ -1011,7 +1016,7 @@ VecN ServoCore::friction_ff(const VecN& qd_desired) const {
   return p_.friction.torque(p_.friction_mode == 1 ? qd_desired : qd_);
 }
 
-VecN ServoCore::force_law(const Segment& seg, const Reference& ref, const Gains& gains) {
+VecN ServoCore::force_law(const Segment& seg, const Reference& ref, const Gains& gains, const VecN* null_accel) {
   const ServoParams& cfg = p_;
   // the force-controlled direction from the wrist sensor's last sample, motion across it
   if (!force_) {
@@ -1039,9 +1044,10 @@ VecN ServoCore::force_law(const Segment& seg, const Reference& ref, const Gains&
   estimated_pose(p, R);
   const int made = force_->contacts_made, lost = force_->contacts_lost;
   const Mat3 R_WS = R * cfg.R_TS;
+  const Vec6 w_S = contact_wrench_S(R_WS);
   Vec3 moment;
-  if (seg.force.align) moment = applied_moment_W(wrench_S_, R_WS, R * cfg.p_TS);
-  const ForceCommand cmd = force_->step(applied_force_W(wrench_S_, R_WS), p, law_dt_, seg.force.align ? &moment : nullptr);
+  if (seg.force.align) moment = applied_moment_W(w_S, R_WS, R * cfg.p_TS);
+  const ForceCommand cmd = force_->step(applied_force_W(w_S, R_WS), p, law_dt_, seg.force.align ? &moment : nullptr);
   if (force_->no_contact) {
     fault("force task " + seg.name + ": no contact within approach_limit_m = " + py_repr(seg.force.approach_limit_m) + " m");
     return VecN::Zero(n_);
@@ -1083,10 +1089,74 @@ VecN ServoCore::force_law(const Segment& seg, const Reference& ref, const Gains&
   }
   force_cmd_ = cmd;
   has_force_cmd_ = true;
-  return opspace(ref, 6, gains, nullptr, &cmd);
+  return opspace(ref, 6, gains, null_accel, &cmd);
 }
 
-VecN ServoCore::opspace(const Reference& ref, int m, const Gains& gains, const VecN* posture_kick,
+void ServoCore::identify(const Segment& seg, double t) {
+  if (identify_uid_ != seg.uid) {
+    payload_est_.reset();
+    identify_uid_ = seg.uid;
+  }
+  int pose;
+  double u;
+  bool measuring;
+  seg.identify_phase(t, pose, u, measuring);
+  if (!measuring || !has_frames_ || frames_seq_ == identify_sample_seq_) return;  // new samples only
+  identify_sample_seq_ = frames_seq_;
+  decode_wrench();
+  if (ft_status_ & (ft::STATUS_SATURATED | ft::STATUS_FAULT)) return;
+  Vec3 p;
+  Mat3 R;
+  estimated_pose(p, R);
+  payload_est_.add(wrench_S_, R * p_.R_TS, p_.gravity_W);
+}
+
+bool ServoCore::identified(const Segment& seg) {
+  PayloadEstimate e = payload_est_.solve();
+  identify_uid_ = -1;
+  char buf[320];
+  if (e.samples < 50 || !(e.condition < 1e6) || !std::isfinite(e.mass_kg)) {
+    std::snprintf(buf, sizeof buf, ": %d sensor samples, normal equations' condition %.3g (needs 50 samples and "
+                  "below 1e6: more tilt_deg or longer stays)", e.samples, e.condition);
+    fault("identify_payload " + seg.name + buf);
+    return false;
+  }
+  if (e.mass_kg > p_.max_payload_kg) {
+    std::snprintf(buf, sizeof buf, ": found %.3f kg, more than servo.max_payload_kg = %g", e.mass_kg,
+                  p_.max_payload_kg);
+    fault("identify_payload " + seg.name + buf);
+    return false;
+  }
+  if (e.mass_kg <= 0.0) {  // nothing there (within the noise): no centre of mass to speak of
+    e.mass_kg = 0.0;
+    e.com_S = -p_.R_TS.transpose() * p_.p_TS;  // the tool point's, so that the model is the bare arm's
+  }
+  payload_ = e;
+  payload_com_T_ = p_.R_TS * e.com_S + p_.p_TS;
+  ++payload_seq_;
+  auto num = [](double v) {
+    char b[32];
+    std::snprintf(b, sizeof b, "%.6g", v);
+    return plant::json_number(std::strtod(b, nullptr));
+  };
+  auto vec = [&](const Eigen::Ref<const Eigen::VectorXd>& v) {
+    std::string out = "[";
+    for (Eigen::Index i = 0; i < v.size(); ++i) out += (i ? ", " : "") + num(v[i]);
+    return out + "]";
+  };
+  event("payload_identified", "\"segment\": " + std::to_string(seq_.index) + ", \"mass_kg\": " + num(e.mass_kg) +
+                                  ", \"com_m\": " + vec(payload_com_T_) + ", \"offset\": " + vec(e.offset) +
+                                  ", \"residual_rms\": " + num(e.residual_rms) + ", \"condition\": " +
+                                  num(e.condition) + ", \"samples\": " + std::to_string(e.samples));
+  return true;
+}
+
+Vec6 ServoCore::contact_wrench_S(const Mat3& R_WS) const {
+  if (!payload_seq_) return wrench_S_;
+  return wrench_S_ - payload_.offset - payload_wrench_S(payload_.mass_kg, payload_.com_S, R_WS, p_.gravity_W);
+}
+
+VecN ServoCore::opspace(const Reference& ref, int m, const Gains& gains, const VecN* null_accel,
                         const ForceCommand* force) {
   // eq. 32 for a motion task (force null: Omega = I) or a force task (Omega of its direction)
   const Coefficients& c = *coeffs_;
@@ -1116,7 +1186,7 @@ VecN ServoCore::opspace(const Reference& ref, int m, const Gains& gains, const V
   xdot << v, w;
   xd_des << ref.v, ref.w;
   VecN tau;
-  if (!posture_kick && !force && !op_.second_order) {
+  if (!null_accel && !force && !op_.second_order) {
     if (m == 6) {
       tau = motion_torque(terms_, c, 6, qd_, xdot, f_m, gains.kvq, qq_, q2_);
     } else {
@@ -1128,17 +1198,20 @@ VecN ServoCore::opspace(const Reference& ref, int m, const Gains& gains, const V
     if (force) tm = force_->tm();
     if (m == 6) {
       tau = unified_torque(op_.J, c.Lambda6, c.A, c.B6, c.C6, g, qd_, xdot, f_m, gains, tm,
-                           force ? &force->f_a : nullptr, posture_kick, c.A_inv, qq_, q2_,
+                           force ? &force->f_a : nullptr, null_accel, c.A_inv, qq_, q2_,
                            force ? &force->xdot_f : nullptr);
     } else {
       const Mat3N J3 = op_.J.topRows<3>();
-      tau = unified_torque(J3, c.Lambda3, c.A, c.B3, c.C3, g, qd_, v, f_m.head<3>(), gains, tm, nullptr, posture_kick,
+      tau = unified_torque(J3, c.Lambda3, c.A, c.B3, c.C3, g, qd_, v, f_m.head<3>(), gains, tm, nullptr, null_accel,
                            c.A_inv, qq_, q2_, nullptr);
     }
   }
   // friction feedforward at the joint velocity the reference asks for (and a guarded move's)
   if (force) xd_des = xd_des + force->xdot_f;
-  const VecN qd_des = m == 6 ? VecN(terms_.qd_per_xd6 * xd_des) : VecN(terms_.qd_per_xd3 * xd_des.head<3>());
+  VecN qd_des = m == 6 ? VecN(terms_.qd_per_xd6 * xd_des) : VecN(terms_.qd_per_xd3 * xd_des.head<3>());
+  // a null-space task moves joints that no reference velocity tells of: the feedforward takes the
+  // null-space part of the measured motion, (I - Jbar J) qd (Coulomb friction stalls it otherwise)
+  if (null_accel) qd_des += qd_ - (m == 6 ? VecN(terms_.qd_per_xd6 * xdot) : VecN(terms_.qd_per_xd3 * v));
   return tau + friction_ff(qd_des);
 }
 

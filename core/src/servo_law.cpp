@@ -3,6 +3,7 @@
 // matrix-vector multiplications, which BLAS and Eigen sum in their own orders).
 #include "opspace/servo_law.hpp"
 
+#include <Eigen/Eigenvalues>
 #include <Eigen/Geometry>
 #include <algorithm>
 #include <cmath>
@@ -114,6 +115,56 @@ VecN unified_torque(const Eigen::Ref<const Eigen::MatrixXd>& J, const Eigen::Ref
                       q2, xdot_f);
   return unified<3>(Mat3N(J), Mat3(Lam), A, B, C, g, qd, Vec3(xdot.head<3>()), Vec3(f_m.head<3>()), gains, tm, f_a,
                     posture, A_inv, qq, q2, xdot_f);
+}
+
+void PayloadEstimator::reset() { *this = PayloadEstimator(); }
+
+void PayloadEstimator::add(const Vec6& w, const Mat3& R_WS, const Vec3& g_W) {
+  const Vec3 g = R_WS.transpose() * g_W;
+  Eigen::Matrix<double, 6, 10> H = Eigen::Matrix<double, 6, 10>::Zero();
+  H.block<3, 1>(0, 0) = g;
+  H.block<3, 3>(3, 1) = -skew(g);
+  H.block<6, 6>(0, 4).setIdentity();
+  HtH_.noalias() += H.transpose() * H;
+  Htw_.noalias() += H.transpose() * w;
+  wtw_ += w.squaredNorm();
+  ++samples_;
+}
+
+PayloadEstimate PayloadEstimator::solve() const {
+  PayloadEstimate e;
+  e.samples = samples_;
+  if (samples_ == 0) return e;
+  Eigen::SelfAdjointEigenSolver<Eigen::Matrix<double, 10, 10>> eig(HtH_);
+  const auto& ev = eig.eigenvalues();
+  e.condition = ev[0] > 0 ? ev[9] / ev[0] : INFINITY;
+  const Eigen::Matrix<double, 10, 1> x = HtH_.ldlt().solve(Htw_);
+  e.mass_kg = x[0];
+  e.com_S = x[0] != 0 ? Vec3(x.segment<3>(1) / x[0]) : Vec3::Zero();
+  e.offset = x.tail<6>();
+  const double rss = wtw_ - 2.0 * x.dot(Htw_) + x.dot(HtH_ * x);
+  e.residual_rms = std::sqrt(std::max(rss, 0.0) / (6.0 * samples_));
+  return e;
+}
+
+Vec6 payload_wrench_S(double mass_kg, const Vec3& com_S, const Mat3& R_WS, const Vec3& g_W) {
+  const Vec3 f = mass_kg * (R_WS.transpose() * g_W);
+  Vec6 w;
+  w << f, com_S.cross(f);
+  return w;
+}
+
+VecN NullSpaceTask::acceleration(const VecN& q, const VecN& grad_log_w6) const {
+  const int n = static_cast<int>(q.size());
+  VecN a = VecN::Zero(n);
+  if (has_posture) a += kp_posture * (q_posture - q);
+  if (kp_limits > 0)
+    for (int i = 0; i < n; ++i) {
+      if (q[i] < q_lo[i]) a[i] += kp_limits * (q_lo[i] - q[i]);
+      else if (q[i] > q_hi[i]) a[i] += kp_limits * (q_hi[i] - q[i]);
+    }
+  if (kp_singularity > 0) a += kp_singularity * grad_log_w6;
+  return a.cwiseMax(-max_accel).cwiseMin(max_accel);
 }
 
 void LawTerms::form(const Coefficients& c) {
@@ -546,10 +597,44 @@ void Trapezoid::operator()(double t, double& s, double& ds, double& dds) const {
   dds = 0.0;
 }
 
+const char* kind_name(Segment::Kind k) {
+  static const char* names[] = {"hold", "goto", "line", "circle", "joint_goto", "force", "identify_payload"};
+  return names[k];
+}
+
+void Segment::identify_phase(double t, int& pose, double& u, bool& measuring) const {
+  u = -1.0;
+  if (t < dwell_s) {
+    pose = 0;
+    measuring = t >= dwell_s - measure_s;
+    return;
+  }
+  const double step = move_s + dwell_s;
+  pose = std::min(static_cast<int>(std::floor((t - dwell_s) / step)) + 1, static_cast<int>(poses.size()) - 1);
+  const double into = t - dwell_s - (pose - 1) * step;
+  if (into < move_s) u = into / move_s;
+  measuring = into >= move_s + dwell_s - measure_s;
+}
+
 Reference Segment::reference(double t) const {
   const double motion_T = duration - settle_s;
   Reference r;
   if (kind == HOLD || motion_T <= 0) return still(p1, R1);
+  if (kind == IDENTIFY_PAYLOAD) {
+    int k;
+    double u;
+    bool measuring;
+    identify_phase(t, k, u, measuring);
+    if (u < 0) return still(p0, poses[k]);
+    double s, ds, dds;
+    min_jerk(u, s, ds, dds);
+    const Vec3 rot = log_so3(poses[k] * poses[k - 1].transpose());
+    r.p = p0;
+    r.R = exp_so3(s * rot) * poses[k - 1];
+    r.w = ds / move_s * rot;
+    r.dw = dds / std::pow(move_s, 2) * rot;
+    return r;
+  }
   if (kind == CIRCLE) {
     double th, dth, ddth;
     profile(t, th, dth, ddth);

@@ -139,6 +139,14 @@ class PythonQuantities:
             out[i] = (self.kinematics(q + e)[2] - self.kinematics(q - e)[2]) / (2 * eps)
         return out
 
+    def manipulability_gradient(self, q: np.ndarray, eps: float = 1e-6, floor: float = 1e-8) -> np.ndarray:
+        """d log w6 / dq, w6 = sqrt(det(J6 J6^T + floor I)), by central differences of w6 itself
+        (independent of the Jacobian's time variation the core differentiates with)."""
+        def log_w(q: np.ndarray) -> float:
+            J = self.kinematics(q)[2]
+            return 0.5 * np.linalg.slogdet(J @ J.T + floor * np.eye(6))[1]
+        return np.array([(log_w(q + e) - log_w(q - e)) / (2 * eps) for e in self._eye * eps])
+
     def evaluate(self, q: np.ndarray, derivatives: bool = True) -> Coefficients:
         """All coefficients at ``q``; ``derivatives=False`` skips dJ/dq and dg/dq (the servo's
         second-order estimator needs them, the performance analysis does not): about half the cost."""
@@ -162,6 +170,6 @@ class PythonQuantities:
         B3 = b_pair - JtL3 @ h_pair[:3]
         return Coefficients(q=q.copy(), p_WE=p, R_WE=R, J6=J6, Lambda6=L6, P6=P6, B6=B6, C6=C6, Lambda3=L3, P3=P3,
                             B3=B3, C3=C3, Bj=b_pair, Cj=b_unit, g=g, A=A, A_inv=A_inv, sigma_min6=smin6,
-                            singular_dims6=sdims6, dJ=dJ, dg=dg)
+                            singular_dims6=sdims6, grad_log_w6=self.manipulability_gradient(q), dJ=dJ, dg=dg)
 
 

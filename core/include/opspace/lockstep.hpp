@@ -31,6 +31,7 @@ struct InProcessOptions {
   bool use_drive_velocity = false;
   bool ft_bias_on_start = true;
   double fault_exit_s = 2.0;
+  int payload_frame = 0;  // where an identified payload goes on the parameter level's model (the tool frame)
 };
 
 using Planner = std::function<void(const Vec3& p, const Mat3& R, const VecN& q, bool& rejected, std::string& message,
@@ -53,6 +54,7 @@ class InProcessLockstep : public servo::ServoLink, public servo::FrameBus {
   std::vector<servo::TimingRecord> timing_records;
   std::vector<servo::TaskRecord> task_records;
   int64_t evaluations = 0;
+  int64_t payload_seq = 0;  // the identified payload the parameter level's model carries (0: none)
   double evaluation_s = 0.0;
 
   // ServoLink

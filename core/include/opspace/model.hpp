@@ -41,6 +41,11 @@ struct ModelSpec {
   Vec3 gravity = Vec3(0.0, 0.0, -9.81);
 };
 
+// the floor under det(J6 J6^T) in the manipulability gradient: it bounds the gradient at a
+// singularity (|d log w / dq| <= |dJ| / sqrt(floor)) and is negligible elsewhere (the PUMA's
+// J6 J6^T has eigenvalues 1e-3..4 away from its singularities)
+constexpr double kManipulabilityFloor = 1e-8;
+
 // Eigenvalue thresholds of Lambda^-1, relative to its largest eigenvalue (sec. 6).
 struct SingularityPolicy {
   double s_hi = 2e-4;
@@ -68,6 +73,9 @@ struct Coefficients {
   MatN A, A_inv;
   double sigma_min6 = 0.0;
   int singular_dims6 = 0;
+  // d log w6 / dq, w6 = sqrt(det(J6 J6^T + kManipulabilityFloor I)): the gradient of Yoshikawa's
+  // manipulability (sec. 7), for the null-space task that keeps the arm away from singularities
+  VecN grad_log_w6;
   bool has_derivatives = false;
   Mat6N dJ[kMaxJoints];  // dJ[i] = dJ6/dq_i
   MatN dg;               // dg/dq
@@ -96,6 +104,9 @@ class RobotModel {
   // the length of the chain to ``frame``: every joint's offset from its parent and the frame's
   // from its joint (a point of the tool moves at most this times sum |qd|)
   double chain_length_m(int frame) const;
+  // a point-like payload (a 1 cm sphere of mass_kg at com in the frame) on the frame's joint,
+  // replacing the last one set (0 kg: none): what an identification found, or a configured load
+  void set_payload(int frame, double mass_kg, const Vec3& com);
 
   // --- dynamics (the emulator) ------------------------------------------------------------
   // pinocchio's ABA (local convention, as its Python binding) with the tool wrench set last

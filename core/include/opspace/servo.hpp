@@ -165,6 +165,8 @@ struct ServoParams {
   bool has_sensor_placement = false;  // the F/T sensor's axes and origin in the tool frame
   Mat3 R_TS = Mat3::Identity();
   Vec3 p_TS = Vec3::Zero();
+  Vec3 gravity_W = Vec3(0.0, 0.0, -9.81);  // the controller's model's
+  double max_payload_kg = 10.0;            // an identification that finds more faults
   bool fd = false, host_clock_timestamps = false;
   std::map<int, std::string> emcy_names;  // the DBC's value table of the EMCY error code
   int max_segments = 4096;
@@ -176,6 +178,11 @@ struct JointState {
   int64_t seq = 0, cycle = 0;
   double t_s = 0;
   VecN q, qd, tau;
+  // the payload the servo identified (identify_payload), for the parameter level's model:
+  // payload_seq 0 = none yet (the configured model stands), then one more per identification
+  int64_t payload_seq = 0;
+  double payload_kg = 0;
+  Vec3 payload_com_T = Vec3::Zero();  // in the tool frame
 };
 
 struct TimingRecord {
@@ -335,6 +342,13 @@ class ServoCore {
   int frames_a_[4] = {}, frames_b_[4] = {};
   int64_t frames_seq_ = -1, decoded_seq_ = -1;
   int ft_status_ = 0, ft_silent_cycles_ = 0;
+  // payload identification: the estimator of the identify_payload segment running, what the
+  // last one found (the sensor's wrench less it is the contact's)
+  PayloadEstimator payload_est_;
+  int64_t identify_uid_ = -1, identify_sample_seq_ = -1;
+  int64_t payload_seq_ = 0;
+  PayloadEstimate payload_;
+  Vec3 payload_com_T_ = Vec3::Zero();
   std::unique_ptr<ForceControl> force_;
   int64_t force_uid_ = -1;
   bool has_force_cmd_ = false;
@@ -395,8 +409,11 @@ class ServoCore {
   void segment_started();
   VecN running();
   VecN friction_ff(const VecN& qd_desired) const;
-  VecN force_law(const Segment& seg, const Reference& ref, const Gains& gains);
-  VecN opspace(const Reference& ref, int m, const Gains& gains, const VecN* posture_kick, const ForceCommand* force);
+  VecN force_law(const Segment& seg, const Reference& ref, const Gains& gains, const VecN* null_accel);
+  void identify(const Segment& seg, double t);  // a new sensor sample in a measured stay
+  bool identified(const Segment& seg);          // at the segment's end: false if it faulted
+  Vec6 contact_wrench_S(const Mat3& R_WS) const;  // the sensed wrench less the identified payload
+  VecN opspace(const Reference& ref, int m, const Gains& gains, const VecN* null_accel, const ForceCommand* force);
   void enter_stopping();
   void fault_outputs();
   void record(const TimingRecord& t, int64_t k);

@@ -31,7 +31,7 @@ Mat3 skew(const Vec3& v);
 struct Gains {
   double kp_pos = 900, kv_pos = 60, kp_ori = 900, kv_ori = 60, kvq = 20;
   double kvf = 60, kpf = 3, kif = 20, kpm = 3, kim = 20, kam = 0.5, kac = 0.005;
-  double kp_posture = 0, kp_joint = 400, kv_joint = 40;
+  double kp_joint = 400, kv_joint = 40;
 };
 
 struct Reference {
@@ -91,6 +91,25 @@ struct FrictionModel {
 
 // clip to the drives' peak torque; true if a joint was clipped
 bool saturate(VecN& tau, const VecN& limit);
+
+// eq. 24's null-space task: Gamma_0 = A a_0, applied as N^T Gamma_0 (unified_torque's posture),
+// with a_0 a joint acceleration of three terms, each optional (a gain of 0 leaves it out):
+//   posture       kp_posture (q_posture - q)
+//   joint limits  kp_limits (q_lo - q) below q_lo, kp_limits (q_hi - q) above q_hi (q_lo, q_hi: the
+//                 joint limits moved inwards by the task's margin): a one-sided spring at each end
+//   singularity   kp_singularity d log w6 / dq (the manipulability gradient of the coefficient set)
+// and |a_0| at most max_accel per joint (the singularity term grows as the arm nears one)
+struct NullSpaceTask {
+  bool active = false;
+  bool has_posture = false;
+  VecN q_posture;
+  double kp_posture = 0;
+  VecN q_lo, q_hi;
+  double kp_limits = 0;
+  double kp_singularity = 0;
+  double max_accel = 0;
+  VecN acceleration(const VecN& q, const VecN& grad_log_w6) const;
+};
 
 // --- estimator --------------------------------------------------------------------------------
 
@@ -195,6 +214,40 @@ class ForceControl {
 inline Vec3 applied_force_W(const Vec6& wrench_S, const Mat3& R_WS) { return -(R_WS * wrench_S.head<3>()); }
 Vec3 applied_moment_W(const Vec6& wrench_S, const Mat3& R_WS, const Vec3& r_TS_W);
 
+// --- payload identification ----------------------------------------------------------------
+
+// The static wrench a payload (mass m, centre of mass c_S in the sensor frame) puts on the wrist
+// sensor, plus the sensor's offsets o (6), is linear in x = (m, m c_S, o):
+//   w_S = [ g_S  0          I  0 ] x,   g_S = R_WS^T g_W
+//         [ 0   -[g_S]x     0  I ]
+// Samples in at least three orientations with gravity turning in the sensor's axes make it
+// observable; add() accumulates the normal equations, solve() is their least squares.
+struct PayloadEstimate {
+  double mass_kg = 0;
+  Vec3 com_S = Vec3::Zero();
+  Vec6 offset = Vec6::Zero();
+  double residual_rms = 0;  // of the wrench rows (N and N m together)
+  double condition = 0;     // of the normal equations (large: the orientations did not turn gravity enough)
+  int samples = 0;
+};
+
+class PayloadEstimator {
+ public:
+  void reset();
+  void add(const Vec6& wrench_S, const Mat3& R_WS, const Vec3& g_W);
+  int samples() const { return samples_; }
+  PayloadEstimate solve() const;
+
+ private:
+  Eigen::Matrix<double, 10, 10> HtH_ = Eigen::Matrix<double, 10, 10>::Zero();
+  Eigen::Matrix<double, 10, 1> Htw_ = Eigen::Matrix<double, 10, 1>::Zero();
+  double wtw_ = 0;
+  int samples_ = 0;
+};
+
+// the wrench a payload (mass, centre of mass in the sensor frame) puts on the sensor at R_WS
+Vec6 payload_wrench_S(double mass_kg, const Vec3& com_S, const Mat3& R_WS, const Vec3& g_W);
+
 // --- references -------------------------------------------------------------------------------
 
 struct Trapezoid {  // distance D at cruise speed v, smoothstep speed ramps of t_ramp at both ends
@@ -204,7 +257,7 @@ struct Trapezoid {  // distance D at cruise speed v, smoothstep speed ramps of t
 };
 
 struct Segment {
-  enum Kind { HOLD, GOTO, LINE, CIRCLE, JOINT_GOTO, FORCE };
+  enum Kind { HOLD, GOTO, LINE, CIRCLE, JOINT_GOTO, FORCE, IDENTIFY_PAYLOAD };
   Kind kind = HOLD;
   int index = 0;
   int64_t uid = 0;  // unique in a run (a force segment's identity across cycles)
@@ -227,6 +280,13 @@ struct Segment {
   std::vector<VecN> plan_q, plan_qd;
   bool has_force = false;
   ForceSpec force;
+  NullSpaceTask null_space;
+  // identify_payload: the orientations visited (stay at the first dwell_s, then turn to each next
+  // in move_s and stay dwell_s), the last measure_s of each stay measured
+  std::vector<Mat3> poses;
+  double move_s = 0, dwell_s = 0, measure_s = 0;
+  // which pose, and the fraction of the turn to it (u < 0: staying; measuring: in the measured part)
+  void identify_phase(double t, int& pose, double& u, bool& measuring) const;
 
   bool slides() const { return has_force && has_profile; }
   bool joint_space() const { return kind == JOINT_GOTO; }
@@ -235,6 +295,7 @@ struct Segment {
 };
 
 void min_jerk(double tau, double& s, double& ds, double& dds);
+const char* kind_name(Segment::Kind k);  // as TaskSpec.kind spells it
 
 // --- the sequence -----------------------------------------------------------------------------
 

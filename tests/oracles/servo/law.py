@@ -3,7 +3,7 @@
 Operational space motion and force, unified (eq. 16-20, redundant form eq. 25 and 32):
 
     Gamma = J^T [ Lambda (Omega F_m* + Omega~ F_s* + kvq xdot) + Omega~ F_a* ] - kvq A qd + b~ + g
-            + N^T Gamma_posture + Gamma_friction
+            + N^T A a_0 + Gamma_friction
 
 * ``F_m* = xdd_d - kp (x - x_d) - kv (xdot - xdot_d)`` (eq. 33; its ``+kvq xdot`` term is the
   explicit ``kvq xdot`` inside the bracket, applied in every direction so that, together with
@@ -20,7 +20,8 @@ Operational space motion and force, unified (eq. 16-20, redundant form eq. 25 an
   so the singular direction gets no operational force, and ``-kvq A qd`` damps the motion it
   leaves free: the arm is treated as redundant in the non-singular subspace;
 * ``N^T = I - J^T Jbar^T`` with ``Jbar = A^-1 J^T Lambda`` (eq. 24): the dynamically consistent
-  null-space projector for an optional posture task.
+  null-space projector for the task's null-space task ``Gamma_0 = A a_0``
+  (:func:`null_space_acceleration`: posture, joint limits, manipulability).
 
 Also: the joint-space laws used by joint-space goto segments and by the baseline comparison
 (joint PD + gravity), friction compensation from the model, and torque saturation.
@@ -34,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.params.quantities import Coefficients, qd_products
+from controller.servo.tasks import NullSpacePlan
 
 
 from controller.servo.law import Gains, Reference, exp_so3, log_so3, orientation_error, skew  # noqa: E402,F401
@@ -101,6 +103,20 @@ def unified_torque(J: np.ndarray, Lam: np.ndarray, A: np.ndarray, B: np.ndarray,
         N_T = np.eye(qd.size) - J.T @ Jbar.T
         tau = tau + N_T @ (A @ posture)
     return tau
+
+
+def null_space_acceleration(plan: NullSpacePlan, q: np.ndarray, grad_log_w6: np.ndarray) -> np.ndarray:
+    """eq. 24's Gamma_0 = A a_0 as the joint acceleration a_0 (controller/servo/tasks.py's
+    NullSpaceSpec): a posture spring, one-sided springs inside the joint limits, the climb of
+    log w6 (Yoshikawa's manipulability), clipped per joint to ``max_accel``."""
+    a = np.zeros(q.size)
+    if plan.q_posture is not None:
+        a += plan.kp_posture * (plan.q_posture - q)
+    if plan.kp_limits > 0:
+        a += plan.kp_limits * (np.maximum(plan.q_lo - q, 0.0) + np.minimum(plan.q_hi - q, 0.0))
+    if plan.kp_singularity > 0:
+        a += plan.kp_singularity * grad_log_w6
+    return np.clip(a, -plan.max_accel, plan.max_accel)
 
 
 class MotionLaw:
