@@ -90,6 +90,7 @@ class ServoConfig:
     max_angular_speed_rad_s: float = 3.0
     max_acceleration_m_s2: float = 15.0
     max_force_N: float = 100.0  # force tasks
+    max_moment_Nm: float = 5.0  # force tasks: a desired moment (moment_Nm) at most this
     max_approach_speed_m_s: float = 0.1  # force tasks: the speed the tool may meet a surface at
     workspace_radius_m: float = 0.95  # from the shoulder (joint 2 axis)
     workspace_min_z_m: float = 0.15

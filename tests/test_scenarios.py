@@ -125,10 +125,11 @@ SECOND_ORDER = {"servo": {"estimator": "second_order"}}
     "not reproduced here: with the paper's first-order estimator and coefficients 8-17 cycles old, the circle's "
     "RMS is ~1.7x that with coefficients every cycle (which sits near the encoder-quantization floor, ~0.05 mm); "
     "the stale Jacobian in the velocity estimate dominates. It holds with the coefficients evaluated ahead "
-    "(the default; test_paper_claim_holds_with_coefficients_evaluated_ahead). See docs/controller.md."))
-def test_paper_claim_coefficients_at_100hz_with_estimator(run_lockstep):
-    """Sec. 3: coefficients at 100 Hz (+ the estimator) cost at most 1.2x the RMS error of
-    coefficients evaluated every servo cycle - both evaluated at the latest q, as in the paper."""
+    "(the default; test_rate_criterion_holds_with_coefficients_evaluated_ahead). See docs/controller.md."))
+def test_rate_criterion_at_the_latest_q(run_lockstep):
+    """This project's criterion for sec. 3's two-level architecture (the paper gives no figure):
+    coefficients at 100 Hz (+ the estimator) cost at most 1.2x the RMS error of coefficients
+    evaluated every servo cycle - both evaluated at the latest q, as in the paper."""
     slow = seg(run_lockstep(EXAMPLES / "circle.toml", **LATEST_Q), "circle")
     every = seg(run_lockstep(EXAMPLES / "circle.toml", **EVERY_CYCLE), "circle")
     ratio = slow["pos_err_mm"]["rms"] / every["pos_err_mm"]["rms"]
@@ -171,7 +172,7 @@ def lookahead(params_rate_hz: float, delay_cycles: int, servo_rate_hz: float = 1
     return {"params": {"lookahead_s": (delay_cycles + every / 2) / servo_rate_hz}}
 
 
-def test_paper_claim_holds_with_coefficients_evaluated_ahead(run_lockstep):
+def test_rate_criterion_holds_with_coefficients_evaluated_ahead(run_lockstep):
     """With the parameter level evaluating at q + qd * (latency + half an update period), both
     sides by the same rule, the paper's first-order estimator with 100 Hz coefficients 8-17
     cycles old tracks the circle within 1.2x of coefficients evaluated every cycle - and better

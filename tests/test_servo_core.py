@@ -111,11 +111,14 @@ def test_the_joint_space_laws_and_friction_feedforward_are_the_oracles():
 
 def test_the_force_law_with_selection_matrices_is_the_oracles():
     gains = Gains()
-    for align, comply in ((False, False), (True, False), (False, True), (True, True)):
+    for align, comply, free in ((False, False, False), (True, False, False), (False, True, False), (True, True, False),
+                                (False, False, True), (True, False, True)):
         n = RNG.normal(size=3)
         n /= np.linalg.norm(n)
-        tm = oracle_force.force_task_matrices(n, align, comply)
-        om, omt = core.force_task_matrices(n, align, comply)
+        a = np.cross(n, RNG.normal(size=3)) if free else None  # a free axis across n
+        a = a / np.linalg.norm(a) if free else None
+        tm = oracle_force.force_task_matrices(n, align, comply, a)
+        om, omt = core.force_task_matrices(n, align, comply, a)
         np.testing.assert_array_equal(om, tm.omega)
         np.testing.assert_array_equal(omt, tm.omega_tilde)
         q = RNG.uniform(ROBOT.q_min_rad, ROBOT.q_max_rad)
@@ -125,6 +128,13 @@ def test_the_force_law_with_selection_matrices_is_the_oracles():
                                              xdot_f=xdot_f)
         got = core.unified_torque(cc, c.J6, c.Lambda6, 6, qd, xdot, f_m, core_gains(gains), (om, omt), f_a, None, xdot_f)
         np.testing.assert_allclose(got, expected, rtol=0, atol=1e-11 * max(1.0, np.abs(expected).max()))
+        if not align:  # eq. 25: the redundant 3-D task with the translational selection
+            tm3 = oracle_law.TaskMatrices(tm.omega[:3, :3], tm.omega_tilde[:3, :3])
+            expected = oracle_law.unified_torque(c.J6[:3], c.Lambda3, c.A, c.B3, c.C3, c.g, qd, xdot[:3], f_m[:3],
+                                                 gains, tm3, f_a=f_a[:3], xdot_f=xdot_f[:3])
+            got = core.unified_torque(cc, c.J6[:3], c.Lambda3, 3, qd, xdot[:3], f_m[:3], core_gains(gains), (om, omt),
+                                      f_a, None, xdot_f)
+            np.testing.assert_allclose(got, expected, rtol=0, atol=1e-11 * max(1.0, np.abs(expected).max()))
 
 
 def test_the_joint_observer_is_the_oracles_with_missing_and_late_frames():
@@ -154,7 +164,9 @@ def test_the_joint_observer_is_the_oracles_with_missing_and_late_frames():
 
 def _force_specs() -> list[ForceSpec]:
     return [ForceSpec(np.array([0.0, 0.0, -15.0])), ForceSpec(np.array([3.0, -2.0, -12.0]), ramp_s=0.3, align=True),
-            ForceSpec(np.array([0.0, 0.0, -10.0]), comply=True, approach_limit_m=0.02)]
+            ForceSpec(np.array([0.0, 0.0, -10.0]), comply=True, approach_limit_m=0.02),
+            ForceSpec(np.array([0.0, 0.0, -10.0]), free_axis_W=np.array([0.6, 0.8, 0.0])),  # one free tangent
+            ForceSpec(np.array([0.0, 0.0, -15.0]), align=True, m_d_W=np.array([0.3, -0.2, 0.0]))]  # a desired moment
 
 
 def _core_force_spec(s: ForceSpec) -> core.ForceSpec:
@@ -163,6 +175,10 @@ def _core_force_spec(s: ForceSpec) -> core.ForceSpec:
     out.approach_speed_m_s, out.ramp_s, out.contact_N, out.approach_limit_m = (s.approach_speed_m_s, s.ramp_s,
                                                                                 s.contact_N, s.approach_limit_m)
     out.align, out.comply = s.align, s.comply
+    if s.free_axis_W is not None:
+        out.has_free_axis, out.free_axis = True, s.free_axis_W
+    if s.m_d_W is not None:
+        out.m_d_W = s.m_d_W
     return out
 
 
@@ -183,7 +199,8 @@ def test_active_force_control_is_the_oracles_through_approach_contact_loss_and_r
             m = RNG.normal(size=3) * 0.05 if spec.align else None
             p = p + spec.n * 1e-5
             if k == 650:  # the next segment along the same direction asks another force
-                nxt = ForceSpec(spec.f_d_W * 1.5, align=spec.align, comply=spec.comply)
+                nxt = ForceSpec(spec.f_d_W * 1.5, align=spec.align, comply=spec.comply, free_axis_W=spec.free_axis_W,
+                                m_d_W=spec.m_d_W)
                 a.retarget(_core_force_spec(nxt))
                 b.retarget(nxt)
             if k == 700:

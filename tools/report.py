@@ -20,18 +20,19 @@
                                    smallest distance of any joint from its limit, |q - posture|),
                     "force": {"force_N", "contact_s", "regulated_cycles", "force_err_N": {"rms", "max"},
                               "peak_normal_force_N", "contacts_lost", "across_force_N": {"rms", "max"},
-                              "align", "comply",
+                              "align", "comply", "free_axis",
                               "moment_Nm": {"rms", "max"}, "peak_moment_Nm", "final_moment_Nm"}
                              (force segments: pos_err_mm is then the error across the force direction
-                              only; the force error is the true applied force along it minus the
+                              only - and a free axis's; the force error is the true applied force along it minus the
                               reference, once the reference is force_N; contact_s from the segment's
                               start, null if none; moment_Nm the true applied moment about the tool
-                              point across the force, once regulated - an aligning task's target is
-                              zero - peak_moment_Nm its largest in the segment, final_moment_Nm its
+                              point across the force less the desired one (moment_Nm), once
+                              regulated - peak_moment_Nm its largest in the segment, final_moment_Nm its
                               mean over the segment's last 0.1 s; aligning segments' ori_err_deg is
                               about the force direction only; across_force_N the true applied force
-                              across the force direction once regulated - a complying task's target
-                              is zero - and a complying segment's pos_err_mm the displacement across
+                              across the force direction (along the free axis, with one) once
+                              regulated - a complying task's target is zero - and a complying
+                              segment's pos_err_mm the displacement across
                               the force its compliance allowed),
                     "acceptance": {...}, "violations": [...]}],
       "timing": {"servo_period_us": {p50, p99, p999, max}, "wakeup_lateness_us": {...},
@@ -60,7 +61,7 @@ import pinocchio as pin
 from bus.cia402 import LIVE
 from controller.servo.force import ForcePhase
 from controller.servo.law import exp_so3, log_so3
-from controller.servo.tasks import Acceptance, NullSpaceSpec, Scenario
+from controller.servo.tasks import Acceptance, NullSpaceSpec, Scenario, force_vectors_W
 from robots.description import TOOL_FRAME, RobotDescription
 
 SCHEMA = "opspace.report/1"
@@ -131,12 +132,14 @@ def force_metrics(cols: dict, rows: list[int], w_true_applied_W: np.ndarray, spe
     """A force segment's figures (see the schema above); ``w_true_applied_W`` (force, moment about
     the tool point) per row of ``rows``."""
     t = cols["t_s"][rows]
-    n = np.asarray(spec.force_N, float) / np.linalg.norm(spec.force_N)
+    f_d, m_d, axis = force_vectors_W(spec, exp_so3(cols["r_des"][rows[0]]))
+    n = f_d / np.linalg.norm(f_d)
     phase = cols["force_phase"][rows]
     f_n = w_true_applied_W[:, :3] @ n
     m = w_true_applied_W[:, 3:]
-    m_t = np.linalg.norm(m - np.outer(m @ n, n), axis=1)
-    f_t = np.linalg.norm(w_true_applied_W[:, :3] - np.outer(f_n, n), axis=1)
+    m_t = np.linalg.norm(m - np.outer(m @ n, n) - (0.0 if m_d is None else m_d), axis=1)  # from the desired moment
+    f_t = np.abs(w_true_applied_W[:, :3] @ axis) if axis is not None else \
+        np.linalg.norm(w_true_applied_W[:, :3] - np.outer(f_n, n), axis=1)
     regulated = phase == float(ForcePhase.REGULATE)
     err = f_n[regulated] - cols["f_des_W"][rows][regulated] @ n
     contact = np.where(phase >= float(ForcePhase.RAMP))[0]
@@ -146,7 +149,8 @@ def force_metrics(cols: dict, rows: list[int], w_true_applied_W: np.ndarray, spe
             "peak_normal_force_N": round(float(f_n.max()), 4),
             "contacts_lost": int(np.sum((phase[1:] == float(ForcePhase.APPROACH)) & (phase[:-1] >= float(ForcePhase.RAMP)))),
             "across_force_N": rms_max(f_t[regulated]),
-            "align": bool(spec.align), "comply": bool(spec.comply), "moment_Nm": rms_max(m_t[regulated]),
+            "align": bool(spec.align), "comply": bool(spec.comply), "free_axis": axis is not None,
+            "moment_Nm": rms_max(m_t[regulated]),
             "peak_moment_Nm": round(float(m_t.max()), 4),
             "final_moment_Nm": round(float(np.mean(m_t[t >= t[-1] - FINAL_WINDOW_S])), 4)}
 
@@ -198,7 +202,8 @@ def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_
         axis = p_end - p_start
         axis_n = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-9 else None
         forced = s["kind"] == "force" and spec is not None and spec.force_N is not None
-        n_f = np.asarray(spec.force_N, float) / np.linalg.norm(spec.force_N) if forced else None
+        f_d, _, free_axis = force_vectors_W(spec, exp_so3(cols["r_des"][rows[0]])) if forced else (None, None, None)
+        n_f = f_d / np.linalg.norm(f_d) if forced else None
         aligning = forced and spec.align  # the rotations across the force are the moments' to decide
         for r in rows:
             q = truth_q[truth_idx[int(cycles[r])]]
@@ -206,6 +211,8 @@ def segment_metrics(cols: dict, truth_idx: dict[int, int], truth_q: list, truth_
             e = p - cols["p_des_m"][r]
             if n_f is not None:  # along the force direction the force decides the position
                 e = e - (e @ n_f) * n_f
+                if free_axis is not None:  # and along a free axis the contact does
+                    e = e - (e @ free_axis) * free_axis
             pos_err.append(np.linalg.norm(e))
             e_rot = log_so3(R @ exp_so3(cols["r_des"][r]).T)
             ori_err.append(abs(float(e_rot @ n_f)) if aligning else np.linalg.norm(e_rot))

@@ -12,7 +12,10 @@ For the operational point E (the tool frame by default), at a joint configuratio
   ``b~ = b - J^T Lambda h`` and ``h = Jdot qd`` (eq. 10-11). ``b~`` is exactly quadratic in qd,
   so ``C~[:, i] = b~(e_i)`` and ``B~[:, (i, j)] = b~(e_i + e_j) - b~(e_i) - b~(e_j)`` (i < j, in the
   order of eq. 13: (1,2), (1,3), ..., (n-1,n)). For the 3-D task the same with ``J3, Lambda3``
-  gives eq. 26's ``B~_r, C~_r``;
+  gives ``B3, C3``: ``b - J3^T Lambda3 h``, the whole joint-space ``b`` - not eq. 26's ``b~_r``
+  (``J^T Jbar^T b - J^T Lambda_r h``), from which it differs by ``N^T b``, a null-space torque
+  that leaves the task's motion unchanged and keeps ``b`` from driving the self-motion
+  (docs/controller.md, the equations' table);
 * ``g``: gravity torques.
 
 Singular configurations (sec. 6): ``Lambda^-1 = J A^-1 J^T`` is always defined; near a

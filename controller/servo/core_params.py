@@ -114,6 +114,10 @@ def core_segment(seg: Segment) -> core.Segment:
         fs.f_d_W, fs.n = np.asarray(f.f_d_W, float), np.asarray(f.n, float)
         fs.approach_speed_m_s, fs.ramp_s, fs.contact_N = f.approach_speed_m_s, f.ramp_s, f.contact_N
         fs.approach_limit_m, fs.align, fs.comply = f.approach_limit_m, f.align, f.comply
+        if f.free_axis_W is not None:
+            fs.has_free_axis, fs.free_axis = True, np.asarray(f.free_axis_W, float)
+        if f.m_d_W is not None:
+            fs.m_d_W = np.asarray(f.m_d_W, float)
         out.has_force, out.force = True, fs
     if seg.poses is not None:
         out.poses = [np.asarray(R, float) for R in seg.poses]

@@ -29,8 +29,15 @@ class ForceSpec:
     ramp_s: float = 0.5
     contact_N: float = 2.0
     approach_limit_m: float = 0.05
-    align: bool = False  # in contact, the moments about the axes orthogonal to n are controlled to zero
+    align: bool = False  # in contact, the moments about the axes orthogonal to n are controlled to m_d_W
     comply: bool = False  # after a contact, the forces across n are controlled to zero (free motion)
+    free_axis_W: np.ndarray | None = None  # or only along this unit axis across n (one free tangent)
+    m_d_W: np.ndarray | None = None  # aligning: the moment the tool applies about the axes across n (None: 0)
+
+    @property
+    def complies(self) -> bool:
+        """Some translation across n is free (comply: both; a free axis: that one)."""
+        return self.comply or self.free_axis_W is not None
 
     @functools.cached_property
     def n(self) -> np.ndarray:

@@ -79,7 +79,7 @@ def limits_of(cfg: ServoConfig, robot: RobotDescription, force_sensing: bool) ->
     shoulder = robot.model.jointPlacements[2].translation.copy() if robot.nq >= 2 else np.zeros(3)
     return Limits(cfg.max_speed_m_s, cfg.max_angular_speed_rad_s, cfg.max_acceleration_m_s2, cfg.max_force_N,
                   cfg.max_approach_speed_m_s, cfg.workspace_radius_m, cfg.workspace_min_z_m, shoulder,
-                  robot.q_min_rad, robot.q_max_rad, force_sensing, dict(robot.named_configurations))
+                  robot.q_min_rad, robot.q_max_rad, force_sensing, dict(robot.named_configurations), cfg.max_moment_Nm)
 
 
 class _Servo:

@@ -123,6 +123,9 @@ class TaskSpec:
     approach_limit_m: float = 0.05  # force: no contact within this much approach is a fault
     align: bool = False  # force: in contact, control the moments about the axes across the force to zero
     comply: bool = False  # force: after a contact, control the forces across the force direction to zero
+    free_axis: tuple[float, float, float] | None = None  # force: or only along this axis across the force
+    moment_Nm: tuple[float, float, float] | None = None  # force, aligning: the moment to apply across the force
+    frame: Literal["world", "tool"] = "world"  # force: the axes of force_N, free_axis, moment_Nm (tool: at the start)
     null_space: NullSpaceSpec | None = None  # a null-space task (posture, joint limits, singularities)
     tilt_deg: float = 40.0  # identify_payload: the tool tilted this much about world x and y, both ways
     move_s: float = 1.0  # identify_payload: each turn to the next orientation
@@ -406,6 +409,7 @@ class Limits:
     q_max: np.ndarray
     force_sensing: bool = False  # a wrist F/T sensor sampling at every SYNC, in the controller's model
     named_q: dict[str, np.ndarray] = field(default_factory=dict)  # the robot's named configurations
+    max_moment_Nm: float = 5.0
 
 
 def rpy_matrix(rpy_deg) -> np.ndarray:
@@ -430,9 +434,9 @@ def plan(spec: TaskSpec, index: int, p0: np.ndarray, R0: np.ndarray, q0: np.ndar
     k = spec.kind
     p0 = np.asarray(p0, float)
     seg = Segment(spec, index, 0.0, p0, R0, p0, R0, q0=np.asarray(q0, float))
-    if (spec.align or spec.comply) and k != "force":
-        raise TaskRejected(f"{where}: align and comply are for force tasks (a flat tool face pressed on a "
-                           "surface; an insertion)")
+    if (spec.align or spec.comply or spec.free_axis is not None or spec.moment_Nm is not None) and k != "force":
+        raise TaskRejected(f"{where}: align, comply, free_axis and moment_Nm are for force tasks (a flat tool face "
+                           "pressed on a surface; an insertion)")
     if k == "hold":
         if spec.duration_s <= 0:
             raise TaskRejected(f"{where}: hold needs duration_s > 0")
@@ -620,8 +624,7 @@ def _plan_force(seg: Segment, where: str, limits: Limits, previous: Segment | No
     if not limits.force_sensing:
         raise TaskRejected(f"{where}: a force task needs the wrist F/T sensor sampling at every SYNC (TPDO1 "
                            "transmission type 1) and its frame in the controller's model; this servo has not")
-    f = np.asarray(spec.force_N, float)
-    mag = float(np.linalg.norm(f))
+    mag = float(np.linalg.norm(spec.force_N))
     if not 0.0 < mag <= limits.max_force_N:
         raise TaskRejected(f"{where}: force_N magnitude {mag:.1f} N; allowed above 0 and up to {limits.max_force_N} N")
     if not 0.0 < spec.approach_speed_m_s <= limits.max_approach_speed_m_s:
@@ -633,14 +636,34 @@ def _plan_force(seg: Segment, where: str, limits: Limits, previous: Segment | No
         raise TaskRejected(f"{where}: force_ramp_s must be >= 0")
     if not 0.0 < spec.approach_limit_m <= 0.2:
         raise TaskRejected(f"{where}: approach_limit_m {spec.approach_limit_m}; allowed above 0 and up to 0.2 m")
-    if spec.space != "pose" or spec.controller != "opspace":
-        raise TaskRejected(f"{where}: a force task is a 6-D operational space task (space = 'pose', "
-                           "controller = 'opspace')")
+    if spec.controller != "opspace":
+        raise TaskRejected(f"{where}: a force task is an operational space task (controller = 'opspace')")
+    if spec.space == "position" and (spec.align or spec.moment_Nm is not None):
+        raise TaskRejected(f"{where}: the 3-D position task (space = 'position') does not control the orientation, "
+                           "so it cannot align or apply a moment")
     if spec.rpy_deg is not None or spec.rotate_deg is not None:
         raise TaskRejected(f"{where}: a force task keeps its orientation; use goto to rotate")
+    f, m_d, axis = force_vectors_W(spec, seg.R0)
+    n = f / mag
+    if axis is not None:
+        if spec.comply:
+            raise TaskRejected(f"{where}: give comply (both translations across the force free) or free_axis (one), "
+                               "not both")
+        if abs(float(axis @ n)) > 1e-6:
+            raise TaskRejected(f"{where}: free_axis is {math.degrees(math.acos(min(1.0, abs(float(axis @ n))))):.1f} "
+                               "deg from the force direction; it must be across it (90 deg)")
+    if m_d is not None:
+        if not spec.align:
+            raise TaskRejected(f"{where}: moment_Nm needs align = true (the moments across the force are then "
+                               "torque-controlled)")
+        if abs(float(m_d @ n)) > 1e-6 * max(1.0, float(np.linalg.norm(m_d))):
+            raise TaskRejected(f"{where}: moment_Nm has {float(m_d @ n):.3f} N m about the force direction; only the "
+                               "moments about the axes across it are controlled (the rotation about it is held)")
+        if float(np.linalg.norm(m_d)) > limits.max_moment_Nm:
+            raise TaskRejected(f"{where}: moment_Nm magnitude {float(np.linalg.norm(m_d)):.2f} N m; allowed up to "
+                               f"{limits.max_moment_Nm} N m (servo.max_moment_Nm)")
     seg.force = ForceSpec(f, spec.approach_speed_m_s, spec.force_ramp_s, spec.contact_N, spec.approach_limit_m,
-                          spec.align, spec.comply)
-    n = seg.force.n
+                          spec.align, spec.comply, axis, m_d)
     _validate_point(seg.p0 + spec.approach_limit_m * n, f"{where}: the farthest the approach may go,", limits)
     if spec.position_m is None and spec.offset_m is None:
         if spec.duration_s <= 0:
@@ -655,13 +678,16 @@ def _plan_force(seg: Segment, where: str, limits: Limits, previous: Segment | No
         raise TaskRejected(f"{where}: the motion has {1e3 * along:.1f} mm along the force direction; a force task "
                            "moves only across it (the force decides where the tool is along it)")
     d = d - along * n
+    if seg.force.free_axis_W is not None and abs(float(d @ seg.force.free_axis_W)) > 1e-3:
+        raise TaskRejected(f"{where}: the motion has {1e3 * float(d @ seg.force.free_axis_W):.1f} mm along the free "
+                           "axis; that translation is the contact's to decide (move across both)")
     if spec.comply:
         raise TaskRejected(f"{where}: a complying force task does not move (its translations across the force "
                            "are free); give it a duration_s")
     if previous is None or previous.force is None or not np.allclose(previous.force.n, n, atol=1e-6):
         raise TaskRejected(f"{where}: a force task that moves must follow a force task along the same direction "
                            "(one without motion, that makes the contact first)")
-    if previous.force.comply:
+    if previous.force.complies:
         raise TaskRejected(f"{where}: a force task that moves cannot follow a complying one (where the compliance "
                            "left the tool across the force is known only then)")
     L = float(np.linalg.norm(d))
@@ -670,6 +696,15 @@ def _plan_force(seg: Segment, where: str, limits: Limits, previous: Segment | No
     seg.p1 = seg.p0 + d
     seg._profile = trapezoid_for(L, spec.duration_s, spec.speed_m_s, spec.ramp_s)
     seg.duration = seg._profile.duration + spec.settle_s
+
+
+def force_vectors_W(spec: TaskSpec, R0: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """A force task's ``force_N``, ``moment_Nm`` and unit ``free_axis`` in world axes: as given
+    (``frame = "world"``) or in the tool's axes at the task's start, ``R0`` (``frame = "tool"``)."""
+    S = R0 if spec.frame == "tool" else np.eye(3)
+    m_d = S @ np.asarray(spec.moment_Nm, float) if spec.moment_Nm is not None else None
+    axis = _unit(S @ np.asarray(spec.free_axis, float), "free_axis") if spec.free_axis is not None else None
+    return S @ np.asarray(spec.force_N, float), m_d, axis
 
 
 def _validate_point(p: np.ndarray, what: str, limits: Limits) -> None:

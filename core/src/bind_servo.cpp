@@ -225,7 +225,9 @@ void bind_servo(nb::module_& m) {
       .def_rw("f_d_W", &ForceSpec::f_d_W).def_rw("approach_speed_m_s", &ForceSpec::approach_speed_m_s)
       .def_rw("ramp_s", &ForceSpec::ramp_s).def_rw("contact_N", &ForceSpec::contact_N)
       .def_rw("approach_limit_m", &ForceSpec::approach_limit_m).def_rw("align", &ForceSpec::align)
-      .def_rw("comply", &ForceSpec::comply).def_rw("n", &ForceSpec::n);
+      .def_rw("comply", &ForceSpec::comply).def_rw("n", &ForceSpec::n)
+      .def_rw("has_free_axis", &ForceSpec::has_free_axis).def_rw("free_axis", &ForceSpec::free_axis)
+      .def_rw("m_d_W", &ForceSpec::m_d_W);
 
   nb::class_<Trapezoid>(m, "Trapezoid")
       .def(nb::init<>())
@@ -476,10 +478,12 @@ void bind_servo(nb::module_& m) {
     min_jerk(t, s, ds, dds);
     return nb::make_tuple(s, ds, dds);
   });
-  m.def("force_task_matrices", [](const Vec3& n, bool align, bool comply) {
-    const TaskMatrices tm = force_task_matrices(n, align, comply);
+  m.def("force_task_matrices", [](const Vec3& n, bool align, bool comply, nb::object free_axis) {
+    Vec3 a;
+    if (!free_axis.is_none()) a = nb::cast<Eigen::Vector3d>(free_axis);
+    const TaskMatrices tm = force_task_matrices(n, align, comply, free_axis.is_none() ? nullptr : &a);
     return nb::make_tuple(Eigen::MatrixXd(tm.omega), Eigen::MatrixXd(tm.omega_tilde));
-  });
+  }, nb::arg("n"), nb::arg("align"), nb::arg("comply"), nb::arg("free_axis").none() = nb::none());
   m.def("py_repr", &py_repr);
   m.def("motion_command", [](const Vec3& p, const Mat3& R, const Vec3& v, const Vec3& w, const Reference& ref,
                              const Gains& g, int m_, const Vec3& e_ori) {

@@ -1062,10 +1062,10 @@ VecN ServoCore::force_law(const Segment& seg, const Reference& ref, const Gains&
     ++counter(C_CONTACTS_LOST);
     event("contact_lost", "\"segment\": " + std::to_string(seq_.index));
   }
-  if (seg.force.comply && force_->engaged) {
+  if (seg.force.complies() && force_->engaged) {
     const Vec3 d = p - ref.p;
     const Vec3 n = seg.force.n;
-    const double across = (d - d.dot(n) * n).norm();
+    const double across = seg.force.comply ? (d - d.dot(n) * n).norm() : std::abs(d.dot(seg.force.free_axis));
     if (across > cfg.max_comply_m) {
       char buf[200];
       std::snprintf(buf, sizeof buf,
@@ -1089,7 +1089,7 @@ VecN ServoCore::force_law(const Segment& seg, const Reference& ref, const Gains&
   }
   force_cmd_ = cmd;
   has_force_cmd_ = true;
-  return opspace(ref, 6, gains, null_accel, &cmd);
+  return opspace(ref, seg.m, gains, null_accel, &cmd);
 }
 
 void ServoCore::identify(const Segment& seg, double t) {
@@ -1169,6 +1169,7 @@ VecN ServoCore::opspace(const Reference& ref, int m, const Gains& gains, const V
   if (force) {  // the position along the force direction is the force's to decide
     const Vec3 n = force_->spec.n;
     d = d - d.dot(n) * n;
+    if (force_->spec.has_free_axis && force_->engaged) d = d - d.dot(force_->spec.free_axis) * force_->spec.free_axis;
   }
   const bool free_ = force && force_->spec.comply && force_->engaged;
   const double err = free_ ? 0.0 : std::sqrt(d.dot(d));
@@ -1202,8 +1203,9 @@ VecN ServoCore::opspace(const Reference& ref, int m, const Gains& gains, const V
                            force ? &force->xdot_f : nullptr);
     } else {
       const Mat3N J3 = op_.J.topRows<3>();
-      tau = unified_torque(J3, c.Lambda3, c.A, c.B3, c.C3, g, qd_, v, f_m.head<3>(), gains, tm, nullptr, null_accel,
-                           c.A_inv, qq_, q2_, nullptr);
+      tau = unified_torque(J3, c.Lambda3, c.A, c.B3, c.C3, g, qd_, v, f_m.head<3>(), gains, tm,
+                           force ? &force->f_a : nullptr, null_accel, c.A_inv, qq_, q2_,
+                           force ? &force->xdot_f : nullptr);
     }
   }
   // friction feedforward at the joint velocity the reference asks for (and a guarded move's)

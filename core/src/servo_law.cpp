@@ -85,7 +85,7 @@ VecN unified(const Eigen::Matrix<double, M, Eigen::Dynamic, 0, M, kMaxJoints>& J
   if (tm.motion_only) {
     inner = f_m + gains.kvq * xdot;
   } else {
-    if (M != 6) throw std::invalid_argument("force control is a 6-D task");
+    // the 3-D task (eq. 25) takes the translational block: force along n, position across it
     const VecM v_f = xdot_f ? VecM(xdot - xdot_f->template head<M>()) : xdot;
     const auto om = tm.omega.template topLeftCorner<M, M>();
     const auto omt = tm.omega_tilde.template topLeftCorner<M, M>();
@@ -399,7 +399,7 @@ void OperationalEstimator::twist(const VecN& qd, Vec3& v, Vec3& w) const {
 
 // --- force ------------------------------------------------------------------------------------
 
-TaskMatrices force_task_matrices(const Vec3& n, bool align, bool comply) {
+TaskMatrices force_task_matrices(const Vec3& n, bool align, bool comply, const Vec3* free_axis) {
   const Mat3 nn = n * n.transpose();
   TaskMatrices tm;
   tm.motion_only = false;
@@ -410,6 +410,10 @@ TaskMatrices force_task_matrices(const Vec3& n, bool align, bool comply) {
   if (comply) {
     tm.omega.topLeftCorner<3, 3>().setZero();
     tm.omega_tilde.topLeftCorner<3, 3>().setIdentity();
+  } else if (free_axis) {
+    const Mat3 aa = *free_axis * free_axis->transpose();
+    tm.omega.topLeftCorner<3, 3>() -= aa;
+    tm.omega_tilde.topLeftCorner<3, 3>() += aa;
   }
   if (align) {
     tm.omega.bottomRightCorner<3, 3>() = nn;
@@ -440,9 +444,10 @@ Vec3 at_most(const Vec3& v, double limit) {
 ForceControl::ForceControl(const ForceSpec& s, const ForceGains& g) : spec(s), gains(g) { set_matrices(s); }
 
 void ForceControl::set_matrices(const ForceSpec& s) {
+  const Vec3* axis = s.has_free_axis ? &s.free_axis : nullptr;
   free_ = force_task_matrices(s.n, false, false);
-  contact_ = (s.align || s.comply) ? force_task_matrices(s.n, s.align, s.comply) : free_;
-  reapproach_ = s.comply ? force_task_matrices(s.n, false, true) : free_;
+  contact_ = (s.align || s.complies()) ? force_task_matrices(s.n, s.align, s.comply, axis) : free_;
+  reapproach_ = s.complies() ? force_task_matrices(s.n, false, s.comply, axis) : free_;
 }
 
 const TaskMatrices& ForceControl::tm() const {
@@ -457,7 +462,9 @@ void ForceControl::retarget(const ForceSpec& s) {
     t_phase = 0.0;
   }
   if (s.align != spec.align) integral_m.setZero();
-  if (s.align != spec.align || s.comply != spec.comply) set_matrices(s);
+  if (s.align != spec.align || s.comply != spec.comply || s.has_free_axis != spec.has_free_axis ||
+      s.free_axis != spec.free_axis)
+    set_matrices(s);
   spec = s;
 }
 
@@ -535,19 +542,19 @@ ForceCommand ForceControl::step(const Vec3& f_applied_W, const Vec3& p_W, double
       integral = std::min(lim, std::max(-lim, integral + err * dt));
     }
     cmd.f_a.head<3>() = (f_ref + g.kpf * err + g.kif * integral) * n;
-    if (spec.align) {
+    if (spec.align) {  // the moments across n to m_d: M_a* = m_d - kpm e - kim integral(e), e = m_t - m_d
       const Vec3& m = *m_applied_W;
-      const Vec3 m_t = m - m.dot(n) * n;
+      const Vec3 e = (m - m.dot(n) * n) - spec.m_d_W;
       if (g.kim > 0.0 && phase == REGULATE) {
         const double lim = g.integral_limit_Nm / g.kim;
-        integral_m = (integral_m + m_t * dt).cwiseMax(-lim).cwiseMin(lim);
+        integral_m = (integral_m + e * dt).cwiseMax(-lim).cwiseMin(lim);
       }
-      cmd.f_a.tail<3>() = -g.kpm * m_t - g.kim * integral_m;
-      cmd.xdot_f.tail<3>() = at_most(-g.kam * m_t, g.max_align_speed_rad_s);
+      cmd.f_a.tail<3>() = spec.m_d_W - g.kpm * e - g.kim * integral_m;
+      cmd.xdot_f.tail<3>() = at_most(-g.kam * e, g.max_align_speed_rad_s);
     }
   }
-  if (spec.comply && engaged) {
-    const Vec3 f_t = f_applied_W - f_n * n;
+  if (spec.complies() && engaged) {  // the free translations: zero force, a velocity reference towards it
+    const Vec3 f_t = spec.comply ? Vec3(f_applied_W - f_n * n) : Vec3(f_applied_W.dot(spec.free_axis) * spec.free_axis);
     cmd.f_a.head<3>() -= g.kpf * f_t;
     cmd.xdot_f.head<3>() += at_most(-g.kac * f_t, g.max_comply_speed_m_s);
   }
@@ -749,9 +756,12 @@ void TaskSequence::absolute() {
 }
 
 void TaskSequence::leave_force(const Segment& seg, const Vec3& p) {
+  // where the force left the tool along n, and across it where the task complied
   const Vec3 n = seg.force.n;
   const Vec3 off = p - (seg.p1 + p_shift);
-  p_shift = p_shift + (complied_ ? off : Vec3(off.dot(n) * n));
+  Vec3 left = off.dot(n) * n;
+  if (complied_ && seg.force.has_free_axis) left += off.dot(seg.force.free_axis) * seg.force.free_axis;
+  p_shift = p_shift + (complied_ && seg.force.comply ? off : left);
   shifting_ = true;
   complied_ = false;
 }

@@ -166,11 +166,19 @@ class OperationalEstimator {
 
 enum ForcePhase { NONE = 0, APPROACH = 1, RAMP = 2, REGULATE = 3 };
 
+// A force task's selection (eq. 14-19) in the frame whose z is n = f_d / |f_d|: force along n;
+// across it, position control, or free with zero force (comply: both axes; free_axis: that one);
+// the rotations under position control, or (align) the moments about the two axes across n
+// controlled to m_d_W (zero: the face turns flush), the rotation about n held
 struct ForceSpec {
   Vec3 f_d_W = Vec3::Zero();
   double approach_speed_m_s = 0.02, ramp_s = 0.5, contact_N = 2.0, approach_limit_m = 0.05;
   bool align = false, comply = false;
   Vec3 n = Vec3::UnitZ();  // f_d / |f_d|
+  bool has_free_axis = false;
+  Vec3 free_axis = Vec3::Zero();  // unit, across n
+  Vec3 m_d_W = Vec3::Zero();      // across n
+  bool complies() const { return comply || has_free_axis; }
 };
 
 struct ForceGains {
@@ -178,7 +186,7 @@ struct ForceGains {
   double kpm = 0, kim = 0, integral_limit_Nm = 0, kam = 0, max_align_speed_rad_s = 0, kac = 0, max_comply_speed_m_s = 0;
 };
 
-TaskMatrices force_task_matrices(const Vec3& n, bool align, bool comply);
+TaskMatrices force_task_matrices(const Vec3& n, bool align, bool comply, const Vec3* free_axis = nullptr);
 
 struct ForceCommand {
   Vec6 f_a = Vec6::Zero(), xdot_f = Vec6::Zero();

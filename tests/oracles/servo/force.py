@@ -21,7 +21,14 @@ A *complying* task (``comply``: an insertion) sets the translations across ``n``
 with zero controlled force - the paper's ``Sigma_f`` with the diagonal elements of free motions
 zero, here ``Sigma_f = 0``: ``Omega`` loses its translation block, ``Omega~`` has ``I`` there -
 once a contact was made, and from then on also while approaching again (a peg that a chamfer
-guided over its hole drops in, and its walls guide it further down).
+guided over its hole drops in, and its walls guide it further down). With a *free axis* ``a``
+(across ``n``) only that translation is free: ``Sigma_f = diag(1, 0, 0)`` in the frame
+``(n x a, a, n)``, ``Omega``'s translation block ``I - n n^T - a a^T``, ``Omega~``'s
+``n n^T + a a^T`` - a force along ``n``, zero force along ``a``, position along the third axis.
+
+These are the selections of eq. 14-19 this servo runs: force along one axis ``n``; across it
+position or zero force per axis; the rotations under position control, or the two across ``n``
+under moment control (aligning) to a desired moment ``m_d`` (zero: the face lies flush).
 
 Per cycle, from the wrist sensor's last whole sample (the applied wrench about the tool point,
 :func:`applied_wrench_W`), a :class:`ForceControl` is in one of three phases:
@@ -45,14 +52,15 @@ In contact ``F_s* = -kvf xdot`` and, along ``n``,
 
 (the paper's force servo of Figure 1 with proportional feedback of the sensed force, and an
 integral for what the model leaves out); aligning, about the axes orthogonal to ``n``, with
-``m_t = (I - n n^T) m`` the applied moment there,
+``m_t = (I - n n^T) m`` the applied moment there and ``e = m_t - m_d``,
 
-    M_a* = -kpm m_t - kim * integral(m_t) dt,
+    M_a* = m_d - kpm e - kim * integral(e) dt,
 
-and the velocity term damps the tangential rotation towards ``w_a = -kam m_t`` (at most
-``max_align_speed``) instead of zero; complying, across ``n``, ``F_a* = -kpf f_t`` and the velocity
-reference ``v_c = -kac f_t`` (at most ``max_comply_speed``), ``f_t`` the applied force across
-``n`` - the aligning counterpart of the approach's guarded move:
+and the velocity term damps the tangential rotation towards ``w_a = -kam e`` (at most
+``max_align_speed``) instead of zero; complying, across ``n`` (or along the free axis),
+``F_a* = -kpf f_t`` and the velocity reference ``v_c = -kac f_t`` (at most
+``max_comply_speed``), ``f_t`` the applied force there - the aligning counterpart of the
+approach's guarded move:
 turning the tool about its tip moves the whole arm, and the joints' Coulomb friction (7-27 N m
 on the PUMA's first three) holds it against a moment of a few tenths of a N m unless the
 servo's friction feedforward knows which way the joints are meant to go (without it the face
@@ -105,7 +113,8 @@ class ForceGains:
     max_comply_speed_m_s: float = 0.0
 
 
-def force_task_matrices(n: np.ndarray, align: bool = False, comply: bool = False) -> TaskMatrices:
+def force_task_matrices(n: np.ndarray, align: bool = False, comply: bool = False,
+                        free_axis: np.ndarray | None = None) -> TaskMatrices:
     """Omega and Omega~ (eq. 15, 18) for force control along the unit vector ``n``, motion in
     the plane orthogonal to it (``comply``: free, zero controlled force), and orientation control
     about all axes - or, ``align``, only about ``n``, the moments about the other two being
@@ -118,6 +127,10 @@ def force_task_matrices(n: np.ndarray, align: bool = False, comply: bool = False
     if comply:
         omega[:3, :3] = 0.0
         omega_t[:3, :3] = np.eye(3)
+    elif free_axis is not None:  # one tangent free: Sigma_f = diag(1, 0, 0) in the frame (position, free, n)
+        aa = np.outer(free_axis, free_axis)
+        omega[:3, :3] -= aa
+        omega_t[:3, :3] += aa
     if align:
         omega[3:, 3:] = nn
         omega_t[3:, 3:] = np.eye(3) - nn
@@ -176,9 +189,10 @@ class ForceControl:
 
     def _set_matrices(self, spec: ForceSpec) -> None:
         n = spec.n
+        a = spec.free_axis_W
         self._free = force_task_matrices(n)  # the first approach, and tasks that neither align nor comply
-        self._contact = force_task_matrices(n, spec.align, spec.comply) if spec.align or spec.comply else self._free
-        self._reapproach = force_task_matrices(n, comply=True) if spec.comply else self._free
+        self._contact = force_task_matrices(n, spec.align, spec.comply, a) if spec.align or spec.complies else self._free
+        self._reapproach = force_task_matrices(n, comply=spec.comply, free_axis=a) if spec.complies else self._free
 
     @property
     def tm(self) -> TaskMatrices:
@@ -197,7 +211,8 @@ class ForceControl:
             self.phase, self.t_phase = ForcePhase.RAMP, 0.0
         if spec.align != self.spec.align:
             self.integral_m = np.zeros(3)
-        if (spec.align, spec.comply) != (self.spec.align, self.spec.comply):
+        if (spec.align, spec.comply) != (self.spec.align, self.spec.comply) or \
+                not _same_axis(spec.free_axis_W, self.spec.free_axis_W):
             self._set_matrices(spec)
         self.spec = spec
 
@@ -265,17 +280,23 @@ class ForceControl:
                 self.integral = min(lim, max(-lim, self.integral + err * dt))
             f_a[:3] = (f_ref + g.kpf * err + g.kif * self.integral) * n
             if spec.align:
-                m_t = m_applied_W - float(m_applied_W @ n) * n
+                m_d = np.zeros(3) if spec.m_d_W is None else spec.m_d_W
+                e = (m_applied_W - float(m_applied_W @ n) * n) - m_d
                 if g.kim > 0.0 and self.phase == ForcePhase.REGULATE:
                     lim = g.integral_limit_Nm / g.kim
-                    self.integral_m = np.clip(self.integral_m + m_t * dt, -lim, lim)
-                f_a[3:] = -g.kpm * m_t - g.kim * self.integral_m
-                xdot[3:] = _at_most(-g.kam * m_t, g.max_align_speed_rad_s)
-        if spec.comply and self.engaged:
-            f_t = f_applied_W - f_n * n
+                    self.integral_m = np.clip(self.integral_m + e * dt, -lim, lim)
+                f_a[3:] = m_d - g.kpm * e - g.kim * self.integral_m
+                xdot[3:] = _at_most(-g.kam * e, g.max_align_speed_rad_s)
+        if spec.complies and self.engaged:
+            a = spec.free_axis_W
+            f_t = f_applied_W - f_n * n if spec.comply else float(f_applied_W @ a) * a
             f_a[:3] -= g.kpf * f_t
             xdot[:3] += _at_most(-g.kac * f_t, g.max_comply_speed_m_s)
         return ForceCommand(f_a, xdot, f_ref * n, self.phase)
+
+
+def _same_axis(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and bool(np.array_equal(a, b)))
 
 
 def _at_most(v: np.ndarray, limit: float) -> np.ndarray:
