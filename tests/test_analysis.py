@@ -23,7 +23,7 @@ from robots.description import TOOL_FRAME, load_robot
 from tools.analysis import optimize as op
 from tools.analysis import paper
 from tools.analysis import twolink as tl
-from tools.analysis.geometry import brute_force_radius, inscribed_radius, zonogon_vertices
+from tools.analysis.geometry import brute_force_radius, inscribed_radius, isotropic_force, zonogon_vertices
 from tools.analysis.performance import POSITION, Actuators, TaskSpace, available_at_rest, available_at_speed, evaluate
 from tools.cli import main
 
@@ -79,6 +79,24 @@ def test_inscribed_radius_closed_forms_and_sentinels():
 
 
 # --- force normalisation (eq. 40, 46-47) ------------------------------------------------------
+
+@pytest.mark.parametrize("shape, seed", [((2, 2), 1), ((3, 3), 2), ((3, 6), 3), ((2, 4), 4)])
+def test_the_isotropic_force_matches_a_search_over_directions(shape, seed):
+    """eq. 35: the largest force along u the joints hold is min_i gamma_i / |J_i . u|; the
+    isotropic force is its minimum over u - the closed form against a sampled search, and for a
+    square J against the inscribed ball of J^-T (Gamma - g) over the torque box."""
+    rng = np.random.default_rng(seed)
+    J, gamma = rng.normal(size=shape), rng.uniform(5, 50, size=shape[1])
+    u = rng.normal(size=(40000, shape[0]))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    reach = np.min(gamma / np.maximum(np.abs(u @ J), 1e-300), axis=1)
+    f = isotropic_force(J, gamma)
+    assert f <= reach.min() * (1 + 1e-12) and reach.min() <= f * 1.02
+    if shape[0] == shape[1]:
+        assert f == pytest.approx(inscribed_radius(np.linalg.inv(J).T * gamma), rel=1e-9)
+    J[:, 0] = 0.0  # a joint that feels no force constrains nothing
+    assert isotropic_force(J, gamma) == pytest.approx(np.min(gamma[1:] / np.linalg.norm(J[:, 1:], axis=0)))
+
 
 def test_available_torque_at_rest_and_its_sentinel():
     act = Actuators.symmetric([10.0, 10.0, 10.0])
@@ -194,6 +212,21 @@ def test_two_link_averages_are_within_the_targets_of_the_paper(table):
         assert abs(r["av_bar"] / tl.PAPER[name]["av_bar"] - 1) <= 0.20, (name, r)
 
 
+def test_the_elbow_actuators_mass_slows_both_designs_and_leaves_the_shoulder_alone(table):
+    """sec. 10's actuator masses: the elbow's (0.02 kg per N m, assumed) at the end of link 1 lowers
+    every average and keeps the optimized design ahead; the force the tool can apply at rest is
+    bounded by the elbow joint, which the mass on link 1 does not load."""
+    heavy = table["with_actuator_mass"]
+    assert heavy["elbow_actuator_kg"] == {"initial": 4.0, "optimized": 2.6}
+    for name in ("initial", "optimized"):
+        assert heavy[name]["a0_bar"] < table[name]["a0_bar"] and heavy[name]["av_bar"] < table[name]["av_bar"]
+        assert heavy[name]["f0_bar"] == pytest.approx(table[name]["f0_bar"])
+        assert table[name]["f0_bar"] > 0
+    assert heavy["optimized"]["a0_bar"] > heavy["initial"]["a0_bar"]
+    d = tl.with_elbow_actuator(tl.INITIAL, 0.02)
+    assert d.m_kg[0] == pytest.approx(16.5) and d.r_m[0] == pytest.approx((12.5 * 0.25 + 4.0 * 0.5) / 16.5)
+
+
 def test_two_link_qualitative_pattern_holds(table):
     i, o, g = table["initial"], table["optimized"], table["gains"]
     assert o["a0_bar"] > i["a0_bar"] and o["av_bar"] > i["av_bar"]
@@ -255,6 +288,18 @@ def test_puma_maps_are_finite_and_best_beats_worst():
     assert r["best"]["a0"]["value_m_s2"] > r["worst"]["a0"]["value_m_s2"] >= 0
     assert r["summary"]["av_bar"] < r["summary"]["a0_bar"]
     assert -1.0 <= r["rank_correlation_a0_vs_yoshikawa"] <= 1.0
+    f0 = np.array(r["f0_map"])
+    assert f0.shape == (7, 7) and (f0 > 0).all() and r["summary"]["f0_min"] <= r["summary"]["f0_bar"]
+
+
+def test_cli_twolink_prints_the_table_with_and_without_the_actuator_mass(capsys):
+    assert main(["analyze", "twolink", "--grid", "8"]) == 0
+    out = capsys.readouterr().out
+    assert "f0-bar" in out and "with the elbow actuator's mass at the elbow (0.02 kg per N m" in out
+    rows = [line.split()[0] for line in out.splitlines() if line.startswith("  ")]
+    assert rows.count("initial") == 2 and rows.count("optimized") == 2
+    assert main(["analyze", "twolink", "--grid", "8", "--actuator-kg-per-nm", "0"]) == 0
+    assert "elbow actuator" not in capsys.readouterr().out
 
 
 def test_cli_twolink_json_and_figures(capsys, tmp_path):
@@ -278,7 +323,7 @@ def test_cli_puma_writes_maps(capsys, tmp_path):
     assert "best" in capsys.readouterr().out
     data = json.loads((tmp_path / "puma560.json").read_text())
     assert np.array(data["a0_map"]).shape == (5, 5)
-    assert all((tmp_path / f"puma560-{k}.png").stat().st_size > 1000 for k in ("a0", "av", "yoshikawa"))
+    assert all((tmp_path / f"puma560-{k}.png").stat().st_size > 1000 for k in ("a0", "av", "yoshikawa", "f0"))
 
 
 def test_cli_rejects_a_bad_grid(capsys):

@@ -21,10 +21,15 @@ def _args(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="analysis", metavar="WHAT", required=True)
     t = sub.add_parser("twolink", help="the sec. 10 table: a0-bar, av-bar of Figure 2 and 3's designs beside the paper",
                        description="a0-bar and av-bar (m/s^2) of the two-link designs of Figures 2 and 3, the paper's "
-                                   "numbers beside them, and (--sensitivity) how each open assumption moves them.")
+                                   "numbers beside them, the isotropic applied force at rest (eq. 35), the same "
+                                   "with the elbow actuator's mass, and (--sensitivity) how each open assumption "
+                                   "moves them.")
     t.add_argument("--design", choices=("initial", "optimized", "both"), default="both")
     t.add_argument("--grid", type=_grid, default=96, metavar="N", help="N x N/2 grid over (q1, q2) (default 96)")
     t.add_argument("--sensitivity", action="store_true", help="also vary each assumption the paper leaves open")
+    t.add_argument("--actuator-kg-per-nm", type=float, default=None, metavar="KG",
+                   help="the table again with the elbow actuator's mass, KG per N m of its peak torque, at the elbow "
+                        "(default 0.02, assumed; 0: no second table)")
     t.add_argument("--json", action="store_true", help="print JSON")
     t.add_argument("--out", type=Path, metavar="DIR", help="write twolink.json and the figures (PNG) here")
     u = sub.add_parser("puma560", help="isotropic acceleration maps of the PUMA 560 over (q2, q3); best/worst poses",
@@ -56,8 +61,12 @@ def _analyze(args: argparse.Namespace) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
     if args.analysis == "twolink":
         from tools.analysis import paper
+        from tools.analysis.twolink import ACTUATOR_KG_PER_NM
         designs = ("initial", "optimized") if args.design == "both" else (args.design,)
-        result = paper.table(designs, args.grid, max(2, args.grid // 2))
+        kg = ACTUATOR_KG_PER_NM if args.actuator_kg_per_nm is None else args.actuator_kg_per_nm
+        if not kg >= 0:
+            raise ConfigError(f"--actuator-kg-per-nm {kg}: must be >= 0")
+        result = paper.table(designs, args.grid, max(2, args.grid // 2), kg)
         if args.sensitivity:
             result["sensitivity"] = paper.sensitivity()
         text = paper.render(result, result.get("sensitivity"))

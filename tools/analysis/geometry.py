@@ -93,6 +93,19 @@ def norm_and_condition(M: np.ndarray) -> tuple[float, float]:
     return float(s[0]), float(s[0] / s[-1]) if s[-1] > 0 else math.inf
 
 
+def isotropic_force(J: np.ndarray, gamma: np.ndarray) -> float:
+    """Radius of the largest ball of end-effector forces ``F`` the joints can apply statically,
+    eq. 35 read as the set ``{F : |(J^T F)_i| <= gamma_i}`` (``J``: m x n, the task's rows;
+    ``gamma``: each joint's torque amplitude left after gravity, eq. 40): for a square J exactly
+    ``J^-T (Gamma - g)`` over the torque box, for a redundant arm the forces every joint can hold.
+    The set is the intersection of the slabs ``|J_i . F| <= gamma_i`` (``J_i`` joint i's column),
+    so the radius is ``min_i gamma_i / |J_i|`` over the joints that feel a force at all."""
+    J, gamma = np.asarray(J, dtype=float), np.asarray(gamma, dtype=float)
+    norms = np.linalg.norm(J, axis=0)
+    felt = norms > 1e-12 * max(1.0, float(norms.max(initial=0.0)))
+    return float(np.min(gamma[felt] / norms[felt])) if felt.any() else math.inf
+
+
 def yoshikawa_measure(E: np.ndarray) -> float:
     """Yoshikawa's dynamic manipulability ``sqrt(det(E E^T))`` with ``E = J A^-1``."""
     return float(math.sqrt(max(np.linalg.det(E @ E.T), 0.0)))

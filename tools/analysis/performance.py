@@ -11,7 +11,9 @@ bounds, and the task space. Outputs, per configuration q:
   ``Nv = diag(gammav)``;
 * ``E0 = W E N0``, ``Ev = W E Nv`` (eq. 45, 49) and the radii of the largest balls inscribed in
   ``D_a0 = E0 D_f`` and ``D_av = Ev D_f`` (the isotropic accelerations), ``||E0||``, ``kappa(E0)``
-  and the same at velocity; Yoshikawa's measure of ``E`` beside them.
+  and the same at velocity; Yoshikawa's measure of ``E`` beside them;
+* ``f0``, the isotropic force the tool can apply at rest (eq. 35, ``F = J^-T (Gamma - g)``, with
+  the same available amplitudes ``gamma0``; :func:`~tools.analysis.geometry.isotropic_force`).
 
 Two cases the paper's formulas leave open, taken here as physically meaningful: when a bound
 interval no longer contains the gravity (plus centrifugal) load - the actuator cannot even hold
@@ -28,7 +30,7 @@ from typing import Literal
 import numpy as np
 
 from controller.params.quantities import ModelQuantities
-from tools.analysis.geometry import inscribed_radius, norm_and_condition, yoshikawa_measure
+from tools.analysis.geometry import inscribed_radius, isotropic_force, norm_and_condition, yoshikawa_measure
 
 
 VelocityTerms = Literal["paper", "box"]
@@ -124,6 +126,7 @@ class PointPerformance:
     normv: float
     kappav: float
     yoshikawa: float
+    f0: float  # isotropic applied force at zero velocity (eq. 35), N
 
 
 def evaluate(mq: ModelQuantities, q: np.ndarray, act: Actuators, task: TaskSpace = POSITION,
@@ -140,4 +143,4 @@ def evaluate(mq: ModelQuantities, q: np.ndarray, act: Actuators, task: TaskSpace
     nv, kv = norm_and_condition(Ev)
     return PointPerformance(q=np.asarray(q, dtype=float).copy(), E=E, gamma0=gamma0, gammav=gammav, E0=E0, Ev=Ev,
                             a0=inscribed_radius(E0), av=inscribed_radius(Ev), norm0=n0, kappa0=k0, normv=nv,
-                            kappav=kv, yoshikawa=yoshikawa_measure(E))
+                            kappav=kv, yoshikawa=yoshikawa_measure(E), f0=isotropic_force(c.J6[rows], gamma0))

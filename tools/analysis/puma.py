@@ -39,7 +39,7 @@ def maps(robot: RobotDescription | None = None, n2: int = 41, n3: int = 41, qd_m
                  "at_speed_fraction": at_speed, "wrist_rad": list(WRIST_RAD),
                  "q2_rad": ws.ranges[0].midpoints().round(4).tolist(), "q3_rad": ws.ranges[1].midpoints().round(4).tolist(),
                  "summary": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.summary().items()}}
-    for key in ("a0", "av", "yoshikawa"):
+    for key in ("a0", "av", "yoshikawa", "f0"):
         grid = res.grid(key)
         out[f"{key}_map"] = grid.round(4).tolist()
     for key in ("a0", "av"):
@@ -66,7 +66,8 @@ def figures(result: dict, out_dir: Path) -> list[Path]:
     paths = []
     for key, title, unit in (("a0", "isotropic acceleration at zero velocity", "m/s^2"),
                              ("av", f"isotropic acceleration at {result['qd_max_rad_s']} rad/s", "m/s^2"),
-                             ("yoshikawa", "Yoshikawa dynamic manipulability of E = J A^-1", "")):
+                             ("yoshikawa", "Yoshikawa dynamic manipulability of E = J A^-1", ""),
+                             ("f0", "isotropic applied force at zero velocity (eq. 35)", "N")):
         paths.append(heatmap(np.array(result[f"{key}_map"]), extent, f"PUMA 560: {title}",
                              out_dir / f"puma560-{key}.png", "q2 (deg)", "q3 (deg)", unit))
     return paths
@@ -84,4 +85,8 @@ def render(result: dict) -> str:
             v = result[label][key]
             lines.append(f"  {label:5} {key}: {v['value_m_s2']:.2f} m/s^2 at q = {v['q_rad']}")
     lines.append(f"  rank correlation of a0 with Yoshikawa's measure: {result['rank_correlation_a0_vs_yoshikawa']}")
+    f0 = np.array(result["f0_map"])
+    i = np.unravel_index(np.argmin(f0), f0.shape)
+    lines.append(f"  isotropic applied force at rest (eq. 35): mean {s['f0_bar']:.1f}, min {s['f0_min']:.1f}, max "
+                 f"{s['f0_max']:.1f} N; weakest at q2 = {result['q2_rad'][i[0]]}, q3 = {result['q3_rad'][i[1]]} rad")
     return "\n".join(lines)

@@ -49,6 +49,24 @@ OPTIMIZED = TwoLinkDesign((0.60, 0.4), (16.92, 6.09), (0.20, 0.21), (1.93, 0.39)
 DESIGNS = {"initial": INITIAL, "optimized": OPTIMIZED}
 PAPER = {"initial": {"a0_bar": 38.3, "av_bar": 19.0}, "optimized": {"a0_bar": 59.7, "av_bar": 35.1}}
 
+# sec. 10: "actuators are located at the joints", their masses "linearly proportional to the peak
+# torque" - the constant is in [Khatib and Burdick 1985], not in the paper. Assumed: 0.02 kg per
+# N m of peak torque (a geared servo actuator of 50 N m/kg), the elbow's actuator a point mass at
+# the end of link 1 (the shoulder's sits on the base and moves nothing)
+ACTUATOR_KG_PER_NM = 0.02
+
+
+def with_elbow_actuator(d: TwoLinkDesign, kg_per_Nm: float = ACTUATOR_KG_PER_NM) -> TwoLinkDesign:
+    """``d`` with the elbow actuator's mass ``kg_per_Nm * peak_2`` added to link 1 at the elbow
+    (link 1's mass, centre of mass and inertia about it combined with the point mass)."""
+    ma, m1, r1, l1 = kg_per_Nm * d.peak_Nm[1], d.m_kg[0], d.r_m[0], d.l_m[0]
+    m = m1 + ma
+    r = (m1 * r1 + ma * l1) / m
+    inertia = d.I_kgm2[0] + m1 * (r1 - r) ** 2 + ma * (l1 - r) ** 2
+    return TwoLinkDesign(d.l_m, (m, d.m_kg[1]), (r, d.r_m[1]), (inertia, d.I_kgm2[1]), d.peak_Nm, d.at_speed_Nm,
+                         d.inertia_about)
+
+
 # the analysis wants Lambda exact up to the singularity itself (the servo blends earlier)
 ANALYSIS_POLICY = SingularityPolicy(s_hi=1e-10, s_lo=1e-11)
 

@@ -87,7 +87,9 @@ class WorkspaceResult:
                 "a0_max": float(a0.max()), "av_min": float(av.min()), "av_max": float(av.max()),
                 "norm0_bar": self.average("norm0"), "kappa0_bar": self.average("kappa0"),
                 "normv_bar": self.average("normv"), "kappav_bar": self.average("kappav"),
-                "yoshikawa_bar": self.average("yoshikawa"), "points": int(len(self.points)),
+                "yoshikawa_bar": self.average("yoshikawa"), "f0_bar": self.average("f0"),
+                "f0_min": float(np.array([p.f0 for p in self.points])[keep].min()),
+                "f0_max": float(np.array([p.f0 for p in self.points])[keep].max()), "points": int(len(self.points)),
                 "measure": self.workspace.measure}
 
 
