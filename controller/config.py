@@ -64,6 +64,8 @@ class ServoConfig:
     ft_range_N: float = 500.0
     ft_range_Nm: float = 25.0
     max_payload_kg: float = 10.0  # an identify_payload task that finds more faults (a wrong sensor or frame)
+    integral_limit_m_s2: float = 10.0  # gains.ki_pos: |ki integral| at most this per axis
+    integral_limit_rad_s2: float = 50.0  # gains.ki_ori (a tool's unmodelled moment asks tens of rad/s^2)
     settle_cycles: int = 20  # after all drives report OPERATION ENABLED, before the first task
     enable_timeout_s: float = 2.0  # ENABLING longer than this (a drive that will not enable): FAULT
     ft_bias_on_start: bool = True
@@ -107,6 +109,10 @@ class ServoConfig:
             raise ConfigError("servo.ft_range_N and servo.ft_range_Nm must be > 0")
         if not self.max_payload_kg > 0:
             raise ConfigError("servo.max_payload_kg must be > 0")
+        if not (self.gains.ki_pos >= 0 and self.gains.ki_ori >= 0 and self.integral_limit_m_s2 >= 0
+                and self.integral_limit_rad_s2 >= 0):
+            raise ConfigError("servo.gains.ki_pos, servo.gains.ki_ori, servo.integral_limit_m_s2 and "
+                              "servo.integral_limit_rad_s2 must be >= 0")
         if self.glitch_fault_samples < 1:
             raise ConfigError(f"servo.glitch_fault_samples: {self.glitch_fault_samples}; allowed >= 1 (1: the first faults)")
         if not 0.1 <= self.feedback_timeout_fraction <= 0.95:

@@ -112,3 +112,14 @@ def test_an_unknown_payload_is_identified_and_the_circle_meets_its_bound(run_loc
     assert np.linalg.norm(np.array(found["com_m"]) - [0.02, -0.01, 0.06]) <= 0.01
     assert seg(r, "circle")["pos_err_mm"]["rms"] <= 1.0 and seg(r, "circle")["pos_err_mm"]["max"] <= 3.0
     assert seg(r, "circle_unknown")["pos_err_mm"]["rms"] > 5 * seg(r, "circle")["pos_err_mm"]["rms"]
+
+
+def test_the_integral_term_takes_out_what_the_model_leaves(run_lockstep):
+    """0.5 kg unknown at the tool, no identification: the operational-space integral term
+    (servo.gains.ki_pos, ki_ori) brings the circle back under its bound."""
+    load = {"plant": {"payload_kg": 0.5, "payload_com_m": [0.0, 0.0, 0.05]}}
+    plain = seg(run_lockstep(EXAMPLES / "circle.toml", **load), "circle")["pos_err_mm"]
+    with_i = seg(run_lockstep(EXAMPLES / "circle.toml", **load, servo={"gains": {"ki_pos": 6000.0, "ki_ori": 6000.0}}),
+                 "circle")["pos_err_mm"]
+    print(f"circle with 0.5 kg unknown: {plain} without the integral term, {with_i} with it")
+    assert plain["rms"] > 1.0 and with_i["rms"] <= 1.0 and with_i["rms"] < 0.25 * plain["rms"]

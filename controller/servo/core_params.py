@@ -51,7 +51,8 @@ def servo_params(cfg: ServoConfig, robot: RobotDescription, *, period_s: float, 
                  "feedback_loss_fault_s", "coefficient_max_age_s", "start_timeout_s", "lockstep_stall_timeout_s",
                  "velocity_filter_hz", "observer_model_acceleration", "use_drive_velocity", "heartbeat_period_ms",
                  "drive_heartbeat_timeout_periods", "safe_hold_kp", "safe_hold_kv", "stop_timeout_s",
-                 "max_joint_speed_rad_s", "max_following_error_m", "glitch_fault_samples", "ft_range_N", "ft_range_Nm", "settle_cycles", "enable_timeout_s",
+                 "max_joint_speed_rad_s", "max_following_error_m", "glitch_fault_samples", "ft_range_N", "ft_range_Nm",
+                 "settle_cycles", "enable_timeout_s", "max_payload_kg", "integral_limit_m_s2", "integral_limit_rad_s2",
                  "force_integral_limit_N", "moment_integral_limit_Nm", "max_align_speed_rad_s", "max_align_angle_deg",
                  "max_comply_speed_m_s", "max_comply_m", "contact_loss_s", "ft_silence_fault_s"):
         setattr(p, name, getattr(cfg, name))
@@ -71,7 +72,6 @@ def servo_params(cfg: ServoConfig, robot: RobotDescription, *, period_s: float, 
     if placement is not None:
         p.R_TS, p.p_TS = placement
     p.gravity_W = np.asarray(robot.model.gravity.linear, float)
-    p.max_payload_kg = cfg.max_payload_kg
     p.fd, p.host_clock_timestamps = fd, host_clock_timestamps
     p.emcy_names = {int(k): v for k, v in EMCY_NAMES.items()}
     return p

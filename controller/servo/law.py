@@ -38,6 +38,10 @@ class Gains:
     kac: float = 0.005  # m/s per N: complying force tasks, the velocity reference across the force
     kp_joint: float = 400.0  # joint-space segments (1/s^2)
     kv_joint: float = 40.0
+    # the operational-space integral term, F_m* - ki integral(x - x_d) dt, for what the model
+    # leaves out (integrated in motion tasks, held through force tasks; servo.integral_limit_*)
+    ki_pos: float = 0.0  # 1/s^3
+    ki_ori: float = 0.0
 
 
 @dataclass(frozen=True)

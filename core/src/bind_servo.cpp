@@ -213,7 +213,8 @@ void bind_servo(nb::module_& m) {
       .def_rw("kv_ori", &Gains::kv_ori).def_rw("kvq", &Gains::kvq).def_rw("kvf", &Gains::kvf)
       .def_rw("kpf", &Gains::kpf).def_rw("kif", &Gains::kif).def_rw("kpm", &Gains::kpm).def_rw("kim", &Gains::kim)
       .def_rw("kam", &Gains::kam).def_rw("kac", &Gains::kac)
-      .def_rw("kp_joint", &Gains::kp_joint).def_rw("kv_joint", &Gains::kv_joint);
+      .def_rw("kp_joint", &Gains::kp_joint).def_rw("kv_joint", &Gains::kv_joint)
+      .def_rw("ki_pos", &Gains::ki_pos).def_rw("ki_ori", &Gains::ki_ori);
 
   nb::class_<Reference>(m, "Reference")
       .def(nb::init<>())
@@ -312,6 +313,8 @@ void bind_servo(nb::module_& m) {
       .def_rw("ft_range_N", &ServoParams::ft_range_N).def_rw("ft_range_Nm", &ServoParams::ft_range_Nm)
       .def_rw("max_following_error_m", &ServoParams::max_following_error_m)
       .def_rw("gravity_W", &ServoParams::gravity_W).def_rw("max_payload_kg", &ServoParams::max_payload_kg)
+      .def_rw("integral_limit_m_s2", &ServoParams::integral_limit_m_s2)
+      .def_rw("integral_limit_rad_s2", &ServoParams::integral_limit_rad_s2)
       .def_rw("settle_cycles", &ServoParams::settle_cycles).def_rw("enable_timeout_s", &ServoParams::enable_timeout_s)
       .def_rw("force_integral_limit_N", &ServoParams::force_integral_limit_N)
       .def_rw("moment_integral_limit_Nm", &ServoParams::moment_integral_limit_Nm)

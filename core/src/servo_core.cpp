@@ -1092,6 +1092,25 @@ VecN ServoCore::force_law(const Segment& seg, const Reference& ref, const Gains&
   return opspace(ref, seg.m, gains, null_accel, &cmd);
 }
 
+void ServoCore::integral_term(const Vec3& e_p, int m, const Gains& gains, bool force_task, Vec6& f_m) {
+  // F_m* - ki integral(e): what the model leaves out (an unknown load, friction the model has
+  // wrong), integrated in motion tasks while running and held through force tasks (their Omega
+  // keeps it out of the force-controlled directions), clamped so that |ki integral| stays under
+  // the limit per axis
+  if (mode == Mode::RUNNING && !force_task) {
+    if (gains.ki_pos > 0) {
+      const double lim = p_.integral_limit_m_s2 / gains.ki_pos;
+      integral_p_ = (integral_p_ + e_p * law_dt_).cwiseMax(-lim).cwiseMin(lim);
+    }
+    if (gains.ki_ori > 0 && m == 6) {
+      const double lim = p_.integral_limit_rad_s2 / gains.ki_ori;
+      integral_r_ = (integral_r_ + ori_err_ * law_dt_).cwiseMax(-lim).cwiseMin(lim);
+    }
+  }
+  f_m.head<3>() -= gains.ki_pos * integral_p_;
+  if (m == 6) f_m.tail<3>() -= gains.ki_ori * integral_r_;
+}
+
 void ServoCore::identify(const Segment& seg, double t) {
   if (identify_uid_ != seg.uid) {
     payload_est_.reset();
@@ -1182,7 +1201,8 @@ VecN ServoCore::opspace(const Reference& ref, int m, const Gains& gains, const V
   op_.twist(qd_, v, w);
   ori_err_ = orientation_error(R, ref.R);
   has_ori_err_ = true;
-  const Vec6 f_m = motion_command(p, R, v, w, ref, gains, m, ori_err_);
+  Vec6 f_m = motion_command(p, R, v, w, ref, gains, m, ori_err_);
+  if (gains.ki_pos > 0 || gains.ki_ori > 0) integral_term(d, m, gains, force != nullptr, f_m);
   Vec6 xdot, xd_des;
   xdot << v, w;
   xd_des << ref.v, ref.w;

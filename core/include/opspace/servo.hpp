@@ -155,6 +155,7 @@ struct ServoParams {
   double ft_range_N = 500.0, ft_range_Nm = 25.0;  // the F/T sensor's range: a sample beyond it is implausible
   int settle_cycles = 20;
   double enable_timeout_s = 2.0;
+  double integral_limit_m_s2 = 10.0, integral_limit_rad_s2 = 50.0;  // |ki * integral| at most, per axis
   double force_integral_limit_N = 10.0, moment_integral_limit_Nm = 0.5, max_align_speed_rad_s = 0.5,
          max_align_angle_deg = 10.0, max_comply_speed_m_s = 0.02, max_comply_m = 0.01, contact_loss_s = 0.05,
          ft_silence_fault_s = 0.02;
@@ -342,6 +343,8 @@ class ServoCore {
   int frames_a_[4] = {}, frames_b_[4] = {};
   int64_t frames_seq_ = -1, decoded_seq_ = -1;
   int ft_status_ = 0, ft_silent_cycles_ = 0;
+  // the operational-space integral term: of the position and orientation errors in motion tasks
+  Vec3 integral_p_ = Vec3::Zero(), integral_r_ = Vec3::Zero();
   // payload identification: the estimator of the identify_payload segment running, what the
   // last one found (the sensor's wrench less it is the contact's)
   PayloadEstimator payload_est_;
@@ -410,6 +413,7 @@ class ServoCore {
   VecN running();
   VecN friction_ff(const VecN& qd_desired) const;
   VecN force_law(const Segment& seg, const Reference& ref, const Gains& gains, const VecN* null_accel);
+  void integral_term(const Vec3& e_p, int m, const Gains& gains, bool force_task, Vec6& f_m);
   void identify(const Segment& seg, double t);  // a new sensor sample in a measured stay
   bool identified(const Segment& seg);          // at the segment's end: false if it faulted
   Vec6 contact_wrench_S(const Mat3& R_WS) const;  // the sensed wrench less the identified payload

@@ -32,6 +32,7 @@ struct Gains {
   double kp_pos = 900, kv_pos = 60, kp_ori = 900, kv_ori = 60, kvq = 20;
   double kvf = 60, kpf = 3, kif = 20, kpm = 3, kim = 20, kam = 0.5, kac = 0.005;
   double kp_joint = 400, kv_joint = 40;
+  double ki_pos = 0, ki_ori = 0;  // the operational-space integral term (0: none)
 };
 
 struct Reference {
