@@ -423,3 +423,20 @@ def test_opspace_task_offers_every_task_kind():
     from controller.servo.tasks import TaskSpec
     from tools.commands import TASK_KINDS
     assert set(TASK_KINDS) == set(typing.get_args(typing.get_type_hints(TaskSpec)["kind"]))
+
+
+def test_run_writes_its_results_where_the_caller_said(session_can_config, tmp_path):
+    """`opspace run S.toml --out run2` from a directory other than the repository's root: every
+    process's results land in the caller's run2/ (the processes themselves run from the root)."""
+    from tests.harness import bus_args
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    proc = subprocess.run([sys.executable, "-m", "tools.cli", "run", str(REPO / "examples" / "goto.toml"), "--lockstep",
+                           "--out", "run2", "--quiet", *bus_args(session_can_config)], cwd=work, capture_output=True,
+                          text=True, timeout=240, env={**__import__("os").environ, "PYTHONPATH": str(REPO)})
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    report = json.loads((work / "run2" / "report.json").read_text())
+    assert report["ok"] and report["segments"]
+    for name in ("servo-result.json", "plant-status.json", "params-result.json", "stack.json"):
+        assert (work / "run2" / name).exists(), name
+    assert not (REPO / "run2").exists()

@@ -138,8 +138,9 @@ class Launch:
         self.sup = from_mapping(SupervisorConfig, self.stack.supervisor, "supervisor")
         check_stack(self.stack)
         name = self.scenario.name if self.scenario else "live"
-        self.out = req.out_dir or Path("out") / name
-        self.report_path = req.report_path or self.out / "report.json"
+        # against the caller's working directory: the processes run from the repository's root
+        self.out = (req.out_dir or Path("out") / name).absolute()
+        self.report_path = (req.report_path or self.out / "report.json").absolute()
         writable_outputs(self.out, self.report_path)  # before the run, not after it: nothing is lost
         self.config_path = self.out / "stack.json"
         self.config_path.write_text(json.dumps(data, indent=1, default=_json_default))
