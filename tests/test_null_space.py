@@ -19,7 +19,7 @@ from controller.servo.core_params import core_gains
 from controller.servo.tasks import Limits, NullSpaceSpec, NullSpacePlan, TaskRejected, TaskSpec, plan
 from robots.description import load_robot
 from tests.oracles.servo.law import null_space_acceleration
-from tests.test_scenarios import run_lockstep, seg  # noqa: F401 (the session's lockstep runs, cached)
+from tests.test_scenarios import run_lockstep, seg, trace_of  # noqa: F401 (the session's lockstep runs, cached)
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 ROBOT = load_robot()
@@ -122,3 +122,13 @@ def test_the_null_space_chooses_the_configuration_and_the_tool_stays(run_lockste
     w = wrist["null_space"]["log_w6"]
     assert w["final"] > w["start"] + math.log(2)  # the manipulability more than doubled
     assert wrist["pos_err_mm"]["max"] < 1.0
+    # a line whose dynamically consistent motion takes joint 5 into its limit: without the springs
+    # it stops there (and the tool leaves its line); with them it does not, the tool on its line
+    trace = trace_of(EXAMPLES / "null_space.toml")
+    names = [s["name"] for s in r["segments"]]
+    q5_max = {n: math.degrees(trace["q_true_rad"][trace["segment"] == names.index(n), 4].max())
+              for n in ("line_unguarded", "line_limited")}
+    upper = math.degrees(ROBOT.q_max_rad[4])
+    print(f"joint 5 at most {q5_max} deg (limit {upper:.1f})")
+    assert q5_max["line_unguarded"] > upper - 0.5 and seg(r, "line_unguarded")["pos_err_mm"]["max"] > 3.0
+    assert q5_max["line_limited"] < upper - 2.0 and seg(r, "line_limited")["pos_err_mm"]["max"] < 1.0
