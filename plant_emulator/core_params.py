@@ -34,14 +34,20 @@ def physics_step_s(cfg: PlantConfig, sync_period_s: float) -> float:
     return sync_period_s / max(1, round(sync_period_s / cfg.physics_dt_s))
 
 
+def check_drive_count(robot: RobotDescription) -> None:
+    """The bus's node layout has a drive for each joint (ConfigError otherwise)."""
+    if robot.nq > len(ids.DRIVE_NODES):
+        raise ConfigError(f"robot {robot.name!r}: {robot.nq} joints; the bus carries {len(ids.DRIVE_NODES)} drives "
+                          f"(nodes {ids.DRIVE_NODES[0]}-{ids.DRIVE_NODES[-1]}, the F/T sensor on {ids.FT_NODE})")
+
+
 def drive_params(cfg: PlantConfig, robot: RobotDescription, has_brake: np.ndarray) -> list[core.DriveParams]:
     """Each drive's object dictionary defaults, from the drive table: rated torque 0x6076 = the
     configured fraction of the peak (link-side limit / |G|), max torque 0x6072 the peak in per
     mille of it, encoder increments per link radian G cpr / 2 pi, the joint limits in increments."""
     d = robot.drives
     n = robot.nq
-    if n > len(ids.DRIVE_NODES):
-        raise ConfigError(f"robot {robot.name!r}: {n} joints; the bus carries {len(ids.DRIVE_NODES)} drives")
+    check_drive_count(robot)
     cpr = cfg.drive.encoder_cpr or tuple(d.encoder_cpr)
     out = []
     for j, node_id in enumerate(ids.DRIVE_NODES[:n]):

@@ -65,7 +65,11 @@ def assert_faulted(report: dict, reason_prefix: str) -> None:
     assert set(report["drives_at_end"].values()) <= {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}, report["drives_at_end"]
 
 
-@pytest.mark.parametrize("path", sorted(EXAMPLES.glob("*.toml")), ids=lambda p: p.stem)
+ROBOT_EXAMPLES = sorted(d for d in EXAMPLES.iterdir() if d.is_dir() and d.name != "campaigns")  # one per packaged arm
+
+
+@pytest.mark.parametrize("path", sorted(EXAMPLES.glob("*.toml")) + [p for d in ROBOT_EXAMPLES for p in sorted(d.glob("*.toml"))],
+                         ids=lambda p: p.stem if p.parent == EXAMPLES else f"{p.parent.name}/{p.stem}")
 def test_example_scenario_is_ok_in_lockstep(run_lockstep, path):
     report = run_lockstep(path)
     assert report["schema"] == "opspace.report/1" and report["mode"] == "lockstep"

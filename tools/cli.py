@@ -43,7 +43,9 @@ def add_stack_arguments(p: argparse.ArgumentParser, timing_mode: bool = True, sc
         p.add_argument("--scenario", type=Path, metavar="SCENARIO.toml", help="a scenario whose [stack] table applies")
     add_bus_arguments(p)
     g = p.add_argument_group("zenoh and timing (override the config file)")
-    g.add_argument("--robot-name", metavar="NAME", help="namespace of every zenoh key (default puma560)")
+    g.add_argument("--robot", metavar="PACKAGE", help="the arm: a package in robots/ (puma560, ur5) or a package "
+                                                      "directory (default puma560)")
+    g.add_argument("--robot-name", metavar="NAME", help="namespace of every zenoh key (default: the package's name)")
     g.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (repeatable)")
     g.add_argument("--zenoh-mode", choices=("client", "peer", "router"), help="zenoh session mode (default client)")
     g.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT",
@@ -75,8 +77,10 @@ def stack_overrides(args: argparse.Namespace) -> dict[str, Any]:
     bus = bus_overrides(args)
     if bus:
         out["bus"] = bus
-    if getattr(args, "robot_name", None):
-        out["robot"] = {"name": args.robot_name}
+    robot = {k: v for k, v in (("package", getattr(args, "robot", None)), ("name", getattr(args, "robot_name", None)))
+             if v}
+    if robot:
+        out["robot"] = robot
     z: dict[str, Any] = {}
     if getattr(args, "zenoh_connect", None):
         z["connect"] = list(args.zenoh_connect)

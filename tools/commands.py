@@ -165,12 +165,11 @@ def _run(args: argparse.Namespace) -> int:
 
 # --- up ------------------------------------------------------------------------------------------
 
-DEMO = Path(__file__).resolve().parents[1] / "examples" / "demo.toml"
 
 
 def _up_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", type=Path, default=None, metavar="SCENARIO.toml",
-                   help=f"what to run (default: the demo, {DEMO.relative_to(DEMO.parents[1])}); see --live")
+                   help="what to run (default: the arm's demo - the PUMA 560's is examples/demo.toml); see --live")
     p.add_argument("--live", action="store_true", help="no scenario: hold and take tasks (opspace task ...) until stopped")
     add_stack_arguments(p, scenario_option=False)
     p.add_argument("--duration", type=positive, metavar="S", help="live mode: stop after S seconds")
@@ -182,12 +181,22 @@ def _up_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="do not echo the processes' output")
 
 
+def _demo_of(config: Path | None, overrides: dict) -> Path:
+    """The demo scenario of the configured arm's package (the PUMA 560's: examples/demo.toml)."""
+    from robots.package import demo_scenario
+    from bus.settings import from_mapping
+    from tools.config import RobotConfig, merged_data
+    data = merged_data(config, overrides)
+    robot = from_mapping(RobotConfig, data.get("robot", {}), "robot")
+    return demo_scenario(robot.directory(Path(data["base_dir"]) if data.get("base_dir") else None))
+
+
 @command("up", "the whole stack, supervised: emulator, params, servo, recorder; runs the demo by default", _up_args)
 def _up(args: argparse.Namespace) -> int:
     from tools.cli import stack_overrides
     from tools.runner import RunRequest, run_scenario, summary_lines
-    scenario = None if args.live else (args.scenario or DEMO)
     overrides = stack_overrides(args)
+    scenario = None if args.live else (args.scenario or _demo_of(args.config, overrides))
     overrides.setdefault("mode", "realtime")
     req = RunRequest(scenario, args.config, overrides, args.out, None, not args.quiet, None,
                      record=not args.no_record, record_connect=args.connect, record_serve=args.serve, supervise=True,

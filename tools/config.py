@@ -29,7 +29,8 @@ from bus.factory import BusConfig
 from bus.settings import from_mapping, merge
 from bus.topics import Topics, ZenohConfig
 from plant_emulator.config import PlantConfig
-from robots.description import RobotDescription, load_robot
+from robots.description import RobotDescription
+from robots.package import load_package, package_dir, stack_defaults
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's COSMOS implementation: servo level 225 Hz, coefficient evaluation 100 Hz.
@@ -42,17 +43,24 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 @dataclass(frozen=True)
 class RobotConfig:
-    name: str = "puma560"
-    urdf: str = ""  # empty: the packaged PUMA 560
-    params: str = ""  # drive table (schema of robots/puma560/params.json); empty: packaged / none
+    package: str = "puma560"  # a package in robots/ (robots/<name>/robot.toml), or a package directory
+    name: str = ""  # the namespace of every zenoh key (empty: the package's name)
+
+    def directory(self, base: Path | None = None) -> Path:
+        """The package's directory: a name in robots/, or a path (relative: to ``base``)."""
+        if "/" not in self.package and not self.package.startswith("."):
+            return package_dir(self.package)
+        path = Path(self.package)
+        path = path if path.is_absolute() or base is None else base / path
+        if not (path / "robot.toml").is_file():
+            raise ConfigError(f"robot.package = {self.package!r}: {path}/robot.toml does not exist")
+        return path
 
     def load(self, base: Path | None = None) -> RobotDescription:
-        def resolve(p: str) -> Path | None:
-            if not p:
-                return None
-            path = Path(p)
-            return path if path.is_absolute() or base is None else base / path
-        return load_robot(resolve(self.urdf), resolve(self.params))
+        return load_package(self.directory(base))
+
+    def namespace(self, base: Path | None = None) -> str:
+        return self.name or (self.package if "/" not in self.package else self.directory(base).name)
 
 
 @dataclass(frozen=True)
@@ -94,7 +102,7 @@ class StackConfig:
 
     @property
     def topics(self) -> Topics:
-        return Topics(self.robot.name)
+        return Topics(self.robot.namespace(Path(self.base_dir) if self.base_dir else None))
 
     def load_robot(self) -> RobotDescription:
         return self.robot.load(Path(self.base_dir) if self.base_dir else None)
@@ -137,6 +145,11 @@ def merged_data(config_file: Path | None = None, overrides: dict[str, Any] | Non
         if preset not in PRESETS:
             raise ConfigError(f"preset: {preset!r} is not a preset; allowed: {', '.join(sorted(PRESETS))}")
         data = merge(merge({}, PRESETS[preset]), data)
+    robot = data.get("robot", {})
+    if isinstance(robot, dict):  # the arm's own defaults, under everything else
+        base_dir = Path(data["base_dir"]) if data.get("base_dir") else None
+        rc = from_mapping(RobotConfig, robot, "robot")
+        data = merge(merge({}, stack_defaults(rc.directory(base_dir))), data)
     if "bus" in data and isinstance(data["bus"], dict):
         bus = dict(data["bus"])
         bus.setdefault("fd", True)  # the stack's default bus is CAN FD 1/5 Mbit/s

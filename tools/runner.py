@@ -49,6 +49,7 @@ from controller.config import params_config, params_derivatives, servo_config
 from controller.servo.tasks import Scenario, load_scenario
 from robots.description import with_payload
 from tools.collector import Collector
+from plant_emulator.core_params import check_drive_count
 from tools.config import StackConfig, merged_data
 from tools.host import before_a_run, describe, over_the_run
 from tools.report import build_report, trace_arrays
@@ -122,8 +123,10 @@ def check_stack(stack: StackConfig) -> None:
     servo = servo_config(stack.servo)
     params_derivatives(params_config(stack.params), servo)
     b = stack.bus
+    robot = stack.load_robot()
+    check_drive_count(robot)
     check_cycle_fits(BusTiming(float(b.bitrate), b.fd, float(b.data_bitrate)), stack.servo_period_s,
-                     stack.load_robot().nq, servo.use_drive_velocity, stack.plant.ft_sensor.enabled, b.describe())
+                     robot.nq, servo.use_drive_velocity, stack.plant.ft_sensor.enabled, b.describe())
 
 
 class Launch:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import can
 import numpy as np
+import pinocchio as pin
 
 import opspace_core as core
 from bus import codec, ids, messages
@@ -76,7 +77,11 @@ def run(r: ServoRun, stop: threading.Event | None = None) -> int:
 
 
 def limits_of(cfg: ServoConfig, robot: RobotDescription, force_sensing: bool) -> Limits:
-    shoulder = robot.model.jointPlacements[2].translation.copy() if robot.nq >= 2 else np.zeros(3)
+    shoulder = np.zeros(3)  # the workspace ball's centre: joint 2's axis at q = 0, in the world
+    if robot.nq >= 2:
+        data = robot.model.createData()
+        pin.forwardKinematics(robot.model, data, pin.neutral(robot.model))
+        shoulder = data.oMi[2].translation.copy()
     return Limits(cfg.max_speed_m_s, cfg.max_angular_speed_rad_s, cfg.max_acceleration_m_s2, cfg.max_force_N,
                   cfg.max_approach_speed_m_s, cfg.workspace_radius_m, cfg.workspace_min_z_m, shoulder,
                   robot.q_min_rad, robot.q_max_rad, force_sensing, dict(robot.named_configurations), cfg.max_moment_Nm)
