@@ -24,7 +24,7 @@ def cycle_frames(n_drives: int, drive_velocity: bool = False, ft_sensor: bool = 
         frames += [(ids.TPDO2_BASE + j, codec.encode_drive_feedback2(0.0, 0.0)) for j in nodes]
     if ft_sensor:
         a, b = codec.encode_wrench((0, 0, 0, 0, 0, 0), 0, 0)
-        frames += [(ids.TPDO1_BASE + ids.FT_NODE, a), (ids.TPDO2_BASE + ids.FT_NODE, b)]
+        frames += [(ids.TPDO1_BASE + ids.ft_node(n_drives), a), (ids.TPDO2_BASE + ids.ft_node(n_drives), b)]
     return frames
 
 

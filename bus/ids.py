@@ -5,8 +5,9 @@ code followed by a 7-bit node id, and a lower identifier wins arbitration. So NM
 SYNC beats every EMCY, EMCY beats feedback (TPDO1), feedback beats commands (RPDO1), and
 configuration traffic (SDO) and heartbeats come last, as on a real CiA 402 network.
 
-Nodes: the six joint drives are 1-6, the wrist force/torque sensor is 7 and the master (the
-servo level) produces its heartbeat as node 127.
+Nodes: the joint drives are 1..n (drive j on node j + 1), the wrist force/torque sensor is the
+node after the last drive (7 for a six-joint arm, 8 for a seven-joint one), and the master (the
+servo level) produces its heartbeat as node 127. Up to 8 drives (the core's kMaxJoints).
 """
 
 from __future__ import annotations
@@ -46,9 +47,23 @@ class NmtState(IntEnum):
     PRE_OPERATIONAL = 0x7F
 
 
-DRIVE_NODES: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
-FT_NODE = 7
+MAX_DRIVES = 8
 MASTER_NODE = 127
+
+
+def drive_nodes(n_drives: int) -> tuple[int, ...]:
+    """The drives' node ids for an arm of ``n_drives`` joints."""
+    return tuple(range(1, n_drives + 1))
+
+
+def ft_node(n_drives: int) -> int:
+    """The wrist F/T sensor's node id: the one after the last drive's."""
+    return n_drives + 1
+
+
+# the six-joint layout (the PUMA 560's, the UR5's; what tests of a six-joint bus address)
+DRIVE_NODES: tuple[int, ...] = drive_nodes(6)
+FT_NODE = ft_node(6)
 
 NMT_ID = Function.NMT.value
 SYNC_ID = Function.SYNC.value

@@ -36,9 +36,9 @@ def physics_step_s(cfg: PlantConfig, sync_period_s: float) -> float:
 
 def check_drive_count(robot: RobotDescription) -> None:
     """The bus's node layout has a drive for each joint (ConfigError otherwise)."""
-    if robot.nq > len(ids.DRIVE_NODES):
-        raise ConfigError(f"robot {robot.name!r}: {robot.nq} joints; the bus carries {len(ids.DRIVE_NODES)} drives "
-                          f"(nodes {ids.DRIVE_NODES[0]}-{ids.DRIVE_NODES[-1]}, the F/T sensor on {ids.FT_NODE})")
+    if not 1 <= robot.nq <= ids.MAX_DRIVES:
+        raise ConfigError(f"robot {robot.name!r}: {robot.nq} joints; the bus carries 1 to {ids.MAX_DRIVES} drives "
+                          "(nodes 1-n, the F/T sensor on n + 1)")
 
 
 def drive_params(cfg: PlantConfig, robot: RobotDescription, has_brake: np.ndarray) -> list[core.DriveParams]:
@@ -50,7 +50,7 @@ def drive_params(cfg: PlantConfig, robot: RobotDescription, has_brake: np.ndarra
     check_drive_count(robot)
     cpr = cfg.drive.encoder_cpr or tuple(d.encoder_cpr)
     out = []
-    for j, node_id in enumerate(ids.DRIVE_NODES[:n]):
+    for j, node_id in enumerate(ids.drive_nodes(n)):
         peak = d.torque_limit_Nm[j]
         rated_mNm = round(cfg.drive.rated_torque_fraction * peak / abs(d.gear_ratio[j]) * 1000.0)
         max_permille = round(1000.0 * peak / (rated_mNm * 1e-3 * abs(d.gear_ratio[j])))

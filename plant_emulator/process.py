@@ -124,7 +124,8 @@ class _Dictionaries:
                 quick_stop_option=p.quick_stop_option)
             self.by_node[p.node] = DriveDictionary(CoreDrive(plant, j, objects), adapter, joint_limits_inc(robot, p, j))
         if r.plant.ft_sensor.enabled:
-            self.by_node[ids.FT_NODE] = SensorDictionary(ids.FT_NODE, adapter, plant.ft_live, plant.ft_command, plant,
+            ft = ids.ft_node(len(params.drives))
+            self.by_node[ft] = SensorDictionary(ft, adapter, plant.ft_live, plant.ft_command, plant,
                                                          r.plant.ft_sensor.cutoff_hz)
 
     def serve(self, requests: list[tuple[int, bytes, float]]) -> None:

@@ -331,3 +331,13 @@ def test_cli_rejects_a_bad_grid(capsys):
         main(["analyze", "twolink", "--grid", "2"])
     assert info.value.code == 2
     assert "--grid" in capsys.readouterr().err
+
+
+def test_cli_maps_any_packaged_arm(capsys, tmp_path):
+    assert main(["analyze", "arm", "--robot", "ur5", "--grid", "5", "--json", "--out", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["robot"] == "ur5" and out["pose"] == "ready" and np.array(out["a0_map"]).shape == (5, 5)
+    assert (tmp_path / "ur5.json").exists() and (tmp_path / "ur5-f0.png").stat().st_size > 1000
+    assert main(["analyze", "arm", "--robot", "panda", "--grid", "5", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["task"] == "tool position (3-D), zonotopes of 7 generators" and out["summary"]["a0_bar"] > 0

@@ -18,6 +18,7 @@ from robots.description import FT_SENSOR_FRAME, TOOL_FRAME, load_robot
 from robots.package import demo_scenario, load_package, package_dir, packaged
 from tests.harness import REPO
 from tools.config import resolve
+from tests.test_scenarios import run_lockstep, seg  # noqa: F401 (the session's lockstep runs, cached)
 
 UR5 = package_dir("ur5")
 
@@ -98,8 +99,7 @@ def test_an_unknown_package_and_a_broken_one_stop_opspace_run_before_anything_st
     d = _broken(tmp_path, None, DRIVES_TOML.replace("encoder_cpr = [16384, 16384, 16384, 16384, 16384, 16384]",
                                                     "encoder_cpr = [16384]"))
     for robot, message in (("ur6", "error: robot.package = 'ur6': no package robots/ur6/robot.toml; packaged: panda, puma560, ur5"),
-                           (str(d), "drives.toml: encoder_cpr has 1 values, the URDF has 6 joints"),
-                           ("panda", "robot 'panda': 7 joints; the bus carries 6 drives")):
+                           (str(d), "drives.toml: encoder_cpr has 1 values, the URDF has 6 joints")):
         out = tmp_path / f"out-{Path(robot).name}"
         proc = subprocess.run([sys.executable, "-m", "tools.cli", "run", str(REPO / "examples" / "goto.toml"), "--lockstep",
                                "--robot", robot, "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=120)
@@ -117,3 +117,21 @@ def test_the_panda_package_locks_its_fingers_and_puts_the_tool_at_the_hands_cent
     pin.framesForwardKinematics(m, d, r.named_configurations["ready"])
     assert np.allclose(d.oMf[m.getFrameId(TOOL_FRAME)].homogeneous, d.oMf[m.getFrameId("panda_hand_tcp")].homogeneous)
     assert np.allclose(r.drives.torque_limit_Nm, [87.0] * 4 + [12.0] * 3)
+
+
+def test_a_null_space_posture_change_on_the_panda_leaves_the_tool_where_it_is(run_lockstep):
+    """The Panda's seventh joint: the 6-D task leaves one motion free, a posture swings the elbow
+    through it while the tool holds its pose (examples/panda/null_space.toml)."""
+    r = run_lockstep(REPO / "examples" / "panda" / "null_space.toml")
+    posture = seg(r, "posture")
+    err = posture["null_space"]["posture_err_deg"]
+    print(f"posture error {err}, tool {posture['pos_err_mm']} mm, {posture['ori_err_deg']} deg")
+    assert err["start"] - err["final"] > 10.0  # the configuration moved, in the null space
+    assert posture["pos_err_mm"]["max"] <= 0.5 and posture["ori_err_deg"]["max"] <= 0.1
+
+
+def test_the_seven_joint_bus_puts_the_sensor_after_the_last_drive():
+    from bus import budget, ids
+    assert ids.drive_nodes(7) == (1, 2, 3, 4, 5, 6, 7) and ids.ft_node(7) == 8 and ids.FT_NODE == ids.ft_node(6) == 7
+    cobs = [cid for cid, _ in budget.cycle_frames(7)]
+    assert 0x188 in cobs and 0x288 in cobs and 0x187 in cobs  # drive 7's TPDO1, the sensor's two

@@ -21,6 +21,7 @@ import pytest
 
 from bus import ids
 from bus.factory import BusConfig, open_bus
+from robots.package import load_package, package_dir
 from tools.runner import RunRequest, run_scenario
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -75,7 +76,8 @@ def test_example_scenario_is_ok_in_lockstep(run_lockstep, path):
     assert report["schema"] == "opspace.report/1" and report["mode"] == "lockstep"
     assert report["ok"], json.dumps({k: report[k] for k in ("segments", "faults")}, indent=1)
     # stopped cleanly: every drive shut down (torque off, brakes on), none left enabled
-    assert len(report["drives_at_end"]) == 6
+    arm = "puma560" if path.parent == EXAMPLES else path.parent.name
+    assert len(report["drives_at_end"]) == load_package(package_dir(arm)).nq
     assert set(report["drives_at_end"].values()) <= {"READY_TO_SWITCH_ON", "SWITCH_ON_DISABLED"}, report["drives_at_end"]
     for s in report["segments"]:
         assert s["cycles"] > 0 and not s["violations"]

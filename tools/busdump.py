@@ -2,7 +2,7 @@
 
 * ``dump``: every frame on the bus to a file in a standard format - python-can picks the
   writer from the extension: ``.log`` (candump), ``.asc`` (Vector ASCII), ``.blf`` (Vector
-  binary) - and, with ``--decode``, each frame decoded through ``bus/opspace.dbc`` on stdout.
+  binary) - and, with ``--decode``, each frame decoded through the arm's DBC (``bus/dbc.py``) on stdout.
 * ``replay FILE``: play a log back with its original timing (``--speed`` scales it), optionally
   only the frames the emulated nodes sent (``--from-nodes``), e.g. to drive a servo with the
   emulator absent. A replay cannot answer SDO requests: configuration must already be done.
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import can
 
-from bus import codec, ids
+from bus import codec, dbc, ids
 from bus.errors import ConfigError, DecodeError
 from bus.factory import BusConfig, open_bus
 from bus.proc import stop_on_signals
@@ -55,9 +55,10 @@ def _stopper(duration_s: float | None) -> threading.Event:
     return stop
 
 
-def decode_line(msg: can.Message) -> str:
+def decode_line(msg: can.Message, database=codec.DATABASE) -> str:
+    """One frame as text, through ``database`` (the bus of the arm: ``bus.dbc.database(n)``)."""
     try:
-        m = codec.DATABASE.get_message_by_frame_id(msg.arbitration_id)
+        m = database.get_message_by_frame_id(msg.arbitration_id)
     except KeyError:
         return f"{msg.arbitration_id:03X}  [{len(msg.data)}] {bytes(msg.data).hex(' ')}  (not in the DBC)"
     try:
@@ -68,10 +69,11 @@ def decode_line(msg: can.Message) -> str:
 
 
 def dump(cfg: BusConfig, out: Path | None, decode: bool, duration_s: float | None,
-         channel_name: str | None = None) -> int:
+         channel_name: str | None = None, n_drives: int = 6) -> int:
     if out is not None and out.suffix not in FORMATS:
         raise ConfigError(f"--out: {out.suffix!r} is not a capture format; allowed: {', '.join(FORMATS)}")
     name = log_channel_name(str(cfg.channel), channel_name) if out is not None and out.suffix == ".log" else None
+    database = dbc.database(n_drives) if decode else None
     bus = open_bus(cfg)
     writer = can.Logger(str(out)) if out is not None else None
     stop = _stopper(duration_s)
@@ -87,7 +89,7 @@ def dump(cfg: BusConfig, out: Path | None, decode: bool, duration_s: float | Non
                 msg.channel = name  # .log: its interface column; the binary formats number channels
                 writer(msg)
             if decode:
-                print(f"{msg.timestamp:.6f}  {decode_line(msg)}", flush=False)
+                print(f"{msg.timestamp:.6f}  {decode_line(msg, database)}", flush=False)
         while (msg := bus.recv(0)) is not None:  # what was already delivered when the stop came
             n += 1
             if writer is not None:

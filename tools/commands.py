@@ -356,7 +356,8 @@ def _bus_args(p: argparse.ArgumentParser) -> None:
                        description="Record the CAN bus. The writer follows the file's extension (.log, .asc, .blf).")
     _bus_only(d)
     d.add_argument("--out", type=Path, metavar="FILE", help="capture file: .log, .asc or .blf")
-    d.add_argument("--decode", action="store_true", help="print each frame decoded through bus/opspace.dbc")
+    d.add_argument("--decode", action="store_true",
+                   help="print each frame decoded through the arm's DBC (bus/dbc.py; bus/opspace.dbc for six joints)")
     d.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds")
     d.add_argument("--channel-name", metavar="NAME",
                    help=".log: the interface column (default: the channel if it is an interface name such as "
@@ -380,7 +381,7 @@ def _bus(args: argparse.Namespace) -> int:
     from tools import busdump
     cfg = load_stack(args)
     if args.bus_command == "dump":
-        return busdump.dump(cfg.bus, args.out, args.decode, args.duration, args.channel_name)
+        return busdump.dump(cfg.bus, args.out, args.decode, args.duration, args.channel_name, cfg.load_robot().nq)
     if args.bus_command == "replay":  # --speed and --period are checked by their type (positive)
         return busdump.replay(cfg.bus, args.capture, args.speed, args.from_nodes)
     return busdump.load(cfg.bus, args.period, args.duration)

@@ -62,7 +62,7 @@ class Cia402Master:
     def __init__(self, bus: can.BusABC, fd: bool, n_drives: int = 6) -> None:
         self.bus = bus
         self.fd = fd
-        self.nodes = ids.DRIVE_NODES[:n_drives]
+        self.nodes = ids.drive_nodes(n_drives)
         self.n = n_drives
         self.drives: list[core.DriveInfo] = []
         self.ft_present = False
@@ -128,7 +128,7 @@ class Cia402Master:
         return drive_info_of(nid, rated_mNm, max_permille, cpr, ratio, polarity, heartbeat_ms)
 
     def _configure_sensor(self, network, sdo_timeout_s: float) -> bool:
-        node = canopen.RemoteNode(ids.FT_NODE, str(FTS_EDS))
+        node = canopen.RemoteNode(ids.ft_node(self.n), str(FTS_EDS))
         node.sdo.RESPONSE_TIMEOUT = min(sdo_timeout_s, 0.5)
         network.add_node(node)
         try:
@@ -154,4 +154,4 @@ class Cia402Master:
         self.send(ids.NMT_ID, codec.encode_nmt(command, node))
 
     def ft_command(self, command: int) -> None:
-        self.send(ids.RPDO1_BASE + ids.FT_NODE, codec.encode_ft_command(command))
+        self.send(ids.RPDO1_BASE + ids.ft_node(self.n), codec.encode_ft_command(command))

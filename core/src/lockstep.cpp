@@ -120,7 +120,7 @@ void InProcessLockstep::run() {
   to_plant(f);
   if (opt_.ft_bias_on_start && sp_.ft_present) {
     const uint8_t bias = ft::CMD_BIAS;
-    f = make_frame(ids::RPDO1 + ids::FT_NODE, &bias, 1, sp_.fd);
+    f = make_frame(ids::RPDO1 + ids::ft_node(sp_.n), &bias, 1, sp_.fd);
     to_plant(f);
   }
   to_servo_.clear();

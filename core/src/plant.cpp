@@ -64,7 +64,8 @@ std::string json_number(double v) {
 }
 
 Plant::Plant(const PlantParams& params, const RobotModel& arm)
-    : p_(params), arm_(arm), n_(params.n), ft_(params), faults_(params.faults, params.fault_seed), wire_(params.timing) {
+    : p_(params), arm_(arm), n_(params.n), ft_node_(ids::ft_node(params.n)), ft_(params),
+      faults_(params.faults, params.fault_seed), wire_(params.timing, params.n) {
   tool_frame_ = arm_.frame("tool");
   if (arm_.has_frame("ft_sensor")) ft_frame_ = arm_.frame("ft_sensor");
   q_ = p_.q0;
@@ -77,7 +78,7 @@ Plant::Plant(const PlantParams& params, const RobotModel& arm)
     drives_.back().heartbeat_producer_ms = p_.heartbeat_producer_ms;
     node_ids_.push_back(dp.node);
   }
-  if (p_.ft_enabled) node_ids_.push_back(ids::FT_NODE);
+  if (p_.ft_enabled) node_ids_.push_back(ft_node_);
   travel_m_per_rad_s_ = 1.5 * p_.dt * (arm_.chain_length_m(tool_frame_) + p_.face_radius_m);
   inc_per_rad_.resize(n_);
   qs_damping_.resize(n_);
@@ -460,7 +461,7 @@ void Plant::heartbeats(double t) {
   if (t < heartbeat_due_s_) return;
   double due = kInf;
   for (int nid : node_ids_) {
-    const int period_ms = nid == ids::FT_NODE ? p_.heartbeat_producer_ms : drives_[nid - 1].heartbeat_producer_ms;
+    const int period_ms = nid == ft_node_ ? p_.heartbeat_producer_ms : drives_[nid - 1].heartbeat_producer_ms;
     auto it = next_heartbeat_s_.find(nid);
     if (period_ms <= 0 || it == next_heartbeat_s_.end()) continue;
     double last = it->second;
@@ -468,7 +469,7 @@ void Plant::heartbeats(double t) {
     while (last + period <= t) {
       last += period;
       uint8_t hb[1];
-      heartbeat_payload(hb, nid == ids::FT_NODE ? ft_nmt_ : drives_[nid - 1].nmt);
+      heartbeat_payload(hb, nid == ft_node_ ? ft_nmt_ : drives_[nid - 1].nmt);
       queue(last, ids::HEARTBEAT + nid, hb, 1);
     }
     it->second = last;
@@ -489,16 +490,16 @@ FrameKind Plant::classify(uint32_t id) const {
     if (base == ids::RPDO1) return K_RPDO1;
     if (base == ids::SDO_RX) return K_SDO_RX;
   }
-  if (node == ids::FT_NODE && p_.ft_enabled) {
+  if (node == ft_node_ && p_.ft_enabled) {
     if (base == ids::RPDO1) return K_FT_CMD;
     if (base == ids::SDO_RX) return K_SDO_RX;
   }
   return K_NONE;
 }
 
-FrameKind Plant::tx_kind(uint32_t id) {
+FrameKind Plant::tx_kind(uint32_t id) const {
   const uint32_t base = id & ids::FUNCTION_MASK, node = id & ids::NODE_MASK;
-  if (node == static_cast<uint32_t>(ids::FT_NODE) && (base == ids::TPDO1 || base == ids::TPDO2)) return K_FT;
+  if (node == static_cast<uint32_t>(ft_node_) && (base == ids::TPDO1 || base == ids::TPDO2)) return K_FT;
   switch (base) {
     case ids::TPDO1: return K_TPDO1;
     case ids::TPDO2: return K_TPDO2;
@@ -603,7 +604,7 @@ bool Plant::dispatch(FrameKind kind, const CanFrame& f, double t) {
   }
 }
 
-int Plant::nmt_state(int node) const { return node == ids::FT_NODE ? ft_nmt_ : drives_[node - 1].nmt; }
+int Plant::nmt_state(int node) const { return node == ft_node_ ? ft_nmt_ : drives_[node - 1].nmt; }
 
 void Plant::nmt_command(int command, int node, double t) {
   std::vector<int> targets;
@@ -628,7 +629,7 @@ void Plant::nmt_command(int command, int node, double t) {
       queue(t, ids::HEARTBEAT + nid, hb, 1);
       next_heartbeat_s_[nid] = t;
     }
-    if (nid == ids::FT_NODE) {
+    if (nid == ft_node_) {
       ft_nmt_ = next;
       continue;
     }
@@ -714,8 +715,8 @@ void Plant::ft_sample(double t, double dt, const VecN& q, const Vec6& f_ext) {
   ft_.measure(wrench_S_, dt);
   uint8_t a[8], b[8];
   encode_wrench(a, b, ft_.counts, ft_.status, ft_.sample);
-  queue(t, ids::TPDO1 + ids::FT_NODE, a, 8);
-  queue(t, ids::TPDO2 + ids::FT_NODE, b, 8);
+  queue(t, ids::TPDO1 + ft_node_, a, 8);
+  queue(t, ids::TPDO2 + ft_node_, b, 8);
 }
 
 // the wrench the tool side exerts on the sensor, sensor frame, about its origin: the contact

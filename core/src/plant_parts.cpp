@@ -25,7 +25,7 @@ double Wire::duration(uint32_t id, const uint8_t* data, int len) { return timing
 
 bool Wire::is_feedback(uint32_t id) const {
   const uint32_t base = id & ids::FUNCTION_MASK, node = id & ids::NODE_MASK;
-  return (base == ids::TPDO1 || base == ids::TPDO2) && ((node >= 1 && node <= ids::MAX_DRIVES) || node == ids::FT_NODE);
+  return (base == ids::TPDO1 || base == ids::TPDO2) && node >= 1 && node <= static_cast<uint32_t>(last_feedback_node_);
 }
 
 void Wire::submit(double t_ready_s, uint32_t id, const uint8_t* data, int len) {

@@ -217,12 +217,12 @@ void Master::on_frame(const CanFrame& f, Feedback& fb, bool late, double arrival
     fb.velocity_inc_s[node - 1] = vel;
     fb.got_velocity[node - 1] = true;
     fb.last_frame_s = arrival_s;
-  } else if (cid == ids::TPDO1 + ids::FT_NODE) {
+  } else if (cid == ids::TPDO1 + ids::ft_node(n_)) {
     int a[4];
     if (!decode_wrench_a(f, a)) return count("rx_malformed");
     std::memcpy(fb.wrench_a_pending, a, sizeof a);
     fb.has_wrench_a_pending = true;
-  } else if (cid == ids::TPDO2 + ids::FT_NODE) {
+  } else if (cid == ids::TPDO2 + ids::ft_node(n_)) {
     int b[4];
     if (!decode_wrench_b(f, b)) return count("rx_malformed");
     if (fb.has_wrench_a_pending) {  // a 0x287 without its 0x187 (lost) completes nothing

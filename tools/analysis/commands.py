@@ -32,15 +32,22 @@ def _args(p: argparse.ArgumentParser) -> None:
                         "(default 0.02, assumed; 0: no second table)")
     t.add_argument("--json", action="store_true", help="print JSON")
     t.add_argument("--out", type=Path, metavar="DIR", help="write twolink.json and the figures (PNG) here")
-    u = sub.add_parser("puma560", help="isotropic acceleration maps of the PUMA 560 over (q2, q3); best/worst poses",
-                       description="Isotropic tool acceleration of the PUMA 560 at zero and maximum velocity.")
+    u = sub.add_parser("arm", aliases=["puma560"],
+                       help="isotropic acceleration maps of an arm over (q2, q3) (the PUMA 560's by default); best/worst",
+                       description="Isotropic tool acceleration of a packaged arm at zero and maximum velocity, and "
+                                   "the force it can apply at rest (eq. 35), over (q2, q3) with the other joints at "
+                                   "a named configuration.")
+    u.add_argument("--robot", default="puma560", metavar="PACKAGE", help="a package in robots/ or a directory "
+                                                                         "(default puma560)")
+    u.add_argument("--pose", metavar="NAME", help="the named configuration the other joints hold (default: the "
+                                                  "package's initial_q, qn for the PUMA 560)")
     u.add_argument("--grid", type=_grid, default=41, metavar="N", help="N x N grid over (q2, q3) (default 41)")
     u.add_argument("--qd-max", type=float, default=1.0, metavar="RAD_S",
                    help="maximum operating joint velocity, every joint (default 1.0)")
     u.add_argument("--at-speed", type=float, default=0.7, metavar="FRACTION",
                    help="torque bound at --qd-max as a fraction of the peak (default 0.7, as sec. 10)")
     u.add_argument("--json", action="store_true", help="print JSON (maps included)")
-    u.add_argument("--out", type=Path, metavar="DIR", help="write puma560.json and the maps (PNG) here")
+    u.add_argument("--out", type=Path, metavar="DIR", help="write ROBOT.json and the maps (PNG) here")
     o = sub.add_parser("optimize", help="the design optimization of eq. 50-51 from the initial two-link design",
                        description="Minimize eq. 51 over the workspace (eq. 50) under sec. 10's constraints "
                                    "(see tools/analysis/optimize.py for the constraint model).")
@@ -74,11 +81,16 @@ def _analyze(args: argparse.Namespace) -> int:
             from tools.analysis import twolink as tl
             from tools.analysis.figures import two_link_figure
             result["figures"] = [str(two_link_figure(n, tl.DESIGNS[n], args.out / f"twolink-{n}.png")) for n in designs]
-    elif args.analysis == "puma560":
+    elif args.analysis in ("arm", "puma560"):
         from tools.analysis import puma
+        from tools.config import resolve
         if not args.qd_max > 0 or not 0 < args.at_speed <= 1:
             raise ConfigError("--qd-max must be > 0 and --at-speed in (0, 1]")
-        result = puma.maps(n2=args.grid, n3=args.grid, qd_max_rad_s=args.qd_max, at_speed=args.at_speed)
+        stack = resolve(None, {"robot": {"package": args.robot}})
+        robot = stack.load_robot()
+        pose = args.pose or (stack.plant.initial_q if isinstance(stack.plant.initial_q, str) else "zero")
+        result = puma.maps(robot, n2=args.grid, n3=args.grid, qd_max_rad_s=args.qd_max, at_speed=args.at_speed,
+                           pose=pose)
         text = puma.render(result)
         if args.out:
             result["figures"] = [str(p) for p in puma.figures(result, args.out)]
@@ -95,6 +107,7 @@ def _analyze(args: argparse.Namespace) -> int:
             found = tl.TwoLinkDesign(*(tuple(f[k]) for k in ("l_m", "m_kg", "r_m", "I_kgm2", "peak_Nm", "at_speed_Nm")))
             result["figures"] = [str(two_link_figure("found", found, args.out / "twolink-found.png"))]
     if args.out:
-        (args.out / f"{args.analysis}.json").write_text(json.dumps(result, indent=1))
+        name = result["robot"] if args.analysis in ("arm", "puma560") else args.analysis
+        (args.out / f"{name}.json").write_text(json.dumps(result, indent=1))
     print(json.dumps(result, indent=1) if args.json else text)
     return 0

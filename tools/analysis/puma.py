@@ -1,9 +1,11 @@
-"""Isotropic end-effector acceleration maps of the PUMA 560 (the packaged model and torque limits).
+"""Isotropic end-effector acceleration maps of an arm (a robot package's model and torque limits;
+the PUMA 560 by default).
 
 The map is over the shoulder and elbow angles (q2, q3) within their joint limits; q1 does not
-change the dynamics (the base rotation only rotates the sets), and the wrist is held at
-``WRIST_RAD`` (q4, q5, q6), away from the wrist singularity. The task is the 3-D position of the
-tool point, so with six joints the available-acceleration sets are zonotopes (n = 6 > m = 3);
+change the dynamics (the base rotation only rotates the sets), and the other joints are held at
+a named configuration's (the PUMA's qn: the wrist away from its singularity). The task is the
+3-D position of the tool point, so with six or more joints the available-acceleration sets are
+zonotopes (n > m = 3);
 the average uses the joint-uniform measure (the Cartesian one needs a square Jacobian). Torques
 at the maximum operating velocity are taken as in sec. 10: ``at_speed`` (70 %) of the peak at
 ``qd_max`` (2 rad/s on every joint) - the paper gives no PUMA figures, so both are options.
@@ -11,7 +13,6 @@ at the maximum operating velocity are taken as in sec. 10: ``at_speed`` (70 %) o
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -22,21 +23,18 @@ from tools.analysis.performance import POSITION, Actuators
 from tools.analysis.twolink import ANALYSIS_POLICY
 from tools.analysis.workspace import JointRange, Workspace, survey
 
-WRIST_RAD = (0.0, math.pi / 4, 0.0)
-
-
 def maps(robot: RobotDescription | None = None, n2: int = 41, n3: int = 41, qd_max_rad_s: float = 2.0,
-         at_speed: float = 0.7) -> dict:
+         at_speed: float = 0.7, pose: str = "qn") -> dict:
     robot = robot or load_robot()
     mq = ModelQuantities(robot, TOOL_FRAME, ANALYSIS_POLICY)
     act = Actuators.symmetric(robot.drives.torque_limit_Nm, at_speed, qd_max_rad_s)
-    q_fixed = np.array([0.0, 0.0, 0.0, *WRIST_RAD])
+    q_fixed = robot.configuration(pose)  # q2, q3 from the grid, the others from the pose
     ws = Workspace((JointRange(1, float(robot.q_min_rad[1]), float(robot.q_max_rad[1]), n2),
                     JointRange(2, float(robot.q_min_rad[2]), float(robot.q_max_rad[2]), n3)), q_fixed, "joint", 0.0)
     res = survey(mq, act, ws, POSITION)
-    out: dict = {"robot": robot.name, "task": "tool position (3-D), zonotopes of 6 generators",
+    out: dict = {"robot": robot.name, "task": f"tool position (3-D), zonotopes of {robot.nq} generators",
                  "torque_limits_Nm": robot.drives.torque_limit_Nm.tolist(), "qd_max_rad_s": qd_max_rad_s,
-                 "at_speed_fraction": at_speed, "wrist_rad": list(WRIST_RAD),
+                 "at_speed_fraction": at_speed, "pose": pose, "q_fixed_rad": q_fixed.round(6).tolist(),
                  "q2_rad": ws.ranges[0].midpoints().round(4).tolist(), "q3_rad": ws.ranges[1].midpoints().round(4).tolist(),
                  "summary": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.summary().items()}}
     for key in ("a0", "av", "yoshikawa", "f0"):
@@ -68,15 +66,15 @@ def figures(result: dict, out_dir: Path) -> list[Path]:
                              ("av", f"isotropic acceleration at {result['qd_max_rad_s']} rad/s", "m/s^2"),
                              ("yoshikawa", "Yoshikawa dynamic manipulability of E = J A^-1", ""),
                              ("f0", "isotropic applied force at zero velocity (eq. 35)", "N")):
-        paths.append(heatmap(np.array(result[f"{key}_map"]), extent, f"PUMA 560: {title}",
-                             out_dir / f"puma560-{key}.png", "q2 (deg)", "q3 (deg)", unit))
+        paths.append(heatmap(np.array(result[f"{key}_map"]), extent, f"{result['robot']}: {title}",
+                             out_dir / f"{result['robot']}-{key}.png", "q2 (deg)", "q3 (deg)", unit))
     return paths
 
 
 def render(result: dict) -> str:
     s = result["summary"]
-    lines = [f"PUMA 560 isotropic tool acceleration over (q2, q3), wrist {result['wrist_rad']} rad, torque limits "
-             f"{result['torque_limits_Nm']} N m:",
+    lines = [f"{result['robot']}: isotropic tool acceleration over (q2, q3), the other joints at {result['pose']} "
+             f"{result['q_fixed_rad']} rad, torque limits {result['torque_limits_Nm']} N m:",
              f"  zero velocity: mean {s['a0_bar']:.2f}, min {s['a0_min']:.2f}, max {s['a0_max']:.2f} m/s^2",
              f"  {result['qd_max_rad_s']} rad/s ({100 * result['at_speed_fraction']:.0f} % torque): mean {s['av_bar']:.2f}, "
              f"min {s['av_min']:.2f}, max {s['av_max']:.2f} m/s^2"]

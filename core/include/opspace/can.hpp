@@ -29,9 +29,10 @@ namespace ids {
 constexpr uint32_t NMT = 0x000, SYNC = 0x080, EMCY = 0x080, TPDO1 = 0x180, RPDO1 = 0x200, TPDO2 = 0x280,
                    RPDO2 = 0x300, SDO_TX = 0x580, SDO_RX = 0x600, HEARTBEAT = 0x700;
 constexpr uint32_t FUNCTION_MASK = 0x780, NODE_MASK = 0x07F;
-constexpr int FT_NODE = 7;
 constexpr int MASTER_NODE = 127;
-constexpr int MAX_DRIVES = 6;  // the DBC's DRIVE1..DRIVE6
+// the node layout (bus/ids.py's): drive j on node j + 1, the F/T sensor on the node after the
+// last drive (7 for a six-joint arm)
+inline int ft_node(int n_drives) { return n_drives + 1; }
 }  // namespace ids
 
 namespace nmt {

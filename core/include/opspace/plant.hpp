@@ -203,7 +203,7 @@ struct Drive {
 
 class Wire {
  public:
-  explicit Wire(const BusTiming& timing) : timing_(timing) {}
+  Wire(const BusTiming& timing, int n_drives) : timing_(timing), last_feedback_node_(ids::ft_node(n_drives)) {}
   struct Frame {
     uint32_t id;
     uint8_t len;
@@ -244,6 +244,7 @@ class Wire {
     Entry e;
   };
   BusTiming timing_;
+  int last_feedback_node_;  // the drives' TPDOs and the F/T sensor's (its node follows the last drive's)
   std::priority_queue<Entry, std::vector<Entry>, ByReady> later_;
   std::priority_queue<Entry, std::vector<Entry>, ById> ready_;
   bool has_head_ = false;
@@ -376,6 +377,7 @@ class Plant {
   PlantParams p_;
   RobotModel arm_;
   int n_;
+  int ft_node_;
   int tool_frame_ = -1, ft_frame_ = -1;
   std::vector<Drive> drives_;
   FtSensor ft_;
@@ -435,7 +437,7 @@ class Plant {
     counted_[c] = true;
   }
   FrameKind classify(uint32_t id) const;
-  static FrameKind tx_kind(uint32_t id);
+  FrameKind tx_kind(uint32_t id) const;
   bool dispatch(FrameKind kind, const CanFrame& f, double t);  // false: malformed
   void nmt_command(int command, int node, double t);
   int nmt_state(int node) const;
