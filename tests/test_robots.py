@@ -135,3 +135,13 @@ def test_the_seven_joint_bus_puts_the_sensor_after_the_last_drive():
     assert ids.drive_nodes(7) == (1, 2, 3, 4, 5, 6, 7) and ids.ft_node(7) == 8 and ids.FT_NODE == ids.ft_node(6) == 7
     cobs = [cid for cid, _ in budget.cycle_frames(7)]
     assert 0x188 in cobs and 0x288 in cobs and 0x187 in cobs  # drive 7's TPDO1, the sensor's two
+
+
+def test_bench_bus_gives_each_arms_highest_rate_on_each_bus():
+    from tools.bench import bus_rates
+    r = bus_rates()
+    assert r["puma560"]["CAN FD 1/5 Mbit/s"]["highest_hz"] == 1451  # one cycle's 15 frames: 689 us
+    assert r["panda"]["drives"] == 7 and r["panda"]["CAN FD 1/5 Mbit/s"]["highest_hz"] < 1451
+    for v in r.values():
+        for bus in ("classic 1 Mbit/s", "CAN FD 1/5 Mbit/s"):
+            assert v[bus]["highest_hz_with_drive_velocity"] < v[bus]["highest_hz"]

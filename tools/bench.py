@@ -684,6 +684,9 @@ def run(which: list[str], out_dir: Path, duration_s: float, recorder_run_s: floa
         baseline: Path | None = None) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     results: dict = {"schema": "opspace.bench/1", "machine": machine(), "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    if "bus" in which:
+        results["bus"] = bus_rates()
+        _print_bus(results["bus"])
     if "core" in which:
         from tools.core_bench import bench_core, print_core
         results["core"] = bench_core(out_dir, baseline)
@@ -715,6 +718,35 @@ def run(which: list[str], out_dir: Path, duration_s: float, recorder_run_s: floa
     path.write_text(json.dumps(results, indent=1))
     print(f"bench: figures written to {path}")
     return results
+
+
+BUSES = {"classic 1 Mbit/s": (1_000_000, False, 1_000_000), "CAN FD 1/5 Mbit/s": (1_000_000, True, 5_000_000)}
+
+
+def bus_rates() -> dict:
+    """Each packaged arm's highest servo rate on each bus: one cycle's frames (SYNC, an RPDO and a
+    TPDO per drive, the F/T sensor's two; with the drives' velocity TPDO too) on the wire, with
+    bit stuffing (bus/budget.py: the rule opspace run refuses a rate by). A property of the
+    protocol, not of this machine."""
+    from bus.budget import cycle_wire_s
+    from bus.timing import BusTiming
+    from robots.package import load_package, package_dir, packaged
+    out: dict = {}
+    for name in packaged():
+        n = load_package(package_dir(name)).nq
+        out[name] = {"drives": n}
+        for bus, (bitrate, fd, data_bitrate) in BUSES.items():
+            timing = BusTiming(float(bitrate), fd, float(data_bitrate))
+            out[name][bus] = {k: int(1.0 / cycle_wire_s(timing, n, velocity)) for k, velocity in
+                              (("highest_hz", False), ("highest_hz_with_drive_velocity", True))}
+    return out
+
+
+def _print_bus(r: dict) -> None:
+    for name, v in r.items():
+        rates = ", ".join(f"{bus} {x['highest_hz']} Hz ({x['highest_hz_with_drive_velocity']} with the drives' velocity)"
+                          for bus, x in v.items() if bus != "drives")
+        print(f"bus: {name} ({v['drives']} drives): at most {rates}")
 
 
 def _print_transport(r: dict) -> None:

@@ -311,7 +311,7 @@ def _task(args: argparse.Namespace) -> int:
 
 # --- bench ---------------------------------------------------------------------------------------
 
-BENCHMARKS = ("core", "transport", "plant", "stack", "analysis", "recorder")
+BENCHMARKS = ("bus", "core", "transport", "plant", "stack", "analysis", "recorder")
 
 
 def _benchmark(name: str) -> str:

@@ -17,6 +17,28 @@ def _grid(value: str) -> int:
     return n
 
 
+def _map_args(sub, name: str) -> None:
+    """``analyze arm`` (any packaged arm, --robot) and ``analyze puma560`` (the PUMA 560's)."""
+    arm = name == "arm"
+    u = sub.add_parser(name, help="isotropic acceleration maps of " + ("a packaged arm" if arm else "the PUMA 560") +
+                       " over (q2, q3); best/worst poses",
+                       description="Isotropic tool acceleration at zero and maximum velocity, and the force the tool "
+                                   "can apply at rest (eq. 35), over (q2, q3) with the other joints at a named "
+                                   "configuration" + ("." if arm else "; the PUMA 560's (analyze arm for another arm)."))
+    if arm:
+        u.add_argument("--robot", default="puma560", metavar="PACKAGE",
+                       help="a package in robots/ or a directory (default puma560)")
+    u.add_argument("--pose", metavar="NAME", help="the named configuration the other joints hold (default: the "
+                                                  "package's initial_q, qn for the PUMA 560)")
+    u.add_argument("--grid", type=_grid, default=41, metavar="N", help="N x N grid over (q2, q3) (default 41)")
+    u.add_argument("--qd-max", type=float, default=1.0, metavar="RAD_S",
+                   help="maximum operating joint velocity, every joint (default 1.0)")
+    u.add_argument("--at-speed", type=float, default=0.7, metavar="FRACTION",
+                   help="torque bound at --qd-max as a fraction of the peak (default 0.7, as sec. 10)")
+    u.add_argument("--json", action="store_true", help="print JSON (maps included)")
+    u.add_argument("--out", type=Path, metavar="DIR", help="write ROBOT.json and the maps (PNG) here")
+
+
 def _args(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="analysis", metavar="WHAT", required=True)
     t = sub.add_parser("twolink", help="the sec. 10 table: a0-bar, av-bar of Figure 2 and 3's designs beside the paper",
@@ -32,22 +54,8 @@ def _args(p: argparse.ArgumentParser) -> None:
                         "(default 0.02, assumed; 0: no second table)")
     t.add_argument("--json", action="store_true", help="print JSON")
     t.add_argument("--out", type=Path, metavar="DIR", help="write twolink.json and the figures (PNG) here")
-    u = sub.add_parser("arm", aliases=["puma560"],
-                       help="isotropic acceleration maps of an arm over (q2, q3) (the PUMA 560's by default); best/worst",
-                       description="Isotropic tool acceleration of a packaged arm at zero and maximum velocity, and "
-                                   "the force it can apply at rest (eq. 35), over (q2, q3) with the other joints at "
-                                   "a named configuration.")
-    u.add_argument("--robot", default="puma560", metavar="PACKAGE", help="a package in robots/ or a directory "
-                                                                         "(default puma560)")
-    u.add_argument("--pose", metavar="NAME", help="the named configuration the other joints hold (default: the "
-                                                  "package's initial_q, qn for the PUMA 560)")
-    u.add_argument("--grid", type=_grid, default=41, metavar="N", help="N x N grid over (q2, q3) (default 41)")
-    u.add_argument("--qd-max", type=float, default=1.0, metavar="RAD_S",
-                   help="maximum operating joint velocity, every joint (default 1.0)")
-    u.add_argument("--at-speed", type=float, default=0.7, metavar="FRACTION",
-                   help="torque bound at --qd-max as a fraction of the peak (default 0.7, as sec. 10)")
-    u.add_argument("--json", action="store_true", help="print JSON (maps included)")
-    u.add_argument("--out", type=Path, metavar="DIR", help="write ROBOT.json and the maps (PNG) here")
+    for name in ("arm", "puma560"):
+        _map_args(sub, name)
     o = sub.add_parser("optimize", help="the design optimization of eq. 50-51 from the initial two-link design",
                        description="Minimize eq. 51 over the workspace (eq. 50) under sec. 10's constraints "
                                    "(see tools/analysis/optimize.py for the constraint model).")
@@ -86,7 +94,7 @@ def _analyze(args: argparse.Namespace) -> int:
         from tools.config import resolve
         if not args.qd_max > 0 or not 0 < args.at_speed <= 1:
             raise ConfigError("--qd-max must be > 0 and --at-speed in (0, 1]")
-        stack = resolve(None, {"robot": {"package": args.robot}})
+        stack = resolve(None, {"robot": {"package": getattr(args, "robot", "puma560")}})
         robot = stack.load_robot()
         pose = args.pose or (stack.plant.initial_q if isinstance(stack.plant.initial_q, str) else "zero")
         result = puma.maps(robot, n2=args.grid, n3=args.grid, qd_max_rad_s=args.qd_max, at_speed=args.at_speed,
