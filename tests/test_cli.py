@@ -174,7 +174,7 @@ def test_bench_without_arguments_selects_every_benchmark(capsys):
     list against ``choices`` as one value and refuses it), and refuse an unknown name."""
     from tools.commands import BENCHMARKS
     args = build_parser().parse_args(["bench"])
-    assert args.which == [] and BENCHMARKS == ("core", "transport", "plant", "stack", "analysis", "recorder")
+    assert args.which == [] and BENCHMARKS == ("bus", "core", "transport", "plant", "stack", "analysis", "recorder")
     assert build_parser().parse_args(["bench", "analysis", "recorder"]).which == ["analysis", "recorder"]
     code, text = run(capsys, "bench", "nonsense")
     assert code == 2 and "nonsense" in text and "transport" in text

@@ -137,16 +137,18 @@ def test_the_sync_and_staged_commands_leave_at_once(bus_pair, can_config):
 
 
 def test_an_ft_sample_is_taken_only_whole(bus_pair, can_config):
-    """The sensor's 0x187 and 0x287 make one sample only in that order: a 0x187 waiting for its
-    0x287 leaves the last whole sample in place (never Fx..Ty of one sample with Fz, Tz of the one
-    before), and a 0x287 whose 0x187 was lost completes nothing."""
+    """The sensor's TPDO1 and TPDO2 (0x182, 0x282 on the bus of one drive: the sensor is node 2)
+    make one sample only in that order: a TPDO1 waiting for its TPDO2 leaves the last whole sample
+    in place (never Fx..Ty of one sample with Fz, Tz of the one before), and a TPDO2 whose TPDO1
+    was lost completes nothing."""
     master_bus, sensor_bus = bus_pair
     master = master_on(master_bus, 1)
+    first, second = ids.TPDO1_BASE + ids.ft_node(1), ids.TPDO2_BASE + ids.ft_node(1)
 
     def send(sample: int, which: str = "ab") -> None:
         a, b = codec.encode_wrench((sample, 2, 3, 4, 5, 6), 0, sample)
-        for cid, data in ((0x187, a), (0x287, b)):
-            if ("a" if cid == 0x187 else "b") in which:
+        for cid, data in ((first, a), (second, b)):
+            if ("a" if cid == first else "b") in which:
                 sensor_bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
         time.sleep(0.05)
 
@@ -161,7 +163,7 @@ def test_an_ft_sample_is_taken_only_whole(bus_pair, can_config):
     master.drain()
     assert master.got_wrench and master.wrench == ((2, 4, 2, 5), (3, 6, 0, 2))
     master.reset()
-    send(3, "b")  # its 0x187 lost
+    send(3, "b")  # its TPDO1 lost
     master.drain()
     assert not master.got_wrench and master.wrench[1][3] == 2
 

@@ -34,13 +34,13 @@ def served_drive(bus: can.BusABC, answers: dict[tuple[int, int], int | Exception
                  ) -> Iterator[canopen.LocalNode]:
     """Node 1 served from drive.eds; ``answers`` replaces what a read of (index, subindex)
     returns (an exception: the SDO transfer aborts); 0x6061 echoes the last 0x6060 written
-    unless ``follows_mode`` is False. ``sensor``: the F/T sensor (node 7, ftsensor.eds) is
-    served too, with these answers."""
+    unless ``follows_mode`` is False. ``sensor``: the F/T sensor (the node after the one drive's,
+    bus/ids.py; ftsensor.eds) is served too, with these answers."""
     answers = answers or {}
     network = canopen.Network(bus)
     network.notifier = can.Notifier(bus, [MessageListener(network)], 0.1)
     if sensor is not None:
-        ft = canopen.LocalNode(ids.FT_NODE, str(FTS_EDS))
+        ft = canopen.LocalNode(ids.ft_node(1), str(FTS_EDS))
         ft.add_read_callback(lambda index, subindex, od: sensor.get((index, subindex)))
         network.add_node(ft)
     node = canopen.LocalNode(NODE, str(DRIVE_EDS))

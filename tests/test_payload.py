@@ -123,3 +123,19 @@ def test_the_integral_term_takes_out_what_the_model_leaves(run_lockstep):
                  "circle")["pos_err_mm"]
     print(f"circle with 0.5 kg unknown: {plain} without the integral term, {with_i} with it")
     assert plain["rms"] > 1.0 and with_i["rms"] <= 1.0 and with_i["rms"] < 0.25 * plain["rms"]
+
+
+def test_a_force_task_after_the_identification_takes_the_payloads_wrench_out(run_lockstep, tmp_path):
+    """1 kg at the tool, the sensor tared at the start pose, a press with the tool tilted 35 deg
+    (examples/payload_press.toml): with the payload identified the force is regulated; without,
+    the weight's change under the tare reads as contact force."""
+    path = EXAMPLES / "payload_press.toml"
+    with_id = seg(run_lockstep(path), "press")["force"]["force_err_N"]
+    variant = tmp_path / "payload_press_unidentified.toml"
+    text = path.read_text()
+    task = '[[task]]\nkind = "identify_payload"\nname = "identify"\ntilt_deg = 30.0\n\n'
+    assert task in text
+    variant.write_text(text.replace(task, ""))
+    without = seg(run_lockstep(variant), "press")["force"]["force_err_N"]
+    print(f"tilted press, force error: {with_id} N identified, {without} N not")
+    assert with_id["rms"] <= 1.0 and without["rms"] > 2 * with_id["rms"] + 1.0
