@@ -285,8 +285,8 @@ def force(**kw) -> TaskSpec:
     (force(duration_s=1.0, approach_limit_m=0.5), LIMITS, "approach_limit_m 0.5"),
     (force(duration_s=1.0, approach_limit_m=0.2), Limits(**{**LIMITS.__dict__, "min_z": 0.3}),
      "the farthest the approach may go, .* below the floor limit 0.3 m"),
-    (TaskSpec(kind="hold", duration_s=1.0, align=True), LIMITS, "align, comply, free_axis and moment_Nm are for force"),
-    (TaskSpec(kind="goto", duration_s=1.0, comply=True), LIMITS, "align, comply, free_axis and moment_Nm are for force"),
+    (TaskSpec(kind="hold", duration_s=1.0, align=True), LIMITS, "align, comply, free_axis, moment_Nm and frame_rpy_deg are for force"),
+    (TaskSpec(kind="goto", duration_s=1.0, comply=True), LIMITS, "align, comply, free_axis, moment_Nm and frame_rpy_deg are for force"),
 ])
 def test_force_tasks_are_validated(spec, limits, message):
     with pytest.raises(TaskRejected, match=message):

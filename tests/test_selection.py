@@ -21,6 +21,10 @@ def test_force_vectors_in_the_tools_axes_are_turned_into_the_worlds():
     assert np.allclose(f, [0, 0, -20]) and np.allclose(m, [0, 0.2, 0]) and np.allclose(a, [-1, 0, 0])
     f, m, a = force_vectors_W(TaskSpec("force", force_N=(0, 0, -20.0)), R0)
     assert np.allclose(f, [0, 0, -20]) and m is None and a is None
+    # a rotation of the selection frame: the tool's axes turned 90 deg about their z
+    spec = TaskSpec("force", frame="tool", frame_rpy_deg=(0, 0, 90.0), force_N=(0, 0, 20.0), free_axis=(1.0, 0, 0))
+    f, m, a = force_vectors_W(spec, R0)
+    assert np.allclose(f, [0, 0, -20]) and np.allclose(a, R0 @ [0, 1.0, 0]) and np.allclose(a, [0, 1, 0])
 
 
 def test_a_desired_moment_a_free_tangent_and_a_press_on_the_position_task_track_their_references(run_lockstep):

@@ -126,6 +126,7 @@ class TaskSpec:
     free_axis: tuple[float, float, float] | None = None  # force: or only along this axis across the force
     moment_Nm: tuple[float, float, float] | None = None  # force, aligning: the moment to apply across the force
     frame: Literal["world", "tool"] = "world"  # force: the axes of force_N, free_axis, moment_Nm (tool: at the start)
+    frame_rpy_deg: tuple[float, float, float] | None = None  # force: those axes turned by this (fixed-axis XYZ)
     null_space: NullSpaceSpec | None = None  # a null-space task (posture, joint limits, singularities)
     tilt_deg: float = 40.0  # identify_payload: the tool tilted this much about world x and y, both ways
     move_s: float = 1.0  # identify_payload: each turn to the next orientation
@@ -434,8 +435,9 @@ def plan(spec: TaskSpec, index: int, p0: np.ndarray, R0: np.ndarray, q0: np.ndar
     k = spec.kind
     p0 = np.asarray(p0, float)
     seg = Segment(spec, index, 0.0, p0, R0, p0, R0, q0=np.asarray(q0, float))
-    if (spec.align or spec.comply or spec.free_axis is not None or spec.moment_Nm is not None) and k != "force":
-        raise TaskRejected(f"{where}: align, comply, free_axis and moment_Nm are for force tasks (a flat tool face "
+    if (spec.align or spec.comply or spec.free_axis is not None or spec.moment_Nm is not None
+            or spec.frame_rpy_deg is not None) and k != "force":
+        raise TaskRejected(f"{where}: align, comply, free_axis, moment_Nm and frame_rpy_deg are for force tasks (a flat tool face "
                            "pressed on a surface; an insertion)")
     if k == "hold":
         if spec.duration_s <= 0:
@@ -700,8 +702,11 @@ def _plan_force(seg: Segment, where: str, limits: Limits, previous: Segment | No
 
 def force_vectors_W(spec: TaskSpec, R0: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """A force task's ``force_N``, ``moment_Nm`` and unit ``free_axis`` in world axes: as given
-    (``frame = "world"``) or in the tool's axes at the task's start, ``R0`` (``frame = "tool"``)."""
+    (``frame = "world"``) or in the tool's axes at the task's start, ``R0`` (``frame = "tool"``),
+    either turned by ``frame_rpy_deg`` (the paper's S_f = S_r, a rotation of the frame)."""
     S = R0 if spec.frame == "tool" else np.eye(3)
+    if spec.frame_rpy_deg is not None:
+        S = S @ rpy_matrix(spec.frame_rpy_deg)
     m_d = S @ np.asarray(spec.moment_Nm, float) if spec.moment_Nm is not None else None
     axis = _unit(S @ np.asarray(spec.free_axis, float), "free_axis") if spec.free_axis is not None else None
     return S @ np.asarray(spec.force_N, float), m_d, axis
