@@ -100,3 +100,23 @@ def test_a_replacing_task_drops_what_was_queued_after_the_running_segment():
     assert host.jobs[-1][1] is True
     tasks.replied({"id": "c", "accepted": True})
     assert [s.spec.kind for s in tasks.segments] == ["goto", "hold"]
+
+
+def test_a_live_task_takes_a_null_space_task_and_a_selection_as_a_scenario_does():
+    """The new fields arrive in a live message's JSON as in a scenario's TOML: a null-space task
+    (its posture resolved into the core's segment) and a force task's free axis in the tool's
+    axes - and a bad one is refused naming the field."""
+    tasks, host, p, R = live(lockstep=True)
+    tasks.limits = Limits(**{**tasks.limits.__dict__, "force_sensing": True, "named_q": {"home": Q}})
+    for raw in (task("hold", "ns", duration_s=1.0, space="position", null_space={"posture": "home", "kp_limits": 100.0}),
+                task("force", "sel", duration_s=1.0, force_N=[0.0, 0.0, 20.0], frame="tool", free_axis=[1.0, 0.0, 0.0]),
+                task("hold", "bad", duration_s=1.0, space="position", null_space={"posture": "nowhere"})):
+        tasks.submit(raw)
+    while host.waiting:
+        tasks.serve(snap(tasks, "RUNNING", p, R))
+        reply_id, _, seg, error = host.jobs[-1]
+        tasks.replied({"id": reply_id, "accepted": seg is not None})
+    (_, _, ns, _), (_, _, sel, _), (_, _, bad, why) = host.jobs
+    assert ns.null_space.active and np.allclose(ns.null_space.q_posture, Q) and ns.null_space.kp_limits == 100.0
+    assert sel.has_force and sel.force.has_free_axis and np.allclose(sel.force.free_axis, R[:, 0])
+    assert bad is None and "null_space.posture = 'nowhere': not a named configuration" in why
