@@ -103,6 +103,14 @@ def _drive_table_from_params(params: dict) -> DriveTable:
     )
 
 
+def ideal_drives(model: pin.Model) -> DriveTable:
+    """Gear ratio 1, no friction, no rotor inertia, 2^16 counts, the URDF's effort limits."""
+    n = int(model.nq)
+    return DriveTable(gear_ratio=np.ones(n), rotor_inertia_motor_kgm2=np.zeros(n), viscous_link_Nms=np.zeros(n),
+                      coulomb_pos_link_Nm=np.zeros(n), coulomb_neg_link_Nm=np.zeros(n), encoder_cpr=np.full(n, 2**16),
+                      torque_limit_Nm=np.array(model.effortLimit, dtype=float))
+
+
 def load_robot(urdf: Path | str | None = None, params: Path | str | None = None) -> RobotDescription:
     """Load a robot description; with no arguments, the packaged PUMA 560.
 
@@ -127,16 +135,7 @@ def load_robot(urdf: Path | str | None = None, params: Path | str | None = None)
             )
         named = {k: np.array(v, dtype=float) for k, v in table.get("named_configurations_rad", {}).items()}
     else:
-        ones = np.ones(n)
-        drives = DriveTable(
-            gear_ratio=ones,
-            rotor_inertia_motor_kgm2=np.zeros(n),
-            viscous_link_Nms=np.zeros(n),
-            coulomb_pos_link_Nm=np.zeros(n),
-            coulomb_neg_link_Nm=np.zeros(n),
-            encoder_cpr=np.full(n, 2**16),
-            torque_limit_Nm=np.array(model.effortLimit, dtype=float),
-        )
+        drives = ideal_drives(model)
         named = {"zero": np.zeros(n)}
     model.armature[:] = drives.armature_kgm2
     return RobotDescription(

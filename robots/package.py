@@ -38,7 +38,8 @@ import pinocchio as pin
 
 from bus.errors import ConfigError
 from bus.settings import from_mapping
-from robots.description import FT_SENSOR_FRAME, TOOL_FRAME, WRIST_FRAME, DriveTable, RobotDescription, load_robot
+from robots.description import (FT_SENSOR_FRAME, TOOL_FRAME, WRIST_FRAME, DriveTable, RobotDescription,
+                                ideal_drives, load_robot)
 
 PACKAGES_DIR = Path(__file__).parent
 STACK_FRAMES = (TOOL_FRAME, FT_SENSOR_FRAME, WRIST_FRAME)
@@ -129,17 +130,13 @@ def load_package(directory: Path) -> RobotDescription:
         raise ConfigError(f"{where}: drive_table: none given; name the drive table, or say ideal_drives = true "
                           "(gear ratio 1, no friction, no rotor inertia)")
     table = directory / pkg.drive_table if pkg.drive_table else None
-    if table is not None and table.suffix == ".json":  # the PUMA 560's schema, read by load_robot
-        robot = load_robot(urdf, table)
-    else:
-        robot = load_robot(urdf)
-    model = _with_fixed_joints(robot.model, pkg.fixed_joints, where)
-    model = _with_frames(model, pkg.frames, where)
+    puma_schema = table is not None and table.suffix == ".json"  # the PUMA 560's params.json, read by load_robot
+    robot = load_robot(urdf, table) if puma_schema else load_robot(urdf)
+    model = _with_frames(_with_fixed_joints(robot.model, pkg.fixed_joints, where), pkg.frames, where)
     n = int(model.nq)
-    drives = robot.drives if table is not None and table.suffix == ".json" else \
-        _drives(table, n, where) if table is not None else _ideal(model)
+    drives = robot.drives if puma_schema else _drives(table, n, where) if table is not None else ideal_drives(model)
     model.armature[:] = drives.armature_kgm2
-    named = dict(robot.named_configurations) if table is not None and table.suffix == ".json" else {}
+    named = dict(robot.named_configurations) if puma_schema else {}
     for key, q_deg in pkg.named_configurations_deg.items():
         q = np.radians(np.asarray(q_deg, dtype=float))
         if q.size != n:
@@ -213,10 +210,3 @@ def _drives(path: Path, n: int, where: str) -> DriveTable:
                       coulomb_neg_link_Nm=np.abs(g) * np.array(d.coulomb_neg_motor_Nm, dtype=float),
                       encoder_cpr=np.array(d.encoder_cpr, dtype=float),
                       torque_limit_Nm=np.array(d.torque_limit_Nm, dtype=float))
-
-
-def _ideal(model: pin.Model) -> DriveTable:
-    n = int(model.nq)
-    return DriveTable(gear_ratio=np.ones(n), rotor_inertia_motor_kgm2=np.zeros(n), viscous_link_Nms=np.zeros(n),
-                      coulomb_pos_link_Nm=np.zeros(n), coulomb_neg_link_Nm=np.zeros(n), encoder_cpr=np.full(n, 2.0 ** 16),
-                      torque_limit_Nm=np.array(model.effortLimit, dtype=float))

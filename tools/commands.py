@@ -165,8 +165,6 @@ def _run(args: argparse.Namespace) -> int:
 
 # --- up ------------------------------------------------------------------------------------------
 
-
-
 def _up_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", type=Path, default=None, metavar="SCENARIO.toml",
                    help="what to run (default: the arm's demo - the PUMA 560's is examples/demo.toml); see --live")
@@ -184,11 +182,8 @@ def _up_args(p: argparse.ArgumentParser) -> None:
 def _demo_of(config: Path | None, overrides: dict) -> Path:
     """The demo scenario of the configured arm's package (the PUMA 560's: examples/demo.toml)."""
     from robots.package import demo_scenario
-    from bus.settings import from_mapping
-    from tools.config import RobotConfig, merged_data
-    data = merged_data(config, overrides)
-    robot = from_mapping(RobotConfig, data.get("robot", {}), "robot")
-    return demo_scenario(robot.directory(Path(data["base_dir"]) if data.get("base_dir") else None))
+    from tools.config import resolve
+    return demo_scenario(resolve(config, overrides).package_dir())
 
 
 @command("up", "the whole stack, supervised: emulator, params, servo, recorder; runs the demo by default", _up_args)

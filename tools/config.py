@@ -56,9 +56,6 @@ class RobotConfig:
             raise ConfigError(f"robot.package = {self.package!r}: {path}/robot.toml does not exist")
         return path
 
-    def load(self, base: Path | None = None) -> RobotDescription:
-        return load_package(self.directory(base))
-
     def namespace(self, base: Path | None = None) -> str:
         return self.name or (self.package if "/" not in self.package else self.directory(base).name)
 
@@ -102,10 +99,17 @@ class StackConfig:
 
     @property
     def topics(self) -> Topics:
-        return Topics(self.robot.namespace(Path(self.base_dir) if self.base_dir else None))
+        return Topics(self.robot.namespace(self._base()))
+
+    def package_dir(self) -> Path:
+        """The arm's robot package."""
+        return self.robot.directory(self._base())
 
     def load_robot(self) -> RobotDescription:
-        return self.robot.load(Path(self.base_dir) if self.base_dir else None)
+        return load_package(self.package_dir())
+
+    def _base(self) -> Path | None:
+        return Path(self.base_dir) if self.base_dir else None
 
 
 def read_toml(path: Path) -> dict[str, Any]:

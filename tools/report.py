@@ -61,7 +61,7 @@ import pinocchio as pin
 from bus.cia402 import LIVE
 from controller.servo.force import ForcePhase
 from controller.servo.law import exp_so3, log_so3
-from controller.servo.tasks import Acceptance, NullSpaceSpec, Scenario, force_vectors_W
+from controller.servo.tasks import Acceptance, NullSpaceSpec, Scenario, force_vectors_W, posture_of
 from robots.description import TOOL_FRAME, RobotDescription
 
 SCHEMA = "opspace.report/1"
@@ -162,13 +162,7 @@ def null_space_metrics(ns: NullSpaceSpec, q: np.ndarray, log_w6: np.ndarray, kin
     out = {"log_w6": {"start": round(float(log_w6[0]), 5), "final": round(float(log_w6[-1]), 5),
                       "min": round(float(log_w6.min()), 5)},
            "limit_margin_deg": {"start": round(math.degrees(margin[0]), 4), "min": round(math.degrees(margin.min()), 4)}}
-    q_p = None
-    if isinstance(ns.posture, str) and ns.posture:
-        q_p = kin.named_q.get(ns.posture)
-    elif not isinstance(ns.posture, str):
-        q_p = np.asarray(ns.posture, float)
-    elif ns.posture_deg is not None:
-        q_p = np.deg2rad(ns.posture_deg)
+    q_p = posture_of(ns, kin.named_q)  # the planner accepted it: a known name
     if q_p is not None:
         err = np.degrees(np.linalg.norm(q - q_p, axis=1))
         out["posture_err_deg"] = {"start": round(float(err[0]), 4), "final": round(float(err[-1]), 4)}

@@ -76,7 +76,7 @@ class Coefficients:
     A_inv: np.ndarray
     sigma_min6: float  # smallest eigenvalue of Lambda6^-1 relative to the largest
     singular_dims6: int  # directions with w(s) < 1
-    # d log w6 / dq, w6 = sqrt(det(J6 J6^T + 1e-8 I)) (Yoshikawa's manipulability, sec. 7): what
+    # d log w6 / dq, w6 = sqrt(det(J6 J6^T + 1e-8 I)) (Yoshikawa's kinematic manipulability): what
     # the null-space task that keeps away from singularities climbs
     grad_log_w6: np.ndarray
     dJ: np.ndarray | None = None  # dJ[i] = dJ6/dq_i (n x 6 x n), for the second-order estimator

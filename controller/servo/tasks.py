@@ -1,7 +1,8 @@
 """Tasks and trajectories of the servo level, from a scenario file or sent live over zenoh.
 
-A task is a :class:`TaskSpec` (``kind`` = hold | goto | line | circle | joint_goto | force); a scenario
-is a sequence of them. Each spec is planned into a :class:`Segment` starting where the previous
+A task is a :class:`TaskSpec` (``kind`` = hold | goto | line | circle | joint_goto | force |
+identify_payload), optionally with a null-space task (:class:`NullSpaceSpec`); a scenario is a
+sequence of them. Each spec is planned into a :class:`Segment` starting where the previous
 one ends (its *desired* end pose), and validated before anything moves:
 
 * positions inside the workspace (a ball around the shoulder, above a floor height),
@@ -9,7 +10,10 @@ one ends (its *desired* end pose), and validated before anything moves:
 * joint targets inside the joint limits (with a margin),
 * force tasks: the force under ``max_force_N``, the approach speed under ``max_approach_speed_m_s``,
   motion only across the force direction, and a force task that moves along the surface only
-  after one along the same direction that made the contact (a press, then a slide),
+  after one along the same direction that made the contact (a press, then a slide); a free axis
+  or a desired moment across the force,
+* null-space tasks: a posture of the arm's length inside its limits, gains >= 0, some term,
+* identify_payload: tilts the planner's IK can make away from singularities and limits,
 
 A spec that fails is rejected with :class:`TaskRejected`, whose message says which field of
 which task is wrong and what is allowed.
@@ -518,6 +522,18 @@ def plan(spec: TaskSpec, index: int, p0: np.ndarray, R0: np.ndarray, q0: np.ndar
     return seg
 
 
+def posture_of(ns: NullSpaceSpec, named_q: dict[str, np.ndarray], where: str = "null_space") -> np.ndarray | None:
+    """The posture a null-space task asks for, in radians (None: no posture)."""
+    if isinstance(ns.posture, str) and ns.posture:
+        if ns.posture not in named_q:
+            raise TaskRejected(f"{where}.posture = {ns.posture!r}: not a named configuration of the robot; "
+                               f"known: {sorted(named_q)}")
+        return np.asarray(named_q[ns.posture], float)
+    if not isinstance(ns.posture, str):
+        return np.asarray(ns.posture, float)
+    return np.deg2rad(np.asarray(ns.posture_deg, float)) if ns.posture_deg is not None else None
+
+
 def plan_null_space(ns: NullSpaceSpec, where: str, limits: Limits, n: int) -> NullSpacePlan:
     """``ns`` resolved against the robot (TaskRejected naming the field)."""
     for name in ("kp_posture", "kp_limits", "kp_singularity"):
@@ -527,16 +543,7 @@ def plan_null_space(ns: NullSpaceSpec, where: str, limits: Limits, n: int) -> Nu
         raise TaskRejected(f"{where}.max_accel_rad_s2 = {ns.max_accel_rad_s2}: must be > 0")
     if ns.posture != "" and ns.posture_deg is not None:
         raise TaskRejected(f"{where}: give posture or posture_deg, not both")
-    q_p = None
-    if isinstance(ns.posture, str) and ns.posture:
-        if ns.posture not in limits.named_q:
-            raise TaskRejected(f"{where}.posture = {ns.posture!r}: not a named configuration of the robot; "
-                               f"known: {sorted(limits.named_q)}")
-        q_p = np.asarray(limits.named_q[ns.posture], float)
-    elif not isinstance(ns.posture, str):
-        q_p = np.asarray(ns.posture, float)
-    elif ns.posture_deg is not None:
-        q_p = np.deg2rad(np.asarray(ns.posture_deg, float))
+    q_p = posture_of(ns, limits.named_q, where)
     if q_p is not None:
         if q_p.size != n:
             raise TaskRejected(f"{where}.posture: {q_p.size} values, the arm has {n} joints")
@@ -773,4 +780,4 @@ def plan_all(specs: tuple[TaskSpec, ...], p0: np.ndarray, R0: np.ndarray, q0: np
 
 
 __all__ = ["Acceptance", "Limits", "NullSpacePlan", "NullSpaceSpec", "Scenario", "Segment", "TaskRejected", "TaskSpec", "load_scenario", "parse_task",
-           "plan", "plan_all", "plan_null_space", "rebase_joint_goto", "replace"]
+           "plan", "plan_all", "plan_null_space", "posture_of", "rebase_joint_goto", "replace"]

@@ -74,7 +74,7 @@ struct Coefficients {
   double sigma_min6 = 0.0;
   int singular_dims6 = 0;
   // d log w6 / dq, w6 = sqrt(det(J6 J6^T + kManipulabilityFloor I)): the gradient of Yoshikawa's
-  // manipulability (sec. 7), for the null-space task that keeps the arm away from singularities
+  // kinematic manipulability, for the null-space task that keeps the arm away from singularities
   VecN grad_log_w6;
   bool has_derivatives = false;
   Mat6N dJ[kMaxJoints];  // dJ[i] = dJ6/dq_i
